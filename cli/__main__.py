@@ -1,0 +1,3 @@
+from needlefuse.cli._app import main
+
+main()

@@ -1,0 +1,265 @@
+"""The ``needlefuse`` command line.
+
+Command functions stay thin: they parse options, call library code, render
+results on stdout and turn domain errors into one line on stderr and an exit
+code (see :data:`EXIT_CODES`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator, List, Optional
+
+import typer
+from rich.console import Console
+
+from needlefuse.model import NeedlefuseError
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_USAGE = 2
+EXIT_DATA = 3
+EXIT_CODES = {
+    EXIT_OK: "success",
+    EXIT_INTERNAL: "internal error (a bug: please report it; --debug shows the traceback)",
+    EXIT_USAGE: "usage error (bad option or argument, output exists without --force)",
+    EXIT_DATA: "bad input data (a log that is missing, unreadable or not valid format 1.x)",
+}
+
+_EXIT_HELP = "Exit codes: " + "; ".join(f"{k} {v.split(' (')[0]}" for k, v in EXIT_CODES.items()) + "."
+
+app = typer.Typer(
+    name="needlefuse",
+    help=(
+        "Estimate needle deflection during insertion from base force/torque, "
+        "with ultrasound fused in.\n\n" + _EXIT_HELP
+    ),
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+
+def _stderr() -> Console:
+    return Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+def _stdout() -> Console:
+    return Console(highlight=False, soft_wrap=False)
+
+
+def _fail(message: str, code: int) -> typer.Exit:
+    # one line, no markup interpretation of file names
+    _stderr().print(f"error: {message}", markup=False)
+    return typer.Exit(code)
+
+
+@contextmanager
+def _domain_errors() -> Iterator[None]:
+    """Domain errors become one stderr line and exit 3."""
+    try:
+        yield
+    except NeedlefuseError as err:
+        if _state["debug"]:
+            raise
+        raise _fail(str(err), EXIT_DATA) from None
+
+
+@contextmanager
+def _progress(description: str) -> Iterator[Callable[[int, int], None] | None]:
+    """A rich progress bar on stderr, only when stderr is a terminal."""
+    if not sys.stderr.isatty():
+        yield None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=_stderr(),
+        transient=True,
+    ) as bar:
+        task = bar.add_task(description, total=None)
+
+        def update(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        yield update
+
+
+def _split_csv(values: Optional[List[str]]) -> list[str]:
+    out: list[str] = []
+    for v in values or []:
+        out.extend(x.strip() for x in v.split(",") if x.strip())
+    return out
+
+
+@app.callback()
+def _main(
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
+) -> None:
+    _state["debug"] = debug
+
+
+@app.command()
+def simulate(
+    out_dir: Path = typer.Argument(..., help="Folder for the logs (created if missing)."),
+    tissue: Optional[List[str]] = typer.Option(
+        None, "--tissue", "-t", help="Tissue preset (repeatable). Default: all presets."
+    ),
+    trials: int = typer.Option(6, "--trials", min=1, help="Trials per tissue."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same logs)."),
+    us_rate_hz: float = typer.Option(20.0, "--us-rate", min=0.0, help="Ultrasound detection rate, Hz (0: none)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
+) -> None:
+    """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5."""
+    from needlefuse.data import TISSUES, SensorModel, simulate_log, write_log
+
+    names = _split_csv(tissue) or list(TISSUES)
+    unknown = [n for n in names if n not in TISSUES]
+    if unknown:
+        raise _fail(f"unknown tissue {unknown[0]!r}; known: {', '.join(TISSUES)}", EXIT_USAGE)
+    targets = [out_dir / f"{n}.h5" for n in names]
+    existing = [p for p in targets if p.exists()]
+    if existing and not force:
+        raise _fail(f"{existing[0]}: exists (use --force to overwrite)", EXIT_USAGE)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise _fail(f"{out_dir}: cannot create folder ({err.strerror})", EXIT_USAGE) from None
+    sensors = SensorModel(us_rate_hz=us_rate_hz)
+    out = _stdout()
+    with _domain_errors(), _progress("simulating") as progress:
+        for k, (name, path) in enumerate(zip(names, targets)):
+            log = simulate_log(name, n_trials=trials, seed=seed, sensors=sensors)
+            write_log(log, path)
+            if progress:
+                progress(k + 1, len(names))
+            out.print(f"{path}  {name}  {trials} trials", markup=False)
+
+
+@app.command()
+def check(
+    logs: List[Path] = typer.Argument(..., help="Log files to validate."),
+) -> None:
+    """Validate logs against format 1.x: exit 0 if all are valid, else 3 (one line per bad file)."""
+    from needlefuse.data import LogFormatError, read_log
+
+    out, err = _stdout(), _stderr()
+    bad = 0
+    for path in logs:
+        try:
+            log = read_log(path)
+        except LogFormatError as e:
+            bad += 1
+            err.print(f"invalid: {e}", markup=False)
+            continue
+        tissues = sorted({t.tissue for t in log.trials.values()})
+        n_ft = sum(len(t.ft) for t in log.trials.values())
+        out.print(
+            f"ok: {path}: format {log.format_version}, {len(log.trials)} trials, "
+            f"{n_ft} force/torque samples, tissues: {', '.join(tissues)}",
+            markup=False,
+        )
+    if bad:
+        raise typer.Exit(EXIT_DATA)
+
+
+def _resolve_models(models: Optional[List[str]], default: list[str]) -> list[str]:
+    from ._variants import VARIANTS
+
+    names = _split_csv(models) or default
+    for n in names:
+        if n not in VARIANTS:
+            raise _fail(f"unknown model {n!r}; known: {', '.join(VARIANTS)}", EXIT_USAGE)
+    return list(dict.fromkeys(names))
+
+
+def _load_logs(paths: list[Path]):
+    from needlefuse.data import read_log
+
+    with _domain_errors():
+        return [read_log(p) for p in paths]
+
+
+def _default_logs() -> list[Path]:
+    from ._benchmark import benchmark_cached, benchmark_dir, benchmark_logs
+
+    if not benchmark_cached():
+        _stderr().print(
+            f"simulating the built-in benchmark once (cached in {benchmark_dir()}) ...",
+            markup=False,
+        )
+    with _domain_errors(), _progress("simulating benchmark") as progress:
+        return benchmark_logs(progress=progress)
+
+
+@app.command()
+def evaluate(
+    logs: Optional[List[Path]] = typer.Argument(
+        None, help="Logs to evaluate. Default: the built-in synthetic benchmark (18 trials)."
+    ),
+    models: Optional[List[str]] = typer.Option(
+        None, "--models", "-m", help="Comma-separated variants (default: model1,model2,model3)."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the JSON report (evaluation.md) only."),
+    depths: Optional[str] = typer.Option(
+        None, "--depths", help="Comma-separated t-test depths in mm (default 34.5,69,103.5,138)."
+    ),
+) -> None:
+    """Tip-path errors per estimator variant and tissue (the paper's Tables II-III)."""
+    from ._evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
+    from ._render import evaluation_tables
+
+    names = _resolve_models(models, ["model1", "model2", "model3"])
+    depths_mm = DEFAULT_TTEST_DEPTHS_MM
+    if depths:
+        try:
+            depths_mm = tuple(float(x) for x in depths.split(",") if x.strip())
+        except ValueError:
+            raise _fail(f"--depths: not a comma-separated list of numbers: {depths!r}", EXIT_USAGE) from None
+    paths = list(logs) if logs else _default_logs()
+    loaded = _load_logs(paths)
+    with _domain_errors(), _progress("evaluating") as progress:
+        report = evaluate_logs(loaded, names, depths_mm=depths_mm, progress=progress)
+    if not report.results:
+        raise _fail(
+            "no trial has reference tip samples within its force/torque time span: nothing to evaluate",
+            EXIT_DATA,
+        )
+    err = _stderr()
+    for w in report.warnings:
+        err.print(f"warning: {w}", markup=False)
+    if as_json:
+        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
+        return
+    out = _stdout()
+    for table in evaluation_tables(report):
+        out.print(table)
+
+
+def main() -> None:
+    """Console-script entry point: no traceback for unexpected errors unless --debug."""
+    try:
+        app()
+    except SystemExit:
+        raise
+    except KeyboardInterrupt:
+        _stderr().print("interrupted", markup=False)
+        raise SystemExit(130) from None
+    except Exception as err:  # noqa: BLE001 - the last line of defence
+        if _state["debug"] or "--debug" in sys.argv[1:]:
+            raise
+        _stderr().print(
+            f"internal error: {type(err).__name__}: {err} (run with --debug for the traceback)",
+            markup=False,
+        )
+        raise SystemExit(EXIT_INTERNAL) from None

@@ -1,0 +1,67 @@
+"""Rich tables for the human output (results in mm, as in the paper)."""
+
+from __future__ import annotations
+
+from rich.table import Table
+
+from ._evaluation import EvaluationReport
+
+
+def _fmt(x, digits: int = 3) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def evaluation_tables(report: EvaluationReport) -> list[Table]:
+    """Table III (tip-path errors) and Table II (t-tests) in the paper's spirit."""
+    has_cov = any("coverage_1sigma" in r for r in report.results)
+    t3 = Table(title="Tip-path error between measured and estimated tip deflection (Table III)")
+    for col in ("tissue", "model", "trials", "samples"):
+        t3.add_column(col, justify="left" if col in ("tissue", "model") else "right")
+    for col in ("MAE [mm]", "RMSE [mm]", "max [mm]"):
+        t3.add_column(col, justify="right")
+    if has_cov:
+        t3.add_column("1σ coverage", justify="right")
+    last = None
+    for r in report.results:
+        row = [
+            r["tissue"] if r["tissue"] != last else "",
+            r["model"],
+            str(r["n_trials"]),
+            str(r["n_samples"]),
+            _fmt(r["mae_mm"]),
+            _fmt(r["rmse_mm"]),
+            _fmt(r["max_abs_mm"]),
+        ]
+        if has_cov:
+            row.append(_fmt(r.get("coverage_1sigma"), 2))
+        if last is not None and r["tissue"] != last:
+            t3.add_section()
+        last = r["tissue"]
+        t3.add_row(*row)
+    tables = [t3]
+    if report.ttests:
+        depths = sorted({r["depth_mm"] for r in report.ttests})
+        t2 = Table(
+            title="Two-sample t-test, measured vs estimated tip deflection (Table II)",
+            caption="r: null hypothesis of equal means rejected at the 5 % level; "
+            "·: not rejected; p-values in brackets",
+        )
+        t2.add_column("tissue")
+        t2.add_column("model")
+        for d in depths:
+            t2.add_column(f"{d:g} mm", justify="center")
+        cells: dict[tuple[str, str], dict[float, str]] = {}
+        for r in report.ttests:
+            mark = "–" if r["p_value"] is None else ("r" if r["reject"] else "·")
+            p = "" if r["p_value"] is None else f" ({r['p_value']:.2f})"
+            cells.setdefault((r["tissue"], r["model"]), {})[r["depth_mm"]] = mark + p
+        last = None
+        for (tissue, model), by_depth in cells.items():
+            if last is not None and tissue != last:
+                t2.add_section()
+            t2.add_row(
+                tissue if tissue != last else "", model, *[by_depth.get(d, "–") for d in depths]
+            )
+            last = tissue
+        tables.append(t2)
+    return tables

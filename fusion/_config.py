@@ -1,0 +1,166 @@
+"""Tuning of the load-state Kalman filter, with the reasons for each default."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from needlefuse.model import MIN_DEPTH_M
+
+__all__ = ["FilterConfig", "VARIANT_CONFIGS"]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Everything that defines the filter; all values SI.
+
+    The defaults come from sensor specifications and the mechanics, then were
+    checked on the project's own simulator (never on test logs): see
+    ``docs/fusion.md``.
+
+    Parameters
+    ----------
+    order : int
+        Polynomial order of the distributed load in the state (eq. 3).
+    tip_load : bool
+        Whether the tip load ``F_t`` is a state.  Force/torque pins two
+        directions of the load state; ultrasound detections the rest.
+    bias_states : bool
+        Random-walk sensor biases of Fy (N) and Mx (N·m): the sensor is tared
+        before insertion but drifts.
+    use_ultrasound : bool
+        Fuse detections (``kf-us``) or not (``kf``).
+    prior_sigma_q_n_per_m, prior_sigma_tip_n : float
+        Prior 1-sigma of the distributed-load magnitudes and the tip load.
+        Loads start at zero with the needle outside tissue; these bound what
+        an 18G needle sees (paper Fig. 3: |q| < 25 N/m, F_t < 0.5 N).
+    rw_q_n_per_m_per_sqrt_m, rw_tip_n_per_sqrt_m : float
+        Random-walk intensity of the loads per metre of insertion: the
+        variance added is ``rw**2 * |db|``.  The loads build up from zero to
+        their final size over ~0.13 m, i.e. ``rw ~ size / sqrt(0.13 m)``.
+    rw_time_fraction : float
+        Extra random walk per second of time, as a fraction of the per-metre
+        intensity, so that loads can relax while the needle rests.
+    prior_sigma_bias_fy_n, prior_sigma_bias_mx_nm : float
+        1-sigma of the bias right after taring.
+    rw_bias_fy_n_per_sqrt_s, rw_bias_mx_nm_per_sqrt_s : float
+        Bias drift: a drift of ~0.01 N / 0.5 mN·m over a 26 s insertion.
+    ft_sigma_fy_n, ft_sigma_mx_nm : float
+        F/T white-noise 1-sigma used until ``noise_window`` samples have been
+        seen; then the noise is measured from those samples (robust spread of
+        detrended first differences) so that the filter uses the sensor's
+        real noise, not a guess.
+    noise_window : int
+        Samples used to measure the F/T noise (0: keep the defaults).
+    ft_noise_inflation : float
+        Multiplies the measured F/T variance: 1 kHz samples are not truly
+        independent given the simplified load model, so each sample is
+        trusted a bit less than white noise would allow.
+    us_sigma_m : float
+        Detection 1-sigma when the log has no ``sigma_m`` (US pixel 0.064 mm,
+        tracking jitter a few pixels).
+    us_model_sigma_m : float
+        Added in quadrature to every detection: the load model's own shape
+        error near the tip.
+    gate_chi2 : float
+        Innovation gate: a detection with normalised innovation squared above
+        this is rejected (10.83 = chi-square 1 dof at 99.9 %).  0 disables.
+    history_s : float
+        How late a detection may arrive and still be replayed.
+    min_depth_m : float
+        Below this depth force/torque samples do not update the loads (the
+        base map is near singular); the state holds its prior.
+    """
+
+    order: int = 1
+    tip_load: bool = True
+    bias_states: bool = True
+    use_ultrasound: bool = True
+    prior_sigma_q_n_per_m: float = 20.0
+    prior_sigma_tip_n: float = 0.3
+    rw_q_n_per_m_per_sqrt_m: float = 60.0
+    rw_tip_n_per_sqrt_m: float = 1.0
+    rw_time_fraction: float = 0.002
+    prior_sigma_bias_fy_n: float = 0.005
+    prior_sigma_bias_mx_nm: float = 0.0005
+    rw_bias_fy_n_per_sqrt_s: float = 0.002
+    rw_bias_mx_nm_per_sqrt_s: float = 0.0001
+    ft_sigma_fy_n: float = 0.01
+    ft_sigma_mx_nm: float = 0.0005
+    noise_window: int = 256
+    ft_noise_inflation: float = 1.0
+    us_sigma_m: float = 0.2e-3
+    us_model_sigma_m: float = 0.05e-3
+    gate_chi2: float = 10.83
+    history_s: float = 2.0
+    min_depth_m: float = MIN_DEPTH_M
+
+    def __post_init__(self) -> None:
+        if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 0:
+            raise ValueError(f"order must be an integer >= 0, got {self.order!r}")
+        for name in (
+            "prior_sigma_q_n_per_m", "prior_sigma_tip_n", "prior_sigma_bias_fy_n",
+            "prior_sigma_bias_mx_nm", "ft_sigma_fy_n", "ft_sigma_mx_nm", "us_sigma_m",
+        ):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        for name in (
+            "rw_q_n_per_m_per_sqrt_m", "rw_tip_n_per_sqrt_m", "rw_time_fraction",
+            "rw_bias_fy_n_per_sqrt_s", "rw_bias_mx_nm_per_sqrt_s", "us_model_sigma_m",
+            "gate_chi2", "history_s", "min_depth_m",
+        ):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if self.noise_window < 0 or (0 < self.noise_window < 16):
+            raise ValueError(f"noise_window must be 0 or >= 16, got {self.noise_window!r}")
+        if not (np.isfinite(self.ft_noise_inflation) and self.ft_noise_inflation >= 1.0):
+            raise ValueError(f"ft_noise_inflation must be >= 1, got {self.ft_noise_inflation!r}")
+
+    def with_(self, **changes) -> "FilterConfig":
+        return replace(self, **changes)
+
+    # -- derived arrays --------------------------------------------------------
+    @property
+    def n_loads(self) -> int:
+        return self.order + 1 + int(self.tip_load)
+
+    @property
+    def n_states(self) -> int:
+        return self.n_loads + 2 * int(self.bias_states)
+
+    def state_names(self) -> tuple[str, ...]:
+        names = [f"q{i}_n_per_m" for i in range(self.order + 1)]
+        if self.tip_load:
+            names.append("tip_n")
+        if self.bias_states:
+            names += ["bias_fy_n", "bias_mx_nm"]
+        return tuple(names)
+
+    def prior(self) -> tuple[np.ndarray, np.ndarray]:
+        sig = [self.prior_sigma_q_n_per_m] * (self.order + 1)
+        if self.tip_load:
+            sig.append(self.prior_sigma_tip_n)
+        if self.bias_states:
+            sig += [self.prior_sigma_bias_fy_n, self.prior_sigma_bias_mx_nm]
+        return np.zeros(len(sig)), np.diag(np.square(sig))
+
+    def process_noise(self) -> np.ndarray:
+        """``(2, n)``: variance per metre of insertion, and per second."""
+        per_m = [self.rw_q_n_per_m_per_sqrt_m**2] * (self.order + 1)
+        if self.tip_load:
+            per_m.append(self.rw_tip_n_per_sqrt_m**2)
+        per_s = [v * self.rw_time_fraction for v in per_m]
+        if self.bias_states:
+            per_m += [0.0, 0.0]
+            per_s += [self.rw_bias_fy_n_per_sqrt_s**2, self.rw_bias_mx_nm_per_sqrt_s**2]
+        return np.array([per_m, per_s], dtype=float)
+
+
+#: The variants' configurations: ``kf`` is ``kf-us`` without ultrasound.
+VARIANT_CONFIGS: dict[str, FilterConfig] = {
+    "kf": FilterConfig(use_ultrasound=False),
+    "kf-us": FilterConfig(),
+}

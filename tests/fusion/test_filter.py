@@ -1,0 +1,262 @@
+"""The load-state Kalman filter against filterpy (the reference) and its own contracts."""
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter, rts_smoother
+
+from needlefuse.fusion import FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
+from needlefuse.fusion import _kernels as K
+from needlefuse.model import LoadModel, Needle
+
+NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
+L, C, EI = NEEDLE.length_m, NEEDLE.clamp_offset_m, NEEDLE.flexural_rigidity_nm2
+MODEL = LoadModel.polynomial(1, tip_load=True)
+TRUE_P = np.array([-4.0, 9.0, 0.12])  # q0, q1 (N/m), tip load (N)
+
+
+def synthetic(n=3000, seed=0, nan_rows=(5, 100, 2000), us_rate=20.0, latency=0.08, outlier=None):
+    """A consistent insertion: loads TRUE_P scaled with depth, exact model, white noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 1e-3
+    depth = 0.02 + 0.005 * t
+    scale = depth / depth[-1]
+    p = TRUE_P[None, :] * scale[:, None]
+    fm = np.einsum("nij,nj->ni", MODEL.base_map(NEEDLE, depth), p)
+    w = np.zeros((n, 6))
+    w[:, 1] = fm[:, 0] + rng.normal(0, 0.01, n)
+    w[:, 3] = fm[:, 1] - C * fm[:, 0] + rng.normal(0, 5e-4, n)
+    w[[r for r in nan_rows if r < n]] = np.nan
+    ut = np.arange(0.013, t[-1] - 0.2, 1.0 / us_rate)
+    b_acq = np.interp(ut, t, depth)
+    uz = L - 0.004
+    truth = np.einsum("nk,nk->n", MODEL.shape_map(NEEDLE, b_acq, np.full((ut.size, 1), uz))[:, 0], np.interp(ut, t, scale)[:, None] * TRUE_P)
+    uy = truth + rng.normal(0, 0.15e-3, ut.size)
+    if outlier is not None:
+        uy[outlier] += 3e-3
+    ua = ut + latency + rng.uniform(0, 0.02, ut.size)
+    us = dict(us_time_s=ut, us_z_m=np.full(ut.size, uz), us_deflection_m=uy, us_available_time_s=ua,
+              us_sigma_m=np.full(ut.size, 0.15e-3))
+    return t, depth, w, us, p
+
+
+def filterpy_reference(t, depth, w, us, cfg):
+    """The same filter written with filterpy's KalmanFilter, detections on time.
+
+    Returns the outputs (at sample k, detections acquired after t_k are not yet
+    available) and the full posteriors (all detections of step k applied).
+    """
+    x0, p0 = cfg.prior()
+    q = cfg.process_noise()
+    n = x0.size
+    kf = KalmanFilter(dim_x=n, dim_z=2)
+    kf.x = x0.reshape(n, 1).copy()
+    kf.P = p0.copy()
+    kf.F = np.eye(n)
+    ut, uz, uy = us["us_time_s"], us["us_z_m"], us["us_deflection_m"]
+    ur = us["us_sigma_m"] ** 2 + cfg.us_model_sigma_m**2
+    slot = np.searchsorted(t, ut, side="right") - 1
+    last = None
+    xs, ps, post_x, post_p = [], [], [], []
+    h_b = MODEL.base_map(NEEDLE, depth)  # rows from the model layer, not the kernels
+    for k in range(t.size):
+        if np.isfinite(w[k]).all():
+            dspan = 0.0 if last is None else abs(depth[k] - depth[last])
+            tspan = 0.0 if last is None else t[k] - t[last]
+            kf.Q = np.diag(q[0] * dspan + q[1] * tspan)
+            kf.predict()
+            if depth[k] >= cfg.min_depth_m:
+                hv, hm = h_b[k]
+                h = np.zeros((2, n))
+                h[0, :3], h[0, 3] = hv, 1.0
+                h[1, :3], h[1, 4] = hm - C * hv, 1.0
+                z = np.array([[w[k, 1]], [w[k, 3]]])
+                kf.update(z, R=np.diag([cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2]), H=h)
+            last = k
+        for j in np.flatnonzero(slot == k):
+            if ut[j] > t[k] and len(xs) == k:
+                xs.append(kf.x[:, 0].copy())
+                ps.append(kf.P.copy())
+            tk1 = min(k + 1, t.size - 1)
+            b = depth[k] + (depth[tk1] - depth[k]) * ((ut[j] - t[k]) / (t[tk1] - t[k])) if tk1 > k and ut[j] > t[k] else depth[k]
+            row = np.zeros((1, n))
+            row[0, :3] = MODEL.shape_map(NEEDLE, b, uz[j])
+            kf.update(np.array([[uy[j]]]), R=np.array([[ur[j]]]), H=row)
+        if len(xs) == k:
+            xs.append(kf.x[:, 0].copy())
+            ps.append(kf.P.copy())
+        post_x.append(kf.x[:, 0].copy())
+        post_p.append(kf.P.copy())
+    return np.array(xs), np.array(ps), np.array(post_x), np.array(post_p)
+
+
+CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0)
+
+
+def test_equal_to_filterpy_kalman_filter():
+    t, depth, w, us, _ = synthetic(n=1500)
+    ref_x, ref_p, _, _ = filterpy_reference(t, depth, w, us, CFG_PLAIN)
+    on_time = dict(us, us_available_time_s=us["us_time_s"])
+    res = filter_insertion(NEEDLE, t, depth, w, config=CFG_PLAIN, **on_time)
+    scale = np.abs(ref_x).max(axis=0) + 1e-12
+    assert np.max(np.abs(res.state - ref_x) / scale) < 1e-10
+    assert np.allclose(res.final_cov, ref_p[-1], rtol=1e-9, atol=1e-18)
+    g = MODEL.tip_map(NEEDLE, depth)
+    ref_tip = np.einsum("nk,nk->n", g, ref_x[:, :3])
+    ref_sig = np.sqrt(np.einsum("nk,nkl,nl->n", g, ref_p[:, :3, :3], g))
+    ok = np.isfinite(res.tip_m)
+    np.testing.assert_allclose(res.tip_m[ok], ref_tip[ok], rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(res.tip_sigma_m[ok], ref_sig[ok], rtol=1e-8)
+
+
+def test_rts_smoother_equal_to_filterpy():
+    t, depth, w, us, _ = synthetic(n=800)
+    res = filter_insertion(NEEDLE, t, depth, w, config=CFG_PLAIN, smooth=True, **us)
+    _, _, ref_x, ref_p = filterpy_reference(t, depth, w, us, CFG_PLAIN)
+    q = CFG_PLAIN.process_noise()
+    valid = np.isfinite(w).all(axis=1)
+    vi = np.flatnonzero(valid)
+    dspan = np.zeros(t.size)
+    tspan = np.zeros(t.size)
+    dspan[vi[1:]] = np.abs(np.diff(depth[vi]))
+    tspan[vi[1:]] = np.diff(t[vi])
+    qs = np.array([np.diag(q[0] * a + q[1] * b) for a, b in zip(dspan, tspan)])
+    # filterpy's module-level smoother takes Qs[k] as the noise from k to k + 1
+    sx, _sp, _, _ = rts_smoother(ref_x[:, :, None], ref_p, Fs=[np.eye(5)] * t.size, Qs=list(qs[1:]) + [qs[0]])
+    g = MODEL.tip_map(NEEDLE, depth)
+    ref_tip = np.einsum("nk,nk->n", g, sx[:, :3, 0])
+    ok = np.isfinite(res.tip_m)
+    np.testing.assert_allclose(res.tip_m[ok], ref_tip[ok], rtol=1e-8, atol=1e-12)
+
+
+def test_kernel_rows_equal_the_model_layer_maps():
+    rng = np.random.default_rng(3)
+    for order in range(3):
+        for tip in (False, True):
+            model = LoadModel.polynomial(order, tip_load=tip)
+            nl = model.n_params
+            h_fy, h_mx, row = np.zeros(nl + 2), np.zeros(nl + 2), np.zeros(nl + 2)
+            for _ in range(20):
+                b = rng.uniform(0, L)
+                z = rng.uniform(0, L)
+                K.base_rows(b, L, C, order, tip, True, h_fy, h_mx)
+                hv, hm = model.base_map(NEEDLE, b)
+                np.testing.assert_allclose(h_fy[:nl], hv, rtol=1e-13, atol=1e-16)
+                np.testing.assert_allclose(h_mx[:nl], hm - C * hv, rtol=1e-13, atol=1e-16)
+                assert list(h_fy[nl:]) == [1.0, 0.0] and list(h_mx[nl:]) == [0.0, 1.0]
+                K.shape_row(z, b, L, EI, order, tip, row)
+                np.testing.assert_allclose(row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16)
+
+
+def test_late_detection_gives_the_same_final_state_as_on_time():
+    t, depth, w, us, _ = synthetic(n=2000, latency=0.12)
+    late = filter_insertion(NEEDLE, t, depth, w, **us)
+    on_time = filter_insertion(NEEDLE, t, depth, w, **dict(us, us_available_time_s=us["us_time_s"]))
+    np.testing.assert_allclose(late.state[-1], on_time.state[-1], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(late.final_cov, on_time.final_cov, rtol=1e-12, atol=1e-20)
+    # ... while on the way the late filter had not seen the detection yet
+    first_acq = us["us_time_s"][0]
+    k = np.searchsorted(t, first_acq + 0.05)
+    assert late.tip_sigma_m[k] > on_time.tip_sigma_m[k]
+
+
+def test_gate_drops_a_3mm_outlier_and_keeps_a_good_detection():
+    t, depth, w, us, _ = synthetic(n=3000, outlier=30)
+    res = filter_insertion(NEEDLE, t, depth, w, **us)
+    assert not res.us_used[30]
+    assert res.us_nis[30] > 10.83
+    assert res.us_used[31] and res.us_used[29]
+    assert res.us_used.mean() > 0.9
+    # without the gate the outlier is used and pulls the estimate
+    nogate = filter_insertion(NEEDLE, t, depth, w, config=FilterConfig(gate_chi2=0.0), **us)
+    assert nogate.us_used[30]
+
+
+def test_dropped_rows_are_skipped_and_leave_the_state_untouched():
+    t, depth, w, us, _ = synthetic(n=1200, nan_rows=(300, 301, 302))
+    res = filter_insertion(NEEDLE, t, depth, w, **us)
+    assert np.isnan(res.tip_m[300:303]).all()
+    np.testing.assert_array_equal(res.state[300], res.state[299])
+    keep = np.isfinite(w).all(axis=1)
+    us_shift = dict(us)
+    res2 = filter_insertion(NEEDLE, t[keep], depth[keep], w[keep], **us_shift)
+    # same samples without the dropped rows: the same estimates, except where a
+    # detection's acquisition interpolates depth across the gap
+    np.testing.assert_allclose(res.tip_m[keep][:300], res2.tip_m[:300], rtol=1e-12)
+
+
+def test_online_estimator_replays_the_batch_path_sample_for_sample():
+    t, depth, w, us, _ = synthetic(n=2500, outlier=12)
+    ua = us["us_available_time_s"].copy()
+    ua[5] = us["us_time_s"][5]  # one on time: it is pending until the next sample
+    us = dict(us, us_available_time_s=ua)
+    res = filter_insertion(NEEDLE, t, depth, w, **us)
+    est = OnlineEstimator(NEEDLE, "kf-us")
+    order = np.lexsort((us["us_time_s"], ua))
+    j = 0
+    tips, sigmas, skipped = [], [], []
+    for k in range(t.size):
+        while j < order.size and ua[order[j]] <= t[k]:
+            d = order[j]
+            est.add_us(us["us_time_s"][d], us["us_z_m"][d], us["us_deflection_m"][d], us["us_sigma_m"][d])
+            j += 1
+        e = est.add_ft(t[k], depth[k], w[k])
+        tips.append(e.tip_m)
+        sigmas.append(e.tip_sigma_m)
+        skipped.append(e.skipped)
+    tips, sigmas, skipped = map(np.array, (tips, sigmas, skipped))
+    np.testing.assert_array_equal(skipped, ~np.isfinite(w).all(axis=1))
+    np.testing.assert_array_equal(tips[~skipped], res.tip_m[~skipped])
+    np.testing.assert_array_equal(sigmas[~skipped], res.tip_sigma_m[~skipped])
+    summary = est.ultrasound_summary()
+    assert summary["rejected"] >= 1 and summary["used"] == int(res.us_used.sum())
+
+
+def test_online_estimator_bad_input():
+    est = OnlineEstimator(NEEDLE, "kf")
+    est.add_ft(0.0, 0.05, [0, 0.01, 0, -0.002, 0, 0])
+    with pytest.raises(ValueError, match="time_s must increase"):
+        est.add_ft(0.0, 0.05, [0] * 6)
+    with pytest.raises(ValueError, match="depth_m must be within"):
+        est.add_ft(0.1, 0.5, [0] * 6)
+    with pytest.raises(ValueError, match="depth_m must be within"):
+        est.add_ft(0.1, -0.01, [0] * 6)
+    with pytest.raises(ValueError, match="6 components"):
+        est.add_ft(0.1, 0.05, [0] * 5)
+    before = est.state
+    e = est.add_ft(0.2, 0.05, [np.nan, np.inf, 0, 0, 0, 0])
+    assert e.skipped
+    np.testing.assert_array_equal(est.state, before)
+    with pytest.raises(ValueError, match="z_m"):
+        est.add_us(0.1, 0.3, 0.001)
+    with pytest.raises(ValueError, match="unknown online variant"):
+        OnlineEstimator(NEEDLE, "model3")
+
+
+def test_shallow_depth_holds_the_prior():
+    est = OnlineEstimator(NEEDLE, "kf")
+    for k in range(50):
+        est.add_ft(k * 1e-3, 0.002, [0, 0.2, 0, -0.05, 0, 0])
+    np.testing.assert_array_equal(est.state, FilterConfig().prior()[0])
+
+
+def test_measured_ft_noise_recovers_white_noise_under_a_slow_signal():
+    rng = np.random.default_rng(5)
+    n = 4000
+    slow = np.linspace(0, 0.3, n)
+    rf, rm = measure_ft_noise(slow + rng.normal(0, 0.007, n), 0.01 * slow + rng.normal(0, 3e-4, n), FilterConfig())
+    assert np.sqrt(rf) == pytest.approx(0.007, rel=0.05)
+    assert np.sqrt(rm) == pytest.approx(3e-4, rel=0.05)
+
+
+def test_ultrasound_makes_the_tip_more_certain_and_more_accurate():
+    t, depth, w, us, p = synthetic(n=3000)
+    w[:, 1] += 0.004 * t  # Fy bias drift, which only the detections can expose
+    ft_only = filter_insertion(NEEDLE, t, depth, w, config=FilterConfig(use_ultrasound=False), **us)
+    fused = filter_insertion(NEEDLE, t, depth, w, **us)
+    true_tip = np.einsum("nk,nk->n", MODEL.tip_map(NEEDLE, depth), p)
+    late = slice(2000, None)
+    ok = np.isfinite(fused.tip_m[late])
+    err_fused = np.abs(fused.tip_m[late] - true_tip[late])[ok].mean()
+    err_ft = np.abs(ft_only.tip_m[late] - true_tip[late])[ok].mean()
+    assert err_fused < err_ft
+    assert np.nanmedian(fused.tip_sigma_m[late]) < np.nanmedian(ft_only.tip_sigma_m[late])
