@@ -118,10 +118,11 @@ def simulate(
     trials: int = typer.Option(6, "--trials", min=1, help="Trials per tissue."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same logs)."),
     us_rate_hz: float = typer.Option(20.0, "--us-rate", min=0.0, help="Ultrasound detection rate, Hz (0: none)."),
+    final_depth_mm: float = typer.Option(140.0, "--final-depth-mm", min=1.0, help="Final insertion depth, mm."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
 ) -> None:
     """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5."""
-    from needlefuse.data import TISSUES, SensorModel, simulate_log, write_log
+    from needlefuse.data import TISSUES, InsertionProtocol, SensorModel, simulate_log, write_log
 
     names = _split_csv(tissue) or list(TISSUES)
     unknown = [n for n in names if n not in TISSUES]
@@ -135,11 +136,12 @@ def simulate(
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise _fail(f"{out_dir}: cannot create folder ({err.strerror})", EXIT_USAGE) from None
-    sensors = SensorModel(us_rate_hz=us_rate_hz)
+    sensors = SensorModel(us_rate_hz=us_rate_hz) if us_rate_hz > 0 else SensorModel(include_us=False)
+    protocol = InsertionProtocol(final_depth_m=final_depth_mm / 1e3)
     out = _stdout()
     with _domain_errors(), _progress("simulating") as progress:
         for k, (name, path) in enumerate(zip(names, targets)):
-            log = simulate_log(name, n_trials=trials, seed=seed, sensors=sensors)
+            log = simulate_log(name, n_trials=trials, seed=seed, sensors=sensors, protocol=protocol)
             write_log(log, path)
             if progress:
                 progress(k + 1, len(names))

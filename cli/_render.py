@@ -14,7 +14,7 @@ def _fmt(x, digits: int = 3) -> str:
 def evaluation_tables(report: EvaluationReport) -> list[Table]:
     """Table III (tip-path errors) and Table II (t-tests) in the paper's spirit."""
     has_cov = any("coverage_1sigma" in r for r in report.results)
-    t3 = Table(title="Tip-path error between measured and estimated tip deflection (Table III)")
+    t3 = Table(title="Table III: tip-path error, estimated vs measured tip")
     for col in ("tissue", "model", "trials", "samples"):
         t3.add_column(col, justify="left" if col in ("tissue", "model") else "right")
     for col in ("MAE [mm]", "RMSE [mm]", "max [mm]"):
@@ -42,7 +42,7 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
     if report.ttests:
         depths = sorted({r["depth_mm"] for r in report.ttests})
         t2 = Table(
-            title="Two-sample t-test, measured vs estimated tip deflection (Table II)",
+            title="Table II: two-sample t-test, measured vs estimated tip",
             caption="r: null hypothesis of equal means rejected at the 5 % level; "
             "·: not rejected; p-values in brackets",
         )

@@ -1,0 +1,57 @@
+"""Experiment logs (HDF5 format 1.x) and the insertion simulator.
+
+Imports only the ``model`` layer.  Every rejected log raises
+:class:`LogFormatError` (a :class:`needlefuse.model.NeedlefuseError` and a
+``ValueError``) naming the file and the object; h5py's own errors never escape.
+"""
+
+from ._logformat import read_log, write_log
+from ._simulator import (
+    PAPER_NEEDLE_GEOMETRY,
+    SIMULATOR_VERSION,
+    TISSUES,
+    InsertionProtocol,
+    SensorModel,
+    SimulationTruth,
+    TissueLayer,
+    TissuePreset,
+    paper_needle,
+    simulate_benchmark,
+    simulate_log,
+    simulate_trial,
+)
+from ._types import (
+    ExperimentLog,
+    ForceTorqueStream,
+    LogFormatError,
+    Reference,
+    ShapeReference,
+    TipReference,
+    Trial,
+    UltrasoundStream,
+)
+
+__all__ = [
+    "PAPER_NEEDLE_GEOMETRY",
+    "SIMULATOR_VERSION",
+    "TISSUES",
+    "ExperimentLog",
+    "ForceTorqueStream",
+    "InsertionProtocol",
+    "LogFormatError",
+    "Reference",
+    "SensorModel",
+    "ShapeReference",
+    "SimulationTruth",
+    "TipReference",
+    "TissueLayer",
+    "TissuePreset",
+    "Trial",
+    "UltrasoundStream",
+    "paper_needle",
+    "read_log",
+    "simulate_benchmark",
+    "simulate_log",
+    "simulate_trial",
+    "write_log",
+]

@@ -1,0 +1,739 @@
+"""Reading and writing needlefuse experiment logs (HDF5, format 1.x).
+
+The format is defined by ``log-format-v1.md`` (described in ``docs/log-format.md``).
+:func:`read_log` validates a file completely and returns typed, read-only
+arrays; every problem is reported as a :class:`LogFormatError` whose message is
+one line, ``"<file>: <object>: <problem>"``.  :func:`write_log` writes format
+1.0 atomically (temporary file in the same directory, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import stat
+import tempfile
+from typing import Any
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from needlefuse.model import Needle
+
+from ._types import (
+    ExperimentLog,
+    ForceTorqueStream,
+    LogFormatError,
+    Reference,
+    ShapeReference,
+    TipReference,
+    Trial,
+    UltrasoundStream,
+)
+
+__all__ = ["read_log", "write_log"]
+
+FORMAT_NAME = "needlefuse-log"
+FORMAT_VERSION = "1.0"
+
+#: Absolute tolerance on ``0 <= depth_m <= L``.
+_DEPTH_TOL_M = 1e-12
+#: Relative tolerance between ``flexural_rigidity_nm2`` and the tube geometry.
+_RIGIDITY_RTOL = 0.01
+
+_GEOMETRY_ATTRS = ("youngs_modulus_pa", "outer_diameter_m", "inner_diameter_m")
+
+# ---------------------------------------------------------------------------
+# units
+# ---------------------------------------------------------------------------
+
+#: Accepted spellings, after :func:`_norm_unit` (lower case, separators removed).
+_UNIT_SPELLINGS: dict[str, frozenset[str]] = {
+    "s": frozenset({"s", "sec", "secs", "second", "seconds", "si"}),
+    "m": frozenset({"m", "meter", "meters", "metre", "metres", "si"}),
+    "N": frozenset({"n", "newton", "newtons", "si"}),
+    "N·m": frozenset(
+        {"nm", "newtonmeter", "newtonmeters", "newtonmetre", "newtonmetres", "si"}
+    ),
+    "N·m²": frozenset(
+        {
+            "nm2", "nm^2", "nm²", "newtonmeter2", "newtonmetre2", "newtonmeter^2",
+            "newtonmetre^2", "newtonmetersquared", "newtonmetresquared",
+            "newtonmeterssquared", "newtonmetressquared", "si",
+        }
+    ),
+    "Pa": frozenset(
+        {"pa", "pascal", "pascals", "n/m2", "n/m^2", "n/m²", "nm-2", "nm^-2", "si"}
+    ),
+}
+
+#: Name suffix -> SI unit, longest suffix first.
+_SUFFIX_UNITS = (
+    ("_nm2", "N·m²"),
+    ("_nm", "N·m"),
+    ("_pa", "Pa"),
+    ("_n", "N"),
+    ("_s", "s"),
+    ("_m", "m"),
+)
+
+_WRENCH_UNIT = "N, N·m"
+_UNIT_SEPARATORS = re.compile(r"[\s·⋅∙•*.\-_]+")
+_WRENCH_SPLIT = re.compile(r"[,;|]|\band\b")
+
+
+def _norm_unit(text: str) -> str:
+    return _UNIT_SEPARATORS.sub("", text.strip().lower())
+
+
+def _expected_unit(name: str) -> str | None:
+    """The SI unit that a dataset's name implies (``None``: no rule)."""
+    if name == "wrench":
+        return _WRENCH_UNIT
+    lower = name.lower()
+    for suffix, unit in _SUFFIX_UNITS:
+        if lower.endswith(suffix):
+            return unit
+    return None
+
+
+def _unit_matches(expected: str, text: str) -> bool:
+    if expected != _WRENCH_UNIT:
+        return _norm_unit(text) in _UNIT_SPELLINGS[expected]
+    if _norm_unit(text) == "si":
+        return True
+    body = text.strip()
+    if body[:1] in "[(" and body[-1:] in "])":
+        body = body[1:-1]
+    parts = [_norm_unit(p) for p in _WRENCH_SPLIT.split(body)]
+    parts = [p for p in parts if p]
+    force, moment = _UNIT_SPELLINGS["N"], _UNIT_SPELLINGS["N·m"]
+    if len(parts) == 2:
+        return parts[0] in force and parts[1] in moment
+    if len(parts) == 6:
+        return all(p in force for p in parts[:3]) and all(p in moment for p in parts[3:])
+    return False
+
+
+# ---------------------------------------------------------------------------
+# small helpers
+# ---------------------------------------------------------------------------
+
+
+def _join(parent: str, name: str) -> str:
+    return f"/{name}" if parent in ("", "/") else f"{parent}/{name}"
+
+
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(exc).split())
+    if not text:
+        text = type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.9g}"
+
+
+def _shape_str(shape: tuple[int, ...] | None) -> str:
+    if shape is None:
+        return "no data (empty dataspace)"
+    if len(shape) == 1:
+        return f"({shape[0]},)"
+    return "(" + ", ".join(str(s) for s in shape) + ")"
+
+
+def _decode_str(value: Any) -> str | None:
+    """An attribute value as ``str``, or ``None`` when it is not a string."""
+    if isinstance(value, np.ndarray):
+        if value.size != 1:
+            return None
+        value = value.reshape(-1)[0]
+    if isinstance(value, (bytes, np.bytes_)):
+        try:
+            return bytes(value).decode("utf-8")
+        except UnicodeDecodeError:
+            return bytes(value).decode("latin-1")
+    if isinstance(value, (str, np.str_)):
+        return str(value)
+    return None
+
+
+def _readonly(arr: NDArray) -> NDArray:
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    arr.flags.writeable = False
+    return arr
+
+
+# ---------------------------------------------------------------------------
+# reader
+# ---------------------------------------------------------------------------
+
+
+class _Reader:
+    """Validates one open file; ``self.obj`` is the object being read (for
+    translating unexpected h5py errors into a :class:`LogFormatError`)."""
+
+    def __init__(self, file: str, h5: h5py.File) -> None:
+        self.file = file
+        self.h5 = h5
+        self.obj = "/"
+
+    def fail(self, obj: str, problem: str) -> LogFormatError:
+        return LogFormatError(self.file, obj, problem)
+
+    # -- objects -----------------------------------------------------------
+
+    def group(self, parent: h5py.Group, parent_path: str, name: str, *, required: bool = True):
+        path = _join(parent_path, name)
+        self.obj = path
+        item = parent.get(name)
+        if item is None:
+            if required:
+                raise self.fail(path, "missing required group")
+            return None, path
+        if not isinstance(item, h5py.Group):
+            raise self.fail(path, "expected a group, found a dataset")
+        return item, path
+
+    def dataset(
+        self,
+        parent: h5py.Group,
+        parent_path: str,
+        name: str,
+        ndim: int,
+        *,
+        columns: int | None = None,
+        required: bool = True,
+        expected: str | None = None,
+    ) -> tuple[NDArray | None, str]:
+        """A numeric dataset as float64, with its shape, dtype and unit checked."""
+        path = _join(parent_path, name)
+        self.obj = path
+        item = parent.get(name)
+        if item is None:
+            if required:
+                raise self.fail(path, "missing required dataset")
+            return None, path
+        if not isinstance(item, h5py.Dataset):
+            raise self.fail(path, "expected a dataset, found a group")
+        if expected is None:
+            expected = "(N,)" if ndim == 1 else f"(N, {columns if columns else 'P'})"
+        if item.shape is None or len(item.shape) != ndim or (
+            columns is not None and item.shape[1] != columns
+        ):
+            raise self.fail(path, f"expected shape {expected}, got {_shape_str(item.shape)}")
+        if item.dtype.kind not in "iuf":
+            raise self.fail(path, f"not numeric (dtype {item.dtype})")
+        self.check_unit(item, path, name)
+        data = np.asarray(item[()], dtype=np.float64)
+        return data, path
+
+    def check_unit(self, item: h5py.Dataset, path: str, name: str) -> None:
+        if "unit" not in item.attrs:
+            return
+        expected = _expected_unit(name)
+        if expected is None:
+            return
+        text = _decode_str(item.attrs["unit"])
+        if text is None:
+            raise self.fail(path, "attribute 'unit' is not a string")
+        if not _unit_matches(expected, text):
+            raise self.fail(path, f"unit {text.strip()!r} is not {expected!r}")
+
+    # -- attributes --------------------------------------------------------
+
+    def str_attr(self, obj: h5py.HLObject, path: str, name: str, *, required: bool = True) -> str | None:
+        self.obj = path
+        if name not in obj.attrs:
+            if required:
+                raise self.fail(path, f"missing attribute {name!r}")
+            return None
+        text = _decode_str(obj.attrs[name])
+        if text is None:
+            raise self.fail(path, f"attribute {name!r} is not a string")
+        return text
+
+    def num_attr(self, obj: h5py.HLObject, path: str, name: str, *, required: bool = True) -> float | None:
+        self.obj = path
+        if name not in obj.attrs:
+            if required:
+                raise self.fail(path, f"missing attribute {name!r}")
+            return None
+        raw = obj.attrs[name]
+        arr = np.asarray(raw)
+        if arr.size != 1 or arr.dtype.kind not in "iuf":
+            raise self.fail(path, f"attribute {name!r} is not a real scalar")
+        value = float(arr.reshape(()))
+        if not math.isfinite(value):
+            raise self.fail(path, f"attribute {name!r} is not finite")
+        return value
+
+    # -- value checks ------------------------------------------------------
+
+    def finite(self, a: NDArray, path: str, *, allow_nan: bool = False) -> None:
+        bad = np.isinf(a) if allow_nan else ~np.isfinite(a)
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            where = f"index {idx[0]}" if len(idx) == 1 else f"index {idx}"
+            raise self.fail(path, f"non-finite value {_fmt(a[idx])} at {where}")
+
+    def increasing(self, t: NDArray, path: str) -> None:
+        if t.size > 1:
+            bad = np.flatnonzero(np.diff(t) <= 0)
+            if bad.size:
+                i = int(bad[0]) + 1
+                raise self.fail(
+                    path,
+                    f"not strictly increasing (index {i}: {_fmt(t[i])} after {_fmt(t[i - 1])})",
+                )
+
+    def time(self, g: h5py.Group, path: str, name: str = "time_s") -> tuple[NDArray, str]:
+        t, tpath = self.dataset(g, path, name, 1)
+        assert t is not None
+        self.finite(t, tpath)
+        self.increasing(t, tpath)
+        return t, tpath
+
+    def same_length(self, a: NDArray, path: str, n: int, ref: str = "time_s") -> None:
+        if a.shape[0] != n:
+            raise self.fail(path, f"length {a.shape[0]} disagrees with {ref} ({n})")
+
+    # -- sections ----------------------------------------------------------
+
+    def read(self) -> ExperimentLog:
+        root = self.h5
+        fmt = self.str_attr(root, "/", "format")
+        assert fmt is not None
+        if fmt.strip() != FORMAT_NAME:
+            raise self.fail("/", f"format is {fmt.strip()!r}, not {FORMAT_NAME!r}")
+        version = self.version(root)
+        needle, geometry = self.needle(root)
+        trials = self.trials(root, needle)
+        return ExperimentLog(
+            needle=needle,
+            trials=trials,
+            format_version=version,
+            path=self.file,
+            needle_geometry=geometry,
+        )
+
+    def version(self, root: h5py.File) -> str:
+        self.obj = "/"
+        if "format_version" not in root.attrs:
+            raise self.fail("/", "missing attribute 'format_version'")
+        raw = root.attrs["format_version"]
+        text = _decode_str(raw)
+        if text is None:
+            arr = np.asarray(raw)
+            if arr.size == 1 and arr.dtype.kind in "iuf":
+                value = arr.reshape(()).item()
+                text = str(value)
+            else:
+                raise self.fail("/", "attribute 'format_version' is not a string")
+        text = text.strip()
+        m = re.fullmatch(r"v?(\d+)(?:\.(\d+))?(?:\.\d+)?", text)
+        if m is None:
+            raise self.fail("/", f"malformed format_version {text!r}")
+        if int(m.group(1)) != 1:
+            raise self.fail("/", f"unsupported format_version {text!r} (major version must be 1)")
+        return text
+
+    def needle(self, root: h5py.File) -> tuple[Needle, dict[str, float] | None]:
+        g, path = self.group(root, "/", "needle")
+        length = self.num_attr(g, path, "length_m")
+        assert length is not None
+        if length <= 0:
+            raise self.fail(path, f"attribute 'length_m' must be > 0, got {_fmt(length)}")
+        offset = self.num_attr(g, path, "clamp_offset_m")
+        assert offset is not None
+        if offset < 0:
+            raise self.fail(path, f"attribute 'clamp_offset_m' must be >= 0, got {_fmt(offset)}")
+
+        rigidity = self.num_attr(g, path, "flexural_rigidity_nm2", required=False)
+        if rigidity is not None and rigidity <= 0:
+            raise self.fail(
+                path, f"attribute 'flexural_rigidity_nm2' must be > 0, got {_fmt(rigidity)}"
+            )
+        present = [a for a in _GEOMETRY_ATTRS if a in g.attrs]
+        geometry: dict[str, float] | None = None
+        if rigidity is None and not present:
+            raise self.fail(
+                path,
+                "missing rigidity: need attribute 'flexural_rigidity_nm2' or all of "
+                "'youngs_modulus_pa', 'outer_diameter_m', 'inner_diameter_m'",
+            )
+        if rigidity is None or len(present) == len(_GEOMETRY_ATTRS):
+            geometry = {}
+            for name in _GEOMETRY_ATTRS:
+                value = self.num_attr(g, path, name)  # raises if missing
+                assert value is not None
+                geometry[name] = value
+            e, od, idm = (geometry[a] for a in _GEOMETRY_ATTRS)
+            if e <= 0:
+                raise self.fail(path, f"attribute 'youngs_modulus_pa' must be > 0, got {_fmt(e)}")
+            if od <= 0:
+                raise self.fail(path, f"attribute 'outer_diameter_m' must be > 0, got {_fmt(od)}")
+            if idm < 0:
+                raise self.fail(path, f"attribute 'inner_diameter_m' must be >= 0, got {_fmt(idm)}")
+            if idm >= od:
+                raise self.fail(
+                    path,
+                    f"attribute 'inner_diameter_m' ({_fmt(idm)}) must be smaller than "
+                    f"'outer_diameter_m' ({_fmt(od)})",
+                )
+            from_geometry = Needle.tube_rigidity(od, idm, e)
+            if rigidity is None:
+                rigidity = from_geometry
+            elif abs(from_geometry - rigidity) > _RIGIDITY_RTOL * rigidity:
+                off = 100.0 * abs(from_geometry - rigidity) / rigidity
+                raise self.fail(
+                    path,
+                    f"inconsistent rigidity: flexural_rigidity_nm2 = {_fmt(rigidity)} but "
+                    f"the tube geometry gives {_fmt(from_geometry)} ({off:.3g} % off, limit 1 %)",
+                )
+        needle = Needle(length_m=length, clamp_offset_m=offset, flexural_rigidity_nm2=rigidity)
+        return needle, geometry
+
+    def trials(self, root: h5py.File, needle: Needle) -> dict[str, Trial]:
+        g, path = self.group(root, "/", "trials")
+        names = list(g.keys())
+        if not names:
+            raise self.fail(path, "no trials")
+        return {name: self.trial(g, path, name, needle) for name in names}
+
+    def trial(self, parent: h5py.Group, parent_path: str, name: str, needle: Needle) -> Trial:
+        g, path = self.group(parent, parent_path, name)
+        tissue = self.str_attr(g, path, "tissue")
+        assert tissue is not None
+        if not tissue.strip():
+            raise self.fail(path, "attribute 'tissue' is empty")
+        description = self.str_attr(g, path, "description", required=False) or ""
+        ft = self.ft(g, path, needle)
+        us = self.us(g, path)
+        reference = self.reference(g, path)
+        return Trial(
+            name=name, tissue=tissue, ft=ft, us=us, reference=reference, description=description
+        )
+
+    def ft(self, trial: h5py.Group, trial_path: str, needle: Needle) -> ForceTorqueStream:
+        g, path = self.group(trial, trial_path, "ft")
+        t, tpath = self.dataset(g, path, "time_s", 1)
+        depth, dpath = self.dataset(g, path, "depth_m", 1)
+        wrench, wpath = self.dataset(g, path, "wrench", 2, columns=6)
+        assert t is not None and depth is not None and wrench is not None
+        n = t.shape[0]
+        if n == 0:
+            raise self.fail(tpath, "no samples (the ft stream needs at least one)")
+        self.same_length(depth, dpath, n)
+        self.same_length(wrench, wpath, n)
+        self.finite(t, tpath)
+        self.increasing(t, tpath)
+        self.finite(depth, dpath)
+        length = needle.length_m
+        outside = (depth < -_DEPTH_TOL_M) | (depth > length + _DEPTH_TOL_M)
+        if outside.any():
+            i = int(np.flatnonzero(outside)[0])
+            raise self.fail(
+                dpath,
+                f"value {_fmt(depth[i])} at index {i} is outside [0, L] = [0, {_fmt(length)}]",
+            )
+        finite_rows = np.isfinite(wrench).all(axis=1)
+        dropped = np.isnan(wrench).all(axis=1)
+        bad = np.flatnonzero(~(finite_rows | dropped))
+        if bad.size:
+            i = int(bad[0])
+            if np.isfinite(wrench[i]).any():
+                raise self.fail(wpath, f"row {i} is partly non-finite")
+            raise self.fail(wpath, f"row {i} is non-finite but not all NaN")
+        return ForceTorqueStream(time_s=_readonly(t), depth_m=_readonly(depth), wrench=_readonly(wrench))
+
+    def us(self, trial: h5py.Group, trial_path: str) -> UltrasoundStream | None:
+        g, path = self.group(trial, trial_path, "us", required=False)
+        if g is None:
+            return None
+        t, tpath = self.time(g, path)
+        k = t.shape[0]
+        z, zpath = self.dataset(g, path, "z_m", 1)
+        d, dpath = self.dataset(g, path, "deflection_m", 1)
+        assert z is not None and d is not None
+        self.same_length(z, zpath, k)
+        self.same_length(d, dpath, k)
+        self.finite(z, zpath)
+        self.finite(d, dpath)
+        sigma, spath = self.dataset(g, path, "sigma_m", 1, required=False)
+        if sigma is not None:
+            self.same_length(sigma, spath, k)
+            self.finite(sigma, spath)
+            if (sigma <= 0).any():
+                i = int(np.flatnonzero(sigma <= 0)[0])
+                raise self.fail(spath, f"value {_fmt(sigma[i])} at index {i} is not > 0")
+            sigma = _readonly(sigma)
+        avail, apath = self.dataset(g, path, "available_time_s", 1, required=False)
+        if avail is not None:
+            self.same_length(avail, apath, k)
+            self.finite(avail, apath)
+            early = avail < t
+            if early.any():
+                i = int(np.flatnonzero(early)[0])
+                raise self.fail(
+                    apath,
+                    f"value {_fmt(avail[i])} at index {i} is before time_s ({_fmt(t[i])})",
+                )
+            avail = _readonly(avail)
+        return UltrasoundStream(
+            time_s=_readonly(t),
+            z_m=_readonly(z),
+            deflection_m=_readonly(d),
+            sigma_m=sigma,
+            available_time_s=avail,
+        )
+
+    def reference(self, trial: h5py.Group, trial_path: str) -> Reference | None:
+        g, path = self.group(trial, trial_path, "reference", required=False)
+        if g is None:
+            return None
+        source = self.str_attr(g, path, "source", required=False)
+        source = source.strip() if source is not None and source.strip() else "unknown"
+        tip = None
+        tg, tip_path = self.group(g, path, "tip", required=False)
+        if tg is not None:
+            t, _ = self.time(tg, tip_path)
+            d, dpath = self.dataset(tg, tip_path, "deflection_m", 1)
+            assert d is not None
+            self.same_length(d, dpath, t.shape[0])
+            self.finite(d, dpath)
+            tip = TipReference(time_s=_readonly(t), deflection_m=_readonly(d))
+        shape = None
+        sg, shape_path = self.group(g, path, "shape", required=False)
+        if sg is not None:
+            t, _ = self.time(sg, shape_path)
+            z, zpath = self.dataset(sg, shape_path, "z_m", 2, expected="(S, P)")
+            d, dpath = self.dataset(sg, shape_path, "deflection_m", 2, expected="(S, P)")
+            assert z is not None and d is not None
+            self.same_length(z, zpath, t.shape[0])
+            if d.shape != z.shape:
+                raise self.fail(
+                    dpath, f"shape {_shape_str(d.shape)} disagrees with z_m {_shape_str(z.shape)}"
+                )
+            self.finite(z, zpath, allow_nan=True)
+            self.finite(d, dpath, allow_nan=True)
+            shape = ShapeReference(time_s=_readonly(t), z_m=_readonly(z), deflection_m=_readonly(d))
+        return Reference(source=source, tip=tip, shape=shape)
+
+
+#: Errors from h5py / the OS / numpy conversions that mean "bad file".
+_TRANSLATED = (OSError, KeyError, TypeError, ValueError, RuntimeError, IndexError, EOFError)
+
+
+def _open_readonly(path: str | os.PathLike) -> h5py.File:
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        # HDF5 file locking can fail on read-only or network file systems.
+        if "lock" not in str(exc).lower():
+            raise
+        return h5py.File(path, "r", locking=False)
+
+
+def _open_problem(exc: BaseException) -> str:
+    text = _one_line(exc)
+    m = re.search(r"truncated file: eof = (\d+).*?stored_eof = (\d+)", text)
+    if m:
+        return f"truncated file ({m.group(1)} of {m.group(2)} bytes)"
+    if "truncated" in text.lower():
+        return "truncated file"
+    return f"cannot open as HDF5 (corrupt?): {text}"
+
+
+def read_log(path: str | os.PathLike) -> ExperimentLog:
+    """Read and validate a needlefuse log file (format 1.x).
+
+    The file is opened read-only and never modified.  Every rule of the
+    format is checked; unknown extra groups, datasets and attributes are
+    ignored (they may come from a later 1.x).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The HDF5 file.
+
+    Returns
+    -------
+    ExperimentLog
+        The needle and the trials in file order; every array is a read-only
+        float64 array in SI units.  ``needle_geometry`` holds Young's modulus
+        and the diameters when the file gives them.
+
+    Raises
+    ------
+    LogFormatError
+        If the file is missing, unreadable, not HDF5, truncated, or does not
+        follow the format.  ``str(err)`` is one line,
+        ``"<file>: <object>: <problem>"``.
+
+    Examples
+    --------
+    >>> try:
+    ...     read_log("no/such/file.h5")
+    ... except LogFormatError as err:
+    ...     print(err)
+    no/such/file.h5: no such file
+    """
+    file = os.fspath(path)
+    file = file.decode(errors="replace") if isinstance(file, bytes) else str(file)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise LogFormatError(file, "", "no such file") from None
+    except OSError as exc:
+        raise LogFormatError(file, "", f"cannot access: {_one_line(exc)}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise LogFormatError(file, "", "is a directory")
+    if st.st_size == 0:
+        raise LogFormatError(file, "", "not an HDF5 file (empty)")
+    try:
+        if not h5py.is_hdf5(path):
+            raise LogFormatError(file, "", "not an HDF5 file")
+    except LogFormatError:
+        raise
+    except _TRANSLATED as exc:
+        raise LogFormatError(file, "", f"cannot read: {_one_line(exc)}") from None
+
+    try:
+        h5 = _open_readonly(path)
+    except _TRANSLATED as exc:
+        raise LogFormatError(file, "", _open_problem(exc)) from None
+    reader = _Reader(file, h5)
+    try:
+        with h5:
+            return reader.read()
+    except LogFormatError:
+        raise
+    except _TRANSLATED as exc:
+        raise LogFormatError(
+            file, reader.obj, f"unreadable (truncated or corrupt?): {_one_line(exc)}"
+        ) from None
+
+
+# ---------------------------------------------------------------------------
+# writer
+# ---------------------------------------------------------------------------
+
+
+def _write_array(group: h5py.Group, name: str, data: Any, unit: str) -> None:
+    arr = np.ascontiguousarray(data, dtype=np.float64)
+    ds = group.create_dataset(name, data=arr)
+    ds.attrs["unit"] = unit
+
+
+def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
+    h5.attrs["format"] = FORMAT_NAME
+    h5.attrs["format_version"] = FORMAT_VERSION
+    needle = log.needle
+    ng = h5.create_group("needle")
+    ng.attrs["length_m"] = float(needle.length_m)
+    ng.attrs["clamp_offset_m"] = float(needle.clamp_offset_m)
+    ng.attrs["flexural_rigidity_nm2"] = float(needle.flexural_rigidity_nm2)
+    if log.needle_geometry:
+        for name in _GEOMETRY_ATTRS:
+            if name in log.needle_geometry:
+                ng.attrs[name] = float(log.needle_geometry[name])
+    tg = h5.create_group("trials")
+    for key, trial in log.trials.items():
+        name = str(key)
+        if not name or "/" in name or name in (".", ".."):
+            raise ValueError(f"invalid trial name {name!r} (must be non-empty, without '/')")
+        g = tg.create_group(name)
+        g.attrs["tissue"] = str(trial.tissue)
+        g.attrs["description"] = str(trial.description or "")
+        ft = g.create_group("ft")
+        _write_array(ft, "time_s", trial.ft.time_s, "s")
+        _write_array(ft, "depth_m", trial.ft.depth_m, "m")
+        _write_array(ft, "wrench", trial.ft.wrench, _WRENCH_UNIT)
+        if trial.us is not None:
+            us = g.create_group("us")
+            _write_array(us, "time_s", trial.us.time_s, "s")
+            _write_array(us, "z_m", trial.us.z_m, "m")
+            _write_array(us, "deflection_m", trial.us.deflection_m, "m")
+            if trial.us.sigma_m is not None:
+                _write_array(us, "sigma_m", trial.us.sigma_m, "m")
+            if trial.us.available_time_s is not None:
+                _write_array(us, "available_time_s", trial.us.available_time_s, "s")
+        ref = trial.reference
+        if ref is not None:
+            rg = g.create_group("reference")
+            rg.attrs["source"] = str(ref.source)
+            if ref.tip is not None:
+                tip = rg.create_group("tip")
+                _write_array(tip, "time_s", ref.tip.time_s, "s")
+                _write_array(tip, "deflection_m", ref.tip.deflection_m, "m")
+            if ref.shape is not None:
+                sh = rg.create_group("shape")
+                _write_array(sh, "time_s", ref.shape.time_s, "s")
+                _write_array(sh, "z_m", ref.shape.z_m, "m")
+                _write_array(sh, "deflection_m", ref.shape.deflection_m, "m")
+
+
+def _new_file_mode(target: str) -> int:
+    try:
+        return stat.S_IMODE(os.stat(target).st_mode)
+    except OSError:
+        mask = os.umask(0)
+        os.umask(mask)
+        return 0o666 & ~mask
+
+
+def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
+    """Write a log in format 1.0, atomically.
+
+    The file is written to a temporary file in the target's directory,
+    validated with :func:`read_log`, and then moved onto ``path`` with
+    ``os.replace``.  On any error the temporary file is removed and an existing
+    ``path`` is left untouched.
+
+    Parameters
+    ----------
+    log : ExperimentLog
+        The log to write.  ``needle_geometry`` (Young's modulus and diameters)
+        is written next to the flexural rigidity when present.
+    path : str or os.PathLike
+        Target file; its directory must exist.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the target's directory does not exist.
+    LogFormatError
+        If the log's content would not be a valid file (e.g. time not strictly
+        increasing); the message names the target and the offending object.
+    ValueError
+        If a trial name cannot be used as an HDF5 group name.
+    """
+    target = os.fspath(path)
+    target = target.decode() if isinstance(target, bytes) else str(target)
+    if not isinstance(log, ExperimentLog):
+        raise TypeError(f"expected an ExperimentLog, got {type(log).__name__}")
+    directory = os.path.dirname(os.path.abspath(target))
+    if not os.path.isdir(directory):
+        raise FileNotFoundError(f"{target}: directory {directory!r} does not exist")
+    mode = _new_file_mode(target)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".", suffix=".h5.tmp")
+    try:
+        os.close(fd)
+        with h5py.File(tmp, "w") as h5:
+            _write_contents(h5, log)
+        try:
+            read_log(tmp)
+        except LogFormatError as err:
+            raise LogFormatError(target, err.object, f"not written: {err.problem}") from None
+        os.chmod(tmp, mode)
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise

@@ -1,0 +1,204 @@
+"""The command line: thin commands, exit codes, one-line errors, untouched inputs."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from needlefuse.cli import app
+from needlefuse.data import InsertionProtocol, SensorModel, read_log, simulate_log, write_log
+
+SHORT = InsertionProtocol(final_depth_m=0.05, rest_before_s=0.2, rest_after_s=0.2)
+
+
+@pytest.fixture(scope="module")
+def good_log(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("logs") / "gel.h5"
+    write_log(simulate_log("gelatin-160", n_trials=2, seed=3, protocol=SHORT), path)
+    return path
+
+
+@pytest.fixture
+def runner():
+    return CliRunner()
+
+
+def _digest(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.write_bytes(src.read_bytes())
+    return dst
+
+
+def test_help_documents_exit_codes(runner):
+    res = runner.invoke(app, ["--help"])
+    assert res.exit_code == 0
+    for code in ("0 success", "1 internal error", "2 usage error", "3 bad input data"):
+        assert code in res.output
+
+
+def test_check_valid_log(runner, good_log):
+    res = runner.invoke(app, ["check", str(good_log)])
+    assert res.exit_code == 0, res.output
+    assert "ok:" in res.stdout and "2 trials" in res.stdout
+
+
+def test_evaluate_json_report(runner, good_log):
+    res = runner.invoke(app, ["evaluate", str(good_log), "--json"])
+    assert res.exit_code == 0, res.stderr
+    report = json.loads(res.stdout)
+    assert report["report"] == "needlefuse-evaluation" and report["version"] == 1
+    models = [r["model"] for r in report["results"]]
+    assert models == ["model1", "model2", "model3"]
+    for r in report["results"]:
+        assert r["tissue"] == "gelatin-160" and r["n_trials"] == 2
+        assert 0 < r["mae_mm"] <= r["rmse_mm"] <= r["max_abs_mm"]
+        assert "coverage_1sigma" not in r
+    assert set(report["timing"]) == set(models)
+    assert all(t["us_per_sample"] > 0 for t in report["timing"].values())
+
+
+def test_evaluate_human_table(runner, good_log):
+    res = runner.invoke(app, ["evaluate", str(good_log), "--models", "model3"])
+    assert res.exit_code == 0, res.stderr
+    assert "Table III" in res.stdout and "model3" in res.stdout and "gelatin-160" in res.stdout
+
+
+def test_evaluate_unknown_model_is_a_usage_error(runner, good_log):
+    res = runner.invoke(app, ["evaluate", str(good_log), "--models", "model9"])
+    assert res.exit_code == 2
+    assert "model9" in res.stderr
+
+
+def _malformed(tmp_path: Path, good: Path):
+    """Logs the spec says a reader must reject, each with the object it breaks."""
+    cases = {}
+
+    def mutate(name, fn):
+        p = _copy(good, tmp_path / f"{name}.h5")
+        with h5py.File(p, "r+") as f:
+            fn(f)
+        cases[name] = p
+
+    mutate("no-format", lambda f: f.attrs.__delitem__("format"))
+    mutate("version-2", lambda f: f.attrs.__setitem__("format_version", "2.0"))
+    mutate("no-needle", lambda f: f.__delitem__("needle"))
+    mutate("bad-length", lambda f: f["needle"].attrs.__setitem__("length_m", -1.0))
+
+    def backwards(f):
+        t = f["trials/t1/ft/time_s"][...]
+        t[10] = t[9]
+        f["trials/t1/ft/time_s"][...] = t
+
+    mutate("time-not-increasing", backwards)
+
+    def partly_nan(f):
+        w = f["trials/t2/ft/wrench"][...]
+        w[7, 1] = np.nan
+        f["trials/t2/ft/wrench"][...] = w
+
+    mutate("partly-nan-wrench", partly_nan)
+
+    def deep(f):
+        d = f["trials/t1/ft/depth_m"][...]
+        d[-1] = 0.5
+        f["trials/t1/ft/depth_m"][...] = d
+
+    mutate("depth-beyond-L", deep)
+    mutate("wrong-unit", lambda f: f["trials/t1/ft/depth_m"].attrs.__setitem__("unit", "mm"))
+    text = tmp_path / "notes.h5"
+    text.write_text("this is not HDF5\n")
+    cases["not-hdf5"] = text
+    empty = tmp_path / "empty.h5"
+    empty.write_bytes(b"")
+    cases["empty"] = empty
+    trunc = tmp_path / "truncated.h5"
+    data = good.read_bytes()
+    trunc.write_bytes(data[: len(data) // 2])
+    cases["truncated"] = trunc
+    return cases
+
+
+@pytest.mark.parametrize("command", ["check", "evaluate"])
+def test_bad_logs_exit_3_with_one_line_naming_the_file(runner, good_log, tmp_path, command):
+    for name, path in _malformed(tmp_path, good_log).items():
+        before = _digest(path)
+        res = runner.invoke(app, [command, str(path)])
+        assert res.exit_code == 3, (name, res.output)
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1, (name, res.stderr)
+        assert path.name in lines[0], (name, lines[0])
+        assert "Traceback" not in res.output
+        assert res.stdout == ""
+        assert _digest(path) == before, name
+
+
+def test_check_reports_each_bad_file_and_exits_3(runner, good_log, tmp_path):
+    cases = _malformed(tmp_path, good_log)
+    paths = [str(good_log)] + [str(p) for p in cases.values()]
+    res = runner.invoke(app, ["check", *paths])
+    assert res.exit_code == 3
+    assert len([ln for ln in res.stderr.splitlines() if ln.startswith("invalid:")]) == len(cases)
+    assert "ok:" in res.stdout
+
+
+def test_missing_file(runner, tmp_path):
+    res = runner.invoke(app, ["evaluate", str(tmp_path / "nope.h5")])
+    assert res.exit_code == 3 and "nope.h5" in res.stderr
+
+
+def test_dropped_wrench_rows_are_accepted(runner, good_log, tmp_path):
+    p = _copy(good_log, tmp_path / "dropped.h5")
+    with h5py.File(p, "r+") as f:
+        w = f["trials/t1/ft/wrench"][...]
+        w[100:140] = np.nan
+        f["trials/t1/ft/wrench"][...] = w
+    assert runner.invoke(app, ["check", str(p)]).exit_code == 0
+    res = runner.invoke(app, ["evaluate", str(p), "--json"])
+    assert res.exit_code == 0, res.stderr
+
+
+def test_simulate_writes_one_log_per_tissue_and_refuses_to_overwrite(runner, tmp_path):
+    out = tmp_path / "sim"
+    args = ["simulate", str(out), "--trials", "1", "--tissue", "gelatin-194", "--final-depth-mm", "40"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    log = read_log(out / "gelatin-194.h5")
+    assert list(log.trials) == ["t1"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "--force" in res.stderr
+    assert runner.invoke(app, args + ["--force"]).exit_code == 0
+    res = runner.invoke(app, ["simulate", str(out), "--tissue", "jelly"])
+    assert res.exit_code == 2 and "jelly" in res.stderr
+
+
+def test_no_reference_means_nothing_to_evaluate(runner, tmp_path):
+    log = simulate_log("gelatin-160", n_trials=1, seed=1, protocol=SHORT,
+                       sensors=SensorModel(include_reference=False))
+    p = tmp_path / "noref.h5"
+    write_log(log, p)
+    res = runner.invoke(app, ["evaluate", str(p)])
+    assert res.exit_code == 3 and "reference" in res.stderr
+
+
+def test_real_subprocess_console_script(good_log, tmp_path):
+    """One real process: the installed entry point, exit code and streams."""
+    exe = Path(sys.executable).with_name("needlefuse")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "needlefuse.cli"]
+    ok = subprocess.run(cmd + ["evaluate", str(good_log), "--json"], capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["results"]
+    bad = tmp_path / "bad.h5"
+    bad.write_text("nope")
+    res = subprocess.run(cmd + ["check", str(bad)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 3
+    assert res.stdout == "" and "bad.h5" in res.stderr and "Traceback" not in res.stderr
