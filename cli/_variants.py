@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlefuse.data import Trial
+from needlefuse.fusion import VARIANT_CONFIGS, filter_insertion
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
@@ -109,6 +110,59 @@ VARIANTS: dict[str, Variant] = {
         "model3", "paper Model 3: uniform + triangular distributed load", _closed_form("model3")
     ),
 }
+
+
+def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
+    base = "kf-us" if name.startswith("kf-us") else "kf"
+
+    def run(needle: Needle, trial: Trial) -> TrialEstimate:
+        cfg = VARIANT_CONFIGS[base]
+        us = trial.us if cfg.use_ultrasound else None
+        kwargs = {}
+        if us is not None and len(us):
+            kwargs = dict(
+                us_time_s=us.time_s,
+                us_z_m=us.z_m,
+                us_deflection_m=us.deflection_m,
+                us_sigma_m=us.sigma_m,
+                us_available_time_s=us.available_time_s,
+            )
+        res = filter_insertion(
+            needle, trial.ft.time_s, trial.ft.depth_m, trial.ft.wrench,
+            config=cfg, smooth=smooth, **kwargs,
+        )
+        return TrialEstimate(
+            time_s=trial.ft.time_s,
+            depth_m=trial.ft.depth_m,
+            tip_m=res.tip_m,
+            tip_sigma_m=res.tip_sigma_m,
+            params=res.params,
+            load_model=res.load_model,
+            final_cov=res.final_cov,
+            extra={"state": res.state, "state_names": res.state_names,
+                   "us_used": res.us_used},
+        )
+
+    return run
+
+
+VARIANTS.update(
+    {
+        "kf": Variant(
+            "kf", "Kalman filter over load parameters, force/torque only (online)",
+            _kalman("kf"), reports_uncertainty=True,
+        ),
+        "kf-us": Variant(
+            "kf-us", "the same filter with ultrasound fused in (online, latency-aware replay)",
+            _kalman("kf-us"), reports_uncertainty=True, uses_ultrasound=True,
+        ),
+        "kf-us-smoothed": Variant(
+            "kf-us-smoothed", "kf-us followed by a Rauch-Tung-Striebel smoother (offline)",
+            _kalman("kf-us-smoothed", smooth=True), reports_uncertainty=True, causal=False,
+            uses_ultrasound=True,
+        ),
+    }
+)
 
 
 def register(variant: Variant) -> None:

@@ -21,7 +21,7 @@ from numba import njit
 # -- measurement rows (the closed forms of model/_loads.py, eqs. 7, 9, 11) ----
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def base_rows(depth_m, length_m, clamp_m, order, tip, bias, h_fy, h_mx):
     """Rows with ``Fy = h_fy @ x`` and ``Mx = h_mx @ x``.
 
@@ -46,7 +46,7 @@ def base_rows(depth_m, length_m, clamp_m, order, tip, bias, h_fy, h_mx):
         h_mx[k + 1] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def shape_row(z_m, depth_m, length_m, ei, order, tip, out):
     """Row with ``u(z) = out @ x`` (eq. 11); bias entries are zero."""
     b = depth_m
@@ -77,7 +77,7 @@ def shape_row(z_m, depth_m, length_m, ei, order, tip, out):
 # -- filter steps --------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def scalar_update(x, p, h, z, r, gate, ph):
     """Kalman update with one scalar measurement ``z = h @ x + v``, ``v ~ N(0, r)``.
 
@@ -98,16 +98,44 @@ def scalar_update(x, p, h, z, r, gate, ph):
     nis = innov * innov / s
     if gate > 0.0 and nis > gate:
         return nis
+    inv_s = 1.0 / s
+    gain = innov * inv_s
     for i in range(n):
-        x[i] += ph[i] / s * innov
+        x[i] += ph[i] * gain
     for i in range(n):
+        phi = ph[i]
         for j in range(n):
-            # (ph_i ph_j) / s is bitwise symmetric, so P stays symmetric.
-            p[i, j] -= ph[i] * ph[j] / s
+            # (ph_i ph_j) / s: the product commutes bitwise, so P stays symmetric
+            p[i, j] -= (phi * ph[j]) * inv_s
     return nis
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def store_state(x, p, dst_x, dst_p, k):
+    """dst_x[k] = x, dst_p[k] = p.
+
+    Written as element loops on purpose: a slice such as ``dst_p[k]`` is a new
+    array view whose reference counting (atomic increments) cost more than the
+    whole Kalman step.
+    """
+    n = x.shape[0]
+    for i in range(n):
+        dst_x[k, i] = x[i]
+        for j in range(n):
+            dst_p[k, i, j] = p[i, j]
+
+
+@njit(cache=True, inline="always")
+def load_state(src_x, src_p, k, x, p):
+    """x = src_x[k], p = src_p[k] (see :func:`store_state`)."""
+    n = x.shape[0]
+    for i in range(n):
+        x[i] = src_x[k, i]
+        for j in range(n):
+            p[i, j] = src_p[k, i, j]
+
+
+@njit(cache=True, inline="always")
 def quad_form(p, g, n_used):
     acc = 0.0
     for i in range(n_used):
@@ -117,38 +145,18 @@ def quad_form(p, g, n_used):
 
 
 @njit(cache=True)
-def ft_step(x, p, qdiag, dspan, tspan, depth, fy, mx, r_fy, r_mx, do_update,
-            length_m, clamp_m, order, tip, bias, h_fy, h_mx, ph):
-    """Predict (random walk, ``Q = diag(qdiag[0] |db| + qdiag[1] dt)``), then
-    update with one force/torque sample when ``do_update``."""
-    n = x.shape[0]
-    for i in range(n):
-        p[i, i] += qdiag[0, i] * dspan + qdiag[1, i] * tspan
-    if do_update:
-        base_rows(depth, length_m, clamp_m, order, tip, bias, h_fy, h_mx)
-        scalar_update(x, p, h_fy, fy, r_fy, 0.0, ph)
-        scalar_update(x, p, h_mx, mx, r_mx, 0.0, ph)
-
-
-@njit(cache=True)
 def online_step(x, p, pos, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-                r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, scratch):
+                r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row, no_det, no_slot):
     """One force/torque sample of :class:`OnlineEstimator` (buffer slot ``pos``):
     the same step as :func:`run_online`; returns tip deflection and its variance."""
-    n = x.shape[0]
-    h_fy = scratch[0]
-    h_mx = scratch[1]
-    ph = scratch[2]
-    row = scratch[3]
-    if valid[pos]:
-        ft_step(x, p, qdiag, dspan[pos], tspan[pos], depth_m[pos], fy[pos], mx[pos], r_fy[pos],
-                r_mx[pos], update[pos], length_m, clamp_m, order, tip, bias, h_fy, h_mx, ph)
-    pre_x[pos] = x
-    pre_p[pos] = p
+    _steps(x, p, pos, pos + 1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
+           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
+           no_det, no_det, no_det, no_slot, no_slot, no_slot, no_det, no_det, 0.0,
+           pre_x, no_det, no_det, pre_p, False, False, False)
     return tip_readout(x, p, depth_m[pos], length_m, ei, order, tip, row)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def tip_readout(x, p, depth, length_m, ei, order, tip, row):
     n = x.shape[0]
     shape_row(length_m, depth, length_m, ei, order, tip, row)
@@ -161,7 +169,7 @@ def tip_readout(x, p, depth, length_m, ei, order, tip, row):
 # -- whole-trial runs -----------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def depth_at(t_acq, s, time_s, depth_m):
     """Depth at acquisition time by linear interpolation between samples s, s+1."""
     if s < 0:
@@ -170,6 +178,88 @@ def depth_at(t_acq, s, time_s, depth_m):
         w = (t_acq - time_s[s]) / (time_s[s + 1] - time_s[s])
         return depth_m[s] + (depth_m[s + 1] - depth_m[s]) * w
     return depth_m[s]
+
+
+@njit(cache=True)
+def _steps(x, p, k0, k1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
+           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
+           det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
+           out_x, out_tip, out_var, out_p, apply_slots, outputs, store_post):
+    """Force/torque samples k0..k1-1: predict, update, store the pre-detection
+    state; then per sample the detections attached to it (``apply_slots``),
+    the outputs (``outputs``: mean, tip and its variance) and the posterior
+    for smoothing (``store_post``).
+
+    The hot loop is written flat: every array handed to a helper costs atomic
+    reference-count updates, more than the arithmetic of a Kalman step.  Its
+    arithmetic is that of :func:`ft_step` (predict) and :func:`scalar_update`.
+    """
+    n = x.shape[0]
+    for k in range(k0, k1):
+        if valid[k]:
+            dsp = dspan[k]
+            tsp = tspan[k]
+            for i in range(n):
+                p[i, i] += qdiag[0, i] * dsp + qdiag[1, i] * tsp
+            if update[k]:
+                # measurement rows, as base_rows()
+                b = depth_m[k]
+                c = 0
+                for i in range(order + 1):
+                    d1 = b / (i + 1)
+                    d2 = b * b / ((i + 1) * (i + 2))
+                    hh[0, c] = d1
+                    hh[1, c] = (d2 - d1 * length_m) - clamp_m * d1
+                    c += 1
+                if tip:
+                    hh[0, c] = 1.0
+                    hh[1, c] = -length_m - clamp_m
+                    c += 1
+                if bias:
+                    hh[0, c] = 1.0
+                    hh[1, c] = 0.0
+                    hh[0, c + 1] = 0.0
+                    hh[1, c + 1] = 1.0
+                for m in range(2):
+                    z = fy[k] if m == 0 else mx[k]
+                    r = r_fy[k] if m == 0 else r_mx[k]
+                    # as scalar_update(), without the gate
+                    innov = z
+                    for i in range(n):
+                        innov -= hh[m, i] * x[i]
+                        acc = 0.0
+                        for j in range(n):
+                            acc += p[i, j] * hh[m, j]
+                        ph[i] = acc
+                    s = r
+                    for i in range(n):
+                        s += hh[m, i] * ph[i]
+                    inv_s = 1.0 / s
+                    gain = innov * inv_s
+                    for i in range(n):
+                        x[i] += ph[i] * gain
+                    for i in range(n):
+                        phi = ph[i]
+                        for j in range(n):
+                            p[i, j] -= (phi * ph[j]) * inv_s
+        for i in range(n):
+            pre_x[k, i] = x[i]
+            for j in range(n):
+                pre_p[k, i, j] = p[i, j]
+        if apply_slots and det_hi[k + 1] > det_lo[k + 1]:
+            _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
+                        det_depth, gate, length_m, ei, order, tip, ph, row)
+        if outputs:
+            tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
+            out_tip[k] = tip_m
+            out_var[k] = var
+        if outputs or store_post:
+            for i in range(n):
+                out_x[k, i] = x[i]
+        if store_post:
+            for i in range(n):
+                for j in range(n):
+                    out_p[k, i, j] = p[i, j]
 
 
 @njit(cache=True)
@@ -182,12 +272,13 @@ def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tsp
 
     Detections are sorted by acquisition time ``det_t``; those acquired in
     ``[t_s, t_{s+1})`` are ``det_lo[s+1]:det_hi[s+1]`` (slot 0: before the first
-    sample) and ``det_slot[j]`` is the slot of detection j.  ``det_by_avail`` orders them by availability and
-    ``det_avail_step[j]`` is the first sample index at which j is available:
-    it arrives just before that sample is processed.  On arrival the filter
-    rolls back to the acquisition step, applies the detection and replays
-    the force/torque samples since.  ``det_state``: 0 not arrived, 1 pending,
-    2 attached, 3 dropped (more than ``history_s`` late).
+    sample) and ``det_slot[j]`` is the slot of detection j.  ``det_by_avail``
+    orders them by availability and ``det_avail_step[j]`` is the first sample
+    index at which j is available: it arrives just before that sample is
+    processed.  On arrival the filter rolls back to the acquisition step,
+    applies the detection and replays the force/torque samples since.
+    ``det_state``: 0 not arrived, 1 pending, 2 attached, 3 dropped (more than
+    ``history_s`` late).  Returns the final covariance.
     """
     n = x0.shape[0]
     n_samples = time_s.shape[0]
@@ -196,13 +287,13 @@ def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tsp
     p = p0.copy()
     pre_x = np.empty((n_samples, n))
     pre_p = np.empty((n_samples, n, n))
-    h_fy = np.zeros(n)
-    h_mx = np.zeros(n)
+    hh = np.zeros((2, n))
     ph = np.zeros(n)
     row = np.zeros(n)
     a_ptr = 0
     n_pending = 0
-    for k in range(n_samples + 1):
+    k = 0
+    while True:
         # 1. arrivals before sample k (k == n_samples: after the last one)
         while a_ptr < n_det and det_avail_step[det_by_avail[a_ptr]] <= k:
             j = det_by_avail[a_ptr]
@@ -219,54 +310,75 @@ def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tsp
             _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update,
                        dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
                        det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                       h_fy, h_mx, ph, row, out_x, out_p, store_p)
+                       hh, ph, row, out_x, out_tip, out_var, out_p, store_p)
         if k == n_samples:
             break
+        if n_pending == 0:
+            # the common case: the samples up to the next arrival, in a tight
+            # loop (no detection can be attached to them before it arrives)
+            stop = n_samples
+            if a_ptr < n_det:
+                stop = min(stop, det_avail_step[det_by_avail[a_ptr]])
+            _steps(x, p, k, stop, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
+                   tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
+                   det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
+                   out_x, out_tip, out_var, out_p, False, True, store_p)
+            k = stop
+            continue
         # 2. pending detections acquired before this sample belong to step k-1
         touched = False
-        for j in range(n_det if n_pending > 0 else 0):
+        for j in range(n_det):
             if det_state[j] == 1 and det_t[j] < time_s[k]:
                 n_pending -= 1
-                if k >= 1:
-                    # depth needs sample k, which is known now
-                    _attach(j, k - 1, det_t, det_z, time_s, depth_m, length_m, ei,
-                                    order, tip, det_depth, det_state)
-                else:
-                    _attach(j, -1, det_t, det_z, time_s, depth_m, length_m, ei,
-                                    order, tip, det_depth, det_state)
+                # its depth interpolates towards sample k, which is known now
+                _attach(j, k - 1, det_t, det_z, time_s, depth_m, length_m, ei, order, tip,
+                        det_depth, det_state)
                 touched = True
         if touched:
             _recompute(x, p, k - 1, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid,
                        update, dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
                        det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                       h_fy, h_mx, ph, row, out_x, out_p, store_p)
+                       hh, ph, row, out_x, out_tip, out_var, out_p, store_p)
         # 3. the sample itself
-        _step(x, p, k, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-              r_fy, r_mx, length_m, clamp_m, order, tip, bias, h_fy, h_mx, ph)
+        _steps(x, p, k, k + 1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
+               tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
+               det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
+               out_x, out_tip, out_var, out_p, False, False, False)
         # 4. pending detections acquired exactly at this sample
-        for j in range(n_det if n_pending > 0 else 0):
+        for j in range(n_det):
             if det_state[j] == 1 and det_t[j] == time_s[k]:
                 n_pending -= 1
                 _attach(j, k, det_t, det_z, time_s, depth_m, length_m, ei, order, tip,
                         det_depth, det_state)
         _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
                     det_depth, gate, length_m, ei, order, tip, ph, row)
-        out_x[k] = x
-        if store_p:
-            out_p[k] = p
-        tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
-        out_tip[k] = tip_m
-        out_var[k] = var
+        _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
+                store_p)
+        k += 1
     return p
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
+            store_p):
+    n = x.shape[0]
+    if store_p:
+        store_state(x, p, out_x, out_p, k)
+    else:
+        for i in range(n):
+            out_x[k, i] = x[i]
+    tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
+    out_tip[k] = tip_m
+    out_var[k] = var
+
+
+@njit(cache=True, inline="always")
 def _attach(j, s, det_t, det_z, time_s, depth_m, length_m, ei, order, tip, det_depth, det_state):
     det_depth[j] = depth_at(det_t[j], s, time_s, depth_m)
     det_state[j] = 2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _apply_slot(x, p, slot, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
                 gate, length_m, ei, order, tip, ph, row):
     for j in range(det_lo[slot], det_hi[slot]):
@@ -276,20 +388,10 @@ def _apply_slot(x, p, slot, det_z, det_y, det_r, det_lo, det_hi, det_state, det_
 
 
 @njit(cache=True)
-def _step(x, p, k, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan, r_fy,
-          r_mx, length_m, clamp_m, order, tip, bias, h_fy, h_mx, ph):
-    if valid[k]:
-        ft_step(x, p, qdiag, dspan[k], tspan[k], depth_m[k], fy[k], mx[k], r_fy[k], r_mx[k],
-                update[k], length_m, clamp_m, order, tip, bias, h_fy, h_mx, ph)
-    pre_x[k] = x
-    pre_p[k] = p
-
-
-@njit(cache=True)
 def _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
                tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, det_z, det_y, det_r,
-               det_lo, det_hi, det_state, det_nis, det_depth, gate, h_fy, h_mx, ph, row,
-               post_x, post_p, store_post):
+               det_lo, det_hi, det_state, det_nis, det_depth, gate, hh, ph, row,
+               out_x, out_tip, out_var, out_p, store_post):
     """Restart from the state before step s's detections and redo steps s..k-1.
 
     With ``store_post`` (offline smoothing) the posteriors of the redone steps
@@ -300,21 +402,15 @@ def _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, 
         x[:] = x0
         p[:, :] = p0
     else:
-        x[:] = pre_x[s]
-        p[:, :] = pre_p[s]
+        load_state(pre_x, pre_p, s, x, p)
     _apply_slot(x, p, s + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
                 gate, length_m, ei, order, tip, ph, row)
     if store_post and s >= 0:
-        post_x[s] = x
-        post_p[s] = p
-    for t in range(s + 1, k):
-        _step(x, p, t, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan, r_fy,
-              r_mx, length_m, clamp_m, order, tip, bias, h_fy, h_mx, ph)
-        _apply_slot(x, p, t + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
-                    det_depth, gate, length_m, ei, order, tip, ph, row)
-        if store_post:
-            post_x[t] = x
-            post_p[t] = p
+        store_state(x, p, out_x, out_p, s)
+    _steps(x, p, s + 1, k, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
+           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
+           det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
+           out_x, out_tip, out_var, out_p, True, False, store_post)
 
 
 @njit(cache=True)
@@ -334,3 +430,4 @@ def rts_identity(xs, ps, qs):
         sx[k] = xs[k] + c @ dx
         sp[k] = ps[k] + c @ (sp[k + 1] - pp) @ c.T
     return sx, sp
+

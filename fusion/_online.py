@@ -105,7 +105,11 @@ class OnlineEstimator:
         self._p = self._p0.copy()
         self._qdiag = cfg.process_noise()
         self._n_state = n = self._x0.size
-        self._scratch = np.zeros((4, n))
+        self._hh = np.zeros((2, n))
+        self._ph = np.zeros(n)
+        self._row = np.zeros(n)
+        self._no_det = np.zeros(0)
+        self._no_slot = np.zeros(0, dtype=np.int64)
         self._consts = (
             needle.length_m,
             needle.flexural_rigidity_nm2,
@@ -243,7 +247,8 @@ class OnlineEstimator:
         tip, var = K.online_step(
             self._x, self._p, pos, self._pre_x, self._pre_p, self._qdiag, self._b, self._fy,
             self._mx, self._valid, self._update, self._dspan, self._tspan, self._rfy,
-            self._rmx, *self._consts, self._scratch,
+            self._rmx, *self._consts, self._hh, self._ph, self._row, self._no_det,
+            self._no_slot,
         )
         if self._pending:
             exact = [d for d in self._pending if d.time_s == t]
@@ -355,7 +360,7 @@ class OnlineEstimator:
         if not dets:
             return
         L, ei, _c, order, tip, _bias = self._consts
-        ph, row = self._scratch[2], self._scratch[3]
+        ph, row = self._ph, self._row
         for d in dets:
             K.shape_row(d.z_m, d.depth_m, L, ei, order, tip, row)
             d.nis = K.scalar_update(self._x, self._p, row, d.deflection_m, d.variance_m2,
@@ -375,11 +380,12 @@ class OnlineEstimator:
             K.online_step(
                 self._x, self._p, g - self._base, self._pre_x, self._pre_p, self._qdiag,
                 self._b, self._fy, self._mx, self._valid, self._update, self._dspan,
-                self._tspan, self._rfy, self._rmx, *self._consts, self._scratch,
+                self._tspan, self._rfy, self._rmx, *self._consts, self._hh, self._ph,
+                self._row, self._no_det, self._no_slot,
             )
             self._apply(g)
 
     def _tip(self) -> tuple[float, float]:
         L, ei, _c, order, tip, _bias = self._consts
         return K.tip_readout(self._x, self._p, self._b[self._len - 1], L, ei, order, tip,
-                             self._scratch[3])
+                             self._row)

@@ -142,9 +142,10 @@ class ClosedFormEstimator:
         b = np.asarray(depth_m, dtype=float)
         f = np.asarray(base_force_n, dtype=float)
         m = np.asarray(base_moment_nm, dtype=float)
-        h = self.load_model.base_map(self.needle, b)
-        h00, h01 = h[..., 0, 0], h[..., 0, 1]
-        h10, h11 = h[..., 1, 0], h[..., 1, 1]
+        # the columns of H straight from the two components (no (N, 2, 2) array)
+        c0, c1 = self.load_model.components
+        h00, h10 = c0.base(self.needle.length_m, b)
+        h01, h11 = c1.base(self.needle.length_m, b)
         det = h00 * h11 - h01 * h10
         ok = b >= max(self.min_depth_m, 1e-12)
         det = np.where(ok, det, np.nan)
@@ -162,8 +163,9 @@ class ClosedFormEstimator:
         """Parameters, tip deflection and (if ``z_m`` is given) the shape."""
         b = np.asarray(depth_m, dtype=float)
         params = self.solve(b, base_force_n, base_moment_nm)
-        g = self.load_model.tip_map(self.needle, b)
-        tip = np.sum(g * params, axis=-1)
+        c0, c1 = self.load_model.components
+        L, ei = self.needle.length_m, self.needle.flexural_rigidity_nm2
+        tip = (c0.tip_response(L, b) * params[..., 0] + c1.tip_response(L, b) * params[..., 1]) / ei
         shape = None
         if z_m is not None:
             gz = self.load_model.shape_map(self.needle, b, z_m)

@@ -58,6 +58,10 @@ class LoadComponent:
         """Distributed load density per unit magnitude (0 for point loads)."""
         return np.zeros(np.broadcast_shapes(np.shape(depth_m), np.shape(z_m)))
 
+    def tip_response(self, length_m: float, depth_m: NDArray) -> NDArray:
+        """``EI u(L)`` for a unit magnitude (the deflection response at ``z = L``)."""
+        return self.response("deflection", length_m, depth_m, np.asarray(length_m, dtype=float))
+
 
 @dataclass(frozen=True)
 class PolynomialLoad(LoadComponent):
@@ -115,6 +119,19 @@ class PolynomialLoad(LoadComponent):
         d2 = b * b / ((i + 1) * (i + 2))
         return d1, d2 - d1 * length_m
 
+    def tip_response(self, length_m, depth_m):
+        # eq. 11 at z = L, where <z - a> = b and (<z - a> / b)**i = 1
+        i = self.power
+        b = depth_m
+        d1 = b / (i + 1)
+        d2 = b * b / ((i + 1) * (i + 2))
+        L = length_m
+        return (
+            b**4 / ((i + 1) * (i + 2) * (i + 3) * (i + 4))
+            - d1 * (L**3 / 6.0)
+            - (d2 - d1 * L) * (L * L / 2.0)
+        )
+
     def density(self, length_m, depth_m, z_m):
         s, ri = self._s_r(length_m, depth_m, z_m)
         return np.where(s > 0, ri, 0.0)
@@ -162,6 +179,10 @@ class PointLoad(LoadComponent):
     def base(self, length_m, depth_m):
         p = self.position(length_m, depth_m)
         return np.ones_like(p), -p
+
+    def tip_response(self, length_m, depth_m):
+        p = self.position(length_m, depth_m)
+        return p * p * (3.0 * length_m - p) / 6.0
 
 
 @dataclass(frozen=True)
@@ -248,7 +269,10 @@ class LoadModel:
 
     def tip_map(self, needle: Needle, depth_m: ArrayLike) -> NDArray:
         """``g`` with ``u(L) = g @ p``; shape ``depth.shape + (n_params,)``."""
-        return self.field_map("deflection", needle, depth_m, needle.length_m)
+        b = np.asarray(depth_m, dtype=float)
+        return np.stack([c.tip_response(needle.length_m, b) for c in self.components], axis=-1) / (
+            needle.flexural_rigidity_nm2
+        )
 
     def load_density(
         self, params: ArrayLike, needle: Needle, depth_m: ArrayLike, z_m: ArrayLike

@@ -212,3 +212,14 @@ def test_invalid_models():
         LoadModel.polynomial(0).field_map("twist", NEEDLE, 0.1, Z)
     with pytest.raises(ValueError):
         PointLoad("middle")
+
+
+@pytest.mark.parametrize(
+    "model",
+    [LoadModel.polynomial(3, tip_load=True), LoadModel((PointLoad("centroid"), PointLoad("tip")))],
+)
+def test_tip_map_is_the_shape_map_at_the_tip(model):
+    b = np.linspace(0.0, L, 11)
+    np.testing.assert_allclose(
+        model.tip_map(NEEDLE, b), model.shape_map(NEEDLE, b, np.full((11, 1), L))[:, 0], rtol=1e-12, atol=1e-18
+    )

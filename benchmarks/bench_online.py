@@ -1,0 +1,102 @@
+"""Online speed: ``OnlineEstimator.add_ft`` (kf-us, tip and sigma read out) against a
+bare filterpy ``KalmanFilter.predict() + update()`` of a 2-state model, side by side
+in one process.  Target (issue 3): our median <= half of filterpy's.
+
+Run: ``python benchmarks/bench_online.py``
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from needlefuse.data import simulate_log
+from needlefuse.fusion import OnlineEstimator
+
+
+def _median_us(fn, n: int) -> float:
+    times = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter_ns()
+        fn(i)
+        times[i] = time.perf_counter_ns() - t0
+    return float(np.median(times) / 1e3)
+
+
+def main(n: int = 20000) -> dict:
+    log = simulate_log("gelatin-160", n_trials=1, seed=7)
+    trial = log.trials["t1"]
+    ft, us = trial.ft, trial.us
+    m = min(n, len(ft))
+    est = OnlineEstimator(log.needle, "kf-us")
+    order = np.argsort(us.available_s, kind="stable")
+    state = {"j": 0}
+    readout = []
+
+    def step(i: int) -> None:
+        # detections that arrived by now, then one F/T sample; read tip and sigma
+        while state["j"] < len(order) and us.available_s[order[state["j"]]] <= ft.time_s[i]:
+            d = order[state["j"]]
+            est.add_us(us.time_s[d], us.z_m[d], us.deflection_m[d])
+            state["j"] += 1
+        e = est.add_ft(ft.time_s[i], ft.depth_m[i], ft.wrench[i])
+        readout.append(e.tip_m + e.tip_sigma_m)
+
+    # warm up (numba compilation / cache load) on a separate estimator
+    warm = OnlineEstimator(log.needle, "kf-us")
+    for i in range(50):
+        warm.add_ft(ft.time_s[i], ft.depth_m[i], ft.wrench[i])
+    warm.add_us(ft.time_s[40], 0.18, 0.0)
+
+    # add_ft alone (arrivals excluded from the timed region, measured separately)
+    times_ft = []
+    times_us = []
+    for i in range(m):
+        while state["j"] < len(order) and us.available_s[order[state["j"]]] <= ft.time_s[i]:
+            d = order[state["j"]]
+            t0 = time.perf_counter_ns()
+            est.add_us(us.time_s[d], us.z_m[d], us.deflection_m[d])
+            times_us.append(time.perf_counter_ns() - t0)
+            state["j"] += 1
+        t0 = time.perf_counter_ns()
+        e = est.add_ft(ft.time_s[i], ft.depth_m[i], ft.wrench[i])
+        _ = (e.tip_m, e.tip_sigma_m)
+        times_ft.append(time.perf_counter_ns() - t0)
+    ours = float(np.median(times_ft) / 1e3)
+
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.x = np.zeros((2, 1))
+    kf.F = np.array([[1.0, 1e-3], [0.0, 1.0]])
+    kf.H = np.array([[1.0, 0.0]])
+    kf.P *= 10.0
+    kf.R *= 0.01
+    kf.Q = np.eye(2) * 1e-6
+    zs = np.random.default_rng(0).normal(size=m)
+
+    def fp(i: int) -> None:
+        kf.predict()
+        kf.update(zs[i])
+
+    for i in range(200):
+        fp(i)
+    theirs = _median_us(fp, m)
+    res = {
+        "add_ft_median_us": ours,
+        "add_ft_p99_us": float(np.percentile(times_ft, 99) / 1e3),
+        "add_us_median_us": float(np.median(times_us) / 1e3) if times_us else None,
+        "filterpy_2state_predict_update_median_us": theirs,
+        "ratio": ours / theirs,
+        "target_ratio": 0.5,
+        "machine": f"{platform.machine()} {platform.processor() or ''} python {platform.python_version()}",
+    }
+    return res
+
+
+if __name__ == "__main__":
+    r = main()
+    for k, v in r.items():
+        print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+    print("PASS" if r["ratio"] <= r["target_ratio"] else "FAIL")
