@@ -367,23 +367,42 @@ class OnlineEstimator:
                                     self.config.gate_chi2, ph)
 
     def _recompute(self, step: int, end: int) -> None:
-        """Restart from the state before ``step``'s detections; redo steps up to ``end``."""
-        if step < 0:
-            self._x[:] = self._x0
-            self._p[:, :] = self._p0
-        else:
-            local = step - self._base
-            self._x[:] = self._pre_x[local]
-            self._p[:, :] = self._pre_p[local]
-        self._apply(step)
-        for g in range(step + 1, end):
-            K.online_step(
-                self._x, self._p, g - self._base, self._pre_x, self._pre_p, self._qdiag,
-                self._b, self._fy, self._mx, self._valid, self._update, self._dspan,
-                self._tspan, self._rfy, self._rmx, *self._consts, self._hh, self._ph,
-                self._row, self._no_det, self._no_slot,
-            )
-            self._apply(g)
+        """Restart from the state before ``step``'s detections; redo steps up to ``end``.
+
+        The replay runs in the same compiled kernel as the batch path: the
+        attached detections of the replayed steps are laid out as its slot
+        arrays (buffer slot ``local + 1`` for step ``local``).
+        """
+        lo_local = step - self._base
+        end_local = end - self._base
+        dets: list[_Detection] = []
+        counts = np.zeros(self._len + 1, dtype=np.int64)
+        for g in range(max(step, self._base - 1), end):
+            ds = self._attached.get(g)
+            if ds:
+                dets.extend(ds)
+                counts[g - self._base + 1] = len(ds)
+        det_hi = np.cumsum(counts)
+        det_lo = det_hi - counts
+        m = len(dets)
+        det_z = np.fromiter((d.z_m for d in dets), float, m)
+        det_y = np.fromiter((d.deflection_m for d in dets), float, m)
+        det_r = np.fromiter((d.variance_m2 for d in dets), float, m)
+        det_depth = np.fromiter((d.depth_m for d in dets), float, m)
+        det_state = np.full(m, 2, dtype=np.int64)
+        det_nis = np.full(m, np.nan)
+        L, ei, c, order, tip, bias = self._consts
+        K._recompute(
+            self._x, self._p, lo_local, end_local, self._x0, self._p0, self._pre_x, self._pre_p,
+            self._qdiag, self._b, self._fy, self._mx, self._valid, self._update, self._dspan,
+            self._tspan, self._rfy, self._rmx, L, ei, c, order, tip, bias,
+            det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
+            self.config.gate_chi2, self._hh, self._ph, self._row,
+            self._no_det.reshape(0, 1), self._no_det, self._no_det, self._no_det.reshape(0, 1, 1),
+            False,
+        )
+        for d, nis in zip(dets, det_nis):
+            d.nis = float(nis)
 
     def _tip(self) -> tuple[float, float]:
         L, ei, _c, order, tip, _bias = self._consts
