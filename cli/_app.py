@@ -51,7 +51,9 @@ def _stderr() -> Console:
 
 
 def _stdout() -> Console:
-    return Console(highlight=False, soft_wrap=False)
+    # a pipe or file gets 120 columns rather than rich's 80, so tables do not wrap
+    width = None if sys.stdout.isatty() else 120
+    return Console(highlight=False, soft_wrap=False, width=width)
 
 
 def _fail(message: str, code: int) -> typer.Exit:
@@ -216,8 +218,13 @@ def evaluate(
     depths: Optional[str] = typer.Option(
         None, "--depths", help="Comma-separated t-test depths in mm (default 34.5,69,103.5,138)."
     ),
+    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Files in parallel (worker processes)."),
 ) -> None:
-    """Tip-path errors per estimator variant and tissue (the paper's Tables II-III)."""
+    """Tip-path errors per estimator variant and tissue (the paper's Tables II-III).
+
+    Variants: model1, model2, model3 (the paper's closed forms), kf (Kalman
+    filter, force/torque only), kf-us (with ultrasound, online replay),
+    kf-us-smoothed (offline RTS smoother)."""
     from ._evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
     from ._render import evaluation_tables
 
@@ -231,7 +238,7 @@ def evaluate(
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
     with _domain_errors(), _progress("evaluating") as progress:
-        report = evaluate_logs(loaded, names, depths_mm=depths_mm, progress=progress)
+        report = evaluate_logs(loaded, names, depths_mm=depths_mm, progress=progress, jobs=jobs)
     if not report.results:
         raise _fail(
             "no trial has reference tip samples within its force/torque time span: nothing to evaluate",
@@ -246,6 +253,108 @@ def evaluate(
     out = _stdout()
     for table in evaluation_tables(report):
         out.print(table)
+
+
+@app.command()
+def identify(
+    logs: Optional[List[Path]] = typer.Argument(
+        None, help="Logs with reference shapes. Default: the built-in synthetic benchmark."
+    ),
+    max_order: int = typer.Option(2, "--max-order", min=0, max=8, help="Highest load polynomial order."),
+    as_json: bool = typer.Option(False, "--json", help="Print the JSON report (evaluation.md) only."),
+) -> None:
+    """Load-shape identification on the final shape (the paper's Table I)."""
+    from ._identify import identify_logs
+    from ._render import identification_table
+
+    paths = list(logs) if logs else _default_logs()
+    loaded = _load_logs(paths)
+    with _domain_errors():
+        report = identify_logs(loaded, max_order=max_order)
+    if not report.results:
+        raise _fail("no trial has a reference shape snapshot: nothing to identify", EXIT_DATA)
+    err = _stderr()
+    for w in report.warnings:
+        err.print(f"warning: {w}", markup=False)
+    if as_json:
+        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
+        return
+    _stdout().print(identification_table(report))
+
+
+def _check_output(path: Path, force: bool) -> None:
+    if path.exists() and not force:
+        raise _fail(f"{path}: exists (use --force to overwrite)", EXIT_USAGE)
+    if not path.parent.is_dir():
+        raise _fail(f"{path.parent}: no such folder", EXIT_USAGE)
+
+
+@app.command()
+def estimate(
+    logs: List[Path] = typer.Argument(..., help="Logs to run the estimator on."),
+    model: str = typer.Option(..., "--model", "-m", help="The variant (model1, model2, model3, kf, kf-us, kf-us-smoothed)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Results file (HDF5, layout in docs/cli.md)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
+) -> None:
+    """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
+    from ._results import write_results
+    from ._variants import get_variant
+
+    (name,) = _resolve_models([model], [])
+    variant = get_variant(name)
+    _check_output(out, force)
+    loaded = _load_logs(list(logs))
+    runs = []
+    with _domain_errors(), _progress("estimating") as progress:
+        total = sum(len(lg.trials) for lg in loaded)
+        for lg in loaded:
+            for trial in lg.trials.values():
+                runs.append((lg, trial, variant.run(lg.needle, trial)))
+                if progress:
+                    progress(len(runs), total)
+    try:
+        write_results(out, variant, runs)
+    except OSError as e:
+        raise _fail(f"{out}: cannot write ({e.strerror or e})", EXIT_USAGE) from None
+    _stdout().print(f"{out}  {variant.name}  {len(runs)} trials", markup=False)
+
+
+@app.command()
+def plot(
+    logs: Optional[List[Path]] = typer.Argument(None, help="Logs. Default: the built-in synthetic benchmark."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for the figures (created if missing)."),
+    models: Optional[List[str]] = typer.Option(
+        None, "--models", "-m", help="Comma-separated variants (default: model1,model2,model3)."
+    ),
+) -> None:
+    """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG."""
+    from ._plots import plot_tissue
+    from ._variants import get_variant
+
+    names = _resolve_models(models, ["model1", "model2", "model3"])
+    paths = list(logs) if logs else _default_logs()
+    loaded = _load_logs(paths)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _fail(f"{out}: cannot create folder ({e.strerror})", EXIT_USAGE) from None
+    by_tissue: dict[str, list] = {}
+    with _domain_errors(), _progress("plotting") as progress:
+        total = sum(len(lg.trials) for lg in loaded)
+        done = 0
+        for lg in loaded:
+            for trial in lg.trials.values():
+                ests = {n: get_variant(n).run(lg.needle, trial) for n in names}
+                by_tissue.setdefault(trial.tissue, []).append((lg, trial, ests))
+                done += 1
+                if progress:
+                    progress(done, total)
+        written = []
+        for tissue, runs in by_tissue.items():
+            written.extend(plot_tissue(tissue, runs, out))
+    o = _stdout()
+    for p in written:
+        o.print(str(p), markup=False)
 
 
 def main() -> None:

@@ -154,12 +154,27 @@ def _ttests(tissue: str, model: str, errors: Sequence[TrialErrors], depths_mm) -
     return rows
 
 
+def _run_log(log: ExperimentLog, models: Sequence[str]) -> list[tuple]:
+    """Every variant on every trial of one log: rows of
+    ``(tissue, trial name, variant, TrialErrors | None, seconds, n_samples)``."""
+    variants = [get_variant(m) for m in models]
+    rows = []
+    for trial in log.trials.values():
+        for v in variants:
+            t0 = time.perf_counter()
+            est = v.run(log.needle, trial)
+            seconds = time.perf_counter() - t0
+            rows.append((trial.tissue, trial.name, v.name, trial_errors(trial, est), seconds, len(trial.ft)))
+    return rows
+
+
 def evaluate_logs(
     logs: Iterable[ExperimentLog],
     models: Sequence[str],
     *,
     depths_mm: Sequence[float] = DEFAULT_TTEST_DEPTHS_MM,
     progress: Callable[[int, int], None] | None = None,
+    jobs: int = 1,
 ) -> EvaluationReport:
     """Run every variant on every trial and pool the errors per tissue.
 
@@ -168,50 +183,70 @@ def evaluate_logs(
     logs : ExperimentLog objects (already validated by ``read_log``).
     models : variant names, e.g. ``["model1", "model2", "model3"]``.
     depths_mm : t-test depths (Table II).
-    progress : called as ``progress(done, total)`` after each trial x variant.
+    progress : called as ``progress(done, total)`` as files complete.
+    jobs : worker processes (files in parallel); results are identical to
+        serial, since pooling happens here in file order.
+
+    Examples
+    --------
+    >>> from needlefuse.data import InsertionProtocol, simulate_log
+    >>> log = simulate_log("gelatin-160", n_trials=2, seed=1,
+    ...                    protocol=InsertionProtocol(final_depth_m=0.04))
+    >>> report = evaluate_logs([log], ["model2", "model3"])
+    >>> [(r["model"], r["n_trials"]) for r in report.results]
+    [('model2', 2), ('model3', 2)]
     """
-    variants = [get_variant(m) for m in models]
+    for m in models:
+        get_variant(m)  # unknown names fail before any work
     logs = list(logs)
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs!r}")
     report = EvaluationReport(files=[str(lg.path) for lg in logs])
+    per_file: list[list[tuple]] = [[] for _ in logs]
+    if jobs == 1 or len(logs) == 1:
+        for i, lg in enumerate(logs):
+            per_file[i] = _run_log(lg, models)
+            if progress is not None:
+                progress(i + 1, len(logs))
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=min(jobs, len(logs))) as pool:
+            futures = {pool.submit(_run_log, lg, list(models)): i for i, lg in enumerate(logs)}
+            for done, fut in enumerate(as_completed(futures), 1):
+                per_file[futures[fut]] = fut.result()
+                if progress is not None:
+                    progress(done, len(logs))
     per: dict[tuple[str, str], list[TrialErrors]] = {}
     tissues: list[str] = []
-    seconds = {v.name: 0.0 for v in variants}
-    samples = {v.name: 0 for v in variants}
-    total = sum(len(lg.trials) for lg in logs) * len(variants)
-    done = 0
-    for lg in logs:
-        for trial in lg.trials.values():
-            if trial.tissue not in tissues:
-                tissues.append(trial.tissue)
-            for v in variants:
-                t0 = time.perf_counter()
-                est = v.run(lg.needle, trial)
-                seconds[v.name] += time.perf_counter() - t0
-                samples[v.name] += len(trial.ft)
-                errs = trial_errors(trial, est)
-                if errs is None:
-                    if v is variants[0]:
-                        report.warnings.append(
-                            f"{lg.path}: /trials/{trial.name}: no reference tip samples "
-                            "within the force/torque time span (or no estimate); skipped"
-                        )
-                else:
-                    per.setdefault((trial.tissue, v.name), []).append(errs)
-                done += 1
-                if progress is not None:
-                    progress(done, total)
+    seconds = {m: 0.0 for m in models}
+    samples = {m: 0 for m in models}
+    for lg, rows in zip(logs, per_file):
+        for tissue, trial_name, model, errs, sec, n in rows:
+            if tissue not in tissues:
+                tissues.append(tissue)
+            seconds[model] += sec
+            samples[model] += n
+            if errs is None:
+                if model == models[0]:
+                    report.warnings.append(
+                        f"{lg.path}: /trials/{trial_name}: no reference tip samples "
+                        "within the force/torque time span (or no estimate); skipped"
+                    )
+            else:
+                per.setdefault((tissue, model), []).append(errs)
     for tissue in tissues:
-        for v in variants:
-            errors = per.get((tissue, v.name))
+        for m in models:
+            errors = per.get((tissue, m))
             if not errors:
                 continue
-            report.results.append({"tissue": tissue, "model": v.name, **_metrics(errors)})
-            report.ttests.extend(_ttests(tissue, v.name, errors, depths_mm))
-    for v in variants:
-        n = samples[v.name]
-        report.timing[v.name] = {
-            "us_per_sample": seconds[v.name] / n * 1e6 if n else None,
-            "total_s": seconds[v.name],
+            report.results.append({"tissue": tissue, "model": m, **_metrics(errors)})
+            report.ttests.extend(_ttests(tissue, m, errors, depths_mm))
+    for m in models:
+        n = samples[m]
+        report.timing[m] = {
+            "us_per_sample": seconds[m] / n * 1e6 if n else None,
+            "total_s": seconds[m],
             "n_samples": n,
         }
     return report

@@ -5,6 +5,7 @@ from __future__ import annotations
 from rich.table import Table
 
 from ._evaluation import EvaluationReport
+from ._identify import IdentificationReport
 
 
 def _fmt(x, digits: int = 3) -> str:
@@ -16,7 +17,7 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
     has_cov = any("coverage_1sigma" in r for r in report.results)
     t3 = Table(title="Table III: tip-path error, estimated vs measured tip")
     for col in ("tissue", "model", "trials", "samples"):
-        t3.add_column(col, justify="left" if col in ("tissue", "model") else "right")
+        t3.add_column(col, justify="left" if col in ("tissue", "model") else "right", no_wrap=True)
     for col in ("MAE [mm]", "RMSE [mm]", "max [mm]"):
         t3.add_column(col, justify="right")
     if has_cov:
@@ -65,3 +66,31 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
             last = tissue
         tables.append(t2)
     return tables
+
+
+def identification_table(report: IdentificationReport) -> Table:
+    """Table I: MAE and sigma of the shape fit per order, with and without the tip load."""
+    tissues = list(dict.fromkeys(r["tissue"] for r in report.results))
+    t = Table(
+        title="Table I: load-shape identification on the final shape",
+        caption="MAE and σ of |measured − fitted| deflection, pooled over trials, in mm",
+    )
+    t.add_column("m", justify="right")
+    t.add_column("F_t", justify="center")
+    for tissue in tissues:
+        t.add_column(f"{tissue}\nMAE", justify="right", no_wrap=True)
+        t.add_column("\nσ", justify="right")
+    rows: dict[tuple[int, bool], dict[str, dict]] = {}
+    for r in report.results:
+        rows.setdefault((r["order"], r["tip_load"]), {})[r["tissue"]] = r
+    last_tip = None
+    for (order, tip), by_t in rows.items():
+        if last_tip is not None and tip != last_tip:
+            t.add_section()
+        last_tip = tip
+        cells = [str(order), "yes" if tip else "no"]
+        for tissue in tissues:
+            r = by_t.get(tissue)
+            cells += [_fmt(r["mae_mm"]) if r else "–", _fmt(r["std_mm"]) if r else "–"]
+        t.add_row(*cells)
+    return t

@@ -37,6 +37,10 @@ class LogFormatError(NeedlefuseError, ValueError):
         self.problem = problem
         super().__init__(f"{self.file}: {obj}: {problem}" if obj else f"{self.file}: {problem}")
 
+    def __reduce__(self):
+        # picklable across worker processes (evaluate --jobs)
+        return (type(self), (self.file, self.object, self.problem))
+
 
 @dataclass(frozen=True, eq=False)
 class ForceTorqueStream:
