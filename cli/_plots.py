@@ -113,19 +113,34 @@ def _first_reach(depth: NDArray) -> NDArray:
 
 
 def _on_grid(grid: NDArray, depth: NDArray, value: NDArray) -> NDArray:
-    """``value`` against depth, at the first reach of each depth, on ``grid`` (NaN outside)."""
+    """``value`` against depth on ``grid`` (NaN outside the depths reached).
+
+    Only the samples where each depth is first reached count.  A grid point
+    takes the mean of those samples within half a grid step of it (so
+    1 kHz force/torque estimates are averaged over the bin, not sampled once);
+    a point with no sample in its bin is interpolated linearly.
+    """
     ok = np.isfinite(depth) & np.isfinite(value)
     d, v = depth[ok], value[ok]
     keep = _first_reach(d)
     d, v = d[keep], v[keep]
     out = np.full(grid.shape, np.nan)
-    if d.size == 0:
+    if d.size == 0 or grid.size == 0:
         return out
     if d.size == 1:
-        out[np.isclose(grid, d[0], atol=1e-9)] = v[0]
+        out[np.isclose(grid, d[0], atol=DEPTH_STEP_M / 2)] = v[0]
         return out
-    inside = (grid >= d[0]) & (grid <= d[-1])
+    inside = (grid >= d[0] - 1e-12) & (grid <= d[-1] + 1e-12)
     out[inside] = np.interp(grid[inside], d, v)
+    if grid.size >= 2:
+        half = np.diff(grid) / 2.0
+        edges = np.concatenate([[grid[0] - half[0]], grid[:-1] + half, [grid[-1] + half[-1]]])
+        k = np.searchsorted(edges, d, side="right") - 1
+        in_bin = (k >= 0) & (k < grid.size)
+        counts = np.bincount(k[in_bin], minlength=grid.size)
+        sums = np.bincount(k[in_bin], weights=v[in_bin], minlength=grid.size)
+        has = (counts > 0) & inside
+        out[has] = sums[has] / counts[has]
     return out
 
 
@@ -310,7 +325,7 @@ def _plot_tip_path(tissue: str, runs: Sequence[Run], names: Sequence[str],
     n = len(runs)
     fig, (ax, ax_err) = plt.subplots(
         2, 1, sharex=True, figsize=_figsize(dpi, 7.2, 6.0),
-        gridspec_kw={"height_ratios": [2.3, 1.0]},
+        gridspec_kw={"height_ratios": [2.3, 1.0]}, layout="constrained",
     )
     try:
         if tp.measured is not None:
@@ -337,7 +352,7 @@ def _plot_tip_path(tissue: str, runs: Sequence[Run], names: Sequence[str],
         handles += extra
         labels += [h.get_label() for h in extra]
         if handles:
-            ax.legend(handles, labels, loc="upper left", ncol=1 if len(handles) <= 4 else 2)
+            ax.legend(handles, labels, loc="best", ncol=1 if len(handles) <= 4 else 2)
         if tp.measured is None:
             ax_err.text(0.5, 0.5, "no measured tip deflection", transform=ax_err.transAxes,
                         ha="center", va="center", color="0.4")
@@ -358,7 +373,6 @@ def _plot_tip_path(tissue: str, runs: Sequence[Run], names: Sequence[str],
             ax.set_xlim(x[0], x[-1])
         ax.margins(y=0.08)
         fig.align_ylabels([ax, ax_err])
-        fig.tight_layout()
         return _save_atomic(fig, path, dpi)
     finally:
         plt.close(fig)
@@ -410,8 +424,8 @@ def _plot_final_shape(tissue: str, run: Run, names: Sequence[str],
     zmm = z * 1e3
 
     fig, (ax, ax_q) = plt.subplots(
-        2, 1, sharex=True, figsize=_figsize(dpi, 7.2, 6.6),
-        gridspec_kw={"height_ratios": [1.6, 1.0]},
+        2, 1, sharex=True, figsize=_figsize(dpi, 7.2, 7.2),
+        gridspec_kw={"height_ratios": [1.6, 1.0]}, layout="constrained",
     )
     try:
         for a in (ax, ax_q):
@@ -427,8 +441,7 @@ def _plot_final_shape(tissue: str, run: Run, names: Sequence[str],
 
         extra: list[Line2D] = []
         point_handles: list[Line2D] = []
-        ax_f = None
-        f_max = 0.0
+        points: list[tuple[str, str, float, float]] = []  # variant, kind, z, F
         for name in names:
             label = variant_label(name)
             if name not in picks:
@@ -437,45 +450,56 @@ def _plot_final_shape(tissue: str, run: Run, names: Sequence[str],
             est, i = ests[name], picks[name]
             u = est.shape_at(needle, i, z)
             ax.plot(zmm, u * 1e3, color=colors[name], lw=1.9, label=label, zorder=4)
-            q = est.load_model.load_density(est.params[i], needle, est.depth_m[i], z)
             if any(not isinstance(c, PointLoad) for c in est.load_model.components):
+                q = est.load_model.load_density(est.params[i], needle, est.depth_m[i], z)
                 ax_q.plot(zmm, q, color=colors[name], lw=1.9, zorder=4)
             for kind, zp, f in _point_loads(est, needle, i):
-                if ax_f is None:
-                    ax_f = ax_q.twinx()
-                    ax_f.grid(False)
-                    ax_f.spines["right"].set_visible(True)
-                marker = "^" if kind == "tip" else "s"
-                # offset coincident stems (several tip loads at z = L) slightly
-                dz = 1.2 * len([h for h in point_handles if h.get_marker() == marker])
-                xs = zp * 1e3 - dz
-                ax_f.vlines(xs, 0.0, f, color=colors[name], lw=2.2, zorder=5)
-                ax_f.plot([xs], [f], marker=marker, ms=8, color=colors[name],
-                          mec="white", mew=0.8, ls="none", zorder=6)
-                what = "tip load" if kind == "tip" else "centroid load"
-                h = Line2D([], [], color=colors[name], marker=marker, ms=7, lw=0,
-                           label=f"{label} {what}: {f:+.3f} N")
-                point_handles.append(h)
-                f_max = max(f_max, abs(f))
+                points.append((name, kind, zp, f))
         ax_q.axhline(0.0, color="0.2", lw=0.9, zorder=2)
 
-        entry_handle = Line2D([], [], color="0.35", ls="--", lw=1.2,
-                              label=f"tissue entry, z = L − b = {entry * 1e3:.0f} mm")
-        handles, labels = ax.get_legend_handles_labels()
-        handles += extra + [entry_handle]
-        labels += [h.get_label() for h in extra] + [entry_handle.get_label()]
-        ax.legend(handles, labels, loc="upper left")
-
-        if ax_f is not None:
+        ax_f = None
+        if points:
+            ax_f = ax_q.twinx()
+            ax_f.grid(False)
+            ax_f.spines["right"].set_visible(True)
+            f_max = max(abs(f) for *_, f in points)
+            seen: dict[str, int] = {}
+            for name, kind, zp, f in points:
+                # coincident stems (several tip loads at z = L) side by side
+                k = seen[kind] = seen.get(kind, -1) + 1
+                xs = zp * 1e3 - k * 0.02 * L * 1e3
+                marker = "^" if kind == "tip" else "s"
+                if f < 0 and kind == "tip":
+                    marker = "v"
+                ax_f.plot([xs, xs], [0.0, f], color=colors[name], lw=2.4,
+                          solid_capstyle="butt", zorder=5)
+                ax_f.plot([xs], [f], marker=marker, ms=8.5, color=colors[name],
+                          mec="white", mew=0.8, ls="none", zorder=6)
+                what = "tip load $F_t$" if kind == "tip" else "centroid load $F_q$"
+                point_handles.append(Line2D(
+                    [], [], color=colors[name], marker=marker, ms=7.5, lw=0,
+                    label=f"{variant_label(name)} {what} = {f:+.3f} N"))
             ax_f.set_ylabel("Point load [N]")
-            ax_f.margins(y=0.15)
             lo, hi = ax_f.get_ylim()
-            ax_f.set_ylim(min(lo, -0.1 * f_max), max(hi, 0.1 * f_max))
+            pad = 0.15 * f_max
+            ax_f.set_ylim(min(lo, -pad), max(hi, pad))
+            ax_q.margins(y=0.1)
             _align_zeros(ax_q, ax_f)
-            ax_q.legend(handles=point_handles, loc="upper left", fontsize=9)
+            # below the axes, where it can never hide a load
+            fig.legend(handles=point_handles, loc="outside lower center",
+                       ncol=2 if len(point_handles) > 1 else 1, fontsize=9.5,
+                       title="point loads (right axis)", title_fontsize=9.5)
         elif not picks:
             ax_q.text(0.5, 0.5, "no estimate", transform=ax_q.transAxes,
                       ha="center", va="center", color="0.4")
+
+        entry_handle = Line2D([], [], color="0.35", ls="--", lw=1.2,
+                              label=f"tissue entry z = L − b = {entry * 1e3:.0f} mm "
+                              "(shaded: inserted)")
+        handles, labels = ax.get_legend_handles_labels()
+        handles += extra + [entry_handle]
+        labels += [h.get_label() for h in extra] + [entry_handle.get_label()]
+        ax.legend(handles, labels, loc="best")
 
         where = f"depth {depth * 1e3:.0f} mm"
         if t_snap is not None:
@@ -487,10 +511,9 @@ def _plot_final_shape(tissue: str, run: Run, names: Sequence[str],
         ax.set_ylabel("Deflection [mm]")
         ax_q.set_ylabel("Distributed load [N/m]")
         ax_q.set_xlabel("Position along needle z [mm]  (0: clamp, L: tip)")
-        ax.set_xlim(0.0, L * 1e3 * 1.02)
+        ax.set_xlim(0.0, L * 1e3 * 1.03)
         ax.margins(y=0.08)
         fig.align_ylabels([ax, ax_q])
-        fig.tight_layout()
         return _save_atomic(fig, path, dpi)
     finally:
         plt.close(fig)

@@ -202,3 +202,20 @@ def test_real_subprocess_console_script(good_log, tmp_path):
     res = subprocess.run(cmd + ["check", str(bad)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 3
     assert res.stdout == "" and "bad.h5" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_quick_start_main_job_evaluates_the_builtin_benchmark(runner, tmp_path, monkeypatch):
+    """`needlefuse evaluate` with no log: the built-in benchmark, simulated once, then cached."""
+    monkeypatch.setenv("NEEDLEFUSE_CACHE_DIR", str(tmp_path / "cache"))
+    res = runner.invoke(app, ["evaluate"])
+    assert res.exit_code == 0, res.stderr
+    assert "simulating the built-in benchmark" in res.stderr
+    for tissue in ("gelatin-160", "gelatin-194", "porcine-loin"):
+        assert tissue in res.stdout
+    assert "Table III" in res.stdout and "Table II" in res.stdout
+    cached = sorted(p.name for p in (tmp_path / "cache").rglob("*.h5"))
+    assert cached == ["gelatin-160.h5", "gelatin-194.h5", "porcine-loin.h5"]
+    again = runner.invoke(app, ["evaluate", "--json"])
+    assert again.exit_code == 0 and "simulating" not in again.stderr
+    rep = json.loads(again.stdout)
+    assert {r["n_trials"] for r in rep["results"]} == {6}

@@ -1,0 +1,27 @@
+"""Simulating the 18-trial benchmark (3 tissues x 6 trials). Target (issue 2): <= 30 s.
+
+Run: ``python benchmarks/bench_simulate.py``
+"""
+
+from __future__ import annotations
+
+import time
+
+from needlefuse.data import simulate_benchmark
+
+
+def main(repeat: int = 3) -> dict:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        logs = simulate_benchmark(seed=2016)
+        best = min(best, time.perf_counter() - t0)
+    n = sum(len(t.ft) for lg in logs.values() for t in lg.trials.values())
+    return {"trials": sum(len(lg.trials) for lg in logs.values()), "ft_samples": n, "best_s": best, "target_s": 30.0}
+
+
+if __name__ == "__main__":
+    r = main()
+    for k, v in r.items():
+        print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+    print("PASS" if r["best_s"] <= r["target_s"] else "FAIL")
