@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import os
 import re
-import tempfile
+import secrets
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -278,8 +278,15 @@ def _safe_name(tissue: str) -> str:
 
 
 def _save_atomic(fig, path: Path, dpi: int) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".png.tmp")
-    os.close(fd)
+    # not tempfile.mkstemp: its 0600 mode would survive os.replace; this
+    # creates the file with the usual umask-governed permissions
+    while True:
+        tmp = path.parent / f".{path.stem}-{secrets.token_hex(6)}.png.tmp"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            break
+        except FileExistsError:
+            continue
     try:
         fig.savefig(tmp, format="png", dpi=dpi)
         os.replace(tmp, path)

@@ -1,5 +1,7 @@
 """Paper figures (Fig. 7 tip path, Fig. 8 final shape): files, sizes, robustness."""
 
+import os
+import stat
 from dataclasses import replace
 
 import matplotlib
@@ -47,6 +49,10 @@ def test_writes_both_figures(runs, tmp_path):
     _check_pngs(paths, tmp_path, "gelatin-160")
     assert {k: matplotlib.rcParams[k] for k in before} == before, "style leaked"
     assert matplotlib.get_backend().lower() == "agg"
+    umask = os.umask(0)
+    os.umask(umask)
+    for p in paths:  # ordinary permissions, not a temporary file's 0600
+        assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
 
 
 def test_replaces_old_file_creates_out_dir_and_sanitises_name(runs, tmp_path):
