@@ -177,6 +177,19 @@ def check(
         raise typer.Exit(EXIT_DATA)
 
 
+def _emit(report, as_json: bool, tables: list) -> None:
+    """Warnings on stderr; the JSON report or the rich tables on stdout."""
+    err = _stderr()
+    for w in report.warnings:
+        err.print(f"warning: {w}", markup=False)
+    if as_json:
+        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
+        return
+    out = _stdout()
+    for table in tables:
+        out.print(table)
+
+
 def _resolve_models(models: Optional[List[str]], default: list[str]) -> list[str]:
     from ._variants import VARIANTS
 
@@ -244,15 +257,7 @@ def evaluate(
             "no trial has reference tip samples within its force/torque time span: nothing to evaluate",
             EXIT_DATA,
         )
-    err = _stderr()
-    for w in report.warnings:
-        err.print(f"warning: {w}", markup=False)
-    if as_json:
-        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
-        return
-    out = _stdout()
-    for table in evaluation_tables(report):
-        out.print(table)
+    _emit(report, as_json, evaluation_tables(report))
 
 
 @app.command()
@@ -273,13 +278,7 @@ def identify(
         report = identify_logs(loaded, max_order=max_order)
     if not report.results:
         raise _fail("no trial has a reference shape snapshot: nothing to identify", EXIT_DATA)
-    err = _stderr()
-    for w in report.warnings:
-        err.print(f"warning: {w}", markup=False)
-    if as_json:
-        sys.stdout.write(json.dumps(report.to_json(), indent=2) + "\n")
-        return
-    _stdout().print(identification_table(report))
+    _emit(report, as_json, [identification_table(report)])
 
 
 def _check_output(path: Path, force: bool) -> None:

@@ -19,9 +19,7 @@ folder, then ``os.replace``).
 from __future__ import annotations
 
 import math
-import os
 import re
-import secrets
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +37,7 @@ from numpy.typing import NDArray  # noqa: E402
 from needlefuse.data import ExperimentLog, Trial  # noqa: E402
 from needlefuse.model import Needle, PointLoad  # noqa: E402
 
+from ._atomic import atomic_output  # noqa: E402
 from ._variants import TrialEstimate  # noqa: E402
 
 __all__ = ["plot_tissue", "variant_label"]
@@ -278,24 +277,8 @@ def _safe_name(tissue: str) -> str:
 
 
 def _save_atomic(fig, path: Path, dpi: int) -> Path:
-    # not tempfile.mkstemp: its 0600 mode would survive os.replace; this
-    # creates the file with the usual umask-governed permissions
-    while True:
-        tmp = path.parent / f".{path.stem}-{secrets.token_hex(6)}.png.tmp"
-        try:
-            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-            break
-        except FileExistsError:
-            continue
-    try:
+    with atomic_output(path, suffix=".png.tmp") as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
     return path
 
 

@@ -18,8 +18,6 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
 
 from __future__ import annotations
 
-import os
-import tempfile
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Sequence
@@ -29,6 +27,7 @@ import numpy as np
 
 from needlefuse.data import ExperimentLog, Trial
 
+from ._atomic import atomic_output
 from ._variants import TrialEstimate, Variant
 
 __all__ = ["FORMAT", "write_results", "SHAPE_POINTS"]
@@ -55,47 +54,36 @@ def write_results(
     runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate]],
 ) -> None:
     """Write the estimates atomically (temporary file in the same folder, then rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["format_version"] = "1.0"
-            f.attrs["model"] = variant.name
-            f.attrs["model_description"] = variant.description
-            f.attrs["needlefuse_version"] = _version()
-            trials = f.create_group("trials")
-            for k, (log, trial, est) in enumerate(runs):
-                g = trials.create_group(str(k))
-                g.attrs["file"] = str(log.path)
-                g.attrs["trial"] = trial.name
-                g.attrs["tissue"] = trial.tissue
-                g.attrs["parameter_names"] = list(est.load_model.parameter_names)
-                g.attrs["parameter_units"] = list(est.load_model.parameter_units)
-                _dataset(g, "time_s", est.time_s, "s")
-                _dataset(g, "depth_m", est.depth_m, "m")
-                _dataset(g, "tip_m", est.tip_m, "m")
-                if est.tip_sigma_m is not None:
-                    _dataset(g, "tip_sigma_m", est.tip_sigma_m, "m")
-                ds = g.create_dataset("params", data=np.asarray(est.params, dtype=float))
-                ds.attrs["unit"] = ", ".join(est.load_model.parameter_units)
-                last = est.last_valid
-                shape = g.create_group("final_shape")
-                z = np.linspace(0.0, log.needle.length_m, SHAPE_POINTS)
-                _dataset(shape, "z_m", z, "m")
-                if last is None:
-                    _dataset(shape, "deflection_m", np.full(z.shape, np.nan), "m")
-                    shape.attrs["time_s"] = np.nan
-                    shape.attrs["depth_m"] = np.nan
-                else:
-                    _dataset(shape, "deflection_m", est.shape_at(log.needle, last, z), "m")
-                    shape.attrs["time_s"] = float(est.time_s[last])
-                    shape.attrs["depth_m"] = float(est.depth_m[last])
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_output(Path(path)) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = "1.0"
+        f.attrs["model"] = variant.name
+        f.attrs["model_description"] = variant.description
+        f.attrs["needlefuse_version"] = _version()
+        trials = f.create_group("trials")
+        for k, (log, trial, est) in enumerate(runs):
+            g = trials.create_group(str(k))
+            g.attrs["file"] = str(log.path)
+            g.attrs["trial"] = trial.name
+            g.attrs["tissue"] = trial.tissue
+            g.attrs["parameter_names"] = list(est.load_model.parameter_names)
+            g.attrs["parameter_units"] = list(est.load_model.parameter_units)
+            _dataset(g, "time_s", est.time_s, "s")
+            _dataset(g, "depth_m", est.depth_m, "m")
+            _dataset(g, "tip_m", est.tip_m, "m")
+            if est.tip_sigma_m is not None:
+                _dataset(g, "tip_sigma_m", est.tip_sigma_m, "m")
+            ds = g.create_dataset("params", data=np.asarray(est.params, dtype=float))
+            ds.attrs["unit"] = ", ".join(est.load_model.parameter_units)
+            last = est.last_valid
+            shape = g.create_group("final_shape")
+            z = np.linspace(0.0, log.needle.length_m, SHAPE_POINTS)
+            _dataset(shape, "z_m", z, "m")
+            if last is None:
+                _dataset(shape, "deflection_m", np.full(z.shape, np.nan), "m")
+                shape.attrs["time_s"] = np.nan
+                shape.attrs["depth_m"] = np.nan
+            else:
+                _dataset(shape, "deflection_m", est.shape_at(log.needle, last, z), "m")
+                shape.attrs["time_s"] = float(est.time_s[last])
+                shape.attrs["depth_m"] = float(est.depth_m[last])

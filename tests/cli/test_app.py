@@ -219,3 +219,22 @@ def test_quick_start_main_job_evaluates_the_builtin_benchmark(runner, tmp_path, 
     assert again.exit_code == 0 and "simulating" not in again.stderr
     rep = json.loads(again.stdout)
     assert {r["n_trials"] for r in rep["results"]} == {6}
+
+
+def test_internal_error_is_one_line_and_exit_1(good_log, monkeypatch, capsys):
+    import needlefuse.cli._app as app_mod
+    import needlefuse.cli._evaluation as ev
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated bug")
+
+    monkeypatch.setattr(ev, "evaluate_logs", boom)
+    monkeypatch.setattr(sys, "argv", ["needlefuse", "evaluate", str(good_log)])
+    with pytest.raises(SystemExit) as exc:
+        app_mod.main()
+    assert exc.value.code == 1
+    err = capsys.readouterr().err
+    assert "internal error: RuntimeError: simulated bug" in err and "Traceback" not in err
+    monkeypatch.setattr(sys, "argv", ["needlefuse", "--debug", "evaluate", str(good_log)])
+    with pytest.raises(RuntimeError, match="simulated bug"):
+        app_mod.main()
