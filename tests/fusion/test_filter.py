@@ -260,3 +260,38 @@ def test_ultrasound_makes_the_tip_more_certain_and_more_accurate():
     err_ft = np.abs(ft_only.tip_m[late] - true_tip[late])[ok].mean()
     assert err_fused < err_ft
     assert np.nanmedian(fused.tip_sigma_m[late]) < np.nanmedian(ft_only.tip_sigma_m[late])
+
+
+def _feed_online(est, t, depth, w, us):
+    ua = us["us_available_time_s"]
+    order = np.lexsort((us["us_time_s"], ua))
+    j = 0
+    tips = np.empty(t.size)
+    for k in range(t.size):
+        while j < order.size and ua[order[j]] <= t[k]:
+            d = order[j]
+            est.add_us(us["us_time_s"][d], us["us_z_m"][d], us["us_deflection_m"][d], us["us_sigma_m"][d])
+            j += 1
+        tips[k] = est.add_ft(t[k], depth[k], w[k]).tip_m
+    return tips
+
+
+def test_long_online_run_with_a_bounded_history_matches_the_batch_path():
+    """Beyond the first buffer (4096 samples) the history is trimmed; detections later
+    than history_s are dropped by both paths alike."""
+    t, depth, w, us, _ = synthetic(n=12000, latency=0.08)
+    ua = us["us_available_time_s"].copy()
+    ua[::7] += 0.6  # some arrive too late for a 0.5 s history
+    us = dict(us, us_available_time_s=ua)
+    cfg = FilterConfig(history_s=0.5)
+    res = filter_insertion(NEEDLE, t, depth, w, config=cfg, **us)
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
+    tips = _feed_online(est, t, depth, w, us)
+    ok = np.isfinite(res.tip_m)
+    np.testing.assert_array_equal(tips[ok], res.tip_m[ok])
+    # the rule: dropped when the newest sample at arrival is more than history_s after acquisition
+    arrived = ua <= t[-1]
+    newest = t[np.searchsorted(t, ua[arrived], side="left") - 1]
+    expected = int(np.sum(newest - us["us_time_s"][arrived] > 0.5))
+    assert est.n_us_dropped == expected > 0
+    assert est._len < t.size  # the buffer really was trimmed
