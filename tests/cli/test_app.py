@@ -46,6 +46,11 @@ def test_help_documents_exit_codes(runner):
         assert code in res.output
 
 
+def test_version(runner):
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.stdout.startswith("needlefuse ")
+
+
 def test_check_valid_log(runner, good_log):
     res = runner.invoke(app, ["check", str(good_log)])
     assert res.exit_code == 0, res.output
