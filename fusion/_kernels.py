@@ -1,7 +1,7 @@
 """Compiled inner loops of the Kalman filter (numba).
 
 These are a lean implementation of the linear Kalman filter for the load
-state; ``tests/fusion/test_kernels.py`` proves them equal to filterpy's
+state; ``tests/fusion/test_filter.py`` proves them equal to filterpy's
 ``KalmanFilter`` (predict with ``F = I`` and ``Q``, update with a per-call
 ``H`` and full ``R``) and ``rts_smoother`` on the same inputs.  They exist for
 speed only: filterpy costs ~60 µs per step, these well under 1 µs.
@@ -18,32 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# -- measurement rows (the closed forms of model/_loads.py, eqs. 7, 9, 11) ----
-
-
-@njit(cache=True, inline="always")
-def base_rows(depth_m, length_m, clamp_m, order, tip, bias, h_fy, h_mx):
-    """Rows with ``Fy = h_fy @ x`` and ``Mx = h_mx @ x``.
-
-    ``Fy = F_b`` and ``Mx = M_b - c F_b`` (log-format-v1.md).
-    """
-    b = depth_m
-    k = 0
-    for i in range(order + 1):
-        d1 = b / (i + 1)
-        d2 = b * b / ((i + 1) * (i + 2))
-        h_fy[k] = d1
-        h_mx[k] = (d2 - d1 * length_m) - clamp_m * d1
-        k += 1
-    if tip:
-        h_fy[k] = 1.0
-        h_mx[k] = -length_m - clamp_m
-        k += 1
-    if bias:
-        h_fy[k] = 1.0
-        h_mx[k] = 0.0
-        h_fy[k + 1] = 0.0
-        h_mx[k + 1] = 1.0
+# -- measurement rows (the closed forms of model/_loads.py; the force/torque
+# rows, eqs. 7 and 9, are written inline in _steps) ---------------------------
 
 
 @njit(cache=True, inline="always")
@@ -202,7 +178,7 @@ def _steps(x, p, k0, k1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, ds
             for i in range(n):
                 p[i, i] += qdiag[0, i] * dsp + qdiag[1, i] * tsp
             if update[k]:
-                # measurement rows, as base_rows()
+                # measurement rows: Fy = F_b (eq. 7), Mx = M_b - c F_b (eq. 9)
                 b = depth_m[k]
                 c = 0
                 for i in range(order + 1):
@@ -306,7 +282,7 @@ def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tsp
                 det_state[j] = 3
                 continue
             s = det_slot[j] - 1
-            _attach(j, s, det_t, det_z, time_s, depth_m, length_m, ei, order, tip, det_depth, det_state)
+            _attach(j, s, det_t, time_s, depth_m, det_depth, det_state)
             _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update,
                        dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
                        det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
@@ -331,8 +307,7 @@ def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tsp
             if det_state[j] == 1 and det_t[j] < time_s[k]:
                 n_pending -= 1
                 # its depth interpolates towards sample k, which is known now
-                _attach(j, k - 1, det_t, det_z, time_s, depth_m, length_m, ei, order, tip,
-                        det_depth, det_state)
+                _attach(j, k - 1, det_t, time_s, depth_m, det_depth, det_state)
                 touched = True
         if touched:
             _recompute(x, p, k - 1, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid,
@@ -348,8 +323,7 @@ def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tsp
         for j in range(n_det):
             if det_state[j] == 1 and det_t[j] == time_s[k]:
                 n_pending -= 1
-                _attach(j, k, det_t, det_z, time_s, depth_m, length_m, ei, order, tip,
-                        det_depth, det_state)
+                _attach(j, k, det_t, time_s, depth_m, det_depth, det_state)
         _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
                     det_depth, gate, length_m, ei, order, tip, ph, row)
         _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
@@ -373,7 +347,7 @@ def _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out
 
 
 @njit(cache=True, inline="always")
-def _attach(j, s, det_t, det_z, time_s, depth_m, length_m, ei, order, tip, det_depth, det_state):
+def _attach(j, s, det_t, time_s, depth_m, det_depth, det_state):
     det_depth[j] = depth_at(det_t[j], s, time_s, depth_m)
     det_state[j] = 2
 

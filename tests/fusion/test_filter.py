@@ -128,23 +128,35 @@ def test_rts_smoother_equal_to_filterpy():
     np.testing.assert_allclose(res.tip_m[ok], ref_tip[ok], rtol=1e-8, atol=1e-12)
 
 
-def test_kernel_rows_equal_the_model_layer_maps():
+def test_kernel_shape_rows_equal_the_model_layer_maps():
+    """The detection rows of the kernels are eq. 11 as model/ computes it.
+
+    (The force/torque rows are checked by the filterpy test above, whose H comes
+    from ``LoadModel.base_map``.)"""
     rng = np.random.default_rng(3)
     for order in range(3):
         for tip in (False, True):
             model = LoadModel.polynomial(order, tip_load=tip)
             nl = model.n_params
-            h_fy, h_mx, row = np.zeros(nl + 2), np.zeros(nl + 2), np.zeros(nl + 2)
+            row = np.zeros(nl + 2)
             for _ in range(20):
                 b = rng.uniform(0, L)
                 z = rng.uniform(0, L)
-                K.base_rows(b, L, C, order, tip, True, h_fy, h_mx)
-                hv, hm = model.base_map(NEEDLE, b)
-                np.testing.assert_allclose(h_fy[:nl], hv, rtol=1e-13, atol=1e-16)
-                np.testing.assert_allclose(h_mx[:nl], hm - C * hv, rtol=1e-13, atol=1e-16)
-                assert list(h_fy[nl:]) == [1.0, 0.0] and list(h_mx[nl:]) == [0.0, 1.0]
                 K.shape_row(z, b, L, EI, order, tip, row)
                 np.testing.assert_allclose(row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16)
+                assert list(row[nl:]) == [0.0, 0.0]
+
+
+def test_filter_with_other_state_layouts_runs_and_agrees_online():
+    """order 2 without tip load and without bias states: batch equals online too."""
+    t, depth, w, us, _ = synthetic(n=800)
+    cfg = FilterConfig(order=2, tip_load=False, bias_states=False)
+    res = filter_insertion(NEEDLE, t, depth, w, config=cfg, **us)
+    assert res.state.shape == (800, 3) and res.state_names == ("q0_n_per_m", "q1_n_per_m", "q2_n_per_m")
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
+    tips = _feed_online(est, t, depth, w, us)
+    ok = np.isfinite(res.tip_m)
+    np.testing.assert_array_equal(tips[ok], res.tip_m[ok])
 
 
 def test_late_detection_gives_the_same_final_state_as_on_time():
