@@ -955,8 +955,12 @@ def simulate_log(
     seed: int = 0,
     protocol: InsertionProtocol | None = None,
     sensors: SensorModel | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> ExperimentLog:
     """Simulate ``n_trials`` insertions (``"t1"``, ``"t2"``, ...) into one tissue.
+
+    ``progress``, if given, is called as ``progress(done, n_trials)`` after
+    every trial.
 
     Deterministic for a given ``(seed, tissue)``: trial ``i`` draws from the
     ``i``-th child of ``np.random.SeedSequence([seed, tissue_index])``, with
@@ -992,6 +996,8 @@ def simulate_log(
             preset, rng=np.random.default_rng(child), name=name,
             protocol=protocol, sensors=sensors,
         )
+        if progress is not None:
+            progress(i + 1, int(n_trials))
     return ExperimentLog(
         needle=paper_needle(), trials=trials, needle_geometry=dict(PAPER_NEEDLE_GEOMETRY)
     )
@@ -1019,22 +1025,13 @@ def simulate_benchmark(
     if isinstance(n_trials, bool) or int(n_trials) != n_trials or n_trials < 1:
         raise ValueError(f"n_trials must be an integer >= 1, got {n_trials!r}")
     total = len(names) * int(n_trials)
-    done = 0
     out: dict[str, ExperimentLog] = {}
-    for nm in names:
-        index = list(TISSUES).index(nm)
-        children = np.random.SeedSequence([int(seed), index]).spawn(int(n_trials))
-        trials = {}
-        for i, child in enumerate(children):
-            tn = f"t{i + 1}"
-            trials[tn] = simulate_trial(
-                nm, rng=np.random.default_rng(child), name=tn,
-                protocol=protocol, sensors=sensors,
-            )
-            done += 1
-            if progress is not None:
-                progress(done, total)
-        out[nm] = ExperimentLog(
-            needle=paper_needle(), trials=trials, needle_geometry=dict(PAPER_NEEDLE_GEOMETRY)
+    for k, nm in enumerate(names):
+        step = None
+        if progress is not None:
+            def step(done: int, _n: int, _base: int = k * int(n_trials)) -> None:
+                progress(_base + done, total)
+        out[nm] = simulate_log(
+            nm, n_trials=n_trials, seed=seed, protocol=protocol, sensors=sensors, progress=step
         )
     return out
