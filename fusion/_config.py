@@ -159,8 +159,15 @@ class FilterConfig:
         return np.array([per_m, per_s], dtype=float)
 
 
-#: The variants' configurations: ``kf`` is ``kf-us`` without ultrasound.
+#: The variants' configurations.  ``kf-us`` carries the tip load and the sensor
+#: biases, which only the detections make observable.  ``kf`` has force/torque
+#: alone, which pins two load directions: it keeps exactly those (order 1, no
+#: tip load, no bias states, i.e. the load model of the paper's Model 3, now
+#: filtered).  With the extra states but no detections, the unobservable
+#: directions only drift: on the project's simulator with low F/T noise the
+#: 5-state filter was up to 1.4x worse than Model 3, the 2-state one 0.94-0.99x
+#: (docs/fusion.md).
 VARIANT_CONFIGS: dict[str, FilterConfig] = {
-    "kf": FilterConfig(use_ultrasound=False),
+    "kf": FilterConfig(use_ultrasound=False, tip_load=False, bias_states=False),
     "kf-us": FilterConfig(),
 }

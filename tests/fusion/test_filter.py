@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from needlefuse.fusion import FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
 from needlefuse.fusion import _kernels as K
 from needlefuse.model import LoadModel, Needle
 
@@ -248,7 +248,8 @@ def test_shallow_depth_holds_the_prior():
     est = OnlineEstimator(NEEDLE, "kf")
     for k in range(50):
         est.add_ft(k * 1e-3, 0.002, [0, 0.2, 0, -0.05, 0, 0])
-    np.testing.assert_array_equal(est.state, FilterConfig().prior()[0])
+    np.testing.assert_array_equal(est.state, est.config.prior()[0])
+    assert est.state_names == ("q0_n_per_m", "q1_n_per_m")  # kf: what F/T can identify
 
 
 def test_measured_ft_noise_recovers_white_noise_under_a_slow_signal():
@@ -307,3 +308,31 @@ def test_long_online_run_with_a_bounded_history_matches_the_batch_path():
     expected = int(np.sum(newest - us["us_time_s"][arrived] > 0.5))
     assert est.n_us_dropped == expected > 0
     assert est._len < t.size  # the buffer really was trimmed
+
+
+def test_kf_variant_is_the_filtered_model3_and_tracks_it():
+    """kf keeps the two load directions F/T determines: on exact order-1 data without
+    a tip load it converges to the closed-form Model 3 loads."""
+    cfg = VARIANT_CONFIGS["kf"]
+    assert (cfg.order, cfg.tip_load, cfg.bias_states, cfg.use_ultrasound) == (1, False, False, False)
+    from needlefuse.model import ClosedFormEstimator
+
+    n = 3000
+    t = np.arange(n) * 1e-3
+    depth = 0.03 + 0.005 * t
+    p = np.array([-4.0, 9.0])
+    fm = LoadModel.polynomial(1).base_map(NEEDLE, depth) @ p
+    rng = np.random.default_rng(2)
+    w = np.zeros((n, 6))
+    w[:, 1] = fm[:, 0] + rng.normal(0, 0.005, n)
+    w[:, 3] = fm[:, 1] - C * fm[:, 0] + rng.normal(0, 2e-4, n)
+    res = filter_insertion(NEEDLE, t, depth, w, config=cfg)
+    closed = ClosedFormEstimator(NEEDLE, "model3").estimate_wrench(depth, w)
+    truth = LoadModel.polynomial(1).tip_map(NEEDLE, depth) @ p
+    late = slice(1000, None)
+    err_kf = np.abs(res.tip_m[late] - truth[late]).mean()
+    err_m3 = np.abs(closed.tip_m[late] - truth[late]).mean()
+    assert err_kf < 0.5 * err_m3  # the same model, with the noise filtered out
+    # the directions F/T determines: the filtered loads reproduce the noise-free base loads
+    fm_kf = np.einsum("nij,nj->ni", LoadModel.polynomial(1).base_map(NEEDLE, depth), res.params)
+    assert np.abs(fm_kf[late, 0] - fm[late, 0]).mean() < 0.2 * 0.005
