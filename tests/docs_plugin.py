@@ -4,7 +4,7 @@
   with NumPy's legacy print options so reprs read ``1.0``, not ``np.float64(1.0)``;
 * ```console blocks: each ``$ command`` line runs in bash, in a temporary folder
   shared by the document, and must exit 0 (or the code named by a trailing
-  ``# exit N``).  ``needlefuse`` is the installed console script; the
+  ``# exit N``, optionally followed by a comment).  ``needlefuse`` is the installed console script; the
   benchmark cache is a per-session temporary folder.
 """
 
@@ -22,7 +22,7 @@ from sybil.parsers.markdown import CodeBlockParser, PythonCodeBlockParser, SkipP
 
 ROOT = Path(__file__).resolve().parent.parent
 _CACHE = tempfile.mkdtemp(prefix="needlefuse-doc-cache-")
-_EXIT = re.compile(r"\s+#\s*exit\s+(\d+)\s*$")
+_EXIT = re.compile(r"\s+#\s*exit\s+(\d+)\b.*$")
 
 
 def _env() -> dict[str, str]:
