@@ -9,7 +9,7 @@ of :data:`VARIANTS`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -48,7 +48,6 @@ class TrialEstimate:
     load_model: LoadModel
     tip_sigma_m: NDArray | None = None
     final_cov: NDArray | None = None
-    extra: dict = field(default_factory=dict)
 
     @property
     def last_valid(self) -> int | None:
@@ -139,8 +138,6 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
             params=res.params,
             load_model=res.load_model,
             final_cov=res.final_cov,
-            extra={"state": res.state, "state_names": res.state_names,
-                   "us_used": res.us_used},
         )
 
     return run
@@ -163,10 +160,6 @@ VARIANTS.update(
         ),
     }
 )
-
-
-def register(variant: Variant) -> None:
-    VARIANTS[variant.name] = variant
 
 
 def variant_names() -> list[str]:

@@ -66,7 +66,7 @@ class FilterResult:
         return self.state[:, : self.load_model.n_params]
 
 
-def _ft_arrays(needle: Needle, time_s, depth_m, wrench, config: FilterConfig):
+def _ft_arrays(time_s, depth_m, wrench, config: FilterConfig):
     t = np.ascontiguousarray(time_s, dtype=float)
     b = np.ascontiguousarray(depth_m, dtype=float)
     w = np.asarray(wrench, dtype=float)
@@ -129,9 +129,7 @@ def filter_insertion(
     ((1000,), True)
     """
     cfg = config or FilterConfig()
-    t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx = _ft_arrays(
-        needle, time_s, depth_m, wrench, cfg
-    )
+    t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx = _ft_arrays(time_s, depth_m, wrench, cfg)
     n_samples = t.size
     x0, p0 = cfg.prior()
     qdiag = cfg.process_noise()
