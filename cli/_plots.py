@@ -37,7 +37,7 @@ from numpy.typing import NDArray  # noqa: E402
 from needlefuse.data import ExperimentLog, Trial  # noqa: E402
 from needlefuse.model import Needle, PointLoad  # noqa: E402
 
-from ._atomic import atomic_output  # noqa: E402
+from needlefuse.data import atomic_output  # noqa: E402
 from ._variants import TrialEstimate  # noqa: E402
 
 __all__ = ["plot_tissue", "variant_label"]

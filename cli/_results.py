@@ -27,7 +27,7 @@ import numpy as np
 
 from needlefuse.data import ExperimentLog, Trial
 
-from ._atomic import atomic_output
+from needlefuse.data import atomic_output
 from ._variants import TrialEstimate, Variant
 
 __all__ = ["FORMAT", "write_results", "SHAPE_POINTS"]

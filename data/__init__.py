@@ -5,6 +5,7 @@ Imports only the ``model`` layer.  Every rejected log raises
 ``ValueError``) naming the file and the object; h5py's own errors never escape.
 """
 
+from ._atomic import atomic_output
 from ._logformat import read_log, write_log
 from ._simulator import (
     PAPER_NEEDLE_GEOMETRY,
@@ -48,6 +49,7 @@ __all__ = [
     "TissuePreset",
     "Trial",
     "UltrasoundStream",
+    "atomic_output",
     "paper_needle",
     "read_log",
     "simulate_benchmark",

@@ -13,7 +13,6 @@ import math
 import os
 import re
 import stat
-import tempfile
 from typing import Any
 
 import h5py
@@ -22,6 +21,7 @@ from numpy.typing import NDArray
 
 from needlefuse.model import Needle
 
+from ._atomic import atomic_output
 from ._types import (
     ExperimentLog,
     ForceTorqueStream,
@@ -677,15 +677,6 @@ def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
                 _write_array(sh, "deflection_m", ref.shape.deflection_m, "m")
 
 
-def _new_file_mode(target: str) -> int:
-    try:
-        return stat.S_IMODE(os.stat(target).st_mode)
-    except OSError:
-        mask = os.umask(0)
-        os.umask(mask)
-        return 0o666 & ~mask
-
-
 def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
     """Write a log in format 1.0, atomically.
 
@@ -719,21 +710,10 @@ def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
     directory = os.path.dirname(os.path.abspath(target))
     if not os.path.isdir(directory):
         raise FileNotFoundError(f"{target}: directory {directory!r} does not exist")
-    mode = _new_file_mode(target)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".", suffix=".h5.tmp")
-    try:
-        os.close(fd)
+    with atomic_output(target, suffix=".h5.tmp") as tmp:
         with h5py.File(tmp, "w") as h5:
             _write_contents(h5, log)
         try:
             read_log(tmp)
         except LogFormatError as err:
             raise LogFormatError(target, err.object, f"not written: {err.problem}") from None
-        os.chmod(tmp, mode)
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise

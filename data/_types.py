@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from needlefuse.model import NeedlefuseError, Needle
+from needlefuse.model import DataError, ForceTorqueStream, Needle, UltrasoundStream
 
 __all__ = [
     "ExperimentLog",
@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 
-class LogFormatError(NeedlefuseError, ValueError):
+class LogFormatError(DataError):
     """A file that is not a valid needlefuse log.
 
     ``str(err)`` is one line: ``"<file>: <object>: <problem>"``, e.g.
@@ -40,48 +40,6 @@ class LogFormatError(NeedlefuseError, ValueError):
     def __reduce__(self):
         # picklable across worker processes (evaluate --jobs)
         return (type(self), (self.file, self.object, self.problem))
-
-
-@dataclass(frozen=True, eq=False)
-class ForceTorqueStream:
-    """Base force/torque samples.
-
-    ``wrench`` rows are ``[Fx, Fy, Fz, Mx, My, Mz]`` (N, N·m) as the needle
-    exerts them on the sensor, moments about the sensor centre; an all-NaN row
-    is a dropped sample.
-    """
-
-    time_s: NDArray
-    depth_m: NDArray
-    wrench: NDArray
-
-    def __len__(self) -> int:
-        return int(self.time_s.shape[0])
-
-    @property
-    def valid(self) -> NDArray:
-        """Mask of samples that are not dropped."""
-        return ~np.isnan(self.wrench).all(axis=1)
-
-
-@dataclass(frozen=True, eq=False)
-class UltrasoundStream:
-    """Needle detections: deflection ``deflection_m`` at position ``z_m`` along
-    the needle, acquired at ``time_s``, usable online from ``available_time_s``."""
-
-    time_s: NDArray
-    z_m: NDArray
-    deflection_m: NDArray
-    sigma_m: NDArray | None = None
-    available_time_s: NDArray | None = None
-
-    def __len__(self) -> int:
-        return int(self.time_s.shape[0])
-
-    @property
-    def available_s(self) -> NDArray:
-        """When each detection becomes available (``time_s`` when not logged)."""
-        return self.time_s if self.available_time_s is None else self.available_time_s
 
 
 @dataclass(frozen=True, eq=False)

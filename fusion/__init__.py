@@ -4,7 +4,7 @@ Imports only the ``model`` layer.
 """
 
 from ._config import VARIANT_CONFIGS, FilterConfig
-from ._filter import FilterResult, filter_insertion, load_model_of, measure_ft_noise
+from ._filter import filter_insertion, load_model_of, measure_ft_noise
 from ._online import Estimate, OnlineEstimator
 
 __all__ = [
@@ -12,7 +12,6 @@ __all__ = [
     "OnlineEstimator",
     "VARIANT_CONFIGS",
     "FilterConfig",
-    "FilterResult",
     "filter_insertion",
     "load_model_of",
     "measure_ft_noise",

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needlefuse.model import LoadModel, Needle
+from needlefuse.model import (
+    ForceTorqueStream,
+    LoadModel,
+    Needle,
+    TrialEstimate,
+    UltrasoundStream,
+)
 
 from . import _kernels as K
 from ._config import FilterConfig
 
-__all__ = ["FilterResult", "filter_insertion", "measure_ft_noise", "load_model_of"]
+__all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
 
 DET_NOT_ARRIVED, DET_PENDING, DET_USED, DET_TOO_LATE = 0, 1, 2, 3
 
@@ -37,33 +41,6 @@ def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[fl
         sigma = max(1.4826 * mad / np.sqrt(2.0), floor)
         out.append(sigma * sigma * config.ft_noise_inflation)
     return out[0], out[1]
-
-
-@dataclass(frozen=True, eq=False)
-class FilterResult:
-    """Per force/torque sample (NaN where the sample was dropped).
-
-    Attributes
-    ----------
-    tip_m, tip_sigma_m : (N,) tip deflection and its 1-sigma.
-    state : (N, n) state mean after each sample (loads, then biases).
-    final_cov : (n, n) covariance after the last sample.
-    us_used : (K,) bool, per detection in the input order: used (passed the gate).
-    us_nis : (K,) normalised innovation squared of each detection's last use.
-    """
-
-    tip_m: NDArray
-    tip_sigma_m: NDArray
-    state: NDArray
-    final_cov: NDArray
-    us_used: NDArray
-    us_nis: NDArray
-    state_names: tuple[str, ...]
-    load_model: LoadModel
-
-    @property
-    def params(self) -> NDArray:
-        return self.state[:, : self.load_model.n_params]
 
 
 def _ft_arrays(time_s, depth_m, wrench, config: FilterConfig):
@@ -92,31 +69,28 @@ def _ft_arrays(time_s, depth_m, wrench, config: FilterConfig):
 
 def filter_insertion(
     needle: Needle,
-    time_s: ArrayLike,
-    depth_m: ArrayLike,
-    wrench: ArrayLike,
+    ft: ForceTorqueStream,
+    us: UltrasoundStream | None = None,
     *,
-    us_time_s: ArrayLike | None = None,
-    us_z_m: ArrayLike | None = None,
-    us_deflection_m: ArrayLike | None = None,
-    us_sigma_m: ArrayLike | None = None,
-    us_available_time_s: ArrayLike | None = None,
     config: FilterConfig | None = None,
     smooth: bool = False,
-) -> FilterResult:
+) -> TrialEstimate:
     """Run the filter over a whole insertion.
+
+    ``ft`` holds the force/torque samples, ``us`` (optional) the ultrasound
+    detections; ``config`` defaults to :class:`FilterConfig` ().
 
     Without ``smooth`` this is the causal online replay: sample for sample
     what :class:`~needlefuse.fusion.OnlineEstimator` returns when fed the
     force/torque samples in order and each detection when it becomes
-    available (``us_available_time_s``, default ``us_time_s``).  With
+    available (``us.available_time_s``, default ``us.time_s``).  With
     ``smooth`` every detection is applied at its acquisition time and a
     Rauch-Tung-Striebel pass uses the whole insertion (offline).
 
     Examples
     --------
     >>> import numpy as np
-    >>> from needlefuse.model import Needle
+    >>> from needlefuse.model import ForceTorqueStream, Needle
     >>> from needlefuse.fusion import filter_insertion
     >>> needle = Needle(length_m=0.19, clamp_offset_m=0.05, flexural_rigidity_nm2=0.0207)
     >>> t = np.arange(0.0, 1.0, 0.001)
@@ -124,25 +98,26 @@ def filter_insertion(
     >>> wrench = np.zeros((t.size, 6))
     >>> wrench[:, 1] = 0.05                       # Fy: a tip force of 0.05 N
     >>> wrench[:, 3] = -0.05 * (0.19 + 0.05)      # Mx about the sensor centre
-    >>> res = filter_insertion(needle, t, depth, wrench)
+    >>> res = filter_insertion(needle, ForceTorqueStream(t, depth, wrench))
     >>> res.tip_m.shape, bool(res.tip_sigma_m[-1] < res.tip_sigma_m[0])
     ((1000,), True)
     """
     cfg = config or FilterConfig()
+    time_s, depth_m, wrench = ft.time_s, ft.depth_m, ft.wrench
     t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx = _ft_arrays(time_s, depth_m, wrench, cfg)
     n_samples = t.size
     x0, p0 = cfg.prior()
     qdiag = cfg.process_noise()
     n = x0.size
 
-    if cfg.use_ultrasound and us_time_s is not None and np.size(us_time_s):
-        ut = np.asarray(us_time_s, dtype=float)
-        uz = np.asarray(us_z_m, dtype=float)
-        uy = np.asarray(us_deflection_m, dtype=float)
+    if cfg.use_ultrasound and us is not None and len(us):
+        ut = np.asarray(us.time_s, dtype=float)
+        uz = np.asarray(us.z_m, dtype=float)
+        uy = np.asarray(us.deflection_m, dtype=float)
         us_sig = (
-            np.full(ut.shape, cfg.us_sigma_m) if us_sigma_m is None else np.asarray(us_sigma_m, float)
+            np.full(ut.shape, cfg.us_sigma_m) if us.sigma_m is None else np.asarray(us.sigma_m, float)
         )
-        ua = ut if us_available_time_s is None else np.asarray(us_available_time_s, dtype=float)
+        ua = np.asarray(us.available_s, dtype=float)
     else:
         ut = uz = uy = us_sig = ua = np.zeros(0)
     if smooth:
@@ -193,13 +168,17 @@ def filter_insertion(
     ok = (det_state == DET_USED) & ((gate <= 0) | (det_nis <= gate))
     used[order] = ok
     nis[order] = det_nis
-    return FilterResult(
+    model = load_model_of(cfg)
+    return TrialEstimate(
         tip_m=tip,
+        params=out_x[:, : model.n_params],
+        load_model=model,
+        time_s=np.asarray(time_s),
+        depth_m=np.asarray(depth_m),
         tip_sigma_m=sigma,
-        state=out_x,
         final_cov=final_cov,
+        state=out_x,
+        state_names=cfg.state_names(),
         us_used=used,
         us_nis=nis,
-        state_names=cfg.state_names(),
-        load_model=load_model_of(cfg),
     )

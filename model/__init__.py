@@ -3,29 +3,34 @@
 Pure numpy; imports no other needlefuse layer.
 """
 
-from ._errors import NeedlefuseError, UnidentifiableError
+from ._errors import DataError, NeedlefuseError, ParameterError, UnidentifiableError
 from ._estimators import (
     MIN_DEPTH_M,
     PAPER_MODELS,
-    ClosedFormEstimate,
     ClosedFormEstimator,
     base_loads,
     paper_load_model,
 )
+from ._estimate import TrialEstimate
 from ._loads import LoadComponent, LoadModel, PointLoad, PolynomialLoad
 from ._needle import Needle
+from ._streams import ForceTorqueStream, UltrasoundStream
 
 __all__ = [
     "MIN_DEPTH_M",
     "PAPER_MODELS",
-    "ClosedFormEstimate",
     "ClosedFormEstimator",
+    "DataError",
+    "ForceTorqueStream",
     "LoadComponent",
     "LoadModel",
     "Needle",
     "NeedlefuseError",
+    "ParameterError",
     "PointLoad",
     "PolynomialLoad",
+    "TrialEstimate",
+    "UltrasoundStream",
     "UnidentifiableError",
     "base_loads",
     "paper_load_model",

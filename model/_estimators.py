@@ -8,19 +8,17 @@ vectorised numpy operations.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._errors import UnidentifiableError
+from ._estimate import TrialEstimate
 from ._loads import LoadModel, PointLoad
 from ._needle import Needle
 
 __all__ = [
     "MIN_DEPTH_M",
     "PAPER_MODELS",
-    "ClosedFormEstimate",
     "ClosedFormEstimator",
     "base_loads",
     "paper_load_model",
@@ -68,25 +66,6 @@ def base_loads(wrench: ArrayLike, clamp_offset_m: float) -> tuple[NDArray, NDArr
         raise ValueError(f"wrench must have 6 columns [Fx, Fy, Fz, Mx, My, Mz], got shape {w.shape}")
     fy = w[..., 1]
     return fy, w[..., 3] + clamp_offset_m * fy
-
-
-@dataclass(frozen=True)
-class ClosedFormEstimate:
-    """Per-sample result of a closed-form estimator (NaN where there is none).
-
-    Attributes
-    ----------
-    params : ndarray, shape (N, n_params)
-        Load magnitudes (N/m for distributed terms, N for point loads).
-    tip_m : ndarray, shape (N,)
-        Tip deflection ``u(L)``.
-    shape_m : ndarray, shape (N, Z) or None
-        Deflection at the requested positions.
-    """
-
-    params: NDArray
-    tip_m: NDArray
-    shape_m: NDArray | None = None
 
 
 class ClosedFormEstimator:
@@ -159,7 +138,7 @@ class ClosedFormEstimator:
         base_force_n: ArrayLike,
         base_moment_nm: ArrayLike,
         z_m: ArrayLike | None = None,
-    ) -> ClosedFormEstimate:
+    ) -> TrialEstimate:
         """Parameters, tip deflection and (if ``z_m`` is given) the shape."""
         b = np.asarray(depth_m, dtype=float)
         params = self.solve(b, base_force_n, base_moment_nm)
@@ -170,11 +149,12 @@ class ClosedFormEstimator:
         if z_m is not None:
             gz = self.load_model.shape_map(self.needle, b, z_m)
             shape = np.einsum("...zk,...k->...z", gz, params)
-        return ClosedFormEstimate(params=params, tip_m=tip, shape_m=shape)
+        return TrialEstimate(tip_m=tip, params=params, load_model=self.load_model,
+                             depth_m=b, shape_m=shape)
 
     def estimate_wrench(
         self, depth_m: ArrayLike, wrench: ArrayLike, z_m: ArrayLike | None = None
-    ) -> ClosedFormEstimate:
+    ) -> TrialEstimate:
         """:meth:`estimate` from raw wrench rows (all-NaN rows give NaN)."""
         f, m = base_loads(wrench, self.needle.clamp_offset_m)
         return self.estimate(depth_m, f, m, z_m)

@@ -6,7 +6,7 @@ from filterpy.kalman import KalmanFilter, rts_smoother
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
 from needlefuse.fusion import _kernels as K
-from needlefuse.model import LoadModel, Needle
+from needlefuse.model import ForceTorqueStream, LoadModel, Needle, UltrasoundStream
 
 NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
 L, C, EI = NEEDLE.length_m, NEEDLE.clamp_offset_m, NEEDLE.flexural_rigidity_nm2
@@ -89,6 +89,15 @@ def filterpy_reference(t, depth, w, us, cfg):
     return np.array(xs), np.array(ps), np.array(post_x), np.array(post_p)
 
 
+def _run(t, depth, w, *, config=None, smooth=False, us_time_s=None, us_z_m=None,
+         us_deflection_m=None, us_sigma_m=None, us_available_time_s=None):
+    """filter_insertion on arrays, with the detections of synthetic() as keywords."""
+    us = None
+    if us_time_s is not None:
+        us = UltrasoundStream(us_time_s, us_z_m, us_deflection_m, us_sigma_m, us_available_time_s)
+    return filter_insertion(NEEDLE, ForceTorqueStream(t, depth, w), us, config=config, smooth=smooth)
+
+
 CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0)
 
 
@@ -96,7 +105,7 @@ def test_equal_to_filterpy_kalman_filter():
     t, depth, w, us, _ = synthetic(n=1500)
     ref_x, ref_p, _, _ = filterpy_reference(t, depth, w, us, CFG_PLAIN)
     on_time = dict(us, us_available_time_s=us["us_time_s"])
-    res = filter_insertion(NEEDLE, t, depth, w, config=CFG_PLAIN, **on_time)
+    res = _run(t, depth, w, config=CFG_PLAIN, **on_time)
     scale = np.abs(ref_x).max(axis=0) + 1e-12
     assert np.max(np.abs(res.state - ref_x) / scale) < 1e-10
     assert np.allclose(res.final_cov, ref_p[-1], rtol=1e-9, atol=1e-18)
@@ -110,7 +119,7 @@ def test_equal_to_filterpy_kalman_filter():
 
 def test_rts_smoother_equal_to_filterpy():
     t, depth, w, us, _ = synthetic(n=800)
-    res = filter_insertion(NEEDLE, t, depth, w, config=CFG_PLAIN, smooth=True, **us)
+    res = _run(t, depth, w, config=CFG_PLAIN, smooth=True, **us)
     _, _, ref_x, ref_p = filterpy_reference(t, depth, w, us, CFG_PLAIN)
     q = CFG_PLAIN.process_noise()
     valid = np.isfinite(w).all(axis=1)
@@ -151,7 +160,7 @@ def test_filter_with_other_state_layouts_runs_and_agrees_online():
     """order 2 without tip load and without bias states: batch equals online too."""
     t, depth, w, us, _ = synthetic(n=800)
     cfg = FilterConfig(order=2, tip_load=False, bias_states=False)
-    res = filter_insertion(NEEDLE, t, depth, w, config=cfg, **us)
+    res = _run(t, depth, w, config=cfg, **us)
     assert res.state.shape == (800, 3) and res.state_names == ("q0_n_per_m", "q1_n_per_m", "q2_n_per_m")
     est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
     tips = _feed_online(est, t, depth, w, us)
@@ -161,8 +170,8 @@ def test_filter_with_other_state_layouts_runs_and_agrees_online():
 
 def test_late_detection_gives_the_same_final_state_as_on_time():
     t, depth, w, us, _ = synthetic(n=2000, latency=0.12)
-    late = filter_insertion(NEEDLE, t, depth, w, **us)
-    on_time = filter_insertion(NEEDLE, t, depth, w, **dict(us, us_available_time_s=us["us_time_s"]))
+    late = _run(t, depth, w, **us)
+    on_time = _run(t, depth, w, **dict(us, us_available_time_s=us["us_time_s"]))
     np.testing.assert_allclose(late.state[-1], on_time.state[-1], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(late.final_cov, on_time.final_cov, rtol=1e-12, atol=1e-20)
     # ... while on the way the late filter had not seen the detection yet
@@ -173,24 +182,24 @@ def test_late_detection_gives_the_same_final_state_as_on_time():
 
 def test_gate_drops_a_3mm_outlier_and_keeps_a_good_detection():
     t, depth, w, us, _ = synthetic(n=3000, outlier=30)
-    res = filter_insertion(NEEDLE, t, depth, w, **us)
+    res = _run(t, depth, w, **us)
     assert not res.us_used[30]
     assert res.us_nis[30] > 10.83
     assert res.us_used[31] and res.us_used[29]
     assert res.us_used.mean() > 0.9
     # without the gate the outlier is used and pulls the estimate
-    nogate = filter_insertion(NEEDLE, t, depth, w, config=FilterConfig(gate_chi2=0.0), **us)
+    nogate = _run(t, depth, w, config=FilterConfig(gate_chi2=0.0), **us)
     assert nogate.us_used[30]
 
 
 def test_dropped_rows_are_skipped_and_leave_the_state_untouched():
     t, depth, w, us, _ = synthetic(n=1200, nan_rows=(300, 301, 302))
-    res = filter_insertion(NEEDLE, t, depth, w, **us)
+    res = _run(t, depth, w, **us)
     assert np.isnan(res.tip_m[300:303]).all()
     np.testing.assert_array_equal(res.state[300], res.state[299])
     keep = np.isfinite(w).all(axis=1)
     us_shift = dict(us)
-    res2 = filter_insertion(NEEDLE, t[keep], depth[keep], w[keep], **us_shift)
+    res2 = _run(t[keep], depth[keep], w[keep], **us_shift)
     # same samples without the dropped rows: the same estimates, except where a
     # detection's acquisition interpolates depth across the gap
     np.testing.assert_allclose(res.tip_m[keep][:300], res2.tip_m[:300], rtol=1e-12)
@@ -201,7 +210,7 @@ def test_online_estimator_replays_the_batch_path_sample_for_sample():
     ua = us["us_available_time_s"].copy()
     ua[5] = us["us_time_s"][5]  # one on time: it is pending until the next sample
     us = dict(us, us_available_time_s=ua)
-    res = filter_insertion(NEEDLE, t, depth, w, **us)
+    res = _run(t, depth, w, **us)
     est = OnlineEstimator(NEEDLE, "kf-us")
     order = np.lexsort((us["us_time_s"], ua))
     j = 0
@@ -264,8 +273,8 @@ def test_measured_ft_noise_recovers_white_noise_under_a_slow_signal():
 def test_ultrasound_makes_the_tip_more_certain_and_more_accurate():
     t, depth, w, us, p = synthetic(n=3000)
     w[:, 1] += 0.004 * t  # Fy bias drift, which only the detections can expose
-    ft_only = filter_insertion(NEEDLE, t, depth, w, config=FilterConfig(use_ultrasound=False), **us)
-    fused = filter_insertion(NEEDLE, t, depth, w, **us)
+    ft_only = _run(t, depth, w, config=FilterConfig(use_ultrasound=False), **us)
+    fused = _run(t, depth, w, **us)
     true_tip = np.einsum("nk,nk->n", MODEL.tip_map(NEEDLE, depth), p)
     late = slice(2000, None)
     ok = np.isfinite(fused.tip_m[late])
@@ -297,7 +306,7 @@ def test_long_online_run_with_a_bounded_history_matches_the_batch_path():
     ua[::7] += 0.6  # some arrive too late for a 0.5 s history
     us = dict(us, us_available_time_s=ua)
     cfg = FilterConfig(history_s=0.5)
-    res = filter_insertion(NEEDLE, t, depth, w, config=cfg, **us)
+    res = _run(t, depth, w, config=cfg, **us)
     est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
     tips = _feed_online(est, t, depth, w, us)
     ok = np.isfinite(res.tip_m)
@@ -326,7 +335,7 @@ def test_kf_variant_is_the_filtered_model3_and_tracks_it():
     w = np.zeros((n, 6))
     w[:, 1] = fm[:, 0] + rng.normal(0, 0.005, n)
     w[:, 3] = fm[:, 1] - C * fm[:, 0] + rng.normal(0, 2e-4, n)
-    res = filter_insertion(NEEDLE, t, depth, w, config=cfg)
+    res = _run(t, depth, w, config=cfg)
     closed = ClosedFormEstimator(NEEDLE, "model3").estimate_wrench(depth, w)
     truth = LoadModel.polynomial(1).tip_map(NEEDLE, depth) @ p
     late = slice(1000, None)
