@@ -7,20 +7,17 @@ Imports only the ``model`` layer.  Every rejected log raises
 
 from ._atomic import atomic_output
 from ._logformat import read_log, write_log
-from ._simulator import (
-    PAPER_NEEDLE_GEOMETRY,
+from ._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
+from ._sim_insertion import (
     SIMULATOR_VERSION,
-    TISSUES,
     InsertionProtocol,
-    SensorModel,
     SimulationTruth,
-    TissueLayer,
-    TissuePreset,
-    paper_needle,
     simulate_benchmark,
     simulate_log,
     simulate_trial,
 )
+from ._sim_sensors import SensorModel
+from ._sim_tissue import TISSUES, TissueLayer, TissuePreset
 from ._types import (
     ExperimentLog,
     ForceTorqueStream,

@@ -643,9 +643,7 @@ def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
                 ng.attrs[name] = float(log.needle_geometry[name])
     tg = h5.create_group("trials")
     for key, trial in log.trials.items():
-        name = str(key)
-        if not name or "/" in name or name in (".", ".."):
-            raise ValueError(f"invalid trial name {name!r} (must be non-empty, without '/')")
+        name = str(key)  # checked by write_log before anything is written
         g = tg.create_group(name)
         g.attrs["tissue"] = str(trial.tissue)
         g.attrs["description"] = str(trial.description or "")
@@ -699,9 +697,8 @@ def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
         If the target's directory does not exist.
     LogFormatError
         If the log's content would not be a valid file (e.g. time not strictly
-        increasing); the message names the target and the offending object.
-    ValueError
-        If a trial name cannot be used as an HDF5 group name.
+        increasing, or a trial name that cannot be an HDF5 group name); the
+        message names the target and the offending object.
     """
     target = os.fspath(path)
     target = target.decode() if isinstance(target, bytes) else str(target)
@@ -710,6 +707,15 @@ def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
     directory = os.path.dirname(os.path.abspath(target))
     if not os.path.isdir(directory):
         raise FileNotFoundError(f"{target}: directory {directory!r} does not exist")
+    for key in log.trials:
+        name = str(key)
+        if not name or "/" in name or name in (".", ".."):
+            # bad content of the log, like any other: a LogFormatError (a DataError),
+            # raised before the temporary file exists
+            raise LogFormatError(
+                target, "/trials",
+                f"not written: invalid trial name {name!r} (must be non-empty, without '/', not '.' or '..')",
+            )
     with atomic_output(target, suffix=".h5.tmp") as tmp:
         with h5py.File(tmp, "w") as h5:
             _write_contents(h5, log)

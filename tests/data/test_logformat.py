@@ -659,3 +659,20 @@ def test_written_file_mode_follows_umask(valid: Path, tmp_path: Path) -> None:
         assert stat.S_IMODE(target.stat().st_mode) == 0o644
     finally:
         os.umask(old)
+
+
+@pytest.mark.parametrize("name", ["", "a/b", ".", ".."])
+def test_write_refuses_a_trial_name_that_is_not_a_group_name(valid: Path, tmp_path: Path, name: str) -> None:
+    import dataclasses
+
+    from needlefuse.model import DataError
+
+    log = read_log(valid)
+    bad = dataclasses.replace(log, trials={name: log.trials["t1"]})
+    target = tmp_path / "bad.h5"
+    with pytest.raises(DataError) as info:
+        write_log(bad, target)
+    assert isinstance(info.value, LogFormatError) and isinstance(info.value, ValueError)
+    assert str(info.value).startswith(f"{target}: /trials: not written: invalid trial name {name!r}")
+    assert not target.exists()
+    assert not list(tmp_path.glob("*.tmp"))

@@ -1,4 +1,4 @@
-"""Tests of the finite-element insertion simulator (needlefuse.data._simulator).
+"""Tests of the simulated insertion and its entry points (needlefuse.data._sim_insertion).
 
 Every expected value comes from an independent source: textbook beam
 formulas, an independent BVP solve, a direct quadrature of the spring loads,
@@ -7,130 +7,28 @@ or the log format's conventions -- never from numbers printed by the code.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
-from needlefuse.data._simulator import (
-    PAPER_NEEDLE_GEOMETRY,
-    TISSUES,
-    BeamFE,
-    Foundation,
+from needlefuse.data._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
+from needlefuse.data._sim_insertion import (
     InsertionProtocol,
-    SensorModel,
-    TissueLayer,
-    TissuePreset,
-    paper_needle,
     simulate_benchmark,
     simulate_log,
     simulate_trial,
 )
-from needlefuse.model import Needle
+from needlefuse.data._sim_sensors import SensorModel
+from needlefuse.data._sim_tissue import TISSUES, TissueLayer, TissuePreset
+from needlefuse.model import Needle, ParameterError
 
 NEEDLE = paper_needle()
 L, C, EI = NEEDLE.length_m, NEEDLE.clamp_offset_m, NEEDLE.flexural_rigidity_nm2
 SHORT = InsertionProtocol(final_depth_m=0.04)
 
 
+
 def _rng(i: int = 0) -> np.random.Generator:
     return np.random.default_rng(1000 + i)
-
-
-# -- needle preset --------------------------------------------------------------
-
-
-def test_paper_needle_matches_the_paper():
-    assert L == pytest.approx(0.19)
-    assert C == pytest.approx(0.05275)
-    od, idm = 1.27e-3, 0.838e-3
-    assert PAPER_NEEDLE_GEOMETRY == {
-        "youngs_modulus_pa": 200e9, "outer_diameter_m": od, "inner_diameter_m": idm}
-    assert EI == pytest.approx(200e9 * math.pi * (od**4 - idm**4) / 64, rel=1e-12)
-
-
-# -- the beam alone vs textbook ---------------------------------------------------
-
-
-@pytest.mark.parametrize("h", [2e-3, 5e-3])
-def test_fe_tip_force_is_textbook_cantilever(h):
-    p = 0.05
-    sol = BeamFE(NEEDLE, h).solve(tip_force_n=p)
-    z = np.linspace(0, L, 37)
-    np.testing.assert_allclose(sol.deflection(z), p * z**2 * (3 * L - z) / (6 * EI), rtol=1e-7, atol=1e-15)
-    np.testing.assert_allclose(sol.slope(z), p * z * (2 * L - z) / (2 * EI), rtol=1e-7, atol=1e-15)
-    assert sol.tip_deflection_m == pytest.approx(p * L**3 / (3 * EI), rel=1e-7)
-    assert sol.base_force_n == pytest.approx(p, rel=1e-7)
-    assert sol.base_moment_nm == pytest.approx(-p * L, rel=1e-7)
-
-
-def test_fe_uniform_load_is_textbook_cantilever():
-    q = 0.8
-    sol = BeamFE(NEEDLE).solve(distributed_load=q)
-    z = np.linspace(0, L, 29)
-    exact = q * z**2 * (6 * L**2 - 4 * L * z + z**2) / (24 * EI)
-    # Hermite cubics with consistent loads are nodally exact; between nodes O(h^4)
-    np.testing.assert_allclose(sol.deflection(NEEDLE.length_m), q * L**4 / (8 * EI), rtol=1e-7)
-    np.testing.assert_allclose(sol.deflection(z), exact, rtol=1e-6, atol=1e-12)
-    assert sol.base_force_n == pytest.approx(q * L, rel=1e-7)
-    assert sol.base_moment_nm == pytest.approx(-q * L**2 / 2, rel=1e-7)
-
-
-def test_fe_springs_anchored_on_the_exact_shape_carry_no_load():
-    """Springs anchored on the exact tip-load deflection are unstretched, so the
-    solution is the spring-free one, whatever k and an entry inside an element."""
-    p = 0.03
-    exact = lambda z: p * z**2 * (3 * L - z) / (6 * EI)  # noqa: E731
-    a = 0.0513  # not a node
-    fnd = Foundation(a, lambda s: 9e4 * (1 + 0.5 * np.sin(40 * s)), lambda s: exact(s + a))
-    sol = BeamFE(NEEDLE).solve(tip_force_n=p, foundation=fnd)
-    z = np.linspace(0, L, 41)
-    np.testing.assert_allclose(sol.deflection(z), exact(z), rtol=1e-8, atol=1e-13)
-    assert sol.base_force_n == pytest.approx(p, rel=1e-8)
-    assert sol.base_moment_nm == pytest.approx(-p * L, rel=1e-8)
-
-
-@pytest.mark.parametrize("a", [0.0, 0.0513, 0.10012])
-def test_fe_partial_winkler_foundation_matches_closed_form(a):
-    """Springs k on z > a pulled toward y0: EI u'''' = 0 outside the tissue,
-    EI u'''' + k u = k y0 inside; solved independently as a cubic on [0, a]
-    and y0 + sum_j d_j exp(r_j (z - a)) (r_j**4 = -k / EI) on [a, L], matched
-    in u, u', u'', u''' at the entry.  The entry is inside an element for
-    a = 51.3 mm and 100.12 mm."""
-    k, y0 = 5e4, 1e-3
-    beta = (k / (4 * EI)) ** 0.25
-    r = beta * np.array([1 + 1j, 1 - 1j, -1 + 1j, -1 - 1j])
-    ea, el = np.exp(r * 0.0), np.exp(r * (L - a))
-    cubic = lambda z, n: np.array([  # noqa: E731
-        [1, z, z**2, z**3], [0, 1, 2 * z, 3 * z**2], [0, 0, 2, 6 * z], [0, 0, 0, 6]][n], dtype=complex)
-    rows, rhs = [cubic(0.0, 0).tolist() + [0] * 4, cubic(0.0, 1).tolist() + [0] * 4], [0, 0]
-    for n in range(4):
-        rows.append(cubic(a, n).tolist() + (-(r**n) * ea).tolist())
-        rhs.append(y0 if n == 0 else 0)
-    for n in (2, 3):
-        rows.append([0] * 4 + (r**n * el).tolist())
-        rhs.append(0)
-    coef = np.linalg.solve(np.array(rows, dtype=complex), np.array(rhs, dtype=complex))
-    c, d = coef[:4], coef[4:]
-
-    def exact(z, n=0):
-        z = np.atleast_1d(z).astype(float)
-        out = np.array([cubic(zz, n) @ c for zz in z])
-        inside = z > a
-        out[inside] = (y0 if n == 0 else 0) + (np.exp(np.outer(z[inside] - a, r)) * r**n) @ d
-        assert np.allclose(out.imag, 0, atol=1e-9 * max(1.0, np.abs(out).max()))
-        return out.real
-
-    fnd = Foundation(a, lambda s: np.full_like(s, k), lambda s: np.full_like(s, y0))
-    sol = BeamFE(NEEDLE, 1e-3).solve(foundation=fnd)
-    z = np.linspace(0, L, 77)
-    np.testing.assert_allclose(sol.deflection(z), exact(z), rtol=0, atol=1e-6 * y0)
-    # V(0) = -EI u'''(0), M(0) = -EI u''(0) (the paper's eqs. 6, 8)
-    assert sol.base_force_n == pytest.approx(-EI * exact(0.0, 3)[0], rel=1e-5)
-    assert sol.base_moment_nm == pytest.approx(-EI * exact(0.0, 2)[0], rel=1e-5)
-    # ... and V(0) is the total spring load k * integral (y0 - u) over the tissue
-    zz = np.linspace(a, L, 200001)
-    assert sol.base_force_n == pytest.approx(np.trapezoid(k * (y0 - sol.deflection(zz)), zz), rel=1e-6)
 
 
 # -- wrench convention --------------------------------------------------------------
@@ -206,17 +104,7 @@ def test_needle_follows_the_cut_path():
     assert np.max(np.abs(u - y)) < 0.2 * np.max(np.abs(y))
 
 
-# -- presets and realism ----------------------------------------------------------------
-
-
-def test_tissue_names_and_unknown_tissue():
-    assert list(TISSUES) == ["gelatin-160", "gelatin-194", "porcine-loin"]
-    with pytest.raises(ValueError, match="gelatin-160.*gelatin-194.*porcine-loin"):
-        simulate_log("liver")
-    with pytest.raises(ValueError, match="known tissues"):
-        simulate_trial("agar", rng=_rng(), name="t1")
-    assert TISSUES["gelatin-160"].pre_insertion_m == pytest.approx(0.010)
-    assert TISSUES["porcine-loin"].pre_insertion_m == pytest.approx(0.015)
+# -- realism ----------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("tissue", list(TISSUES))
@@ -237,33 +125,6 @@ def test_full_insertion_deflects_a_few_mm(tissue):
     pre = TISSUES[tissue].pre_insertion_m
     assert trial.ft.time_s[-1] == pytest.approx(1.0 + (0.14 - pre) / 0.005, abs=1e-3)
     assert trial.ft.depth_m[0] == pytest.approx(pre)
-
-
-def test_porcine_is_layered_and_gelatin_homogeneous():
-    rng = _rng(11)
-    por = TISSUES["porcine-loin"].realize(rng)
-    s = np.linspace(0, 0.14, 1401)
-    e = por.youngs_modulus_pa(s)
-    assert len(por.boundaries_m) >= 3
-    first = por.boundaries_m[0]
-    gel_layer = e[s < first - 2e-3]
-    deep = e[s > por.boundaries_m[2] + 2e-3]
-    assert abs(gel_layer.mean() - 40e3) < 0.15 * 40e3
-    assert np.std(gel_layer) / gel_layer.mean() < 0.08
-    assert np.std(deep) / deep.mean() > 0.08           # muscle is inhomogeneous
-    # a stiffness jump at the fascia interface
-    near = e[(s > first - 1e-3) & (s < first + 4e-3)]
-    assert near.max() > 1.5 * gel_layer.mean()
-    # layer depths differ between trial locations
-    other = TISSUES["porcine-loin"].realize(_rng(12))
-    assert other.boundaries_m[0] != pytest.approx(por.boundaries_m[0], abs=1e-4)
-    for name, e0 in (("gelatin-160", 45e3), ("gelatin-194", 60e3)):
-        gel = TISSUES[name].realize(rng).youngs_modulus_pa(s)
-        assert abs(gel.mean() - e0) < 0.1 * e0
-        assert 0.002 < np.std(gel) / gel.mean() < 0.1
-    # spring stiffness from the modulus
-    k = TISSUES["gelatin-160"].stiffness_ratio
-    assert 1.5 <= k <= 3.0
 
 
 # -- determinism and the log format ------------------------------------------------------
@@ -293,7 +154,7 @@ def test_deterministic_per_seed_and_different_across_seeds_and_trials():
     assert not np.allclose(d.trials["t1"].us.time_s[:5], a.trials["t1"].us.time_s[:5])
 
 
-def test_log_structure():
+def test_log_structure(check_streams):
     log = simulate_log("porcine-loin", n_trials=2, seed=0, protocol=InsertionProtocol(final_depth_m=0.05))
     assert list(log.trials) == ["t1", "t2"]
     assert log.needle == paper_needle()
@@ -302,85 +163,7 @@ def test_log_structure():
     for tr in log.trials.values():
         assert tr.tissue == "porcine-loin"
         assert tr.reference.source == "simulated-camera"
-        _check_streams(tr)
-
-
-def _check_streams(tr, ft_rate=1000.0):
-    ft = tr.ft
-    assert np.all(np.diff(ft.time_s) > 0)
-    assert ft.time_s[0] == 0.0
-    assert np.allclose(np.diff(ft.time_s), 1.0 / ft_rate)
-    assert np.all((ft.depth_m >= 0) & (ft.depth_m <= L))
-    assert np.all(np.diff(ft.depth_m) >= -1e-15)
-    assert ft.wrench.shape == (len(ft), 6)
-    fin = np.isfinite(ft.wrench)
-    assert np.all(fin.all(axis=1) | (~fin).all(axis=1))       # rows all finite or all NaN
-    assert (~ft.valid).mean() < 0.005
-    us = tr.us
-    assert np.all(np.diff(us.time_s) > 0)
-    assert us.time_s[0] >= 0 and us.time_s[-1] <= ft.time_s[-1]
-    assert np.all(us.available_time_s >= us.time_s)
-    lat = us.available_time_s - us.time_s
-    assert np.all((lat >= 0.05) & (lat <= 0.13))
-    b_us = np.interp(us.time_s, ft.time_s, ft.depth_m)
-    assert np.all(us.z_m > L - b_us) and np.all(us.z_m < L)
-    assert np.all(L - us.z_m < 0.01)
-    assert np.all(np.isfinite(us.deflection_m)) and np.all(us.sigma_m > 0)
-    ref = tr.reference
-    assert np.all(np.diff(ref.tip.time_s) > 0)
-    assert ref.tip.time_s.shape == ref.tip.deflection_m.shape
-    sh = ref.shape
-    assert np.all(np.diff(sh.time_s) > 0)
-    assert sh.time_s[-1] == pytest.approx(ft.time_s[-1], abs=1e-9)
-    assert sh.z_m.shape == sh.deflection_m.shape == (sh.time_s.size, sh.z_m.shape[1])
-    assert np.array_equal(np.isnan(sh.z_m), np.isnan(sh.deflection_m))
-    for ts, zr in zip(sh.time_s, sh.z_m):
-        zr = zr[~np.isnan(zr)]
-        b = np.interp(ts, ft.time_s, ft.depth_m)
-        assert zr.size >= 2
-        assert np.all(zr > L - b) and np.all(zr <= L) and np.all(np.diff(zr) > 0)
-        assert np.all(np.diff(zr) < 5.1e-3)
-
-
-def test_sensor_rates_are_configurable():
-    sensors = SensorModel(us_rate_hz=2.0, camera_rate_hz=5.0, ft_rate_hz=500.0, shape_interval_s=None)
-    tr = simulate_trial("gelatin-160", rng=_rng(), name="t1", protocol=SHORT, sensors=sensors)
-    dur = tr.ft.time_s[-1]
-    assert np.allclose(np.diff(tr.ft.time_s), 1 / 500)
-    assert abs(len(tr.us) - 2.0 * dur) <= 2
-    assert np.all(np.diff(tr.us.time_s) > 0.4)
-    assert tr.reference.shape.time_s.size == 1
-    _check_streams(tr, ft_rate=500.0)
-
-
-def test_sensor_errors_have_the_documented_size():
-    s = SensorModel()
-    prot = InsertionProtocol(final_depth_m=0.10)
-    trial, truth = simulate_trial("gelatin-160", rng=_rng(21), name="t1", protocol=prot,
-                                  sensors=s, return_truth=True)
-    v = trial.ft.valid
-    res = trial.ft.wrench[v] - truth.wrench[v]
-    t = trial.ft.time_s[v]
-    # white noise from sample-to-sample differences; drift starts at 0
-    sig = np.std(np.diff(res, axis=0), axis=0) / math.sqrt(2)
-    assert sig[1] == pytest.approx(s.ft_noise_force_n, rel=0.1)
-    assert sig[3] == pytest.approx(s.ft_noise_moment_nm, rel=0.1)
-    first = t < 0.2
-    assert abs(res[first, 1].mean()) < 5 * s.ft_noise_force_n / math.sqrt(first.sum()) + 2e-3
-    assert abs(res[:, 1]).max() < 10 * s.ft_noise_force_n + 10 * s.ft_drift_force_n
-    # ultrasound: noise of sigma_m plus ~3 % outliers of 1.5-5 mm
-    us = trial.us
-    b = np.interp(us.time_s, trial.ft.time_s, trial.ft.depth_m)
-    err = us.deflection_m - truth.deflection(b, us.z_m)
-    out = np.abs(err) > 1.2e-3
-    assert 0.0 < out.mean() < 0.08
-    assert np.all(np.abs(err[out]) < 5.5e-3)
-    assert np.std(err[~out]) == pytest.approx(s.us_sigma_m, rel=0.25)
-    assert np.all(us.sigma_m == s.us_sigma_m)
-    # camera tip reference
-    bc = np.interp(trial.reference.tip.time_s, trial.ft.time_s, trial.ft.depth_m)
-    cam_err = trial.reference.tip.deflection_m - truth.deflection(bc, L)
-    assert np.std(cam_err) == pytest.approx(s.camera_sigma_m, rel=0.25)
+        check_streams(tr)
 
 
 def test_benchmark_progress_and_equivalence_with_simulate_log():
@@ -464,3 +247,72 @@ def test_simulated_log_is_accepted_by_the_reader(tmp_path):
             np.testing.assert_array_equal(a.us.available_time_s, b.us.available_time_s)
             np.testing.assert_array_equal(a.reference.shape.deflection_m,
                                           b.reference.shape.deflection_m)
+
+
+# -- parameters ----------------------------------------------------------------------------
+
+
+def _one_line(err) -> str:
+    text = str(err.value)
+    assert "\n" not in text
+    return text
+
+
+def test_final_depth_beyond_the_needle_is_a_parameter_error():
+    too_deep = InsertionProtocol(final_depth_m=0.5)            # constructs: the needle is not known yet
+    for call in (lambda: simulate_log("gelatin-160", n_trials=1, protocol=too_deep),
+                 lambda: simulate_trial("gelatin-160", rng=_rng(), name="t1", protocol=too_deep),
+                 lambda: simulate_benchmark(n_trials=1, protocol=too_deep)):
+        with pytest.raises(ParameterError) as err:
+            call()
+        # names the parameter and the allowed range: pre-insertion (10 mm) to L (190 mm)
+        assert _one_line(err) == ("final_depth_m must be in [0.01, 0.19] m, got 0.5 "
+                                  "(from the pre-insertion depth to the needle length)")
+    # the reach is the needle's, not a fixed number
+    long_needle = Needle(length_m=0.6, clamp_offset_m=C, flexural_rigidity_nm2=EI)
+    prot = InsertionProtocol(final_depth_m=0.5, depth_step_m=0.01, element_length_m=0.02)
+    tr = simulate_trial("gelatin-160", rng=_rng(), name="t1", protocol=prot, needle=long_needle,
+                        sensors=SensorModel(include_us=False, include_reference=False))
+    assert tr.ft.depth_m[-1] == pytest.approx(0.5)
+
+
+def test_final_depth_short_of_the_pre_insertion_is_a_parameter_error():
+    with pytest.raises(ParameterError, match=r"final_depth_m must be in \[0.015, 0.19\] m, got 0.012"):
+        simulate_log("porcine-loin", n_trials=1, protocol=InsertionProtocol(final_depth_m=0.012))
+    with pytest.raises(ParameterError, match=r"pre_insertion_m must be in \(0, 0.19\] m, got 0.3"):
+        simulate_log("gelatin-160", n_trials=1,
+                     protocol=InsertionProtocol(final_depth_m=0.1, pre_insertion_m=0.3))
+
+
+@pytest.mark.parametrize("field, value, interval", [
+    ("speed_m_per_s", -0.005, "(0, inf) m/s"),
+    ("speed_m_per_s", 0.0, "(0, inf) m/s"),
+    ("final_depth_m", -0.1, "(0, inf) m"),
+    ("final_depth_m", float("nan"), "(0, inf) m"),
+    ("rest_before_s", -0.5, "[0, inf) s"),
+    ("rest_after_s", -0.5, "[0, inf) s"),
+    ("pre_insertion_m", 0.0, "(0, inf) m"),
+    ("depth_step_m", 0.0, "(0, inf) m"),
+    ("element_length_m", -0.002, "(0, inf) m"),
+])
+def test_bad_protocol_is_a_parameter_error_at_construction(field, value, interval):
+    with pytest.raises(ParameterError) as err:
+        InsertionProtocol(**{field: value})
+    assert _one_line(err) == f"{field} must be in {interval}, got {value!r}"
+
+
+@pytest.mark.parametrize("n_trials", [0, -1, 2.5, True, None, "3", float("nan")])
+def test_bad_trial_count_is_a_parameter_error(n_trials):
+    with pytest.raises(ParameterError, match="n_trials must be an integer >= 1"):
+        simulate_log("gelatin-160", n_trials=n_trials, protocol=SHORT)
+    with pytest.raises(ParameterError, match="n_trials must be an integer >= 1"):
+        simulate_benchmark(n_trials=n_trials, protocol=SHORT)
+
+
+def test_custom_presets_go_through_simulate_trial_only():
+    custom = TissuePreset(name="gelatin-160", layers=(TissueLayer("uniform", 45e3),))
+    with pytest.raises(ParameterError, match="simulate_log takes a tissue name"):
+        simulate_log(custom, n_trials=1, protocol=SHORT)
+    with pytest.raises(ParameterError, match="unknown tissue 'custom'"):
+        simulate_benchmark(tissues=[TissuePreset(name="custom", layers=custom.layers)], protocol=SHORT)
+    assert simulate_trial(custom, rng=_rng(), name="t1", protocol=SHORT).tissue == "gelatin-160"

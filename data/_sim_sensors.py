@@ -1,0 +1,293 @@
+"""Simulated sensors: force/torque, ultrasound tip tracking and the camera reference.
+
+Each function turns the noise-free truth of one insertion into one sensor
+stream, drawing only from its own generator (the trial's generator is split
+into tissue, F/T, ultrasound and camera streams), so changing one sensor's
+settings leaves the others' data unchanged.  The error models are those of
+:class:`SensorModel`; see ``docs/simulator.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import PchipInterpolator
+from scipy.signal import lfilter
+
+from ._params import check_range
+from ._types import ForceTorqueStream, Reference, ShapeReference, TipReference, UltrasoundStream
+
+__all__ = ["SensorModel", "camera_reference", "force_torque_stream", "ultrasound_stream"]
+
+#: ``u(depth, z)``: the true deflection at inserted length ``depth`` (broadcast together).
+DeflectionField = Callable[[ArrayLike, ArrayLike], NDArray]
+
+# Fields of SensorModel that must be > 0 (rates, lengths); fractions must be in
+# [0, 1]; every other float field is an error size and must be >= 0.
+_POSITIVE = ("ft_rate_hz", "ft_drift_horizon_s", "camera_rate_hz", "shape_spacing_m")
+_FRACTIONS = ("ft_drop_fraction", "us_outlier_fraction")
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Sensor rates and error models (defaults: the seed paper's setup).
+
+    Force/torque (JR3 at 1 kHz): white noise ``ft_noise_force_n`` on Fx, Fy,
+    ``ft_noise_fz_n`` on Fz, ``ft_noise_moment_nm`` on Mx, My,
+    ``ft_noise_mz_nm`` on Mz; a bias drift per channel (random walk from 0 at
+    ``t = 0``, 1-sigma ``ft_drift_force_n`` / ``ft_drift_moment_nm`` after
+    ``ft_drift_horizon_s``); a fraction ``ft_drop_fraction`` of all-NaN rows.
+
+    Ultrasound tip tracking: frames at ``us_rate_hz``; the probe follows the
+    tip ``us_probe_offset_m`` behind it with a first-order lag
+    ``us_tracking_time_constant_s``; detection noise ``us_sigma_m`` quantised to
+    ``us_pixel_m``; a fraction ``us_outlier_fraction`` of outliers with errors
+    uniform in ``us_outlier_range_m`` (random sign); available after
+    ``us_latency_s`` +- ``us_latency_jitter_s`` (clipped at 2 sigma).
+
+    Camera reference: tip at ``camera_rate_hz`` with noise ``camera_sigma_m``;
+    shape snapshots every ``shape_interval_s`` (``None``: only the final one)
+    at points every ``shape_spacing_m`` from ``shape_start_m`` below the entry
+    to the tip.
+    """
+
+    ft_rate_hz: float = 1000.0
+    ft_noise_force_n: float = 0.007
+    ft_noise_fz_n: float = 0.02
+    ft_noise_moment_nm: float = 0.4e-3
+    ft_noise_mz_nm: float = 0.1e-3
+    ft_drift_force_n: float = 0.01
+    ft_drift_moment_nm: float = 0.5e-3
+    ft_drift_horizon_s: float = 27.0
+    ft_drop_fraction: float = 5e-4
+    us_rate_hz: float = 20.0
+    us_sigma_m: float = 0.15e-3
+    us_pixel_m: float = 0.064e-3
+    us_outlier_fraction: float = 0.03
+    us_outlier_range_m: tuple[float, float] = (1.5e-3, 5e-3)
+    us_latency_s: float = 0.09
+    us_latency_jitter_s: float = 0.015
+    us_probe_offset_m: float = 0.003
+    us_tracking_time_constant_s: float = 0.5
+    camera_rate_hz: float = 15.0
+    camera_sigma_m: float = 0.1e-3
+    camera_pixel_m: float = 0.192e-3
+    shape_interval_s: float | None = 1.0
+    shape_spacing_m: float = 0.003
+    shape_start_m: float = 0.002
+    include_us: bool = True
+    include_reference: bool = True
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in _POSITIVE:
+                check_range(f.name, value, 0.0, low_open=True)
+            elif f.name in _FRACTIONS:
+                check_range(f.name, value, 0.0, 1.0)
+            elif f.name == "shape_interval_s":
+                if value is not None:  # 0 and None both mean: only the final snapshot
+                    check_range(f.name, value, 0.0)
+            elif f.name == "us_outlier_range_m":
+                lo, hi = value
+                check_range("us_outlier_range_m[0]", lo, 0.0)
+                check_range("us_outlier_range_m[1]", hi, lo)
+            elif f.type == "float":  # an error size or delay
+                check_range(f.name, value, 0.0)
+
+    @classmethod
+    def noiseless(cls, **overrides) -> "SensorModel":
+        """All noise, drift, drops, outliers and latency jitter off."""
+        base = dict(
+            ft_noise_force_n=0.0, ft_noise_fz_n=0.0, ft_noise_moment_nm=0.0,
+            ft_noise_mz_nm=0.0, ft_drift_force_n=0.0, ft_drift_moment_nm=0.0,
+            ft_drop_fraction=0.0, us_sigma_m=0.0, us_pixel_m=0.0,
+            us_outlier_fraction=0.0, us_latency_jitter_s=0.0, camera_sigma_m=0.0,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
+def _random_walk(rng: np.random.Generator, t: NDArray, sigma_at_horizon: float, horizon: float) -> NDArray:
+    """Low-frequency random walk, 0 at ``t[0]``, 1-sigma ``sigma_at_horizon`` at ``horizon``."""
+    if sigma_at_horizon <= 0 or t.size == 0:
+        return np.zeros_like(t)
+    dt = 0.1
+    n = int(math.ceil((t[-1] - t[0]) / dt)) + 2
+    tc = t[0] + dt * np.arange(n)
+    steps = rng.standard_normal(n - 1) * sigma_at_horizon * math.sqrt(dt / horizon)
+    walk = np.concatenate([[0.0], np.cumsum(steps)])
+    return PchipInterpolator(tc, walk)(t)
+
+
+def force_torque_stream(
+    sensors: SensorModel,
+    rng: np.random.Generator,
+    time_s: NDArray,
+    depth_m: NDArray,
+    true_wrench: NDArray,
+) -> ForceTorqueStream:
+    """The F/T stream: the true wrench plus white noise, bias drift and dropped rows.
+
+    Parameters
+    ----------
+    sensors : SensorModel
+    rng : numpy.random.Generator
+        The F/T sensor's own generator.
+    time_s, depth_m : ndarray, shape (n,)
+        Sample times and the exact depth ``b(t)`` (logged as is).
+    true_wrench : ndarray, shape (n, 6)
+        Noise-free ``[Fx, Fy, Fz, Mx, My, Mz]`` (N, N m).
+
+    Returns
+    -------
+    ForceTorqueStream
+    """
+    s = sensors
+    t = time_s
+    n_ft = true_wrench.shape[0]
+    sig = np.array([s.ft_noise_force_n, s.ft_noise_force_n, s.ft_noise_fz_n,
+                    s.ft_noise_moment_nm, s.ft_noise_moment_nm, s.ft_noise_mz_nm])
+    # Fz drifts 5x the lateral forces and Mz 0.3x the bending moments (docs/simulator.md)
+    drift = np.array([s.ft_drift_force_n, s.ft_drift_force_n, 5 * s.ft_drift_force_n,
+                      s.ft_drift_moment_nm, s.ft_drift_moment_nm, 0.3 * s.ft_drift_moment_nm])
+    w = true_wrench + rng.standard_normal((n_ft, 6)) * sig
+    for j in range(6):
+        w[:, j] += _random_walk(rng, t, drift[j], s.ft_drift_horizon_s)
+    # the first and last rows are never dropped, so the stream spans the whole trial
+    n_drop = int(rng.binomial(max(n_ft - 2, 0), s.ft_drop_fraction)) if s.ft_drop_fraction > 0 else 0
+    if n_drop:
+        w[1 + rng.choice(n_ft - 2, size=n_drop, replace=False)] = np.nan
+    return ForceTorqueStream(time_s=t, depth_m=depth_m.copy(), wrench=w)
+
+
+def ultrasound_stream(
+    sensors: SensorModel,
+    rng: np.random.Generator,
+    time_s: NDArray,
+    depth_m: NDArray,
+    duration_s: float,
+    length_m: float,
+    deflection: DeflectionField,
+) -> UltrasoundStream | None:
+    """Ultrasound tip-tracking detections, or ``None`` if ultrasound is off.
+
+    Parameters
+    ----------
+    sensors : SensorModel
+    rng : numpy.random.Generator
+        The ultrasound's own generator.
+    time_s, depth_m : ndarray, shape (n,)
+        The F/T time base and the depth ``b(t)`` on it (the probe motion is
+        filtered at that rate).
+    duration_s : float
+        Length of the logged trial.
+    length_m : float
+        Needle free length ``L``.
+    deflection : callable
+        True ``u(depth, z)``.
+
+    Returns
+    -------
+    UltrasoundStream or None
+    """
+    s = sensors
+    t, b, L, duration = time_s, depth_m, length_m, duration_s
+    if not (s.include_us and s.us_rate_hz > 0):
+        return None
+    period = 1.0 / s.us_rate_hz
+    t_us = rng.uniform(0.0, period) + period * np.arange(int(duration * s.us_rate_hz) + 1)
+    t_us = t_us + rng.uniform(-0.05, 0.05, t_us.size) * period
+    t_us = t_us[(t_us >= 0.0) & (t_us <= duration)]
+    # probe (world frame) follows the tip, offset behind it, first-order lag
+    tau_p = max(s.us_tracking_time_constant_s, 1e-6)
+    a_p = 1.0 - math.exp(-1.0 / (s.ft_rate_hz * tau_p))
+    target = b - s.us_probe_offset_m
+    probe = lfilter([a_p], [1.0, a_p - 1.0], target - target[0]) + target[0]
+    behind = np.interp(t_us, t, b - probe)
+    b_us = np.interp(t_us, t, b)
+    # the imaged point stays inside the tissue and short of the tip
+    behind = np.clip(behind, 0.5e-3, np.maximum(b_us - 1e-3, 0.5e-3))
+    z_us = L - behind
+    u_us = deflection(b_us, z_us)
+    det = u_us + rng.standard_normal(t_us.size) * s.us_sigma_m
+    if s.us_pixel_m > 0:
+        det = np.round(det / s.us_pixel_m) * s.us_pixel_m
+    out = rng.random(t_us.size) < s.us_outlier_fraction
+    lo_o, hi_o = s.us_outlier_range_m
+    det = np.where(out, det + rng.choice([-1.0, 1.0], t_us.size)
+                   * rng.uniform(lo_o, hi_o, t_us.size), det)
+    lat = s.us_latency_s + rng.standard_normal(t_us.size) * s.us_latency_jitter_s
+    lat = np.clip(lat, max(0.0, s.us_latency_s - 2 * s.us_latency_jitter_s),
+                  s.us_latency_s + 2 * s.us_latency_jitter_s)
+    return UltrasoundStream(time_s=t_us, z_m=z_us, deflection_m=det,
+                            sigma_m=np.full(t_us.size, s.us_sigma_m),
+                            available_time_s=t_us + lat)
+
+
+def camera_reference(
+    sensors: SensorModel,
+    rng: np.random.Generator,
+    time_s: NDArray,
+    depth_m: NDArray,
+    duration_s: float,
+    length_m: float,
+    tip_at_depth: Callable[[NDArray], NDArray],
+    deflection: DeflectionField,
+) -> Reference | None:
+    """The camera reference (tip track and shape snapshots), or ``None`` if off.
+
+    Parameters
+    ----------
+    sensors : SensorModel
+    rng : numpy.random.Generator
+        The camera's own generator.
+    time_s, depth_m : ndarray, shape (n,)
+        The F/T time base and the depth ``b(t)`` on it.
+    duration_s : float
+        Length of the logged trial.
+    length_m : float
+        Needle free length ``L``.
+    tip_at_depth : callable
+        True tip deflection as a function of inserted length.
+    deflection : callable
+        True ``u(depth, z)``.
+
+    Returns
+    -------
+    Reference or None
+    """
+    s = sensors
+    t, b, L, duration = time_s, depth_m, length_m, duration_s
+    if not s.include_reference:
+        return None
+    t_cam = np.arange(0.0, duration + 1e-12, 1.0 / s.camera_rate_hz)
+    tip_cam = tip_at_depth(np.interp(t_cam, t, b)) + rng.standard_normal(t_cam.size) * s.camera_sigma_m
+    if s.shape_interval_s:
+        t_sh = list(np.arange(0.0, duration - 1e-9, s.shape_interval_s))
+    else:
+        t_sh = []
+    t_sh = np.array(t_sh + [duration])
+    rows_z, rows_u = [], []
+    for ts in t_sh:
+        bs = float(np.interp(ts, t, b))
+        depths_s = np.arange(s.shape_start_m, bs - 0.25 * s.shape_spacing_m, s.shape_spacing_m)
+        zs = np.concatenate([L - bs + depths_s, [L]])
+        us_ = deflection(bs, zs) + rng.standard_normal(zs.size) * s.camera_sigma_m
+        rows_z.append(zs)
+        rows_u.append(us_)
+    width = max(r.size for r in rows_z)
+    zpad = np.full((t_sh.size, width), np.nan)
+    upad = np.full((t_sh.size, width), np.nan)
+    for i, (zr, ur) in enumerate(zip(rows_z, rows_u)):
+        zpad[i, : zr.size] = zr
+        upad[i, : ur.size] = ur
+    return Reference(
+        source="simulated-camera",
+        tip=TipReference(time_s=t_cam, deflection_m=tip_cam),
+        shape=ShapeReference(time_s=t_sh, z_m=zpad, deflection_m=upad),
+    )

@@ -1,0 +1,209 @@
+"""Simulated tissue: layered presets and one trial location's realisation.
+
+A :class:`TissuePreset` describes a sample (layers, spring and bevel
+constants); :meth:`TissuePreset.realize` draws one trial location from it (layer
+depths, moduli, a smooth random field, the bevel) as a
+:class:`TissueRealization`, which the insertion loop queries for spring
+stiffness, bevel force and axial force.  See ``docs/simulator.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from needlefuse.model import ParameterError
+
+__all__ = ["TISSUES", "TissueLayer", "TissuePreset", "TissueRealization", "resolve_tissue"]
+
+
+
+@dataclass(frozen=True)
+class TissueLayer:
+    """One tissue layer along the insertion direction.
+
+    Parameters
+    ----------
+    name : str
+    youngs_modulus_pa : float
+        Nominal modulus.
+    thickness_m : float
+        Nominal thickness (``inf`` for the last, semi-infinite layer).
+    thickness_variation : float
+        Relative 1-sigma of the thickness between trial locations.
+    modulus_variation : float
+        Relative 1-sigma of the layer's mean modulus between trial locations.
+    inhomogeneity : float
+        Relative 1-sigma of the smooth random field within the layer.
+    """
+
+    name: str
+    youngs_modulus_pa: float
+    thickness_m: float = math.inf
+    thickness_variation: float = 0.0
+    modulus_variation: float = 0.0
+    inhomogeneity: float = 0.0
+
+
+@dataclass(frozen=True)
+class TissuePreset:
+    """A tissue sample: layers, spring and bevel constants, pre-insertion.
+
+    The spring stiffness per unit length is ``k(s) = stiffness_ratio * E(s)``;
+    the bevel force at the tip ``F_bevel = bevel_force_per_pa * E(b)`` (N per
+    Pa of local modulus) and the cut runs at ``bevel_cut_angle_rad`` to the tip
+    tangent; both vary between trials by ``bevel_variation`` (relative
+    1-sigma).  The axial force is ``-(axial_cutting_m2 * E(b) +
+    axial_friction_m * integral_0^b E ds)`` while moving (friction relaxes to
+    half at rest).
+    """
+
+    name: str
+    layers: tuple[TissueLayer, ...]
+    pre_insertion_m: float = 0.010
+    description: str = ""
+    stiffness_ratio: float = 2.0
+    bevel_force_per_pa: float = 4.0e-6
+    bevel_cut_angle_rad: float = 0.008
+    bevel_variation: float = 0.10
+    correlation_length_m: float = 0.015
+    interface_width_m: float = 0.001
+    axial_cutting_m2: float = 6.0e-6
+    axial_friction_m: float = 2.2e-4
+
+    def __post_init__(self) -> None:
+        if not self.layers:
+            raise ParameterError("layers: a tissue preset needs at least one layer")
+        object.__setattr__(self, "layers", tuple(self.layers))
+
+    def realize(self, rng: np.random.Generator, *, max_depth_m: float = 0.25) -> "TissueRealization":
+        """Draw one trial location: layer thicknesses, moduli, random field, bevel."""
+        grid = np.linspace(0.0, max_depth_m, int(round(max_depth_m / 1e-4)) + 1)
+        bounds = []
+        depth = 0.0
+        for layer in self.layers[:-1]:
+            t = layer.thickness_m * max(0.3, 1.0 + layer.thickness_variation * rng.standard_normal())
+            depth += t
+            bounds.append(depth)
+        w = max(self.interface_width_m, 1e-6)
+        # smooth partition of unity over the layers
+        steps = [0.5 * (1.0 + np.tanh((grid - z) / w)) for z in bounds]
+        edges = [np.ones_like(grid)] + steps + [np.zeros_like(grid)]
+        modulus = np.zeros_like(grid)
+        for i, layer in enumerate(self.layers):
+            window = edges[i] - edges[i + 1]
+            e_mean = layer.youngs_modulus_pa * max(
+                0.3, 1.0 + layer.modulus_variation * rng.standard_normal()
+            )
+            fieldv = _random_field(rng, grid, self.correlation_length_m)
+            modulus += window * e_mean * np.maximum(0.3, 1.0 + layer.inhomogeneity * fieldv)
+        scale = max(0.5, 1.0 + self.bevel_variation * rng.standard_normal())
+        cut = self.bevel_cut_angle_rad * max(0.5, 1.0 + self.bevel_variation * rng.standard_normal())
+        return TissueRealization(
+            preset=self,
+            boundaries_m=tuple(bounds),
+            depth_grid_m=grid,
+            modulus_grid_pa=modulus,
+            bevel_force_per_pa=self.bevel_force_per_pa * scale,
+            bevel_cut_angle_rad=cut,
+        )
+
+
+def _random_field(rng: np.random.Generator, s: NDArray, corr: float, n_modes: int = 24) -> NDArray:
+    """Smooth zero-mean, unit-variance (in expectation) random field (random
+    Fourier features of a squared-exponential covariance, length ``corr``)."""
+    k = rng.standard_normal(n_modes) / corr
+    ph = rng.uniform(0.0, 2.0 * np.pi, n_modes)
+    return math.sqrt(2.0 / n_modes) * np.cos(np.outer(s, k) + ph).sum(axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class TissueRealization:
+    """One trial's tissue: tabulated modulus ``E(s)`` (0.1 mm grid) and bevel."""
+
+    preset: TissuePreset
+    boundaries_m: tuple[float, ...]
+    depth_grid_m: NDArray
+    modulus_grid_pa: NDArray
+    bevel_force_per_pa: float
+    bevel_cut_angle_rad: float
+
+    def youngs_modulus_pa(self, s_m: ArrayLike) -> NDArray:
+        s = np.asarray(s_m, float)
+        return np.where(s >= 0, np.interp(s, self.depth_grid_m, self.modulus_grid_pa), 0.0)
+
+    def stiffness_n_per_m2(self, s_m: ArrayLike) -> NDArray:
+        """Spring stiffness per unit length ``k(s) = stiffness_ratio * E(s)``."""
+        return self.preset.stiffness_ratio * self.youngs_modulus_pa(s_m)
+
+    def bevel_force_n(self, depth_m: ArrayLike) -> NDArray:
+        """Lateral (+y) bevel force at the tip at inserted length ``b``."""
+        b = np.asarray(depth_m, float)
+        return np.where(b > 0, self.bevel_force_per_pa * self.youngs_modulus_pa(b), 0.0)
+
+    def axial_force_n(self, depth_m: ArrayLike, moving: ArrayLike = 1.0) -> NDArray:
+        """Magnitude of the axial (insertion) force; ``moving`` in [0, 1]."""
+        b = np.asarray(depth_m, float)
+        m = np.asarray(moving, float)
+        cum = np.concatenate(
+            [[0.0], np.cumsum(np.diff(self.depth_grid_m) * 0.5
+                              * (self.modulus_grid_pa[1:] + self.modulus_grid_pa[:-1]))]
+        )
+        friction = self.preset.axial_friction_m * np.interp(b, self.depth_grid_m, cum)
+        cutting = self.preset.axial_cutting_m2 * self.youngs_modulus_pa(b)
+        return cutting * m + friction * (0.5 + 0.5 * m)
+
+
+_GEL = "gelatin phantom, homogeneous up to a few % smooth inhomogeneity"
+
+#: Tissue presets by name (the seed paper's Tissues 1-3).
+TISSUES: dict[str, TissuePreset] = {
+    "gelatin-160": TissuePreset(
+        name="gelatin-160",
+        description=f"Tissue 1: 160 g/l {_GEL} (E ~ 45 kPa)",
+        layers=(TissueLayer("gelatin 160 g/l", 45e3, modulus_variation=0.02, inhomogeneity=0.03),),
+        pre_insertion_m=0.010,
+    ),
+    "gelatin-194": TissuePreset(
+        name="gelatin-194",
+        description=f"Tissue 2: 194 g/l {_GEL} (E ~ 60 kPa)",
+        layers=(TissueLayer("gelatin 194 g/l", 60e3, modulus_variation=0.02, inhomogeneity=0.03),),
+        pre_insertion_m=0.010,
+    ),
+    "porcine-loin": TissuePreset(
+        name="porcine-loin",
+        description=(
+            "Tissue 3: porcine loin embedded in 150 g/l gelatin; layered "
+            "(gelatin, fascia, muscle, fat seam, muscle), ~25 % inhomogeneous"
+        ),
+        layers=(
+            TissueLayer("gelatin 150 g/l", 40e3, 0.022, 0.25, 0.02, 0.03),
+            TissueLayer("fascia", 120e3, 0.002, 0.25, 0.20, 0.10),
+            TissueLayer("muscle", 55e3, 0.050, 0.25, 0.15, 0.25),
+            TissueLayer("fat seam", 20e3, 0.008, 0.30, 0.20, 0.20),
+            TissueLayer("muscle", 55e3, math.inf, 0.0, 0.15, 0.25),
+        ),
+        pre_insertion_m=0.015,
+    ),
+}
+
+
+def resolve_tissue(tissue: str | TissuePreset) -> TissuePreset:
+    """The preset named ``tissue`` in :data:`TISSUES`, or ``tissue`` itself if a preset.
+
+    Raises
+    ------
+    ParameterError
+        For an unknown name; the message lists the known ones.
+    """
+    if isinstance(tissue, TissuePreset):
+        return tissue
+    try:
+        return TISSUES[tissue]
+    except (KeyError, TypeError):
+        raise ParameterError(
+            f"unknown tissue {tissue!r}; known tissues: {', '.join(TISSUES)}"
+        ) from None
