@@ -32,7 +32,13 @@ from needlefuse.model import Needle, ParameterError
 
 from ._params import check_range
 from ._sim_beam import PAPER_NEEDLE_GEOMETRY, BeamFE, Foundation, eval_field, paper_needle
-from ._sim_sensors import SensorModel, camera_reference, force_torque_stream, ultrasound_stream
+from ._sim_sensors import (
+    SensedTruth,
+    SensorModel,
+    camera_reference,
+    force_torque_stream,
+    ultrasound_stream,
+)
 from ._sim_tissue import TISSUES, TissuePreset, TissueRealization, resolve_tissue
 from ._types import ExperimentLog, Trial
 
@@ -294,8 +300,6 @@ def simulate_trial(
     true_w[:, 2] = fz
     true_w[:, 3] = m0 - c * fy
 
-    ft = force_torque_stream(sensors, r_ft, t, b, true_w)
-
     truth = SimulationTruth(
         needle=needle, tissue=real, time_s=t, depth_m=b, tip_deflection_m=tip,
         base_force_n=fy, base_moment_nm=m0, wrench=true_w, nodes_m=fe.nodes_m,
@@ -307,8 +311,11 @@ def simulate_trial(
     )
 
     # the sensors see the truth through its interpolants, never the FE model
-    us = ultrasound_stream(sensors, r_us, t, b, duration, L, truth.deflection)
-    ref = camera_reference(sensors, r_cam, t, b, duration, L, tip_i, truth.deflection)
+    seen = SensedTruth(time_s=t, depth_m=b, wrench=true_w, duration_s=duration, length_m=L,
+                       tip_at_depth=tip_i, deflection=truth.deflection)
+    ft = force_torque_stream(sensors, r_ft, seen)
+    us = ultrasound_stream(sensors, r_us, seen)
+    ref = camera_reference(sensors, r_cam, seen)
 
     desc = (
         f"simulated insertion into {preset.name} ({preset.description}); "

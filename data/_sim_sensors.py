@@ -21,7 +21,7 @@ from scipy.signal import lfilter
 from ._params import check_range
 from ._types import ForceTorqueStream, Reference, ShapeReference, TipReference, UltrasoundStream
 
-__all__ = ["SensorModel", "camera_reference", "force_torque_stream", "ultrasound_stream"]
+__all__ = ["SensedTruth", "SensorModel", "camera_reference", "force_torque_stream", "ultrasound_stream"]
 
 #: ``u(depth, z)``: the true deflection at inserted length ``depth`` (broadcast together).
 DeflectionField = Callable[[ArrayLike, ArrayLike], NDArray]
@@ -124,79 +124,68 @@ def _random_walk(rng: np.random.Generator, t: NDArray, sigma_at_horizon: float, 
     return PchipInterpolator(tc, walk)(t)
 
 
-def force_torque_stream(
-    sensors: SensorModel,
-    rng: np.random.Generator,
-    time_s: NDArray,
-    depth_m: NDArray,
-    true_wrench: NDArray,
-) -> ForceTorqueStream:
-    """The F/T stream: the true wrench plus white noise, bias drift and dropped rows.
+@dataclass(frozen=True, eq=False)
+class SensedTruth:
+    """The noise-free insertion as the sensors observe it, on the F/T time base.
 
     Parameters
     ----------
-    sensors : SensorModel
-    rng : numpy.random.Generator
-        The F/T sensor's own generator.
     time_s, depth_m : ndarray, shape (n,)
-        Sample times and the exact depth ``b(t)`` (logged as is).
-    true_wrench : ndarray, shape (n, 6)
+        F/T sample times and the exact depth ``b(t)`` on them (the probe lag
+        is filtered at that rate too).
+    wrench : ndarray, shape (n, 6)
         Noise-free ``[Fx, Fy, Fz, Mx, My, Mz]`` (N, N m).
+    duration_s : float
+        Length of the logged trial.
+    length_m : float
+        Needle free length ``L``.
+    tip_at_depth : callable
+        True tip deflection as a function of inserted length.
+    deflection : callable
+        True ``u(depth, z)``.
+    """
 
-    Returns
-    -------
-    ForceTorqueStream
+    time_s: NDArray
+    depth_m: NDArray
+    wrench: NDArray
+    duration_s: float
+    length_m: float
+    tip_at_depth: Callable[[NDArray], NDArray]
+    deflection: DeflectionField
+
+
+def force_torque_stream(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> ForceTorqueStream:
+    """The F/T stream: the true wrench plus white noise, bias drift and dropped rows.
+
+    ``rng`` is the F/T sensor's own generator; the depth is logged exactly.
     """
     s = sensors
-    t = time_s
-    n_ft = true_wrench.shape[0]
+    t = seen.time_s
+    n_ft = seen.wrench.shape[0]
     sig = np.array([s.ft_noise_force_n, s.ft_noise_force_n, s.ft_noise_fz_n,
                     s.ft_noise_moment_nm, s.ft_noise_moment_nm, s.ft_noise_mz_nm])
     # Fz drifts 5x the lateral forces and Mz 0.3x the bending moments (docs/simulator.md)
     drift = np.array([s.ft_drift_force_n, s.ft_drift_force_n, 5 * s.ft_drift_force_n,
                       s.ft_drift_moment_nm, s.ft_drift_moment_nm, 0.3 * s.ft_drift_moment_nm])
-    w = true_wrench + rng.standard_normal((n_ft, 6)) * sig
+    w = seen.wrench + rng.standard_normal((n_ft, 6)) * sig
     for j in range(6):
         w[:, j] += _random_walk(rng, t, drift[j], s.ft_drift_horizon_s)
     # the first and last rows are never dropped, so the stream spans the whole trial
     n_drop = int(rng.binomial(max(n_ft - 2, 0), s.ft_drop_fraction)) if s.ft_drop_fraction > 0 else 0
     if n_drop:
         w[1 + rng.choice(n_ft - 2, size=n_drop, replace=False)] = np.nan
-    return ForceTorqueStream(time_s=t, depth_m=depth_m.copy(), wrench=w)
+    return ForceTorqueStream(time_s=t, depth_m=seen.depth_m.copy(), wrench=w)
 
 
 def ultrasound_stream(
-    sensors: SensorModel,
-    rng: np.random.Generator,
-    time_s: NDArray,
-    depth_m: NDArray,
-    duration_s: float,
-    length_m: float,
-    deflection: DeflectionField,
+    sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth
 ) -> UltrasoundStream | None:
     """Ultrasound tip-tracking detections, or ``None`` if ultrasound is off.
 
-    Parameters
-    ----------
-    sensors : SensorModel
-    rng : numpy.random.Generator
-        The ultrasound's own generator.
-    time_s, depth_m : ndarray, shape (n,)
-        The F/T time base and the depth ``b(t)`` on it (the probe motion is
-        filtered at that rate).
-    duration_s : float
-        Length of the logged trial.
-    length_m : float
-        Needle free length ``L``.
-    deflection : callable
-        True ``u(depth, z)``.
-
-    Returns
-    -------
-    UltrasoundStream or None
+    ``rng`` is the ultrasound's own generator.
     """
     s = sensors
-    t, b, L, duration = time_s, depth_m, length_m, duration_s
+    t, b, L, duration = seen.time_s, seen.depth_m, seen.length_m, seen.duration_s
     if not (s.include_us and s.us_rate_hz > 0):
         return None
     period = 1.0 / s.us_rate_hz
@@ -213,7 +202,7 @@ def ultrasound_stream(
     # the imaged point stays inside the tissue and short of the tip
     behind = np.clip(behind, 0.5e-3, np.maximum(b_us - 1e-3, 0.5e-3))
     z_us = L - behind
-    u_us = deflection(b_us, z_us)
+    u_us = seen.deflection(b_us, z_us)
     det = u_us + rng.standard_normal(t_us.size) * s.us_sigma_m
     if s.us_pixel_m > 0:
         det = np.round(det / s.us_pixel_m) * s.us_pixel_m
@@ -229,44 +218,17 @@ def ultrasound_stream(
                             available_time_s=t_us + lat)
 
 
-def camera_reference(
-    sensors: SensorModel,
-    rng: np.random.Generator,
-    time_s: NDArray,
-    depth_m: NDArray,
-    duration_s: float,
-    length_m: float,
-    tip_at_depth: Callable[[NDArray], NDArray],
-    deflection: DeflectionField,
-) -> Reference | None:
+def camera_reference(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> Reference | None:
     """The camera reference (tip track and shape snapshots), or ``None`` if off.
 
-    Parameters
-    ----------
-    sensors : SensorModel
-    rng : numpy.random.Generator
-        The camera's own generator.
-    time_s, depth_m : ndarray, shape (n,)
-        The F/T time base and the depth ``b(t)`` on it.
-    duration_s : float
-        Length of the logged trial.
-    length_m : float
-        Needle free length ``L``.
-    tip_at_depth : callable
-        True tip deflection as a function of inserted length.
-    deflection : callable
-        True ``u(depth, z)``.
-
-    Returns
-    -------
-    Reference or None
+    ``rng`` is the camera's own generator.
     """
     s = sensors
-    t, b, L, duration = time_s, depth_m, length_m, duration_s
+    t, b, L, duration = seen.time_s, seen.depth_m, seen.length_m, seen.duration_s
     if not s.include_reference:
         return None
     t_cam = np.arange(0.0, duration + 1e-12, 1.0 / s.camera_rate_hz)
-    tip_cam = tip_at_depth(np.interp(t_cam, t, b)) + rng.standard_normal(t_cam.size) * s.camera_sigma_m
+    tip_cam = seen.tip_at_depth(np.interp(t_cam, t, b)) + rng.standard_normal(t_cam.size) * s.camera_sigma_m
     if s.shape_interval_s:
         t_sh = list(np.arange(0.0, duration - 1e-9, s.shape_interval_s))
     else:
@@ -277,7 +239,7 @@ def camera_reference(
         bs = float(np.interp(ts, t, b))
         depths_s = np.arange(s.shape_start_m, bs - 0.25 * s.shape_spacing_m, s.shape_spacing_m)
         zs = np.concatenate([L - bs + depths_s, [L]])
-        us_ = deflection(bs, zs) + rng.standard_normal(zs.size) * s.camera_sigma_m
+        us_ = seen.deflection(bs, zs) + rng.standard_normal(zs.size) * s.camera_sigma_m
         rows_z.append(zs)
         rows_u.append(us_)
     width = max(r.size for r in rows_z)
