@@ -12,8 +12,7 @@ import time
 
 import numpy as np
 
-from needlefuse.cli._benchmark import benchmark_logs
-from needlefuse.cli._evaluation import evaluate_logs
+from needlefuse.cli.evaluation import benchmark_logs, evaluate_logs
 from needlefuse.data import read_log
 
 

@@ -1,21 +1,27 @@
-"""The ``needlefuse`` command line and the evaluation library behind it."""
+"""The ``needlefuse`` command line, and the evaluation library behind it.
 
-from ._app import EXIT_CODES, app, main
-from ._evaluation import EvaluationReport, evaluate_logs, trial_errors
-from ._identify import IdentificationReport, identify_logs
-from ._variants import VARIANTS, TrialEstimate, Variant, get_variant
+The library lives in :mod:`needlefuse.cli.evaluation` (importable without
+typer or rich).  This package itself loads nothing heavy: :data:`app`,
+:func:`main` and :data:`EXIT_CODES` come from ``needlefuse.cli._app`` on
+first access, and the console script points at ``needlefuse.cli._app:main``.
+"""
 
-__all__ = [
-    "EXIT_CODES",
-    "EvaluationReport",
-    "IdentificationReport",
-    "TrialEstimate",
-    "VARIANTS",
-    "Variant",
-    "app",
-    "evaluate_logs",
-    "get_variant",
-    "identify_logs",
-    "main",
-    "trial_errors",
-]
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ._app import EXIT_CODES, app, main
+
+__all__ = ["EXIT_CODES", "app", "main"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        return getattr(importlib.import_module("._app", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

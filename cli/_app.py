@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, List, Optional
+from typing import Any, List, Optional  # noqa: UP035 - typer needs typing.List/Optional on 3.11 here
 
 import typer
 from rich.console import Console
 
-from needlefuse.model import NeedlefuseError
+from needlefuse.model import NeedlefuseError, ParameterError
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -64,13 +65,19 @@ def _fail(message: str, code: int) -> typer.Exit:
 
 @contextmanager
 def _domain_errors() -> Iterator[None]:
-    """Domain errors become one stderr line and exit 3."""
+    """Library errors become one stderr line: a bad parameter exits 2, anything else exits 3.
+
+    :class:`~needlefuse.model.ParameterError` (a bad option value) is a usage
+    error; :class:`~needlefuse.model.DataError` (``LogFormatError`` included)
+    and every other :class:`~needlefuse.model.NeedlefuseError` is bad input data.
+    """
     try:
         yield
     except NeedlefuseError as err:
         if _state["debug"]:
             raise
-        raise _fail(str(err), EXIT_DATA) from None
+        code = EXIT_USAGE if isinstance(err, ParameterError) else EXIT_DATA
+        raise _fail(" ".join(str(err).splitlines()) or type(err).__name__, code) from None
 
 
 @contextmanager
@@ -135,8 +142,22 @@ def simulate(
     force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
 ) -> None:
     """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5."""
-    from needlefuse.data import TISSUES, InsertionProtocol, SensorModel, simulate_log, write_log
+    from needlefuse.data import (
+        TISSUES,
+        InsertionProtocol,
+        SensorModel,
+        paper_needle,
+        simulate_log,
+        write_log,
+    )
 
+    free_mm = paper_needle().length_m * 1e3
+    if final_depth_mm >= free_mm:
+        raise _fail(
+            f"--final-depth-mm: {final_depth_mm:g} mm is not less than the needle's free length "
+            f"{free_mm:g} mm",
+            EXIT_USAGE,
+        )
     names = _split_csv(tissue) or list(TISSUES)
     unknown = [n for n in names if n not in TISSUES]
     if unknown:
@@ -188,7 +209,7 @@ def check(
         raise typer.Exit(EXIT_DATA)
 
 
-def _emit(report, as_json: bool, tables: list) -> None:
+def _emit(report: Any, as_json: bool, tables: list[Any]) -> None:
     """Warnings on stderr; the JSON report or the rich tables on stdout."""
     err = _stderr()
     for w in report.warnings:
@@ -202,7 +223,7 @@ def _emit(report, as_json: bool, tables: list) -> None:
 
 
 def _resolve_models(models: Optional[List[str]], default: list[str]) -> list[str]:
-    from ._variants import VARIANTS
+    from .evaluation import VARIANTS
 
     names = _split_csv(models) or default
     for n in names:
@@ -211,7 +232,7 @@ def _resolve_models(models: Optional[List[str]], default: list[str]) -> list[str
     return list(dict.fromkeys(names))
 
 
-def _load_logs(paths: list[Path]):
+def _load_logs(paths: list[Path]) -> list[Any]:
     from needlefuse.data import read_log
 
     with _domain_errors():
@@ -219,7 +240,7 @@ def _load_logs(paths: list[Path]):
 
 
 def _default_logs() -> list[Path]:
-    from ._benchmark import benchmark_cached, benchmark_dir, benchmark_logs
+    from .evaluation import benchmark_cached, benchmark_dir, benchmark_logs
 
     if not benchmark_cached():
         _stderr().print(
@@ -249,8 +270,8 @@ def evaluate(
     Variants: model1, model2, model3 (the paper's closed forms), kf (Kalman
     filter, force/torque only), kf-us (with ultrasound, online replay),
     kf-us-smoothed (offline RTS smoother)."""
-    from ._evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
     from ._render import evaluation_tables
+    from .evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
 
     names = _resolve_models(models, ["model1", "model2", "model3"])
     depths_mm = DEFAULT_TTEST_DEPTHS_MM
@@ -260,9 +281,10 @@ def evaluate(
         except ValueError:
             raise _fail(f"--depths: not a comma-separated list of numbers: {depths!r}", EXIT_USAGE) from None
     paths = list(logs) if logs else _default_logs()
-    loaded = _load_logs(paths)
     with _domain_errors(), _progress("evaluating") as progress:
-        report = evaluate_logs(loaded, names, depths_mm=depths_mm, progress=progress, jobs=jobs)
+        # paths, not loaded logs: each file is read where it is evaluated (a
+        # worker process with --jobs)
+        report = evaluate_logs(paths, names, depths_mm=depths_mm, progress=progress, jobs=jobs)
     if not report.results:
         raise _fail(
             "no trial has reference tip samples within its force/torque time span: nothing to evaluate",
@@ -280,8 +302,8 @@ def identify(
     as_json: bool = typer.Option(False, "--json", help="Print the JSON report (evaluation.md) only."),
 ) -> None:
     """Load-shape identification on the final shape (the paper's Table I)."""
-    from ._identify import identify_logs
     from ._render import identification_table
+    from .evaluation import identify_logs
 
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
@@ -307,8 +329,7 @@ def estimate(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
-    from ._results import write_results
-    from ._variants import get_variant
+    from .evaluation import get_variant, write_results
 
     (name,) = _resolve_models([model], [])
     variant = get_variant(name)
@@ -339,7 +360,7 @@ def plot(
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG."""
     from ._plots import plot_tissue
-    from ._variants import get_variant
+    from .evaluation import get_variant
 
     names = _resolve_models(models, ["model1", "model2", "model3"])
     paths = list(logs) if logs else _default_logs()
@@ -348,7 +369,7 @@ def plot(
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise _fail(f"{out}: cannot create folder ({e.strerror})", EXIT_USAGE) from None
-    by_tissue: dict[str, list] = {}
+    by_tissue: dict[str, list[Any]] = {}
     with _domain_errors(), _progress("plotting") as progress:
         total = sum(len(lg.trials) for lg in loaded)
         done = 0

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from rich.table import Table
 
-from ._evaluation import EvaluationReport
-from ._identify import IdentificationReport
+from .evaluation import EvaluationReport, IdentificationReport
 
 
-def _fmt(x, digits: int = 3) -> str:
+def _fmt(x: float | None, digits: int = 3) -> str:
     return "–" if x is None else f"{x:.{digits}f}"
 
 

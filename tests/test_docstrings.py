@@ -15,7 +15,7 @@ import needlefuse.model
 MODULES = sorted(
     name
     for pkg in (needlefuse.model, needlefuse.data, needlefuse.fusion, needlefuse.cli)
-    for name in [pkg.__name__] + [f"{pkg.__name__}.{m.name}" for m in pkgutil.iter_modules(pkg.__path__)]
+    for name in [pkg.__name__] + [m.name for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + ".")]
     if not name.endswith("__main__")
 )
 
@@ -37,7 +37,7 @@ def test_docstring_examples(name, tmp_path, monkeypatch):
 
 
 def test_main_entry_points_have_examples():
-    from needlefuse.cli import evaluate_logs
+    from needlefuse.cli.evaluation import evaluate_logs
     from needlefuse.data import read_log, simulate_log
     from needlefuse.fusion import OnlineEstimator, filter_insertion
     from needlefuse.model import ClosedFormEstimator, LoadModel, Needle

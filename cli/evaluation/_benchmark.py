@@ -1,13 +1,23 @@
-"""The built-in synthetic benchmark: simulated once, cached in the user's cache folder."""
+"""The built-in synthetic benchmark: simulated once, cached in the user's cache folder.
+
+The cache folder is ``$NEEDLEFUSE_CACHE_DIR`` if set, else platformdirs'
+``user_cache_dir("needlefuse")`` (``$XDG_CACHE_HOME/needlefuse`` or
+``~/.cache/needlefuse`` on Linux).  Building the cache holds a file lock
+(``<folder>.lock``), so two processes that start at once do not both
+simulate: one builds, the other waits and then reuses its logs.  Every log is
+written atomically, so the cache never holds a half-written file.
+"""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
-from needlefuse.data import TISSUES, simulate_benchmark, write_log
-from needlefuse.data import SIMULATOR_VERSION
+from filelock import FileLock
+from platformdirs import user_cache_dir
+
+from needlefuse.data import SIMULATOR_VERSION, TISSUES, simulate_benchmark, write_log
 
 __all__ = ["BENCHMARK_SEED", "benchmark_cached", "benchmark_dir", "benchmark_logs", "cache_root"]
 
@@ -16,16 +26,15 @@ BENCHMARK_SEED = 2016
 
 
 def cache_root() -> Path:
-    """``$NEEDLEFUSE_CACHE_DIR``, else ``$XDG_CACHE_HOME/needlefuse``, else ``~/.cache/needlefuse``."""
+    """The needlefuse cache folder: ``$NEEDLEFUSE_CACHE_DIR``, else the platform's user cache folder."""
     env = os.environ.get("NEEDLEFUSE_CACHE_DIR")
     if env:
         return Path(env)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg) if xdg else Path.home() / ".cache"
-    return base / "needlefuse"
+    return Path(user_cache_dir("needlefuse", appauthor=False))
 
 
 def benchmark_dir() -> Path:
+    """The folder of the cached benchmark logs (keyed by simulator version and seed)."""
     # The simulator version is part of the key: a changed simulator never
     # reuses stale logs.
     return cache_root() / f"benchmark-sim{SIMULATOR_VERSION}-seed{BENCHMARK_SEED}"
@@ -36,17 +45,39 @@ def _paths() -> list[Path]:
 
 
 def benchmark_cached() -> bool:
+    """Whether every benchmark log is in the cache."""
     return all(p.is_file() for p in _paths())
 
 
-def benchmark_logs(progress: Callable[[int, int], None] | None = None) -> list[Path]:
-    """Paths of the benchmark logs (one per tissue), simulating them if needed."""
+def benchmark_lock(timeout_s: float = -1) -> FileLock:
+    """The lock held while the cache is built (``<benchmark_dir>.lock``; ``-1``: wait forever)."""
     folder = benchmark_dir()
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    return FileLock(str(folder) + ".lock", timeout=timeout_s)
+
+
+def benchmark_logs(progress: Callable[[int, int], None] | None = None) -> list[Path]:
+    """Paths of the benchmark logs (one per tissue), simulating them if needed.
+
+    Parameters
+    ----------
+    progress : callable, optional
+        Called as ``progress(done, total)`` while simulating.
+
+    Returns
+    -------
+    list of Path
+        One log per tissue of :data:`needlefuse.data.TISSUES`, in that order.
+    """
     paths = _paths()
     if benchmark_cached():
         return paths
-    folder.mkdir(parents=True, exist_ok=True)
-    logs = simulate_benchmark(seed=BENCHMARK_SEED, progress=progress)
-    for name, log in logs.items():
-        write_log(log, folder / f"{name}.h5")  # atomic: never a half-written cache
+    with benchmark_lock():
+        if benchmark_cached():  # another process built it while we waited
+            return paths
+        folder = benchmark_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        logs = simulate_benchmark(seed=BENCHMARK_SEED, progress=progress)
+        for name, log in logs.items():
+            write_log(log, folder / f"{name}.h5")  # atomic (needlefuse.data.atomic_output)
     return paths

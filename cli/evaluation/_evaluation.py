@@ -3,32 +3,50 @@
 from __future__ import annotations
 
 import math
+import os
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-from needlefuse.data import ExperimentLog, Trial
+from needlefuse.data import ExperimentLog, Trial, read_log
+from needlefuse.model import ParameterError, TrialEstimate
 
-from ._variants import TrialEstimate, get_variant
+from ._variants import get_variant
 
 __all__ = [
     "DEFAULT_TTEST_DEPTHS_MM",
     "EvaluationReport",
     "TrialErrors",
     "evaluate_logs",
+    "first_reach",
+    "reference_tip_mask",
     "trial_errors",
 ]
+
+#: A log to evaluate: an in-memory log, or the path of one (read where it is evaluated).
+LogSource = ExperimentLog | str | os.PathLike
 
 DEFAULT_TTEST_DEPTHS_MM = (34.5, 69.0, 103.5, 138.0)
 
 
 @dataclass(frozen=True, eq=False)
 class TrialErrors:
-    """One trial x variant, at the reference tip samples that count."""
+    """One trial x variant, at the reference tip samples that count.
+
+    Attributes
+    ----------
+    time_s, depth_m : ndarray
+        Time and inserted length at each reference tip sample.
+    measured_m, estimated_m : ndarray
+        Measured and estimated tip deflection there.
+    sigma_m : ndarray or None
+        The estimate's 1-sigma (variants that report one).
+    """
 
     time_s: NDArray
     depth_m: NDArray
@@ -38,7 +56,34 @@ class TrialErrors:
 
     @property
     def error_m(self) -> NDArray:
+        """Estimated minus measured tip deflection."""
         return self.estimated_m - self.measured_m
+
+
+def first_reach(depth: NDArray) -> NDArray:
+    """Mask of the samples where the depth first exceeds all earlier depths.
+
+    The kept subsequence is strictly increasing, so rests at constant depth
+    and retractions do not make the depth axis ambiguous.
+
+    Examples
+    --------
+    >>> first_reach(np.array([0.0, 1.0, 1.0, 0.5, 2.0]))
+    array([ True,  True, False, False,  True])
+    """
+    depth = np.asarray(depth)
+    if depth.size == 0:
+        return np.zeros(0, dtype=bool)
+    return np.concatenate([[True], depth[1:] > np.maximum.accumulate(depth)[:-1]])
+
+
+def reference_tip_mask(trial: Trial) -> NDArray | None:
+    """Mask of the reference tip samples within the force/torque time span (None: no reference tip)."""
+    ref = trial.reference.tip if trial.reference is not None else None
+    if ref is None:
+        return None
+    ft_t = trial.ft.time_s
+    return (ref.time_s >= ft_t[0]) & (ref.time_s <= ft_t[-1])
 
 
 def _interp_valid(t: NDArray, t_series: NDArray, y: NDArray) -> NDArray:
@@ -55,13 +100,12 @@ def trial_errors(trial: Trial, estimate: TrialEstimate) -> TrialErrors | None:
     estimate series over its valid (non-NaN) samples.  Returns None when the
     trial has no reference tip samples in range or no valid estimate.
     """
-    ref = trial.reference.tip if trial.reference is not None else None
-    if ref is None:
+    keep = reference_tip_mask(trial)
+    if keep is None or not keep.any() or not np.isfinite(estimate.tip_m).any():
         return None
+    assert trial.reference is not None and trial.reference.tip is not None
+    ref = trial.reference.tip
     ft_t = trial.ft.time_s
-    keep = (ref.time_s >= ft_t[0]) & (ref.time_s <= ft_t[-1])
-    if not keep.any() or not np.isfinite(estimate.tip_m).any():
-        return None
     t = ref.time_s[keep]
     sigma = None
     if estimate.tip_sigma_m is not None:
@@ -85,7 +129,7 @@ def _at_depth(errs: TrialErrors, depth_m: float) -> tuple[float, float] | None:
     d = errs.depth_m
     if d.size == 0:
         return None
-    first = np.concatenate([[True], d[1:] > np.maximum.accumulate(d)[:-1]])
+    first = first_reach(d)
     d, meas, est = d[first], errs.measured_m[first], errs.estimated_m[first]
     if depth_m < d[0] or depth_m > d[-1]:
         return None
@@ -94,15 +138,30 @@ def _at_depth(errs: TrialErrors, depth_m: float) -> tuple[float, float] | None:
 
 @dataclass
 class EvaluationReport:
-    """What ``evaluate`` prints; :meth:`to_json` is the spec's JSON report."""
+    """What ``evaluate`` prints; :meth:`to_json` is the spec's JSON report.
 
-    results: list[dict] = field(default_factory=list)
-    ttests: list[dict] = field(default_factory=list)
-    timing: dict[str, dict] = field(default_factory=dict)
+    Attributes
+    ----------
+    results : list of dict
+        Table III rows, one per tissue x variant.
+    ttests : list of dict
+        Table II rows, one per tissue x variant x depth.
+    timing : dict
+        Per variant: ``us_per_sample``, ``total_s``, ``n_samples``.
+    files : list of str
+        The evaluated logs, in input order.
+    warnings : list of str
+        One line per skipped trial.
+    """
+
+    results: list[dict[str, Any]] = field(default_factory=list)
+    ttests: list[dict[str, Any]] = field(default_factory=list)
+    timing: dict[str, dict[str, Any]] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
+        """The JSON report (``report: needlefuse-evaluation``, version 1)."""
         return {
             "report": "needlefuse-evaluation",
             "version": 1,
@@ -114,7 +173,7 @@ class EvaluationReport:
         }
 
 
-def _metrics(errors: Sequence[TrialErrors]) -> dict:
+def _metrics(errors: Sequence[TrialErrors]) -> dict[str, Any]:
     e = np.concatenate([x.error_m for x in errors]) * 1e3
     out = {
         "n_trials": len(errors),
@@ -124,12 +183,14 @@ def _metrics(errors: Sequence[TrialErrors]) -> dict:
         "max_abs_mm": float(np.max(np.abs(e))),
     }
     if errors and errors[0].sigma_m is not None:
-        s = np.concatenate([x.sigma_m for x in errors]) * 1e3
+        s = np.concatenate([x.sigma_m for x in errors if x.sigma_m is not None]) * 1e3
         out["coverage_1sigma"] = float(np.mean(np.abs(e) <= s))
     return out
 
 
-def _ttests(tissue: str, model: str, errors: Sequence[TrialErrors], depths_mm) -> list[dict]:
+def _ttests(
+    tissue: str, model: str, errors: Sequence[TrialErrors], depths_mm: Sequence[float]
+) -> list[dict[str, Any]]:
     rows = []
     for d_mm in depths_mm:
         pairs = [p for p in (_at_depth(x, d_mm / 1e3) for x in errors) if p is not None]
@@ -154,9 +215,15 @@ def _ttests(tissue: str, model: str, errors: Sequence[TrialErrors], depths_mm) -
     return rows
 
 
-def _run_log(log: ExperimentLog, models: Sequence[str]) -> list[tuple]:
+_Row = tuple[str, str, str, "TrialErrors | None", float, int]
+
+
+def _run_log(source: LogSource, models: Sequence[str]) -> list[_Row]:
     """Every variant on every trial of one log: rows of
-    ``(tissue, trial name, variant, TrialErrors | None, seconds, n_samples)``."""
+    ``(tissue, trial name, variant, TrialErrors | None, seconds, n_samples)``.
+
+    A path is read here, so a worker process reads its own log."""
+    log = source if isinstance(source, ExperimentLog) else read_log(source)
     variants = [get_variant(m) for m in models]
     rows = []
     for trial in log.trials.values():
@@ -168,8 +235,12 @@ def _run_log(log: ExperimentLog, models: Sequence[str]) -> list[tuple]:
     return rows
 
 
+def _name(source: LogSource) -> str:
+    return str(source.path) if isinstance(source, ExperimentLog) else os.fspath(source)
+
+
 def evaluate_logs(
-    logs: Iterable[ExperimentLog],
+    logs: Iterable[LogSource],
     models: Sequence[str],
     *,
     depths_mm: Sequence[float] = DEFAULT_TTEST_DEPTHS_MM,
@@ -180,12 +251,30 @@ def evaluate_logs(
 
     Parameters
     ----------
-    logs : ExperimentLog objects (already validated by ``read_log``).
-    models : variant names, e.g. ``["model1", "model2", "model3"]``.
-    depths_mm : t-test depths (Table II).
-    progress : called as ``progress(done, total)`` as files complete.
-    jobs : worker processes (files in parallel); results are identical to
+    logs : iterable of ExperimentLog or path
+        Logs, or paths of logs (read with ``read_log`` where they are
+        evaluated: with ``jobs > 1`` each worker process reads its own file,
+        so only the path travels to it).
+    models : sequence of str
+        Variant names, e.g. ``["model1", "model2", "model3"]``.
+    depths_mm : sequence of float
+        T-test depths (Table II).
+    progress : callable, optional
+        Called as ``progress(done, total)`` as files complete.
+    jobs : int
+        Worker processes (files in parallel); results are identical to
         serial, since pooling happens here in file order.
+
+    Returns
+    -------
+    EvaluationReport
+
+    Raises
+    ------
+    ParameterError
+        An unknown variant name or ``jobs < 1``.
+    needlefuse.data.LogFormatError
+        A path that is not a valid log.
 
     Examples
     --------
@@ -198,30 +287,33 @@ def evaluate_logs(
     """
     for m in models:
         get_variant(m)  # unknown names fail before any work
-    logs = list(logs)
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs!r}")
-    report = EvaluationReport(files=[str(lg.path) for lg in logs])
-    per_file: list[list[tuple]] = [[] for _ in logs]
-    if jobs == 1 or len(logs) == 1:
-        for i, lg in enumerate(logs):
-            per_file[i] = _run_log(lg, models)
+    sources = list(logs)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ParameterError(f"jobs must be an integer >= 1, got {jobs!r}")
+    names = [_name(s) for s in sources]
+    report = EvaluationReport(files=names)
+    per_file: list[list[_Row]] = [[] for _ in sources]
+    if jobs == 1 or len(sources) == 1:
+        for i, src in enumerate(sources):
+            per_file[i] = _run_log(src, models)
             if progress is not None:
-                progress(i + 1, len(logs))
+                progress(i + 1, len(sources))
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(max_workers=min(jobs, len(logs))) as pool:
-            futures = {pool.submit(_run_log, lg, list(models)): i for i, lg in enumerate(logs)}
+        with ProcessPoolExecutor(max_workers=min(jobs, len(sources))) as pool:
+            # a path travels as a path (the worker reads the file); only an
+            # in-memory log without a file has to be pickled
+            futures = {pool.submit(_run_log, src, list(models)): i for i, src in enumerate(sources)}
             for done, fut in enumerate(as_completed(futures), 1):
                 per_file[futures[fut]] = fut.result()
                 if progress is not None:
-                    progress(done, len(logs))
+                    progress(done, len(sources))
     per: dict[tuple[str, str], list[TrialErrors]] = {}
     tissues: list[str] = []
     seconds = {m: 0.0 for m in models}
     samples = {m: 0 for m in models}
-    for lg, rows in zip(logs, per_file):
+    for name, rows in zip(names, per_file):
         for tissue, trial_name, model, errs, sec, n in rows:
             if tissue not in tissues:
                 tissues.append(tissue)
@@ -230,7 +322,7 @@ def evaluate_logs(
             if errs is None:
                 if model == models[0]:
                     report.warnings.append(
-                        f"{lg.path}: /trials/{trial_name}: no reference tip samples "
+                        f"{name}: /trials/{trial_name}: no reference tip samples "
                         "within the force/torque time span (or no estimate); skipped"
                     )
             else:

@@ -10,24 +10,38 @@ GlobalSearch on the same cost, eq. 12).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Any
 
 import numpy as np
 
 from needlefuse.data import ExperimentLog
-from needlefuse.model import LoadModel
+from needlefuse.model import LoadModel, ParameterError
 
 __all__ = ["IdentificationReport", "identify_logs"]
 
 
 @dataclass
 class IdentificationReport:
-    results: list[dict] = field(default_factory=list)
-    fits: list[dict] = field(default_factory=list)
+    """What ``identify`` prints; :meth:`to_json` is the spec's JSON report.
+
+    Attributes
+    ----------
+    results : list of dict
+        Table I rows, one per tissue x order x tip load.
+    fits : list of dict
+        One fit per trial x order x tip load.
+    warnings : list of str
+        One line per skipped trial or fit.
+    """
+
+    results: list[dict[str, Any]] = field(default_factory=list)
+    fits: list[dict[str, Any]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
+        """The JSON report (``report: needlefuse-identification``, version 1)."""
         return {
             "report": "needlefuse-identification",
             "version": 1,
@@ -42,9 +56,28 @@ def identify_logs(logs: Iterable[ExperimentLog], max_order: int = 2) -> Identifi
 
     Per tissue, ``mae_mm`` and ``std_mm`` are the mean and the (population)
     standard deviation of the absolute residuals pooled over the trials.
+
+    Parameters
+    ----------
+    logs : iterable of ExperimentLog
+    max_order : int
+        Highest load polynomial order.
+
+    Returns
+    -------
+    IdentificationReport
+
+    Raises
+    ------
+    ParameterError
+        ``max_order`` is not an integer >= 0.
     """
-    if isinstance(max_order, bool) or int(max_order) != max_order or max_order < 0:
-        raise ValueError(f"max_order must be an integer >= 0, got {max_order!r}")
+    try:
+        bad = isinstance(max_order, bool) or int(max_order) != max_order or max_order < 0
+    except (TypeError, ValueError):
+        bad = True
+    if bad:
+        raise ParameterError(f"max_order must be an integer >= 0, got {max_order!r}")
     report = IdentificationReport()
     variants = [(m, tip) for tip in (True, False) for m in range(int(max_order) + 1)]
     pooled: dict[tuple[str, int, bool], list[np.ndarray]] = {}

@@ -18,17 +18,18 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 import h5py
 import numpy as np
 
-from needlefuse.data import ExperimentLog, Trial
+from needlefuse.data import ExperimentLog, Trial, atomic_output
+from needlefuse.model import TrialEstimate
 
-from needlefuse.data import atomic_output
-from ._variants import TrialEstimate, Variant
+from ._variants import Variant
 
 __all__ = ["FORMAT", "write_results", "SHAPE_POINTS"]
 
@@ -43,7 +44,7 @@ def _version() -> str:
         return "unknown"
 
 
-def _dataset(group: h5py.Group, name: str, data, unit: str) -> None:
+def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> None:
     ds = group.create_dataset(name, data=np.asarray(data, dtype=float))
     ds.attrs["unit"] = unit
 
@@ -53,7 +54,17 @@ def write_results(
     variant: Variant,
     runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate]],
 ) -> None:
-    """Write the estimates atomically (temporary file in the same folder, then rename)."""
+    """Write the estimates file atomically (:func:`needlefuse.data.atomic_output`).
+
+    Parameters
+    ----------
+    path : Path
+        The results file (replaced only once complete).
+    variant : Variant
+        The variant that made the estimates.
+    runs : sequence of (ExperimentLog, Trial, TrialEstimate)
+        One entry per trial, in output order.
+    """
     with atomic_output(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["format"] = FORMAT
         f.attrs["format_version"] = "1.0"

@@ -19,11 +19,12 @@ from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
     Needle,
+    ParameterError,
     TrialEstimate,
     base_loads,
 )
 
-__all__ = ["TrialEstimate", "Variant", "VARIANTS", "get_variant", "variant_names"]
+__all__ = ["VARIANTS", "Variant", "get_variant", "variant_names"]
 
 
 @dataclass(frozen=True)
@@ -101,13 +102,26 @@ VARIANTS.update(
 
 
 def variant_names() -> list[str]:
+    """Names of every variant, in the order of :data:`VARIANTS`."""
     return list(VARIANTS)
 
 
 def get_variant(name: str) -> Variant:
+    """The variant called ``name``.
+
+    Raises
+    ------
+    ParameterError
+        For an unknown name (the message lists the known ones).
+
+    Examples
+    --------
+    >>> get_variant("kf-us").uses_ultrasound
+    True
+    """
     try:
         return VARIANTS[name]
     except KeyError:
-        raise ValueError(
+        raise ParameterError(
             f"unknown estimator variant {name!r}; expected one of {', '.join(VARIANTS)}"
         ) from None

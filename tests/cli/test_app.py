@@ -13,16 +13,12 @@ import pytest
 from typer.testing import CliRunner
 
 from needlefuse.cli import app
-from needlefuse.data import InsertionProtocol, SensorModel, read_log, simulate_log, write_log
-
-SHORT = InsertionProtocol(final_depth_m=0.05, rest_before_s=0.2, rest_after_s=0.2)
+from needlefuse.data import SensorModel, read_log, write_log
 
 
 @pytest.fixture(scope="module")
-def good_log(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("logs") / "gel.h5"
-    write_log(simulate_log("gelatin-160", n_trials=2, seed=3, protocol=SHORT), path)
-    return path
+def good_log(short_log_path) -> Path:
+    return short_log_path
 
 
 @pytest.fixture
@@ -186,9 +182,8 @@ def test_simulate_writes_one_log_per_tissue_and_refuses_to_overwrite(runner, tmp
     assert res.exit_code == 2 and "jelly" in res.stderr
 
 
-def test_no_reference_means_nothing_to_evaluate(runner, tmp_path):
-    log = simulate_log("gelatin-160", n_trials=1, seed=1, protocol=SHORT,
-                       sensors=SensorModel(include_reference=False))
+def test_no_reference_means_nothing_to_evaluate(runner, tmp_path, simulated_log):
+    log = simulated_log("gelatin-160", 1, 1, sensors=SensorModel(include_reference=False))
     p = tmp_path / "noref.h5"
     write_log(log, p)
     res = runner.invoke(app, ["evaluate", str(p)])
@@ -228,7 +223,7 @@ def test_quick_start_main_job_evaluates_the_builtin_benchmark(runner, tmp_path, 
 
 def test_internal_error_is_one_line_and_exit_1(good_log, monkeypatch, capsys):
     import needlefuse.cli._app as app_mod
-    import needlefuse.cli._evaluation as ev
+    import needlefuse.cli.evaluation as ev
 
     def boom(*a, **k):
         raise RuntimeError("simulated bug")

@@ -26,6 +26,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from _reference import MIN_DEPTH_M, model3_tip, read_needle, text
 from scipy import stats
 from typer.testing import CliRunner
 
@@ -33,7 +34,6 @@ from needlefuse.cli import app
 from needlefuse.data import ExperimentLog, InsertionProtocol, simulate_log, write_log
 
 DEPTHS_MM = (30.0, 60.0, 90.0)
-MIN_DEPTH_M = 0.005  # below this needlefuse gives no closed-form estimate
 
 
 # ----------------------------------------------------------------------------
@@ -41,24 +41,13 @@ MIN_DEPTH_M = 0.005  # below this needlefuse gives no closed-form estimate
 # ----------------------------------------------------------------------------
 
 
-def _s(v):
-    return v.decode() if isinstance(v, bytes) else str(v)
-
-
 def _read(path):
     """Needle constants and per-trial arrays straight from the HDF5 file."""
     with h5py.File(path, "r") as f:
-        nd = f["needle"].attrs
-        L = float(nd["length_m"])
-        c = float(nd["clamp_offset_m"])
-        if "flexural_rigidity_nm2" in nd:
-            ei = float(nd["flexural_rigidity_nm2"])
-        else:
-            do, di = float(nd["outer_diameter_m"]), float(nd["inner_diameter_m"])
-            ei = float(nd["youngs_modulus_pa"]) * np.pi / 64.0 * (do**4 - di**4)
+        L, c, ei = read_needle(f)
         trials = []
         for name, g in f["trials"].items():
-            tr = {"file": str(path), "name": name, "tissue": _s(g.attrs["tissue"])}
+            tr = {"file": str(path), "name": name, "tissue": text(g.attrs["tissue"])}
             for key in ("ft/time_s", "ft/depth_m", "ft/wrench"):
                 tr[key] = g[key][...]
             ref = g["reference"]
@@ -82,21 +71,6 @@ def _basis(z, b, L, ei, order, tip_load):
     if tip_load:
         cols.append(z**2 * (3 * L - z) / 6 / ei)
     return np.column_stack(cols)
-
-
-def _model3_tip(fy, mx, b, L, c, ei):
-    """Eq. 13 inverted on [F_b, M_b], then eq. 11 at z = L (vectorised)."""
-    fb = fy
-    mb = mx + c * fy
-    c11, c12 = b, b / 2
-    c21, c22 = b * (-L + b / 2), b / 2 * (-L + b / 3)
-    det = c11 * c22 - c12 * c21
-    q0 = (c22 * fb - c12 * mb) / det
-    q1 = (-c21 * fb + c11 * mb) / det
-    d1 = b * (q0 + q1 / 2)
-    d2 = b**2 * (q0 / 2 + q1 / 6)
-    # <L - a> = b at the tip
-    return (q0 * b**4 / 24 + q1 * b**5 / (b * 120) - d1 / 6 * L**3 - 0.5 * (d2 - d1 * L) * L**2) / ei
 
 
 def _ref_identify(paths, max_order):
@@ -149,7 +123,7 @@ def _ref_ttests(paths, depths_mm):
         for tr in trials:
             t, b, w = tr["ft/time_s"], tr["ft/depth_m"], tr["ft/wrench"]
             ok = ~np.isnan(w).all(axis=1) & (b >= MIN_DEPTH_M)
-            uhat = _model3_tip(w[ok, 1], w[ok, 3], b[ok], L, c, ei)
+            uhat = model3_tip(w[ok, 1], w[ok, 3], b[ok], L, c, ei)
             tref = tr["ref/tip/time_s"]
             uref = tr["ref/tip/deflection_m"]
             keep = (tref >= t[0]) & (tref <= t[-1])

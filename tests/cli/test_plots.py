@@ -10,18 +10,24 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from needlefuse.cli._plots import _on_grid, plot_tissue
-from needlefuse.cli._variants import get_variant
-from needlefuse.data import InsertionProtocol, Reference, simulate_log
+from needlefuse.cli._plots import plot_tissue
+from needlefuse.cli.evaluation import (
+    DEPTH_STEP_M,
+    depth_grid,
+    final_shape,
+    get_variant,
+    on_depth_grid,
+    tip_path,
+)
+from needlefuse.data import Reference
 
-SHORT = InsertionProtocol(final_depth_m=0.05, rest_before_s=0.2, rest_after_s=0.2)
 VARIANTS = ("model2", "model3", "kf-us")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def log():
-    return simulate_log("gelatin-160", n_trials=2, seed=1, protocol=SHORT)
+def log(short_log):
+    return short_log
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +110,6 @@ def test_depth_grid_uses_first_reach_and_bin_means():
     depth = np.array([0.0, 0.2, 0.9, 1.1, 1.9, 2.0, 2.0, 1.0, 1.5, 2.0]) * 1e-3
     value = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 99.0, 99.0, 99.0, 99.0])
     grid = np.array([0.0, 1.0, 2.0, 3.0]) * 1e-3
-    out = _on_grid(grid, depth, value)
+    out = on_depth_grid(grid, depth, value)
     np.testing.assert_allclose(out[:3], [0.5, 2.5, 4.5])  # means within +-0.5 mm bins
     assert np.isnan(out[3])  # never reached

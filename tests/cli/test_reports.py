@@ -10,29 +10,26 @@ from scipy import stats
 from typer.testing import CliRunner
 
 from needlefuse.cli import app
-from needlefuse.cli._evaluation import TrialErrors, _at_depth, _ttests
-from needlefuse.cli._identify import identify_logs
+from needlefuse.cli.evaluation import TrialErrors, identify_logs
+from needlefuse.cli.evaluation._evaluation import _at_depth, _ttests
 from needlefuse.data import (
     ExperimentLog,
     ForceTorqueStream,
-    InsertionProtocol,
     Reference,
     ShapeReference,
     TipReference,
     Trial,
-    simulate_log,
     write_log,
 )
 from needlefuse.model import LoadModel, Needle
 
 NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
-SHORT = InsertionProtocol(final_depth_m=0.05, rest_before_s=0.2, rest_after_s=0.2)
 
 
 @pytest.fixture(scope="module")
-def sim_log(tmp_path_factory) -> Path:
+def sim_log(tmp_path_factory, simulated_log) -> Path:
     p = tmp_path_factory.mktemp("rep") / "gel.h5"
-    write_log(simulate_log("gelatin-194", n_trials=3, seed=5, protocol=SHORT), p)
+    write_log(simulated_log("gelatin-194", 3, 5), p)
     return p
 
 
@@ -125,10 +122,8 @@ def test_evaluate_json_has_ttests_and_depths_option(sim_log):
     assert res.exit_code == 2
 
 
-def test_evaluate_jobs_gives_the_same_results(sim_log, tmp_path):
-    other = tmp_path / "other.h5"
-    write_log(simulate_log("gelatin-160", n_trials=2, seed=9, protocol=SHORT), other)
-    args = ["evaluate", str(sim_log), str(other), "--json", "--models", "model2,kf-us"]
+def test_evaluate_jobs_gives_the_same_results(sim_log, short_log_path):
+    args = ["evaluate", str(sim_log), str(short_log_path), "--json", "--models", "model2,kf-us"]
     serial = json.loads(CliRunner().invoke(app, args).stdout)
     parallel = json.loads(CliRunner().invoke(app, args + ["--jobs", "2"]).stdout)
     assert serial["results"] == parallel["results"]

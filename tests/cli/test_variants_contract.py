@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from needlefuse.cli import VARIANTS
+from needlefuse.cli.evaluation import VARIANTS
 from needlefuse.data import ForceTorqueStream, InsertionProtocol, Trial, simulate_log
 
 LOG = simulate_log("gelatin-160", n_trials=1, seed=4, protocol=InsertionProtocol(final_depth_m=0.05))

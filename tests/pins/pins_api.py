@@ -3,8 +3,7 @@ API move changes one import here and not the pins)."""
 
 from __future__ import annotations
 
-from needlefuse.cli import VARIANTS
-from needlefuse.cli._benchmark import benchmark_logs
+from needlefuse.cli.evaluation import VARIANTS, benchmark_logs
 from needlefuse.data import read_log
 
 

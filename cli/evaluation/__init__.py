@@ -1,0 +1,73 @@
+"""The evaluation library behind the ``needlefuse`` commands (no typer, no rich).
+
+* estimator variants by their spec names: :data:`VARIANTS`, :func:`get_variant`;
+* tip-path metrics and t-tests (Tables II-III): :func:`evaluate_logs`;
+* load-shape identification (Table I): :func:`identify_logs`;
+* the estimates file of ``needlefuse estimate``: :func:`write_results`;
+* the built-in synthetic benchmark, cached: :func:`benchmark_logs`;
+* the numbers behind the figures (Figs. 7-8): :func:`tip_path`, :func:`final_shape`.
+
+Examples
+--------
+>>> from needlefuse.cli.evaluation import VARIANTS, evaluate_logs
+>>> list(VARIANTS)
+['model1', 'model2', 'model3', 'kf', 'kf-us', 'kf-us-smoothed']
+"""
+
+from ._benchmark import BENCHMARK_SEED, benchmark_cached, benchmark_dir, benchmark_logs, cache_root
+from ._evaluation import (
+    DEFAULT_TTEST_DEPTHS_MM,
+    EvaluationReport,
+    LogSource,
+    TrialErrors,
+    evaluate_logs,
+    first_reach,
+    reference_tip_mask,
+    trial_errors,
+)
+from ._identify import IdentificationReport, identify_logs
+from ._plotdata import (
+    DEPTH_STEP_M,
+    FinalShape,
+    PlotRun,
+    TipPath,
+    depth_grid,
+    final_shape,
+    on_depth_grid,
+    tip_path,
+    variant_order,
+)
+from ._results import write_results
+from ._variants import VARIANTS, Variant, get_variant, variant_names
+
+__all__ = [
+    "BENCHMARK_SEED",
+    "DEFAULT_TTEST_DEPTHS_MM",
+    "DEPTH_STEP_M",
+    "EvaluationReport",
+    "FinalShape",
+    "IdentificationReport",
+    "LogSource",
+    "PlotRun",
+    "TipPath",
+    "TrialErrors",
+    "VARIANTS",
+    "Variant",
+    "benchmark_cached",
+    "benchmark_dir",
+    "benchmark_logs",
+    "cache_root",
+    "depth_grid",
+    "evaluate_logs",
+    "final_shape",
+    "first_reach",
+    "get_variant",
+    "identify_logs",
+    "on_depth_grid",
+    "reference_tip_mask",
+    "tip_path",
+    "trial_errors",
+    "variant_names",
+    "variant_order",
+    "write_results",
+]
