@@ -238,3 +238,80 @@ def test_internal_error_is_one_line_and_exit_1(good_log, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["needlefuse", "--debug", "evaluate", str(good_log)])
     with pytest.raises(RuntimeError, match="simulated bug"):
         app_mod.main()
+
+
+def test_evaluation_library_imports_without_typer_or_rich():
+    code = (
+        "import sys, needlefuse.cli, needlefuse.cli.evaluation; "
+        "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('typer', 'rich', 'click')); "
+        "assert not heavy, heavy; "
+        "assert 'needlefuse.cli._app' not in sys.modules; print('ok')"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+    import needlefuse.cli
+
+    assert needlefuse.cli.app is app  # loaded on first access
+
+
+def test_simulate_depth_beyond_the_needle_is_a_usage_error(runner, tmp_path):
+    res = runner.invoke(app, ["simulate", str(tmp_path / "out"), "--final-depth-mm", "500"])
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "500" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_simulate_depth_beyond_the_needle_real_process(tmp_path):
+    exe = Path(sys.executable).with_name("needlefuse")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "needlefuse.cli"]
+    res = subprocess.run(cmd + ["simulate", str(tmp_path / "out"), "--final-depth-mm", "500"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2
+    assert res.stdout == "" and len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+@pytest.mark.parametrize(
+    ("error", "code"),
+    [("ParameterError", 2), ("DataError", 3), ("NeedlefuseError", 3), ("UnidentifiableError", 3)],
+)
+def test_library_errors_map_to_exit_codes(good_log, runner, monkeypatch, error, code):
+    import needlefuse.cli.evaluation as ev
+    import needlefuse.model as model
+
+    def fail(*a, **k):
+        raise getattr(model, error)("bad thing\nsecond line")
+
+    monkeypatch.setattr(ev, "evaluate_logs", fail)
+    res = runner.invoke(app, ["evaluate", str(good_log)])
+    assert res.exit_code == code
+    assert res.stderr == "error: bad thing second line\n"
+
+
+def test_log_format_error_in_a_worker_is_exit_3(good_log, runner, tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_text("not hdf5")
+    res = runner.invoke(app, ["evaluate", str(good_log), str(bad), "--jobs", "2"])
+    assert res.exit_code == 3
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.h5" in lines[0]
+
+
+def test_evaluate_with_jobs_sends_paths_to_workers(good_log, monkeypatch):
+    """The worker function receives the path, not a pickled log."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    import needlefuse.cli.evaluation._evaluation as ev
+
+    sent = []
+    real_submit = ProcessPoolExecutor.submit
+
+    def spy(self, fn, *args, **kwargs):
+        sent.append(args[0])
+        return real_submit(self, fn, *args, **kwargs)
+
+    monkeypatch.setattr(ProcessPoolExecutor, "submit", spy)
+    report = ev.evaluate_logs([good_log, str(good_log)], ["model2"], jobs=2)
+    assert sent == [good_log, str(good_log)]
+    assert report.files == [str(good_log)] * 2
+    assert report.results[0]["n_trials"] == 4
