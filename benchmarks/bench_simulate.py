@@ -17,7 +17,8 @@ def main(repeat: int = 3) -> dict:
         logs = simulate_benchmark(seed=2016)
         best = min(best, time.perf_counter() - t0)
     n = sum(len(t.ft) for lg in logs.values() for t in lg.trials.values())
-    return {"trials": sum(len(lg.trials) for lg in logs.values()), "ft_samples": n, "best_s": best, "target_s": 30.0}
+    n_trials = sum(len(lg.trials) for lg in logs.values())
+    return {"trials": n_trials, "ft_samples": n, "best_s": best, "target_s": 30.0}
 
 
 if __name__ == "__main__":

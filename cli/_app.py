@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, List, Optional  # noqa: UP035 - typer needs typing.List/Optional on 3.11 here
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -104,7 +104,7 @@ def _progress(description: str) -> Iterator[Callable[[int, int], None] | None]:
         yield update
 
 
-def _split_csv(values: Optional[List[str]]) -> list[str]:
+def _split_csv(values: list[str] | None) -> list[str]:
     out: list[str] = []
     for v in values or []:
         out.extend(x.strip() for x in v.split(",") if x.strip())
@@ -132,13 +132,17 @@ def _main(
 @app.command()
 def simulate(
     out_dir: Path = typer.Argument(..., help="Folder for the logs (created if missing)."),
-    tissue: Optional[List[str]] = typer.Option(
+    tissue: list[str] | None = typer.Option(
         None, "--tissue", "-t", help="Tissue preset (repeatable). Default: all presets."
     ),
     trials: int = typer.Option(6, "--trials", min=1, help="Trials per tissue."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same logs)."),
-    us_rate_hz: float = typer.Option(20.0, "--us-rate", min=0.0, help="Ultrasound detection rate, Hz (0: none)."),
-    final_depth_mm: float = typer.Option(140.0, "--final-depth-mm", min=1.0, help="Final insertion depth, mm."),
+    us_rate_hz: float = typer.Option(
+        20.0, "--us-rate", min=0.0, help="Ultrasound detection rate, Hz (0: none)."
+    ),
+    final_depth_mm: float = typer.Option(
+        140.0, "--final-depth-mm", min=1.0, help="Final insertion depth, mm (less than the needle's 190 mm)."
+    ),
     force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
 ) -> None:
     """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5."""
@@ -184,7 +188,7 @@ def simulate(
 
 @app.command()
 def check(
-    logs: List[Path] = typer.Argument(..., help="Log files to validate."),
+    logs: list[Path] = typer.Argument(..., help="Log files to validate."),
 ) -> None:
     """Validate logs against format 1.x: exit 0 if all are valid, else 3 (one line per bad file)."""
     from needlefuse.data import LogFormatError, read_log
@@ -222,7 +226,7 @@ def _emit(report: Any, as_json: bool, tables: list[Any]) -> None:
         out.print(table)
 
 
-def _resolve_models(models: Optional[List[str]], default: list[str]) -> list[str]:
+def _resolve_models(models: list[str] | None, default: list[str]) -> list[str]:
     from .evaluation import VARIANTS
 
     names = _split_csv(models) or default
@@ -253,14 +257,14 @@ def _default_logs() -> list[Path]:
 
 @app.command()
 def evaluate(
-    logs: Optional[List[Path]] = typer.Argument(
+    logs: list[Path] | None = typer.Argument(
         None, help="Logs to evaluate. Default: the built-in synthetic benchmark (18 trials)."
     ),
-    models: Optional[List[str]] = typer.Option(
+    models: list[str] | None = typer.Option(
         None, "--models", "-m", help="Comma-separated variants (default: model1,model2,model3)."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print the JSON report (evaluation.md) only."),
-    depths: Optional[str] = typer.Option(
+    depths: str | None = typer.Option(
         None, "--depths", help="Comma-separated t-test depths in mm (default 34.5,69,103.5,138)."
     ),
     jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Files in parallel (worker processes)."),
@@ -295,7 +299,7 @@ def evaluate(
 
 @app.command()
 def identify(
-    logs: Optional[List[Path]] = typer.Argument(
+    logs: list[Path] | None = typer.Argument(
         None, help="Logs with reference shapes. Default: the built-in synthetic benchmark."
     ),
     max_order: int = typer.Option(2, "--max-order", min=0, max=8, help="Highest load polynomial order."),
@@ -323,8 +327,10 @@ def _check_output(path: Path, force: bool) -> None:
 
 @app.command()
 def estimate(
-    logs: List[Path] = typer.Argument(..., help="Logs to run the estimator on."),
-    model: str = typer.Option(..., "--model", "-m", help="The variant (model1, model2, model3, kf, kf-us, kf-us-smoothed)."),
+    logs: list[Path] = typer.Argument(..., help="Logs to run the estimator on."),
+    model: str = typer.Option(
+        ..., "--model", "-m", help="The variant (model1, model2, model3, kf, kf-us, kf-us-smoothed)."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Results file (HDF5, layout in docs/cli.md)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
 ) -> None:
@@ -352,9 +358,9 @@ def estimate(
 
 @app.command()
 def plot(
-    logs: Optional[List[Path]] = typer.Argument(None, help="Logs. Default: the built-in synthetic benchmark."),
+    logs: list[Path] | None = typer.Argument(None, help="Logs. Default: the built-in synthetic benchmark."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for the figures (created if missing)."),
-    models: Optional[List[str]] = typer.Option(
+    models: list[str] | None = typer.Option(
         None, "--models", "-m", help="Comma-separated variants (default: model1,model2,model3)."
     ),
 ) -> None:

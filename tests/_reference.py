@@ -48,7 +48,7 @@ def model3_tip(fy, mx, b, L, c, ei):
 
 
 def tip_models(fy, mx, b, L, c, ei) -> dict:
-    """Tip deflection of the paper's Models 1-3 from the sensor's ``F_y``, ``M_x`` (textbook superposition)."""
+    """Tip deflection of the paper's Models 1-3 from the sensor's ``F_y``, ``M_x`` (superposition)."""
     fb = fy
     mb = mx + c * fy
     a = L - b

@@ -1,6 +1,7 @@
 """The package layout of the design: one namespaced package, layers pointing one way."""
 
 import ast
+import os
 import shutil
 import subprocess
 import sys
@@ -41,26 +42,39 @@ def test_layers_point_one_way(layer):
         assert used <= LAYERS[layer], f"{f.relative_to(ROOT)} imports {sorted(used - LAYERS[layer])}"
 
 
-def test_installed_package_is_namespaced():
-    import needlefuse.cli
-    import needlefuse.data
-    import needlefuse.fusion
-    import needlefuse.model
+_NAMESPACED = """
+import importlib, importlib.util, sys
+for sub in ("model", "data", "fusion", "cli", "cli.evaluation"):
+    mod = importlib.import_module("needlefuse." + sub)
+    assert mod.__all__, mod.__name__
+    for name in mod.__all__:
+        assert hasattr(mod, name), f"{mod.__name__}.{name}"
+for bare in ("model", "data", "fusion", "cli"):
+    assert importlib.util.find_spec(bare) is None, f"a top-level {bare!r} is importable"
+print("ok")
+"""
 
-    for mod in (needlefuse.model, needlefuse.data, needlefuse.fusion, needlefuse.cli):
-        assert mod.__all__, mod.__name__
-        for name in mod.__all__:
-            assert hasattr(mod, name), f"{mod.__name__}.{name}"
-    import importlib.util
 
-    assert importlib.util.find_spec("model") is None or "needlefuse" not in str(importlib.util.find_spec("model").origin)
+def test_installed_package_is_namespaced(tmp_path):
+    """Only ``needlefuse.*`` is importable, whatever the clone folder is called.
+
+    Run with ``-P`` from an empty folder, so neither the repository root nor
+    the current folder is on ``sys.path`` (a clone named ``needlefuse`` would
+    otherwise expose its ``model/`` folder as a top-level package).
+    """
+    proc = subprocess.run(
+        [sys.executable, "-P", "-c", _NAMESPACED], cwd=tmp_path, capture_output=True, text=True,
+        timeout=120, env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
 
 
 def test_wheel_holds_only_the_needlefuse_package(tmp_path):
     pytest.importorskip("setuptools")
     pytest.importorskip("wheel")
     src = tmp_path / "src"
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", ".venv*"))
+    ignore = shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", ".venv*")
+    shutil.copytree(ROOT, src, ignore=ignore)
     out = tmp_path / "wheel"
     proc = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation",
@@ -74,4 +88,10 @@ def test_wheel_holds_only_the_needlefuse_package(tmp_path):
     assert tops == {"needlefuse", next(t for t in tops if t.endswith(".dist-info"))}
     for sub in ("model", "data", "fusion", "cli"):
         assert f"needlefuse/{sub}/__init__.py" in names
+        assert f"needlefuse/{sub}/py.typed" in names  # PEP 561: typed packages
+    assert "needlefuse/cli/evaluation/__init__.py" in names
     assert not any(n.startswith("needlefuse/__init__") for n in names)  # a namespace package
+    assert not any(n.startswith(("needlefuse/tests", "tests/", "benchmarks/")) for n in names)
+    licenses = [n for n in names if n.endswith("/LICENSE") and ".dist-info/" in n]
+    assert licenses, "LICENSE not shipped in the wheel's metadata"
+    assert "MIT License" in zipfile.ZipFile(wheel).read(licenses[0]).decode()

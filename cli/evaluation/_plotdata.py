@@ -336,7 +336,8 @@ def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: i
         depth = float(finite[-1]) if finite.size else 0.0
     entry = L - depth
     e0 = max(entry, 0.0)
-    z = np.unique(np.concatenate([np.linspace(0.0, L, n_points), [e0], np.nextafter(e0, L, dtype=float)[None]]))
+    just_inside = np.nextafter(e0, L, dtype=float)[None]
+    z = np.unique(np.concatenate([np.linspace(0.0, L, n_points), [e0], just_inside]))
 
     shapes: dict[str, NDArray] = {}
     loads: dict[str, NDArray] = {}

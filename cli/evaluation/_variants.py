@@ -10,8 +10,8 @@ of :data:`VARIANTS`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from needlefuse.data import Trial
 from needlefuse.fusion import VARIANT_CONFIGS, filter_insertion

@@ -2,7 +2,6 @@
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -194,7 +193,8 @@ def test_real_subprocess_console_script(good_log, tmp_path):
     """One real process: the installed entry point, exit code and streams."""
     exe = Path(sys.executable).with_name("needlefuse")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "needlefuse.cli"]
-    ok = subprocess.run(cmd + ["evaluate", str(good_log), "--json"], capture_output=True, text=True, timeout=300)
+    ok = subprocess.run(cmd + ["evaluate", str(good_log), "--json"], capture_output=True, text=True,
+                        timeout=300)
     assert ok.returncode == 0, ok.stderr
     assert json.loads(ok.stdout)["results"]
     bad = tmp_path / "bad.h5"

@@ -22,7 +22,7 @@ def _reference_mae(path):
     pooled = {}
     with h5py.File(path, "r") as f:
         L, c, ei = read_needle(f)
-        for name, tr in f["trials"].items():
+        for tr in f["trials"].values():
             tissue = text(tr.attrs["tissue"])
             t = tr["ft/time_s"][...]
             b = tr["ft/depth_m"][...]

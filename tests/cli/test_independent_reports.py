@@ -66,7 +66,8 @@ def _basis(z, b, L, ei, order, tip_load):
     for i in range(order + 1):
         d1 = b / (i + 1)  # d1 per unit q_i
         d2 = b**2 / ((i + 1) * (i + 2))  # d2 per unit q_i
-        col = za ** (i + 4) / (b**i * prod(i + j for j in range(1, 5))) - d1 / 6 * z**3 - 0.5 * (d2 - d1 * L) * z**2
+        col = (za ** (i + 4) / (b**i * prod(i + j for j in range(1, 5)))
+               - d1 / 6 * z**3 - 0.5 * (d2 - d1 * L) * z**2)
         cols.append(col / ei)
     if tip_load:
         cols.append(z**2 * (3 * L - z) / 6 / ei)
@@ -216,7 +217,8 @@ def _check_identify(paths, max_order=2):
 
 def _check_ttests(paths, depths_mm=DEPTHS_MM):
     rep = _run(
-        ["evaluate", *map(str, paths), "--models", "model3", "--json", "--depths", ",".join(f"{d:g}" for d in depths_mm)]
+        ["evaluate", *map(str, paths), "--models", "model3", "--json",
+         "--depths", ",".join(f"{d:g}" for d in depths_mm)]
     )
     assert rep["report"] == "needlefuse-evaluation" and rep["version"] == 1
     want = _ref_ttests(paths, depths_mm)
@@ -242,7 +244,8 @@ def _check_ttests(paths, depths_mm=DEPTHS_MM):
 
 
 def _renamed(log, prefix):
-    return {f"{prefix}{i + 1}": dataclasses.replace(tr, name=f"{prefix}{i + 1}") for i, tr in enumerate(log.trials.values())}
+    return {f"{prefix}{i + 1}": dataclasses.replace(tr, name=f"{prefix}{i + 1}")
+            for i, tr in enumerate(log.trials.values())}
 
 
 @pytest.fixture(scope="module")

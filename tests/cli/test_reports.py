@@ -45,7 +45,8 @@ def _shape_trial(name, p_true, depth, noise=0.0, seed=0):
     us = np.full((2, 14), np.nan)
     zs[1, :12], us[1, :12] = z, u
     zs[0, :3], us[0, :3] = z[:3], 0.0  # an earlier snapshot that must be ignored
-    ref = Reference("synthetic", TipReference(t, np.zeros(t.size)), ShapeReference(np.array([0.5, 1.0]), zs, us))
+    ref = Reference("synthetic", TipReference(t, np.zeros(t.size)),
+                    ShapeReference(np.array([0.5, 1.0]), zs, us))
     return Trial(name, "synthetic", ft, reference=ref)
 
 
@@ -113,7 +114,9 @@ def test_ttests_match_scipy_on_hand_built_trials():
 
 
 def test_evaluate_json_has_ttests_and_depths_option(sim_log):
-    res = CliRunner().invoke(app, ["evaluate", str(sim_log), "--json", "--models", "model3", "--depths", "20,40"])
+    res = CliRunner().invoke(
+        app, ["evaluate", str(sim_log), "--json", "--models", "model3", "--depths", "20,40"]
+    )
     assert res.exit_code == 0, res.stderr
     rep = json.loads(res.stdout)
     assert [t["depth_mm"] for t in rep["ttests"]] == [20.0, 40.0]
