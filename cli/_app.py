@@ -278,7 +278,7 @@ def evaluate(
     from .evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
 
     names = _resolve_models(models, ["model1", "model2", "model3"])
-    depths_mm = DEFAULT_TTEST_DEPTHS_MM
+    depths_mm: tuple[float, ...] = DEFAULT_TTEST_DEPTHS_MM
     if depths:
         try:
             depths_mm = tuple(float(x) for x in depths.split(",") if x.strip())

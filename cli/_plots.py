@@ -24,6 +24,7 @@ import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib as mpl
 import numpy as np
@@ -64,7 +65,7 @@ _PALETTE = (
 )
 _MEASURED = "black"
 
-_STYLE = {
+_STYLE: dict[Any, Any] = {  # rcParams keys (matplotlib types them as literals)
     "font.size": 11,
     "axes.titlesize": 12,
     "axes.labelsize": 11,

@@ -89,7 +89,7 @@ def identification_table(report: IdentificationReport) -> Table:
         last_tip = tip
         cells = [str(order), "yes" if tip else "no"]
         for tissue in tissues:
-            r = by_t.get(tissue)
-            cells += [_fmt(r["mae_mm"]) if r else "–", _fmt(r["std_mm"]) if r else "–"]
+            cell = by_t.get(tissue)
+            cells += [_fmt(cell["mae_mm"]) if cell else "–", _fmt(cell["std_mm"]) if cell else "–"]
         t.add_row(*cells)
     return t

@@ -21,6 +21,7 @@ from needlefuse.data import ExperimentLog, Trial
 from needlefuse.model import Needle, PointLoad, TrialEstimate
 
 from ._evaluation import first_reach, reference_tip_mask
+from ._variants import series
 
 __all__ = [
     "DEPTH_STEP_M",
@@ -246,8 +247,8 @@ def _sample_at(est: TrialEstimate, t_s: float | None) -> int | None:
 
 def _point_loads(est: TrialEstimate, needle: Needle, i: int) -> list[tuple[str, float, float]]:
     """(kind, position z [m], value [N]) of each point load of the estimate at sample ``i``."""
-    out = []
-    b = float(est.depth_m[i])
+    out: list[tuple[str, float, float]] = []
+    b = float(series(est)[1][i])
     for k, comp in enumerate(est.load_model.components):
         if isinstance(comp, PointLoad):
             z = float(np.asarray(comp.position(needle.length_m, np.asarray(b))))
@@ -330,7 +331,7 @@ def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: i
         depth = float(np.interp(t_snap, ft_t, ft_d))
     elif picks:
         first = next(iter(picks))
-        depth = float(ests[first].depth_m[picks[first]])
+        depth = float(series(ests[first])[1][picks[first]])
     else:
         finite = ft_d[np.isfinite(ft_d)]
         depth = float(finite[-1]) if finite.size else 0.0
@@ -346,7 +347,7 @@ def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: i
         est = ests[name]
         shapes[name] = est.shape_at(needle, i, z)
         if any(not isinstance(c, PointLoad) for c in est.load_model.components):
-            loads[name] = est.load_model.load_density(est.params[i], needle, est.depth_m[i], z)
+            loads[name] = est.load_model.load_density(est.params[i], needle, series(est)[1][i], z)
         points.extend((name, kind, zp, f) for kind, zp, f in _point_loads(est, needle, i))
     return FinalShape(
         trial=trial.name,

@@ -29,7 +29,7 @@ import numpy as np
 from needlefuse.data import ExperimentLog, Trial, atomic_output
 from needlefuse.model import TrialEstimate
 
-from ._variants import Variant
+from ._variants import Variant, series
 
 __all__ = ["FORMAT", "write_results", "SHAPE_POINTS"]
 
@@ -73,14 +73,15 @@ def write_results(
         f.attrs["needlefuse_version"] = _version()
         trials = f.create_group("trials")
         for k, (log, trial, est) in enumerate(runs):
+            time_s, depth_m = series(est)
             g = trials.create_group(str(k))
             g.attrs["file"] = str(log.path)
             g.attrs["trial"] = trial.name
             g.attrs["tissue"] = trial.tissue
             g.attrs["parameter_names"] = list(est.load_model.parameter_names)
             g.attrs["parameter_units"] = list(est.load_model.parameter_units)
-            _dataset(g, "time_s", est.time_s, "s")
-            _dataset(g, "depth_m", est.depth_m, "m")
+            _dataset(g, "time_s", time_s, "s")
+            _dataset(g, "depth_m", depth_m, "m")
             _dataset(g, "tip_m", est.tip_m, "m")
             if est.tip_sigma_m is not None:
                 _dataset(g, "tip_sigma_m", est.tip_sigma_m, "m")
@@ -96,5 +97,5 @@ def write_results(
                 shape.attrs["depth_m"] = np.nan
             else:
                 _dataset(shape, "deflection_m", est.shape_at(log.needle, last, z), "m")
-                shape.attrs["time_s"] = float(est.time_s[last])
-                shape.attrs["depth_m"] = float(est.depth_m[last])
+                shape.attrs["time_s"] = float(time_s[last])
+                shape.attrs["depth_m"] = float(depth_m[last])

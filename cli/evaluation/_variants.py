@@ -13,6 +13,8 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from numpy.typing import NDArray
+
 from needlefuse.data import Trial
 from needlefuse.fusion import VARIANT_CONFIGS, filter_insertion
 from needlefuse.model import (
@@ -99,6 +101,13 @@ VARIANTS.update(
         ),
     }
 )
+
+
+def series(est: TrialEstimate) -> tuple[NDArray, NDArray]:
+    """``(time_s, depth_m)`` of a variant's estimate (every variant fills both)."""
+    if est.time_s is None or est.depth_m is None:
+        raise ParameterError("the estimate has no time_s/depth_m series (not a variant's output)")
+    return est.time_s, est.depth_m
 
 
 def variant_names() -> list[str]:
