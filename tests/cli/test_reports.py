@@ -10,29 +10,26 @@ from scipy import stats
 from typer.testing import CliRunner
 
 from needlefuse.cli import app
-from needlefuse.cli._evaluation import TrialErrors, _at_depth, _ttests
-from needlefuse.cli._identify import identify_logs
+from needlefuse.cli.evaluation import TrialErrors, identify_logs
+from needlefuse.cli.evaluation._evaluation import _at_depth, _ttests
 from needlefuse.data import (
     ExperimentLog,
     ForceTorqueStream,
-    InsertionProtocol,
     Reference,
     ShapeReference,
     TipReference,
     Trial,
-    simulate_log,
     write_log,
 )
 from needlefuse.model import LoadModel, Needle
 
 NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
-SHORT = InsertionProtocol(final_depth_m=0.05, rest_before_s=0.2, rest_after_s=0.2)
 
 
 @pytest.fixture(scope="module")
-def sim_log(tmp_path_factory) -> Path:
+def sim_log(tmp_path_factory, simulated_log) -> Path:
     p = tmp_path_factory.mktemp("rep") / "gel.h5"
-    write_log(simulate_log("gelatin-194", n_trials=3, seed=5, protocol=SHORT), p)
+    write_log(simulated_log("gelatin-194", 3, 5), p)
     return p
 
 
@@ -48,7 +45,8 @@ def _shape_trial(name, p_true, depth, noise=0.0, seed=0):
     us = np.full((2, 14), np.nan)
     zs[1, :12], us[1, :12] = z, u
     zs[0, :3], us[0, :3] = z[:3], 0.0  # an earlier snapshot that must be ignored
-    ref = Reference("synthetic", TipReference(t, np.zeros(t.size)), ShapeReference(np.array([0.5, 1.0]), zs, us))
+    ref = Reference("synthetic", TipReference(t, np.zeros(t.size)),
+                    ShapeReference(np.array([0.5, 1.0]), zs, us))
     return Trial(name, "synthetic", ft, reference=ref)
 
 
@@ -116,7 +114,9 @@ def test_ttests_match_scipy_on_hand_built_trials():
 
 
 def test_evaluate_json_has_ttests_and_depths_option(sim_log):
-    res = CliRunner().invoke(app, ["evaluate", str(sim_log), "--json", "--models", "model3", "--depths", "20,40"])
+    res = CliRunner().invoke(
+        app, ["evaluate", str(sim_log), "--json", "--models", "model3", "--depths", "20,40"]
+    )
     assert res.exit_code == 0, res.stderr
     rep = json.loads(res.stdout)
     assert [t["depth_mm"] for t in rep["ttests"]] == [20.0, 40.0]
@@ -125,10 +125,8 @@ def test_evaluate_json_has_ttests_and_depths_option(sim_log):
     assert res.exit_code == 2
 
 
-def test_evaluate_jobs_gives_the_same_results(sim_log, tmp_path):
-    other = tmp_path / "other.h5"
-    write_log(simulate_log("gelatin-160", n_trials=2, seed=9, protocol=SHORT), other)
-    args = ["evaluate", str(sim_log), str(other), "--json", "--models", "model2,kf-us"]
+def test_evaluate_jobs_gives_the_same_results(sim_log, short_log_path):
+    args = ["evaluate", str(sim_log), str(short_log_path), "--json", "--models", "model2,kf-us"]
     serial = json.loads(CliRunner().invoke(app, args).stdout)
     parallel = json.loads(CliRunner().invoke(app, args + ["--jobs", "2"]).stdout)
     assert serial["results"] == parallel["results"]

@@ -10,8 +10,10 @@ of :data:`VARIANTS`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
+
+from numpy.typing import NDArray
 
 from needlefuse.data import Trial
 from needlefuse.fusion import VARIANT_CONFIGS, filter_insertion
@@ -19,11 +21,12 @@ from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
     Needle,
+    ParameterError,
     TrialEstimate,
     base_loads,
 )
 
-__all__ = ["TrialEstimate", "Variant", "VARIANTS", "get_variant", "variant_names"]
+__all__ = ["VARIANTS", "Variant", "get_variant", "variant_names"]
 
 
 @dataclass(frozen=True)
@@ -100,14 +103,34 @@ VARIANTS.update(
 )
 
 
+def series(est: TrialEstimate) -> tuple[NDArray, NDArray]:
+    """``(time_s, depth_m)`` of a variant's estimate (every variant fills both)."""
+    if est.time_s is None or est.depth_m is None:
+        raise ParameterError("the estimate has no time_s/depth_m series (not a variant's output)")
+    return est.time_s, est.depth_m
+
+
 def variant_names() -> list[str]:
+    """Names of every variant, in the order of :data:`VARIANTS`."""
     return list(VARIANTS)
 
 
 def get_variant(name: str) -> Variant:
+    """The variant called ``name``.
+
+    Raises
+    ------
+    ParameterError
+        For an unknown name (the message lists the known ones).
+
+    Examples
+    --------
+    >>> get_variant("kf-us").uses_ultrasound
+    True
+    """
     try:
         return VARIANTS[name]
     except KeyError:
-        raise ValueError(
+        raise ParameterError(
             f"unknown estimator variant {name!r}; expected one of {', '.join(VARIANTS)}"
         ) from None

@@ -18,17 +18,18 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 import h5py
 import numpy as np
 
-from needlefuse.data import ExperimentLog, Trial
+from needlefuse.data import ExperimentLog, Trial, atomic_output
+from needlefuse.model import TrialEstimate
 
-from needlefuse.data import atomic_output
-from ._variants import TrialEstimate, Variant
+from ._variants import Variant, series
 
 __all__ = ["FORMAT", "write_results", "SHAPE_POINTS"]
 
@@ -43,7 +44,7 @@ def _version() -> str:
         return "unknown"
 
 
-def _dataset(group: h5py.Group, name: str, data, unit: str) -> None:
+def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> None:
     ds = group.create_dataset(name, data=np.asarray(data, dtype=float))
     ds.attrs["unit"] = unit
 
@@ -53,7 +54,17 @@ def write_results(
     variant: Variant,
     runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate]],
 ) -> None:
-    """Write the estimates atomically (temporary file in the same folder, then rename)."""
+    """Write the estimates file atomically (:func:`needlefuse.data.atomic_output`).
+
+    Parameters
+    ----------
+    path : Path
+        The results file (replaced only once complete).
+    variant : Variant
+        The variant that made the estimates.
+    runs : sequence of (ExperimentLog, Trial, TrialEstimate)
+        One entry per trial, in output order.
+    """
     with atomic_output(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["format"] = FORMAT
         f.attrs["format_version"] = "1.0"
@@ -62,14 +73,15 @@ def write_results(
         f.attrs["needlefuse_version"] = _version()
         trials = f.create_group("trials")
         for k, (log, trial, est) in enumerate(runs):
+            time_s, depth_m = series(est)
             g = trials.create_group(str(k))
             g.attrs["file"] = str(log.path)
             g.attrs["trial"] = trial.name
             g.attrs["tissue"] = trial.tissue
             g.attrs["parameter_names"] = list(est.load_model.parameter_names)
             g.attrs["parameter_units"] = list(est.load_model.parameter_units)
-            _dataset(g, "time_s", est.time_s, "s")
-            _dataset(g, "depth_m", est.depth_m, "m")
+            _dataset(g, "time_s", time_s, "s")
+            _dataset(g, "depth_m", depth_m, "m")
             _dataset(g, "tip_m", est.tip_m, "m")
             if est.tip_sigma_m is not None:
                 _dataset(g, "tip_sigma_m", est.tip_sigma_m, "m")
@@ -85,5 +97,5 @@ def write_results(
                 shape.attrs["depth_m"] = np.nan
             else:
                 _dataset(shape, "deflection_m", est.shape_at(log.needle, last, z), "m")
-                shape.attrs["time_s"] = float(est.time_s[last])
-                shape.attrs["depth_m"] = float(est.depth_m[last])
+                shape.attrs["time_s"] = float(time_s[last])
+                shape.attrs["depth_m"] = float(depth_m[last])
