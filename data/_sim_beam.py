@@ -10,8 +10,8 @@ sensors; :mod:`._sim_insertion` drives it through an insertion.  See
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray

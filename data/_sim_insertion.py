@@ -20,8 +20,8 @@ moments about the sensor centre a distance ``c`` behind the clamp tip:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray

@@ -10,8 +10,8 @@ settings leaves the others' data unchanged.  The error models are those of
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -100,7 +100,7 @@ class SensorModel:
                 check_range(f.name, value, 0.0)
 
     @classmethod
-    def noiseless(cls, **overrides) -> "SensorModel":
+    def noiseless(cls, **overrides) -> SensorModel:
         """All noise, drift, drops, outliers and latency jitter off."""
         base = dict(
             ft_noise_force_n=0.0, ft_noise_fz_n=0.0, ft_noise_moment_nm=0.0,
@@ -154,7 +154,9 @@ class SensedTruth:
     deflection: DeflectionField
 
 
-def force_torque_stream(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> ForceTorqueStream:
+def force_torque_stream(
+    sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth
+) -> ForceTorqueStream:
     """The F/T stream: the true wrench plus white noise, bias drift and dropped rows.
 
     ``rng`` is the F/T sensor's own generator; the depth is logged exactly.

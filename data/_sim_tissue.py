@@ -79,7 +79,7 @@ class TissuePreset:
             raise ParameterError("layers: a tissue preset needs at least one layer")
         object.__setattr__(self, "layers", tuple(self.layers))
 
-    def realize(self, rng: np.random.Generator, *, max_depth_m: float = 0.25) -> "TissueRealization":
+    def realize(self, rng: np.random.Generator, *, max_depth_m: float = 0.25) -> TissueRealization:
         """Draw one trial location: layer thicknesses, moduli, random field, bevel."""
         grid = np.linspace(0.0, max_depth_m, int(round(max_depth_m / 1e-4)) + 1)
         bounds = []

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 from numpy.typing import NDArray
 
 from needlefuse.model import DataError, ForceTorqueStream, Needle, UltrasoundStream

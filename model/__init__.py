@@ -4,6 +4,7 @@ Pure numpy; imports no other needlefuse layer.
 """
 
 from ._errors import DataError, NeedlefuseError, ParameterError, UnidentifiableError
+from ._estimate import TrialEstimate
 from ._estimators import (
     MIN_DEPTH_M,
     PAPER_MODELS,
@@ -11,7 +12,6 @@ from ._estimators import (
     base_loads,
     paper_load_model,
 )
-from ._estimate import TrialEstimate
 from ._loads import LoadComponent, LoadModel, PointLoad, PolynomialLoad
 from ._needle import Needle
 from ._streams import ForceTorqueStream, UltrasoundStream

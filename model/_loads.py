@@ -212,7 +212,7 @@ class LoadModel:
         object.__setattr__(self, "components", comps)
 
     @classmethod
-    def polynomial(cls, order: int, *, tip_load: bool = False) -> "LoadModel":
+    def polynomial(cls, order: int, *, tip_load: bool = False) -> LoadModel:
         """Distributed load of polynomial ``order`` (eq. 3), optionally plus the tip load."""
         if isinstance(order, bool) or int(order) != order or order < 0:
             raise ValueError(f"load order must be an integer >= 0, got {order!r}")

@@ -80,7 +80,7 @@ class Needle:
         inner_diameter_m: float,
         youngs_modulus_pa: float,
         clamp_offset_m: float = 0.0,
-    ) -> "Needle":
+    ) -> Needle:
         """A hollow round needle of the given geometry and Young's modulus."""
         return cls(
             length_m=length_m,

@@ -15,7 +15,6 @@ from needlefuse.data._sim_tissue import TISSUES, TissuePreset, resolve_tissue
 from needlefuse.model import ParameterError
 
 
-
 def _rng(i: int = 0) -> np.random.Generator:
     return np.random.default_rng(1000 + i)
 

@@ -162,7 +162,8 @@ def test_base_loads_are_total_load_and_minus_moment_about_clamp_tip():
 
 
 @pytest.mark.parametrize(
-    "component", [PolynomialLoad(0), PolynomialLoad(1), PolynomialLoad(3), PointLoad("tip"), PointLoad("centroid")]
+    "component",
+    [PolynomialLoad(0), PolynomialLoad(1), PolynomialLoad(3), PointLoad("tip"), PointLoad("centroid")],
 )
 def test_boundary_conditions(component):
     model = LoadModel((component,))
@@ -221,5 +222,8 @@ def test_invalid_models():
 def test_tip_map_is_the_shape_map_at_the_tip(model):
     b = np.linspace(0.0, L, 11)
     np.testing.assert_allclose(
-        model.tip_map(NEEDLE, b), model.shape_map(NEEDLE, b, np.full((11, 1), L))[:, 0], rtol=1e-12, atol=1e-18
+        model.tip_map(NEEDLE, b),
+        model.shape_map(NEEDLE, b, np.full((11, 1), L))[:, 0],
+        rtol=1e-12,
+        atol=1e-18,
     )

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from make_pins import HERE, compute, fixture_log_path
 from pins_api import benchmark_logs_read
+
 from needlefuse.data import read_log
 
 RTOL = 1e-9
