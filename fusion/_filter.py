@@ -6,6 +6,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from needlefuse.model import (
+    DataError,
     ForceTorqueStream,
     LoadModel,
     Needle,
@@ -18,12 +19,56 @@ from ._config import FilterConfig
 
 __all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
 
-DET_NOT_ARRIVED, DET_PENDING, DET_USED, DET_TOO_LATE = 0, 1, 2, 3
+
+
+def f64(a: ArrayLike) -> NDArray:
+    """A writable C-contiguous float64 copy (one numba specialisation per kernel)."""
+    return np.array(a, dtype=np.float64, order="C", copy=True)
+
+
+def i64(a: ArrayLike) -> NDArray:
+    """A writable C-contiguous int64 copy."""
+    return np.array(a, dtype=np.int64, order="C", copy=True)
 
 
 def load_model_of(config: FilterConfig) -> LoadModel:
     """The load model whose magnitudes are the filter's first states."""
     return LoadModel.polynomial(config.order, tip_load=config.tip_load)
+
+
+def consts_of(needle: Needle, config: FilterConfig) -> K.Consts:
+    """The kernels' constants: needle, state layout (columns), tuning, prior, noise."""
+    kinds = [K.COL_POLY] * (config.order + 1)
+    powers = list(range(config.order + 1))
+    if config.tip_load:
+        kinds.append(K.COL_TIP)
+        powers.append(0)
+    if config.bias_states:
+        kinds += [K.COL_BIAS_FY, K.COL_BIAS_MX]
+        powers += [0, 0]
+    x0, p0 = config.prior()
+    return K.Consts(
+        length_m=float(needle.length_m),
+        ei_nm2=float(needle.flexural_rigidity_nm2),
+        clamp_m=float(needle.clamp_offset_m),
+        col_kind=i64(kinds),
+        col_power=i64(powers),
+        qdiag=f64(config.process_noise()),
+        x0=f64(x0),
+        p0=f64(p0),
+        gate_chi2=float(config.gate_chi2),
+        history_s=float(config.history_s),
+    )
+
+
+def work_of(consts: K.Consts, n_samples: int) -> K.Work:
+    """Filter state at the prior, buffers for ``n_samples`` steps, scratch rows."""
+    n = consts.x0.shape[0]
+    return K.Work(
+        x=consts.x0.copy(), p=consts.p0.copy(),
+        pre_x=np.zeros((n_samples, n)), pre_p=np.zeros((n_samples, n, n)),
+        h_fy=np.zeros(n), h_mx=np.zeros(n), ph=np.zeros(n), row=np.zeros(n),
+    )
 
 
 def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[float, float]:
@@ -43,13 +88,10 @@ def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[fl
     return out[0], out[1]
 
 
-def _ft_arrays(time_s, depth_m, wrench, config: FilterConfig):
-    t = np.ascontiguousarray(time_s, dtype=float)
-    b = np.ascontiguousarray(depth_m, dtype=float)
-    w = np.asarray(wrench, dtype=float)
+def _ft_samples(t: NDArray, b: NDArray, w: NDArray, config: FilterConfig) -> K.Samples:
     valid = np.isfinite(w).all(axis=1)
-    fy = np.ascontiguousarray(w[:, 1])
-    mx = np.ascontiguousarray(w[:, 3])
+    fy = f64(w[:, 1])
+    mx = f64(w[:, 3])
     vi = np.flatnonzero(valid)
     dspan = np.zeros(t.shape)
     tspan = np.zeros(t.shape)
@@ -64,7 +106,51 @@ def _ft_arrays(time_s, depth_m, wrench, config: FilterConfig):
         rf, rm = measure_ft_noise(fy[first], mx[first], config)
         r_fy[vi[w_n:]] = rf
         r_mx[vi[w_n:]] = rm
-    return t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx
+    return K.Samples(t, b, fy, mx, np.ascontiguousarray(valid), np.ascontiguousarray(update),
+                     dspan, tspan, r_fy, r_mx)
+
+
+def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray, NDArray]:
+    """The force/torque arrays as float64 copies, or a DataError naming the field."""
+    w = np.asarray(ft.wrench, dtype=float)
+    if w.ndim != 2 or w.shape[1] != 6:
+        raise DataError(f"ft.wrench must have shape (N, 6), got {w.shape}")
+    n = w.shape[0]
+    t = np.asarray(ft.time_s, dtype=float)
+    b = np.asarray(ft.depth_m, dtype=float)
+    for name, a in (("ft.time_s", t), ("ft.depth_m", b)):
+        if a.shape != (n,):
+            raise DataError(f"{name} must be 1-D of length N = {n} (wrench rows), got shape {a.shape}")
+    if not np.isfinite(t).all():
+        raise DataError(f"ft.time_s must be finite (first bad sample {int(np.argmin(np.isfinite(t)))})")
+    if n > 1 and not (np.diff(t) > 0).all():
+        k = int(np.argmin(np.diff(t) > 0)) + 1
+        raise DataError(f"ft.time_s must increase strictly: sample {k} ({t[k]!r} s) is not after the previous one")
+    bad = ~((b >= 0.0) & (b <= length_m))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise DataError(f"ft.depth_m must be within [0, L] = [0, {length_m}] m: sample {k} is {b[k]!r}")
+    return f64(t), f64(b), w
+
+
+def _check_us(us: UltrasoundStream) -> tuple[NDArray, ...]:
+    """The detection arrays (sigma and availability may be None), or a DataError."""
+    ut = np.asarray(us.time_s, dtype=float) if us.time_s is not None else None
+    if ut is None or ut.ndim != 1:
+        raise DataError(f"us.time_s must be a 1-D array, got {None if ut is None else ut.shape}")
+    out = [ut]
+    for name in ("z_m", "deflection_m", "sigma_m", "available_time_s"):
+        v = getattr(us, name)
+        if v is None:
+            if name in ("z_m", "deflection_m"):
+                raise DataError(f"us.{name} is missing (required with us.time_s)")
+            out.append(None)
+            continue
+        a = np.asarray(v, dtype=float)
+        if a.shape != ut.shape:
+            raise DataError(f"us.{name} must have the length of us.time_s ({ut.size}), got shape {a.shape}")
+        out.append(a)
+    return tuple(out)
 
 
 def filter_insertion(
@@ -103,78 +189,80 @@ def filter_insertion(
     ((1000,), True)
     """
     cfg = config or FilterConfig()
-    time_s, depth_m, wrench = ft.time_s, ft.depth_m, ft.wrench
-    t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx = _ft_arrays(time_s, depth_m, wrench, cfg)
+    t, b, w = _check_ft(ft, needle.length_m)
+    samples = _ft_samples(t, b, w, cfg)
     n_samples = t.size
-    x0, p0 = cfg.prior()
-    qdiag = cfg.process_noise()
-    n = x0.size
+    consts = consts_of(needle, cfg)
+    n = consts.x0.size
 
     if cfg.use_ultrasound and us is not None and len(us):
-        ut = np.asarray(us.time_s, dtype=float)
-        uz = np.asarray(us.z_m, dtype=float)
-        uy = np.asarray(us.deflection_m, dtype=float)
-        us_sig = (
-            np.full(ut.shape, cfg.us_sigma_m) if us.sigma_m is None else np.asarray(us.sigma_m, float)
-        )
-        ua = np.asarray(us.available_s, dtype=float)
+        ut, uz, uy, us_sig, ua = _check_us(us)
+        if us_sig is None:
+            us_sig = np.full(ut.shape, cfg.us_sigma_m)
+        if ua is None or smooth:
+            ua = ut  # offline: every detection at its acquisition time
     else:
         ut = uz = uy = us_sig = ua = np.zeros(0)
-    if smooth:
-        ua = ut
     usable = (uz >= 0) & (uz <= needle.length_m) & np.isfinite(uy) & np.isfinite(ut)
     idx = np.flatnonzero(usable)
     order = idx[np.argsort(ut[idx], kind="stable")]
-    det_t = np.ascontiguousarray(ut[order])
-    det_z = np.ascontiguousarray(uz[order])
-    det_y = np.ascontiguousarray(uy[order])
-    det_r = np.ascontiguousarray(us_sig[order] ** 2 + cfg.us_model_sigma_m**2)
-    det_slot = np.searchsorted(t, det_t, side="right").astype(np.int64)
+    det_t = f64(ut[order])
+    det_slot = i64(np.searchsorted(t, det_t, side="right"))
     slots = np.arange(n_samples + 1)
-    det_lo = np.searchsorted(det_slot, slots, side="left").astype(np.int64)
-    det_hi = np.searchsorted(det_slot, slots, side="right").astype(np.int64)
     avail = ua[order]
-    det_avail_step = np.searchsorted(t, avail, side="left").astype(np.int64)
-    det_by_avail = np.lexsort((det_t, avail)).astype(np.int64)
-    det_state = np.zeros(det_t.size, dtype=np.int64)
-    det_nis = np.full(det_t.size, np.nan)
-    det_depth = np.zeros(det_t.size)
-
-    out_x = np.empty((n_samples, n))
-    out_tip = np.empty(n_samples)
-    out_var = np.empty(n_samples)
-    out_p = np.empty((n_samples if smooth else 1, n, n))
-    final_p = K.run_online(
-        x0, p0, qdiag, t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx,
-        needle.length_m, needle.flexural_rigidity_nm2, needle.clamp_offset_m,
-        cfg.order, cfg.tip_load, cfg.bias_states,
-        det_t, det_z, det_y, det_r, det_lo, det_hi, det_slot, det_avail_step, det_by_avail,
-        cfg.gate_chi2, cfg.history_s, out_x, out_tip, out_var, out_p, smooth,
-        det_state, det_nis, det_depth,
+    m = det_t.size
+    dets = K.Dets(
+        time_s=det_t,
+        z_m=f64(uz[order]),
+        y_m=f64(uy[order]),
+        r_m2=f64(us_sig[order] ** 2 + cfg.us_model_sigma_m**2),
+        slot=det_slot,
+        lo=i64(np.searchsorted(det_slot, slots, side="left")),
+        hi=i64(np.searchsorted(det_slot, slots, side="right")),
+        avail_step=i64(np.searchsorted(t, avail, side="left")),
+        by_avail=i64(np.lexsort((det_t, avail))),
+        state=np.full(m, K.DET_NOT_ARRIVED, dtype=np.int64),
+        nis=np.full(m, np.nan),
+        depth_m=np.zeros(m),
+        count=np.zeros(2, dtype=np.int64),
     )
+    work = work_of(consts, n_samples)
+    out = K.Out(
+        x=np.empty((n_samples, n)),
+        tip_m=np.empty(n_samples),
+        var_m2=np.empty(n_samples),
+        p=np.empty((n_samples if smooth else 1, n, n)),
+        store_p=bool(smooth),
+    )
+    K.run_trial(consts, samples, dets, work, out)
+    out_x, out_tip, out_var = out.x, out.tip_m, out.var_m2
     if smooth:
-        qs = qdiag[0][None, :] * dspan[:, None] + qdiag[1][None, :] * tspan[:, None]
-        out_x, out_p = K.rts_identity(out_x, out_p, qs)
+        qd = consts.qdiag
+        qs = qd[0][None, :] * samples.dspan_m[:, None] + qd[1][None, :] * samples.tspan_s[:, None]
+        out_x, out_p = K.rts_identity(out_x, out.p, qs)
         g = load_model_of(cfg).tip_map(needle, b)
         nl = g.shape[1]
         out_tip = np.einsum("nk,nk->n", g, out_x[:, :nl])
         out_var = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
-    final_cov = out_p[-1].copy() if smooth else final_p
+        final_cov = out_p[-1].copy()
+    else:
+        final_cov = work.p.copy()
+    valid = samples.valid
     tip = np.where(valid, out_tip, np.nan)
     sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0)), np.nan)
     used = np.zeros(ut.size, dtype=bool)
     nis = np.full(ut.size, np.nan)
     gate = cfg.gate_chi2
-    ok = (det_state == DET_USED) & ((gate <= 0) | (det_nis <= gate))
+    ok = (dets.state == K.DET_ATTACHED) & ((gate <= 0) | (dets.nis <= gate))
     used[order] = ok
-    nis[order] = det_nis
+    nis[order] = dets.nis
     model = load_model_of(cfg)
     return TrialEstimate(
         tip_m=tip,
         params=out_x[:, : model.n_params],
         load_model=model,
-        time_s=np.asarray(time_s),
-        depth_m=np.asarray(depth_m),
+        time_s=np.asarray(ft.time_s),
+        depth_m=np.asarray(ft.depth_m),
         tip_sigma_m=sigma,
         final_cov=final_cov,
         state=out_x,

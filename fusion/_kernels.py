@@ -1,59 +1,195 @@
-"""Compiled inner loops of the Kalman filter (numba).
+"""The one compiled core of the Kalman filter (numba).
 
-These are a lean implementation of the linear Kalman filter for the load
-state; ``tests/fusion/test_filter.py`` proves them equal to filterpy's
-``KalmanFilter`` (predict with ``F = I`` and ``Q``, update with a per-call
-``H`` and full ``R``) and ``rts_smoother`` on the same inputs.  They exist for
-speed only: filterpy costs ~60 µs per step, these well under 1 µs.
+A lean implementation of the linear Kalman filter for the load state;
+``tests/fusion/test_filter.py`` proves it equal to filterpy's ``KalmanFilter``
+(predict with ``F = I`` and ``Q``, update with a per-call ``H`` and full
+``R``) and ``rts_smoother`` on the same inputs, for every shipped layout.  It
+exists for speed only: filterpy costs ~60 µs per step, this well under 1 µs.
 
-State layout: the load magnitudes of a polynomial load model of order ``m``
-(``q_0..q_m``, N/m), then the tip load (N) if present, then two sensor-bias
-states (Fy in N, Mx in N·m) if present.  Force/torque samples are two scalar
-measurements, ``Fy`` and ``Mx`` (independent sensor channels, so processing
-them one after the other is the exact joint update).
+Every piece is written once:
+
+* :func:`ft_rows` / :func:`shape_row` -- the measurement rows (equal to
+  ``needlefuse.model.LoadModel.base_map`` / ``shape_map``, tested to 1e-12);
+* :func:`scalar_update` -- the Kalman update with one scalar measurement;
+* :func:`_steps` -- the sequential force/torque step over a range of samples;
+* :func:`_apply_slot` -- the detections attached to one step;
+* :func:`on_arrival` / :func:`on_sample` -- the late-detection logic (arrival,
+  pending, attach, roll back and replay), used by *both* the batch replay
+  :func:`run_trial` and :class:`~needlefuse.fusion.OnlineEstimator`.
+
+Inputs are grouped in four namedtuples (numba types a namedtuple by its
+fields, so every group is one argument and no kernel takes more than a few):
+
+``Consts``  needle constants, state layout, tuning, prior and process noise;
+``Samples`` the per-sample force/torque arrays (a buffer online);
+``Dets``    the detection arrays, sorted by acquisition time, and the slots;
+``Work``    the filter state, the stored pre-detection states and scratch;
+``Out``     the per-sample outputs.
+
+The state layout is a list of *columns*: ``Consts.col_kind[i]`` says what
+state ``i`` is (``COL_POLY`` with ``col_power[i]``, ``COL_TIP``, ``COL_BIAS_FY``,
+``COL_BIAS_MX``); the measurement rows are built column by column, so a new
+kind of state is a new column kind, not a new kernel (docs/fusion.md).
+
+Callers must hand in writable C-contiguous float64 / int64 / bool arrays
+(see :func:`needlefuse.fusion._filter.f64`): numba compiles one
+specialisation per distinct argument type, and read-only or strided arrays
+would each compile (and cache) another one.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
-# -- measurement rows (the closed forms of model/_loads.py; the force/torque
-# rows, eqs. 7 and 9, are written inline in _steps) ---------------------------
+# -- named constants --------------------------------------------------------------
+
+#: Detection states (``Dets.state``).
+DET_NOT_ARRIVED = 0  #: known to the caller, not yet available to the filter
+DET_PENDING = 1  #: arrived, acquired after the newest sample: waits for the next one
+DET_ATTACHED = 2  #: attached to a step (and applied, unless the gate rejected it)
+DET_DROPPED = 3  #: arrived more than ``history_s`` after its acquisition
+
+#: Column kinds of the state layout (``Consts.col_kind``).
+COL_POLY = 0  #: distributed load of power ``col_power`` (N/m), eq. 3
+COL_TIP = 1  #: tip load (N)
+COL_BIAS_FY = 2  #: Fy sensor bias (N)
+COL_BIAS_MX = 3  #: Mx sensor bias (N·m)
+
+#: ``Dets.count`` entries.
+CNT_PENDING = 0  #: detections in state DET_PENDING
+CNT_TRIMMED = 1  #: samples dropped from the front of an online buffer (0 in batch)
+
+#: ``Dets.slot`` of a pending detection online (its step is not known yet).
+SLOT_UNKNOWN = np.iinfo(np.int64).max
 
 
-@njit(cache=True, inline="always")
-def shape_row(z_m, depth_m, length_m, ei, order, tip, out):
-    """Row with ``u(z) = out @ x`` (eq. 11); bias entries are zero."""
+class Consts(NamedTuple):
+    length_m: float
+    ei_nm2: float
+    clamp_m: float
+    col_kind: np.ndarray  # (n,) int64
+    col_power: np.ndarray  # (n,) int64
+    qdiag: np.ndarray  # (2, n): variance per metre of insertion, per second
+    x0: np.ndarray  # (n,)
+    p0: np.ndarray  # (n, n)
+    gate_chi2: float
+    history_s: float
+
+
+class Samples(NamedTuple):
+    time_s: np.ndarray
+    depth_m: np.ndarray
+    fy_n: np.ndarray
+    mx_nm: np.ndarray
+    valid: np.ndarray  # bool: finite wrench (else the sample is skipped)
+    update: np.ndarray  # bool: valid and deep enough to update the loads
+    dspan_m: np.ndarray  # |depth change| since the previous valid sample
+    tspan_s: np.ndarray  # time since the previous valid sample
+    r_fy: np.ndarray  # Fy noise variance, N²
+    r_mx: np.ndarray  # Mx noise variance, (N·m)²
+
+
+class Dets(NamedTuple):
+    time_s: np.ndarray  # acquisition time, sorted
+    z_m: np.ndarray
+    y_m: np.ndarray
+    r_m2: np.ndarray  # variance
+    slot: np.ndarray  # int64: step + 1 of the sample interval of acquisition
+    lo: np.ndarray  # int64 per slot: detections of slot s are lo[s]:hi[s]
+    hi: np.ndarray
+    avail_step: np.ndarray  # int64: first sample index at which it is available (batch)
+    by_avail: np.ndarray  # int64: detections ordered by availability (batch)
+    state: np.ndarray  # int64: DET_*
+    nis: np.ndarray  # normalised innovation squared at its last application
+    depth_m: np.ndarray  # depth at acquisition (set on attach)
+    count: np.ndarray  # int64 (2,): CNT_*
+
+
+class Work(NamedTuple):
+    x: np.ndarray  # (n,) current mean
+    p: np.ndarray  # (n, n) current covariance
+    pre_x: np.ndarray  # (N, n) state after step k's F/T update, before its detections
+    pre_p: np.ndarray  # (N, n, n)
+    h_fy: np.ndarray  # (n,) scratch rows
+    h_mx: np.ndarray
+    ph: np.ndarray
+    row: np.ndarray
+
+
+class Out(NamedTuple):
+    x: np.ndarray  # (N, n) posterior mean per sample
+    tip_m: np.ndarray  # (N,)
+    var_m2: np.ndarray  # (N,)
+    p: np.ndarray  # (N, n, n) posteriors when store_p, else (1, n, n)
+    store_p: bool
+
+
+# -- measurement rows (a kernel copy of model/_loads.py, tested equal) ------------
+
+
+@njit(cache=True)
+def ft_rows(depth_m, c, h_fy, h_mx):
+    """Rows with ``Fy = h_fy @ x`` (eq. 7 plus bias) and ``Mx = h_mx @ x``
+    (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias)."""
     b = depth_m
-    a = length_m - b
-    s = z_m - a
+    length = c.length_m
+    clamp = c.clamp_m
+    for k in range(c.col_kind.shape[0]):
+        kind = c.col_kind[k]
+        if kind == COL_POLY:
+            i = c.col_power[k]
+            d1 = b / (i + 1)
+            d2 = b * b / ((i + 1) * (i + 2))
+            h_fy[k] = d1
+            h_mx[k] = (d2 - d1 * length) - clamp * d1
+        elif kind == COL_TIP:
+            h_fy[k] = 1.0
+            h_mx[k] = -length - clamp
+        elif kind == COL_BIAS_FY:
+            h_fy[k] = 1.0
+            h_mx[k] = 0.0
+        else:  # COL_BIAS_MX
+            h_fy[k] = 0.0
+            h_mx[k] = 1.0
+
+
+@njit(cache=True)
+def shape_row(z_m, depth_m, c, out):
+    """Row with ``u(z) = out @ x`` (eq. 11, m); bias entries are zero."""
+    b = depth_m
+    length = c.length_m
+    ei = c.ei_nm2
+    s = z_m - (length - b)
     if s < 0.0:
         s = 0.0
     r = s / b if b > 0.0 else 0.0
-    ri = 1.0
-    k = 0
-    for i in range(order + 1):
-        d1 = b / (i + 1)
-        d2 = b * b / ((i + 1) * (i + 2))
-        out[k] = (
-            s**4 * ri / ((i + 1) * (i + 2) * (i + 3) * (i + 4))
-            - d1 * z_m**3 / 6.0
-            - (d2 - d1 * length_m) * z_m * z_m / 2.0
-        ) / ei
-        ri *= r
-        k += 1
-    if tip:
-        out[k] = z_m * z_m * (3.0 * length_m - z_m) / 6.0 / ei
-        k += 1
-    for j in range(k, out.shape[0]):
-        out[j] = 0.0
+    for k in range(c.col_kind.shape[0]):
+        kind = c.col_kind[k]
+        if kind == COL_POLY:
+            i = c.col_power[k]
+            d1 = b / (i + 1)
+            d2 = b * b / ((i + 1) * (i + 2))
+            ri = 1.0
+            for _ in range(i):
+                ri *= r  # r**i by repeated products (model/ uses a power: equal to 1e-15)
+            out[k] = (
+                s**4 * ri / ((i + 1) * (i + 2) * (i + 3) * (i + 4))
+                - d1 * z_m**3 / 6.0
+                - (d2 - d1 * length) * z_m * z_m / 2.0
+            ) / ei
+        elif kind == COL_TIP:
+            out[k] = z_m * z_m * (3.0 * length - z_m) / 6.0 / ei
+        else:
+            out[k] = 0.0
 
 
-# -- filter steps --------------------------------------------------------------
+# -- the update ---------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def scalar_update(x, p, h, z, r, gate, ph):
     """Kalman update with one scalar measurement ``z = h @ x + v``, ``v ~ N(0, r)``.
 
@@ -86,305 +222,237 @@ def scalar_update(x, p, h, z, r, gate, ph):
     return nis
 
 
-@njit(cache=True, inline="always")
-def store_state(x, p, dst_x, dst_p, k):
-    """dst_x[k] = x, dst_p[k] = p.
-
-    Written as element loops on purpose: a slice such as ``dst_p[k]`` is a new
-    array view whose reference counting (atomic increments) cost more than the
-    whole Kalman step.
-    """
+@njit(cache=True)
+def readout(c, w, depth_m):
+    """Tip deflection ``g x`` (m) and its variance ``g P gᵀ`` at ``depth_m``."""
+    x, p, g = w.x, w.p, w.row
     n = x.shape[0]
+    shape_row(c.length_m, depth_m, c, g)
+    tip = 0.0
+    var = 0.0
     for i in range(n):
-        dst_x[k, i] = x[i]
+        tip += g[i] * x[i]
         for j in range(n):
-            dst_p[k, i, j] = p[i, j]
+            var += g[i] * p[i, j] * g[j]
+    return tip, var
 
 
-@njit(cache=True, inline="always")
-def load_state(src_x, src_p, k, x, p):
-    """x = src_x[k], p = src_p[k] (see :func:`store_state`)."""
-    n = x.shape[0]
-    for i in range(n):
-        x[i] = src_x[k, i]
-        for j in range(n):
-            p[i, j] = src_p[k, i, j]
-
-
-@njit(cache=True, inline="always")
-def quad_form(p, g, n_used):
-    acc = 0.0
-    for i in range(n_used):
-        for j in range(n_used):
-            acc += g[i] * p[i, j] * g[j]
-    return acc
+# -- force/torque steps and detection slots -------------------------------------------
 
 
 @njit(cache=True)
-def online_step(x, p, pos, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-                r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row, no_det, no_slot):
-    """One force/torque sample of :class:`OnlineEstimator` (buffer slot ``pos``):
-    the same step as :func:`run_online`; returns tip deflection and its variance."""
-    _steps(x, p, pos, pos + 1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-           no_det, no_det, no_det, no_slot, no_slot, no_slot, no_det, no_det, 0.0,
-           pre_x, no_det, no_det, pre_p, False, False, False)
-    return tip_readout(x, p, depth_m[pos], length_m, ei, order, tip, row)
-
-
-@njit(cache=True, inline="always")
-def tip_readout(x, p, depth, length_m, ei, order, tip, row):
-    n = x.shape[0]
-    shape_row(length_m, depth, length_m, ei, order, tip, row)
-    acc = 0.0
-    for i in range(n):
-        acc += row[i] * x[i]
-    return acc, quad_form(p, row, n)
-
-
-# -- whole-trial runs -----------------------------------------------------------
-
-
-@njit(cache=True, inline="always")
-def depth_at(t_acq, s, time_s, depth_m):
-    """Depth at acquisition time by linear interpolation between samples s, s+1."""
-    if s < 0:
-        return depth_m[0]
-    if s + 1 < time_s.shape[0] and t_acq > time_s[s]:
-        w = (t_acq - time_s[s]) / (time_s[s + 1] - time_s[s])
-        return depth_m[s] + (depth_m[s + 1] - depth_m[s]) * w
-    return depth_m[s]
-
-
-@njit(cache=True)
-def _steps(x, p, k0, k1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-           det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-           out_x, out_tip, out_var, out_p, apply_slots, outputs, store_post):
+def _steps(c, s, d, w, o, k0, k1, apply_slots, outputs):
     """Force/torque samples k0..k1-1: predict, update, store the pre-detection
     state; then per sample the detections attached to it (``apply_slots``),
-    the outputs (``outputs``: mean, tip and its variance) and the posterior
-    for smoothing (``store_post``).
+    the outputs (``outputs``: mean, tip and its variance) and, with
+    ``o.store_p``, the posterior for smoothing.
 
-    The hot loop is written flat: every array handed to a helper costs atomic
-    reference-count updates, more than the arithmetic of a Kalman step.  Its
-    arithmetic is that of :func:`ft_step` (predict) and :func:`scalar_update`.
+    The arrays are taken out of their groups once, before the loop: inside
+    it only element accesses happen (a helper call or a slice per sample
+    costs reference-count updates comparable to the Kalman step itself).
     """
+    x, p, pre_x, pre_p = w.x, w.p, w.pre_x, w.pre_p
+    h_fy, h_mx, ph = w.h_fy, w.h_mx, w.ph
+    qd = c.qdiag
+    depth, fy, mx = s.depth_m, s.fy_n, s.mx_nm
+    valid, update, dspan, tspan, r_fy, r_mx = s.valid, s.update, s.dspan_m, s.tspan_s, s.r_fy, s.r_mx
+    store_p = o.store_p
     n = x.shape[0]
     for k in range(k0, k1):
         if valid[k]:
             dsp = dspan[k]
             tsp = tspan[k]
             for i in range(n):
-                p[i, i] += qdiag[0, i] * dsp + qdiag[1, i] * tsp
+                p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if update[k]:
-                # measurement rows: Fy = F_b (eq. 7), Mx = M_b - c F_b (eq. 9)
-                b = depth_m[k]
-                c = 0
-                for i in range(order + 1):
-                    d1 = b / (i + 1)
-                    d2 = b * b / ((i + 1) * (i + 2))
-                    hh[0, c] = d1
-                    hh[1, c] = (d2 - d1 * length_m) - clamp_m * d1
-                    c += 1
-                if tip:
-                    hh[0, c] = 1.0
-                    hh[1, c] = -length_m - clamp_m
-                    c += 1
-                if bias:
-                    hh[0, c] = 1.0
-                    hh[1, c] = 0.0
-                    hh[0, c + 1] = 0.0
-                    hh[1, c + 1] = 1.0
-                for m in range(2):
-                    z = fy[k] if m == 0 else mx[k]
-                    r = r_fy[k] if m == 0 else r_mx[k]
-                    # as scalar_update(), without the gate
-                    innov = z
-                    for i in range(n):
-                        innov -= hh[m, i] * x[i]
-                        acc = 0.0
-                        for j in range(n):
-                            acc += p[i, j] * hh[m, j]
-                        ph[i] = acc
-                    s = r
-                    for i in range(n):
-                        s += hh[m, i] * ph[i]
-                    inv_s = 1.0 / s
-                    gain = innov * inv_s
-                    for i in range(n):
-                        x[i] += ph[i] * gain
-                    for i in range(n):
-                        phi = ph[i]
-                        for j in range(n):
-                            p[i, j] -= (phi * ph[j]) * inv_s
+                ft_rows(depth[k], c, h_fy, h_mx)
+                scalar_update(x, p, h_fy, fy[k], r_fy[k], 0.0, ph)
+                scalar_update(x, p, h_mx, mx[k], r_mx[k], 0.0, ph)
         for i in range(n):
             pre_x[k, i] = x[i]
             for j in range(n):
                 pre_p[k, i, j] = p[i, j]
-        if apply_slots and det_hi[k + 1] > det_lo[k + 1]:
-            _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
-                        det_depth, gate, length_m, ei, order, tip, ph, row)
+        if apply_slots:
+            _apply_slot(c, d, w, k + 1)
         if outputs:
-            tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
-            out_tip[k] = tip_m
-            out_var[k] = var
-        if outputs or store_post:
+            _output(c, s, w, o, k)
+        elif store_p:
             for i in range(n):
-                out_x[k, i] = x[i]
-        if store_post:
-            for i in range(n):
+                o.x[k, i] = x[i]
                 for j in range(n):
-                    out_p[k, i, j] = p[i, j]
+                    o.p[k, i, j] = p[i, j]
 
 
 @njit(cache=True)
-def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tspan,
-               r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
-               det_t, det_z, det_y, det_r, det_lo, det_hi, det_slot, det_avail_step, det_by_avail,
-               gate, history_s, out_x, out_tip, out_var, out_p, store_p,
-               det_state, det_nis, det_depth):
-    """Causal replay of a whole trial, step for step what :class:`OnlineEstimator` does.
-
-    Detections are sorted by acquisition time ``det_t``; those acquired in
-    ``[t_s, t_{s+1})`` are ``det_lo[s+1]:det_hi[s+1]`` (slot 0: before the first
-    sample) and ``det_slot[j]`` is the slot of detection j.  ``det_by_avail``
-    orders them by availability and ``det_avail_step[j]`` is the first sample
-    index at which j is available: it arrives just before that sample is
-    processed.  On arrival the filter rolls back to the acquisition step,
-    applies the detection and replays the force/torque samples since.
-    ``det_state``: 0 not arrived, 1 pending, 2 attached, 3 dropped (more than
-    ``history_s`` late).  Returns the final covariance.
-    """
-    n = x0.shape[0]
-    n_samples = time_s.shape[0]
-    n_det = det_t.shape[0]
-    x = x0.copy()
-    p = p0.copy()
-    pre_x = np.empty((n_samples, n))
-    pre_p = np.empty((n_samples, n, n))
-    hh = np.zeros((2, n))
-    ph = np.zeros(n)
-    row = np.zeros(n)
-    a_ptr = 0
-    n_pending = 0
-    k = 0
-    while True:
-        # 1. arrivals before sample k (k == n_samples: after the last one)
-        while a_ptr < n_det and det_avail_step[det_by_avail[a_ptr]] <= k:
-            j = det_by_avail[a_ptr]
-            a_ptr += 1
-            if k == 0 or det_t[j] > time_s[k - 1]:
-                det_state[j] = 1
-                n_pending += 1
-                continue
-            if time_s[k - 1] - det_t[j] > history_s:
-                det_state[j] = 3
-                continue
-            s = det_slot[j] - 1
-            _attach(j, s, det_t, time_s, depth_m, det_depth, det_state)
-            _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update,
-                       dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
-                       det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                       hh, ph, row, out_x, out_tip, out_var, out_p, store_p)
-        if k == n_samples:
-            break
-        if n_pending == 0:
-            # the common case: the samples up to the next arrival, in a tight
-            # loop (no detection can be attached to them before it arrives)
-            stop = n_samples
-            if a_ptr < n_det:
-                stop = min(stop, det_avail_step[det_by_avail[a_ptr]])
-            _steps(x, p, k, stop, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
-                   tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-                   det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                   out_x, out_tip, out_var, out_p, False, True, store_p)
-            k = stop
-            continue
-        # 2. pending detections acquired before this sample belong to step k-1
-        touched = False
-        for j in range(n_det):
-            if det_state[j] == 1 and det_t[j] < time_s[k]:
-                n_pending -= 1
-                # its depth interpolates towards sample k, which is known now
-                _attach(j, k - 1, det_t, time_s, depth_m, det_depth, det_state)
-                touched = True
-        if touched:
-            _recompute(x, p, k - 1, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid,
-                       update, dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
-                       det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                       hh, ph, row, out_x, out_tip, out_var, out_p, store_p)
-        # 3. the sample itself
-        _steps(x, p, k, k + 1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
-               tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-               det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-               out_x, out_tip, out_var, out_p, False, False, False)
-        # 4. pending detections acquired exactly at this sample
-        for j in range(n_det):
-            if det_state[j] == 1 and det_t[j] == time_s[k]:
-                n_pending -= 1
-                _attach(j, k, det_t, time_s, depth_m, det_depth, det_state)
-        _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
-                    det_depth, gate, length_m, ei, order, tip, ph, row)
-        _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
-                store_p)
-        k += 1
-    return p
-
-
-@njit(cache=True, inline="always")
-def _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
-            store_p):
+def _output(c, s, w, o, k):
+    x, p = w.x, w.p
     n = x.shape[0]
-    if store_p:
-        store_state(x, p, out_x, out_p, k)
-    else:
+    for i in range(n):
+        o.x[k, i] = x[i]
+    if o.store_p:
         for i in range(n):
-            out_x[k, i] = x[i]
-    tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
-    out_tip[k] = tip_m
-    out_var[k] = var
-
-
-@njit(cache=True, inline="always")
-def _attach(j, s, det_t, time_s, depth_m, det_depth, det_state):
-    det_depth[j] = depth_at(det_t[j], s, time_s, depth_m)
-    det_state[j] = 2
-
-
-@njit(cache=True, inline="always")
-def _apply_slot(x, p, slot, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
-                gate, length_m, ei, order, tip, ph, row):
-    for j in range(det_lo[slot], det_hi[slot]):
-        if det_state[j] == 2:
-            shape_row(det_z[j], det_depth[j], length_m, ei, order, tip, row)
-            det_nis[j] = scalar_update(x, p, row, det_y[j], det_r[j], gate, ph)
+            for j in range(n):
+                o.p[k, i, j] = p[i, j]
+    tip, var = readout(c, w, s.depth_m[k])
+    o.tip_m[k] = tip
+    o.var_m2[k] = var
 
 
 @njit(cache=True)
-def _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
-               tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, det_z, det_y, det_r,
-               det_lo, det_hi, det_state, det_nis, det_depth, gate, hh, ph, row,
-               out_x, out_tip, out_var, out_p, store_post):
-    """Restart from the state before step s's detections and redo steps s..k-1.
+def _apply_slot(c, d, w, slot):
+    """The detections attached to step ``slot - 1`` (acquired in its interval)."""
+    for j in range(d.lo[slot], d.hi[slot]):
+        if d.state[j] == DET_ATTACHED and d.slot[j] == slot:
+            shape_row(d.z_m[j], d.depth_m[j], c, w.row)
+            d.nis[j] = scalar_update(w.x, w.p, w.row, d.y_m[j], d.r_m2[j], c.gate_chi2, w.ph)
 
-    With ``store_post`` (offline smoothing) the posteriors of the redone steps
+
+@njit(cache=True)
+def _attach(s, d, j, step, n_known):
+    """Attach detection j to ``step``: depth at acquisition by linear
+    interpolation between samples ``step`` and ``step + 1`` (if known)."""
+    t_acq = d.time_s[j]
+    t, b = s.time_s, s.depth_m
+    if step < 0:
+        depth = b[0]
+    elif step + 1 < n_known and t_acq > t[step]:
+        wgt = (t_acq - t[step]) / (t[step + 1] - t[step])
+        depth = b[step] + (b[step + 1] - b[step]) * wgt
+    else:
+        depth = b[step]
+    d.depth_m[j] = depth
+    d.state[j] = DET_ATTACHED
+    slot = step + 1
+    d.slot[j] = slot
+    # keep the slot's range covering j (a no-op in batch, where slots are laid out up front)
+    if d.hi[slot] <= d.lo[slot]:
+        d.lo[slot] = j
+        d.hi[slot] = j + 1
+    else:
+        if j < d.lo[slot]:
+            d.lo[slot] = j
+        if j + 1 > d.hi[slot]:
+            d.hi[slot] = j + 1
+
+
+@njit(cache=True)
+def _recompute(c, s, d, w, o, step, k):
+    """Restart from the state before ``step``'s detections and redo steps up to k-1.
+
+    With ``o.store_p`` (offline smoothing) the posteriors of the redone steps
     are rewritten, so that each step's posterior includes every detection
     acquired before the next sample.
     """
-    if s < 0:
-        x[:] = x0
-        p[:, :] = p0
-    else:
-        load_state(pre_x, pre_p, s, x, p)
-    _apply_slot(x, p, s + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
-                gate, length_m, ei, order, tip, ph, row)
-    if store_post and s >= 0:
-        store_state(x, p, out_x, out_p, s)
-    _steps(x, p, s + 1, k, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-           det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-           out_x, out_tip, out_var, out_p, True, False, store_post)
+    x, p = w.x, w.p
+    n = x.shape[0]
+    for i in range(n):
+        x[i] = c.x0[i] if step < 0 else w.pre_x[step, i]
+        for j in range(n):
+            p[i, j] = c.p0[i, j] if step < 0 else w.pre_p[step, i, j]
+    _apply_slot(c, d, w, step + 1)
+    if o.store_p and step >= 0:
+        for i in range(n):
+            o.x[step, i] = x[i]
+            for j in range(n):
+                o.p[step, i, j] = p[i, j]
+    _steps(c, s, d, w, o, step + 1, k, True, False)
+
+
+# -- the late-detection logic (shared by batch and online) ---------------------------------
+
+
+@njit(cache=True)
+def on_arrival(c, s, d, w, o, j, k):
+    """Detection j arrives before sample k is processed (samples 0..k-1 known).
+
+    Acquired after the newest sample: pending until the next one.  More than
+    ``history_s`` late: dropped.  Otherwise attached to its step, then the
+    filter rolls back to that step and replays the samples since.  Returns
+    the new state of j.
+    """
+    t = s.time_s
+    if k == 0 or d.time_s[j] > t[k - 1]:
+        d.state[j] = DET_PENDING
+        d.count[CNT_PENDING] += 1
+        return DET_PENDING
+    if t[k - 1] - d.time_s[j] > c.history_s:
+        d.state[j] = DET_DROPPED
+        return DET_DROPPED
+    # the step whose interval [t_s, t_s+1) holds the acquisition time
+    lo, hi = 0, k
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if t[mid] <= d.time_s[j]:
+            lo = mid + 1
+        else:
+            hi = mid
+    step = lo - 1
+    if step < 0 and d.count[CNT_TRIMMED] > 0:
+        # before the oldest kept sample of an online buffer: nothing to replay from
+        d.state[j] = DET_DROPPED
+        return DET_DROPPED
+    _attach(s, d, j, step, k)
+    _recompute(c, s, d, w, o, step, k)
+    return DET_ATTACHED
+
+
+@njit(cache=True)
+def on_sample(c, s, d, w, o, k):
+    """Process sample k (its arrays already written) with the pending detections."""
+    n_det = d.time_s.shape[0]
+    t_k = s.time_s[k]
+    if d.count[CNT_PENDING] > 0:
+        # pending detections acquired before this sample belong to step k-1;
+        # their depth interpolates towards sample k, which is known now
+        touched = False
+        for j in range(n_det):
+            if d.state[j] == DET_PENDING and d.time_s[j] < t_k:
+                d.count[CNT_PENDING] -= 1
+                _attach(s, d, j, k - 1, k + 1)
+                touched = True
+        if touched:
+            _recompute(c, s, d, w, o, k - 1, k)
+    _steps(c, s, d, w, o, k, k + 1, False, False)
+    if d.count[CNT_PENDING] > 0:
+        # pending detections acquired exactly at this sample belong to step k
+        for j in range(n_det):
+            if d.state[j] == DET_PENDING and d.time_s[j] == t_k:
+                d.count[CNT_PENDING] -= 1
+                _attach(s, d, j, k, k + 1)
+    _apply_slot(c, d, w, k + 1)
+    _output(c, s, w, o, k)
+
+
+@njit(cache=True)
+def run_trial(c, s, d, w, o):
+    """Causal replay of a whole trial, event for event what
+    :class:`~needlefuse.fusion.OnlineEstimator` does (the same two event kernels).
+
+    ``d.by_avail`` orders the detections by availability and
+    ``d.avail_step[j]`` is the first sample index at which j is available: it
+    arrives just before that sample is processed.
+    """
+    n_samples = s.time_s.shape[0]
+    n_det = d.time_s.shape[0]
+    a_ptr = 0
+    k = 0
+    while True:
+        while a_ptr < n_det and d.avail_step[d.by_avail[a_ptr]] <= k:
+            on_arrival(c, s, d, w, o, d.by_avail[a_ptr], k)
+            a_ptr += 1
+        if k == n_samples:
+            break
+        if d.count[CNT_PENDING] == 0:
+            # the common case: the samples up to the next arrival in one tight
+            # loop -- with nothing pending, on_sample reduces to exactly this
+            stop = n_samples
+            if a_ptr < n_det:
+                stop = min(stop, d.avail_step[d.by_avail[a_ptr]])
+            _steps(c, s, d, w, o, k, stop, False, True)
+            k = stop
+            continue
+        on_sample(c, s, d, w, o, k)
+        k += 1
 
 
 @njit(cache=True)
@@ -404,4 +472,3 @@ def rts_identity(xs, ps, qs):
         sx[k] = xs[k] + c @ dx
         sp[k] = ps[k] + c @ (sp[k + 1] - pp) @ c.T
     return sx, sp
-

@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import bisect
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needlefuse.model import Needle
+from needlefuse.model import DataError, Needle, ParameterError
 
 from . import _kernels as K
 from ._config import VARIANT_CONFIGS, FilterConfig
-from ._filter import load_model_of, measure_ft_noise
+from ._filter import consts_of, i64, load_model_of, measure_ft_noise, work_of
 
 __all__ = ["Estimate", "OnlineEstimator"]
 
@@ -33,16 +31,6 @@ class Estimate(NamedTuple):
     tip_m: float
     tip_sigma_m: float
     skipped: bool
-
-
-@dataclass
-class _Detection:
-    time_s: float
-    z_m: float
-    deflection_m: float
-    variance_m2: float
-    depth_m: float = math.nan
-    nis: float = math.nan
 
 
 class OnlineEstimator:
@@ -66,7 +54,7 @@ class OnlineEstimator:
 
     Examples
     --------
-    >>> from needlefuse.model import Needle
+    >>> from needlefuse.model import DataError, Needle, ParameterError
     >>> from needlefuse.fusion import OnlineEstimator
     >>> needle = Needle(length_m=0.19, flexural_rigidity_nm2=0.0207, clamp_offset_m=0.05275)
     >>> est = OnlineEstimator(needle, variant="kf-us")
@@ -91,7 +79,7 @@ class OnlineEstimator:
         config: FilterConfig | None = None,
     ) -> None:
         if variant not in VARIANT_CONFIGS:
-            raise ValueError(
+            raise ParameterError(
                 f"unknown online variant {variant!r}; expected one of {', '.join(VARIANT_CONFIGS)}"
             )
         self.needle = needle
@@ -100,74 +88,88 @@ class OnlineEstimator:
         if variant == "kf" and cfg.use_ultrasound:
             self.config = cfg = cfg.with_(use_ultrasound=False)
         self.load_model = load_model_of(cfg)
-        self._x0, self._p0 = cfg.prior()
-        self._x = self._x0.copy()
-        self._p = self._p0.copy()
-        self._qdiag = cfg.process_noise()
-        self._n_state = n = self._x0.size
-        self._hh = np.zeros((2, n))
-        self._ph = np.zeros(n)
-        self._row = np.zeros(n)
-        self._no_det = np.zeros(0)
-        self._no_slot = np.zeros(0, dtype=np.int64)
-        self._consts = (
-            needle.length_m,
-            needle.flexural_rigidity_nm2,
-            needle.clamp_offset_m,
-            cfg.order,
-            cfg.tip_load,
-            cfg.bias_states,
-        )
-        self._alloc(4096)
+        # the same grouped structures as the batch path (fusion/_kernels.py),
+        # as buffers: sample arrays and stored states of the recent history
+        self._c = consts_of(needle, cfg)
+        self._n_state = self._c.x0.size
+        self._w: K.Work = work_of(self._c, 0)
         self._len = 0  # samples in the buffer
         self._base = 0  # global index of buffer slot 0
+        self._cap = 0
+        self._set_dets(*(np.zeros(0) for _ in range(4)), np.zeros(0, dtype=np.int64),
+                       np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0))
+        self._count = np.zeros(2, dtype=np.int64)
+        self._alloc(4096)
         self._last_t = -math.inf
         self._last_valid: tuple[float, float] | None = None
         self._n_valid = 0
         self._noise_fy: list[float] = []
         self._noise_mx: list[float] = []
         self._r = (cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2)
-        self._attached: dict[int, list[_Detection]] = {}
-        self._pending: list[_Detection] = []
         self.n_us_dropped = 0
         self._last_estimate: Estimate | None = None
 
     # -- buffers ------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
         n = self._n_state
-        old = getattr(self, "_t", None)
-        fields = {
-            "_t": (cap,), "_b": (cap,), "_fy": (cap,), "_mx": (cap,), "_dspan": (cap,),
-            "_tspan": (cap,), "_rfy": (cap,), "_rmx": (cap,), "_pre_x": (cap, n),
-            "_pre_p": (cap, n, n),
-        }
-        for name, shape in fields.items():
-            arr = np.zeros(shape)
+        m = self._len
+        old_s = getattr(self, "_s", None)
+
+        def grown(old: NDArray | None, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
+            arr = np.zeros(shape, dtype=dtype)
             if old is not None:
-                arr[: self._len] = getattr(self, name)[: self._len]
-            setattr(self, name, arr)
-        for name in ("_valid", "_update"):
-            arr = np.zeros(cap, dtype=np.bool_)
-            if old is not None:
-                arr[: self._len] = getattr(self, name)[: self._len]
-            setattr(self, name, arr)
+                arr[:m] = old[:m]
+            return arr
+
+        self._s = K.Samples(*(
+            grown(None if old_s is None else getattr(old_s, f), (cap,),
+                  np.bool_ if f in ("valid", "update") else np.float64)
+            for f in K.Samples._fields
+        ))
+        w = self._w
+        self._w = w._replace(pre_x=grown(w.pre_x, (cap, n)), pre_p=grown(w.pre_p, (cap, n, n)))
+        # outputs of the newest sample are read from its slot; no posteriors stored
+        self._o = K.Out(np.zeros((cap, n)), np.zeros(cap), np.zeros(cap), np.zeros((1, n, n)), False)
         self._cap = cap
+        self._reslot()
+
+    def _set_dets(self, t, z, y, r, slot, state, nis, depth) -> None:
+        self._det = [t, z, y, r, slot, state, nis, depth]
+
+    def _reslot(self) -> None:
+        """Rebuild the kernels' detection group after the detection list or the buffer changed."""
+        t, z, y, r, slot, state, nis, depth = self._det
+        slots = np.arange(self._cap + 1)
+        self._d = K.Dets(
+            time_s=t, z_m=z, y_m=y, r_m2=r, slot=slot,
+            lo=i64(np.searchsorted(slot, slots, side="left")),
+            hi=i64(np.searchsorted(slot, slots, side="right")),
+            avail_step=np.zeros(0, dtype=np.int64), by_avail=np.zeros(0, dtype=np.int64),
+            state=state, nis=nis, depth_m=depth, count=self._count,
+        )
 
     def _make_room(self) -> None:
         # Drop samples that no admissible late detection can reach.
         keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
-        drop = int(np.searchsorted(self._t[: self._len], keep_from_t, side="left")) - 1
+        drop = int(np.searchsorted(self._s.time_s[: self._len], keep_from_t, side="left")) - 1
         if drop > 0:
-            for name in ("_t", "_b", "_fy", "_mx", "_dspan", "_tspan", "_rfy", "_rmx",
-                         "_pre_x", "_pre_p", "_valid", "_update"):
-                arr = getattr(self, name)
-                arr[: self._len - drop] = arr[drop : self._len]
-            self._len -= drop
+            m = self._len - drop
+            for arr in (*self._s, self._w.pre_x, self._w.pre_p):
+                arr[:m] = arr[drop : self._len]
+            self._len = m
             self._base += drop
-            for step in [s for s in self._attached if s < self._base]:
-                del self._attached[step]
+            self._count[K.CNT_TRIMMED] = self._base
+            # detections of the dropped steps are forgotten; the others move with their slots
+            slot = self._det[4]
+            known = slot != K.SLOT_UNKNOWN
+            keep = ~known | (slot - drop >= 1)
+            slot = np.where(known, slot - drop, slot)
+            self._set_dets(*(a[keep] for a in self._det[:4]), i64(slot[keep]),
+                           *(a[keep] for a in self._det[5:]))
         if self._len >= self._cap * 3 // 4:
             self._alloc(self._cap * 2)
+        else:
+            self._reslot()
 
     # -- public API ---------------------------------------------------------------
     @property
@@ -178,11 +180,12 @@ class OnlineEstimator:
     @property
     def state(self) -> NDArray:
         """Current state mean (loads, then biases); a copy."""
-        return self._x.copy()
+        return self._w.x.copy()
 
     @property
     def covariance(self) -> NDArray:
-        return self._p.copy()
+        """Current state covariance; a copy."""
+        return self._w.p.copy()
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -204,60 +207,43 @@ class OnlineEstimator:
         t = float(time_s)
         b = float(depth_m)
         if not math.isfinite(t):
-            raise ValueError(f"time_s must be finite, got {time_s!r}")
+            raise DataError(f"time_s must be finite, got {time_s!r}")
         if t <= self._last_t:
-            raise ValueError(
+            raise DataError(
                 f"time_s must increase: {t!r} is not after the previous sample ({self._last_t!r})"
             )
         if not (0.0 <= b <= self.needle.length_m):
-            raise ValueError(f"depth_m must be within [0, L] = [0, {self.needle.length_m}], got {depth_m!r}")
+            raise DataError(f"depth_m must be within [0, L] = [0, {self.needle.length_m}], got {depth_m!r}")
         if len(wrench) != 6:
-            raise ValueError(f"wrench must have 6 components, got {len(wrench)}")
+            raise DataError(f"wrench must have 6 components, got {len(wrench)}")
         fy = float(wrench[1])
         mx = float(wrench[3])
         valid = all(math.isfinite(float(v)) for v in wrench)
         if self._len == self._cap:
             self._make_room()
         pos = self._len
-        self._t[pos] = t
-        self._b[pos] = b
-        self._fy[pos] = fy
-        self._mx[pos] = mx
-        self._valid[pos] = valid
-        self._update[pos] = valid and b >= self.config.min_depth_m
+        smp = self._s
+        smp.time_s[pos] = t
+        smp.depth_m[pos] = b
+        smp.fy_n[pos] = fy
+        smp.mx_nm[pos] = mx
+        smp.valid[pos] = valid
+        smp.update[pos] = valid and b >= self.config.min_depth_m
         if valid:
             if self._last_valid is None:
-                self._dspan[pos] = 0.0
-                self._tspan[pos] = 0.0
+                smp.dspan_m[pos] = 0.0
+                smp.tspan_s[pos] = 0.0
             else:
-                self._dspan[pos] = abs(b - self._last_valid[1])
-                self._tspan[pos] = t - self._last_valid[0]
+                smp.dspan_m[pos] = abs(b - self._last_valid[1])
+                smp.tspan_s[pos] = t - self._last_valid[0]
             self._last_valid = (t, b)
-            self._rfy[pos], self._rmx[pos] = self._noise(fy, mx)
+            smp.r_fy[pos], smp.r_mx[pos] = self._noise(fy, mx)
         self._len += 1
         self._last_t = t
-        k = self._base + pos
-        if self._pending:
-            early = [d for d in self._pending if d.time_s < t]
-            if early:
-                self._pending = [d for d in self._pending if d.time_s >= t]
-                for d in early:
-                    self._attach(d, k - 1)
-                self._recompute(k - 1, k)
-        tip, var = K.online_step(
-            self._x, self._p, pos, self._pre_x, self._pre_p, self._qdiag, self._b, self._fy,
-            self._mx, self._valid, self._update, self._dspan, self._tspan, self._rfy,
-            self._rmx, *self._consts, self._hh, self._ph, self._row, self._no_det,
-            self._no_slot,
-        )
-        if self._pending:
-            exact = [d for d in self._pending if d.time_s == t]
-            if exact:
-                self._pending = [d for d in self._pending if d.time_s != t]
-                for d in exact:
-                    self._attach(d, k)
-                self._apply(k)
-                tip, var = self._tip()
+        # pending detections, the step, its detections and the readout: the batch kernel
+        K.on_sample(self._c, smp, self._d, self._w, self._o, pos)
+        tip = float(self._o.tip_m[pos])
+        var = float(self._o.var_m2[pos])
         est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid)
         self._last_estimate = est
         return est
@@ -280,30 +266,31 @@ class OnlineEstimator:
         z = float(z_m)
         y = float(deflection_m)
         if not (math.isfinite(t) and math.isfinite(y)):
-            raise ValueError(f"detection time and deflection must be finite, got {time_s!r}, {deflection_m!r}")
+            raise DataError(f"detection time and deflection must be finite, got {time_s!r}, {deflection_m!r}")
         if not (0.0 <= z <= self.needle.length_m):
-            raise ValueError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
+            raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
         sig = self.config.us_sigma_m if sigma_m is None else float(sigma_m)
         if not (math.isfinite(sig) and sig > 0):
-            raise ValueError(f"sigma_m must be finite and > 0, got {sigma_m!r}")
+            raise DataError(f"sigma_m must be finite and > 0, got {sigma_m!r}")
         if not self.config.use_ultrasound:
             return
-        det = _Detection(t, z, y, sig * sig + self.config.us_model_sigma_m**2)
+        r = sig * sig + self.config.us_model_sigma_m**2
         if self.n_samples == 0 or t > self._last_t:
-            self._pending.append(det)
-            return
-        if self._last_t - t > self.config.history_s:
+            slot = K.SLOT_UNKNOWN  # pending: its step is the next sample's
+        else:
+            slot = int(np.searchsorted(self._s.time_s[: self._len], t, side="right"))
+        # keep the detections sorted by acquisition time (equal times: in arrival order)
+        j = int(np.searchsorted(self._det[0], t, side="right"))
+        new = (t, z, y, r, slot, K.DET_NOT_ARRIVED, math.nan, 0.0)
+        self._set_dets(*(np.insert(a, j, v) for a, v in zip(self._det, new)))
+        self._reslot()
+        state = K.on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
+        if state == K.DET_DROPPED:
             self.n_us_dropped += 1
-            return
-        local = int(np.searchsorted(self._t[: self._len], t, side="right")) - 1
-        step = self._base + local
-        if local < 0 and self._base > 0:
-            self.n_us_dropped += 1
-            return
-        self._attach(det, step)
-        self._recompute(step, self.n_samples)
-        if self._last_estimate is not None:
-            tip, var = self._tip()
+            self._set_dets(*(np.delete(a, j) for a in self._det))
+            self._reslot()
+        elif state == K.DET_ATTACHED and self._last_estimate is not None:
+            tip, var = K.readout(self._c, self._w, self._s.depth_m[self._len - 1])
             self._last_estimate = self._last_estimate._replace(
                 tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0))
             )
@@ -311,24 +298,25 @@ class OnlineEstimator:
     def deflection(self, z_m: ArrayLike) -> tuple[NDArray, NDArray]:
         """Current needle shape and its 1-sigma at positions ``z_m`` (m)."""
         if self.n_samples == 0:
-            raise ValueError("no force/torque sample yet: the depth is unknown")
+            raise DataError("no force/torque sample yet: the depth is unknown")
         z = np.asarray(z_m, dtype=float)
-        g = self.load_model.shape_map(self.needle, self._b[self._len - 1], z)
+        g = self.load_model.shape_map(self.needle, self._s.depth_m[self._len - 1], z)
         nl = self.load_model.n_params
-        mean = g @ self._x[:nl]
-        var = np.einsum("...k,kl,...l->...", g, self._p[:nl, :nl], g)
+        mean = g @ self._w.x[:nl]
+        var = np.einsum("...k,kl,...l->...", g, self._w.p[:nl, :nl], g)
         return mean, np.sqrt(np.maximum(var, 0.0))
 
     def ultrasound_summary(self) -> dict[str, int]:
         """Counts of retained detections: used, rejected by the gate, dropped, pending."""
         gate = self.config.gate_chi2
-        dets = [d for ds in self._attached.values() for d in ds]
-        rejected = sum(1 for d in dets if gate > 0 and d.nis > gate)
+        state, nis = self._d.state, self._d.nis
+        attached = state == K.DET_ATTACHED
+        rejected = int(np.sum(attached & (gate > 0) & (nis > gate)))
         return {
-            "used": len(dets) - rejected,
+            "used": int(attached.sum()) - rejected,
             "rejected": rejected,
             "dropped": self.n_us_dropped,
-            "pending": len(self._pending),
+            "pending": int(np.sum(state == K.DET_PENDING)),
         }
 
     # -- internals ----------------------------------------------------------------
@@ -347,64 +335,3 @@ class OnlineEstimator:
                 self._noise_fy, self._noise_mx = [], []
             return r
         return self._r
-
-    def _attach(self, det: _Detection, step: int) -> None:
-        local = step - self._base
-        det.depth_m = K.depth_at(det.time_s, local, self._t[: self._len], self._b[: self._len])
-        dets = self._attached.setdefault(step, [])
-        times = [d.time_s for d in dets]
-        dets.insert(bisect.bisect_right(times, det.time_s), det)
-
-    def _apply(self, step: int) -> None:
-        dets = self._attached.get(step)
-        if not dets:
-            return
-        L, ei, _c, order, tip, _bias = self._consts
-        ph, row = self._ph, self._row
-        for d in dets:
-            K.shape_row(d.z_m, d.depth_m, L, ei, order, tip, row)
-            d.nis = K.scalar_update(self._x, self._p, row, d.deflection_m, d.variance_m2,
-                                    self.config.gate_chi2, ph)
-
-    def _recompute(self, step: int, end: int) -> None:
-        """Restart from the state before ``step``'s detections; redo steps up to ``end``.
-
-        The replay runs in the same compiled kernel as the batch path: the
-        attached detections of the replayed steps are laid out as its slot
-        arrays (buffer slot ``local + 1`` for step ``local``).
-        """
-        lo_local = step - self._base
-        end_local = end - self._base
-        dets: list[_Detection] = []
-        counts = np.zeros(self._len + 1, dtype=np.int64)
-        for g in range(max(step, self._base - 1), end):
-            ds = self._attached.get(g)
-            if ds:
-                dets.extend(ds)
-                counts[g - self._base + 1] = len(ds)
-        det_hi = np.cumsum(counts)
-        det_lo = det_hi - counts
-        m = len(dets)
-        det_z = np.fromiter((d.z_m for d in dets), float, m)
-        det_y = np.fromiter((d.deflection_m for d in dets), float, m)
-        det_r = np.fromiter((d.variance_m2 for d in dets), float, m)
-        det_depth = np.fromiter((d.depth_m for d in dets), float, m)
-        det_state = np.full(m, 2, dtype=np.int64)
-        det_nis = np.full(m, np.nan)
-        L, ei, c, order, tip, bias = self._consts
-        K._recompute(
-            self._x, self._p, lo_local, end_local, self._x0, self._p0, self._pre_x, self._pre_p,
-            self._qdiag, self._b, self._fy, self._mx, self._valid, self._update, self._dspan,
-            self._tspan, self._rfy, self._rmx, L, ei, c, order, tip, bias,
-            det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
-            self.config.gate_chi2, self._hh, self._ph, self._row,
-            self._no_det.reshape(0, 1), self._no_det, self._no_det, self._no_det.reshape(0, 1, 1),
-            False,
-        )
-        for d, nis in zip(dets, det_nis):
-            d.nis = float(nis)
-
-    def _tip(self) -> tuple[float, float]:
-        L, ei, _c, order, tip, _bias = self._consts
-        return K.tip_readout(self._x, self._p, self._b[self._len - 1], L, ei, order, tip,
-                             self._row)

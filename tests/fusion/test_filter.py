@@ -6,6 +6,7 @@ from filterpy.kalman import KalmanFilter, rts_smoother
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
 from needlefuse.fusion import _kernels as K
+from needlefuse.fusion._filter import consts_of, work_of
 from needlefuse.model import ForceTorqueStream, LoadModel, Needle, UltrasoundStream
 
 NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
@@ -137,23 +138,39 @@ def test_rts_smoother_equal_to_filterpy():
     np.testing.assert_allclose(res.tip_m[ok], ref_tip[ok], rtol=1e-8, atol=1e-12)
 
 
-def test_kernel_shape_rows_equal_the_model_layer_maps():
-    """The detection rows of the kernels are eq. 11 as model/ computes it.
-
-    (The force/torque rows are checked by the filterpy test above, whose H comes
-    from ``LoadModel.base_map``.)"""
+def test_kernel_rows_equal_the_model_layer_maps():
+    """The kernels' measurement rows are eqs. 7, 9 and 11 as model/ computes them:
+    F/T rows against ``base_map`` (with the clamp-offset moment and the bias
+    columns), detection rows against ``shape_map``, the tip readout against ``tip_map``."""
     rng = np.random.default_rng(3)
     for order in range(3):
         for tip in (False, True):
-            model = LoadModel.polynomial(order, tip_load=tip)
-            nl = model.n_params
-            row = np.zeros(nl + 2)
-            for _ in range(20):
-                b = rng.uniform(0, L)
-                z = rng.uniform(0, L)
-                K.shape_row(z, b, L, EI, order, tip, row)
-                np.testing.assert_allclose(row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16)
-                assert list(row[nl:]) == [0.0, 0.0]
+            for bias in (False, True):
+                cfg = FilterConfig(order=order, tip_load=tip, bias_states=bias)
+                c = consts_of(NEEDLE, cfg)
+                model = LoadModel.polynomial(order, tip_load=tip)
+                nl = model.n_params
+                n = cfg.n_states
+                row, h_fy, h_mx = np.zeros(n), np.zeros(n), np.zeros(n)
+                w = work_of(c, 1)
+                w.x[:] = rng.normal(size=n)
+                w.p[:, :] = np.diag(rng.uniform(0.5, 2.0, n))
+                for _ in range(10):
+                    b = rng.uniform(0, L)
+                    z = rng.uniform(0, L)
+                    K.shape_row(z, b, c, row)
+                    np.testing.assert_allclose(row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16)
+                    assert list(row[nl:]) == [0.0] * (n - nl)
+                    K.ft_rows(b, c, h_fy, h_mx)
+                    hv, hm = model.base_map(NEEDLE, b)
+                    np.testing.assert_allclose(h_fy[:nl], hv, rtol=1e-12, atol=1e-16)
+                    np.testing.assert_allclose(h_mx[:nl], hm - C * hv, rtol=1e-12, atol=1e-16)
+                    assert list(h_fy[nl:]) == [1.0, 0.0][: n - nl]
+                    assert list(h_mx[nl:]) == [0.0, 1.0][: n - nl]
+                    g = model.tip_map(NEEDLE, b)
+                    tip_m, var = K.readout(c, w, b)
+                    assert tip_m == pytest.approx(g @ w.x[:nl], rel=1e-12, abs=1e-16)
+                    assert var == pytest.approx(g @ w.p[:nl, :nl] @ g, rel=1e-12)
 
 
 def test_filter_with_other_state_layouts_runs_and_agrees_online():
