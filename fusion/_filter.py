@@ -173,6 +173,31 @@ def filter_insertion(
     ``smooth`` every detection is applied at its acquisition time and a
     Rauch-Tung-Striebel pass uses the whole insertion (offline).
 
+    Parameters
+    ----------
+    needle : Needle
+    ft : ForceTorqueStream
+        ``time_s`` (s, strictly increasing, finite), ``depth_m`` (m, within
+        ``[0, L]``), ``wrench`` of shape ``(N, 6)`` (a non-finite row is a
+        dropped sample: skipped).
+    us : UltrasoundStream, optional
+        Detections; every array must have the length of ``us.time_s``.
+        Detections outside the needle or non-finite are ignored.
+    config : FilterConfig, optional
+    smooth : bool
+        Offline Rauch-Tung-Striebel smoothing instead of the causal replay.
+
+    Returns
+    -------
+    TrialEstimate
+        Per sample: tip (m), its 1-sigma, the state; per detection: used, NIS.
+
+    Raises
+    ------
+    DataError
+        Input arrays of the wrong shape or length, non-increasing or
+        non-finite time, depth outside ``[0, L]``; the message names the field.
+
     Examples
     --------
     >>> import numpy as np

@@ -241,11 +241,17 @@ def readout(c, w, depth_m):
 
 
 @njit(cache=True)
-def _steps(c, s, d, w, o, k0, k1, apply_slots, outputs):
+def _steps(c, s, d, w, o, k0, k1, out_from):
     """Force/torque samples k0..k1-1: predict, update, store the pre-detection
-    state; then per sample the detections attached to it (``apply_slots``),
-    the outputs (``outputs``: mean, tip and its variance) and, with
+    state; then per sample the detections attached to it, the outputs (mean,
+    tip and its variance; from sample ``out_from`` on) and, with
     ``o.store_p``, the posterior for smoothing.
+
+    No flag arguments on purpose: numba types a constant ``True`` / ``0`` at a
+    call site as a literal and compiles one specialisation per literal
+    combination (seven of this function before).  Applying the slots is
+    always right (only attached detections are applied, and none is attached
+    to a step before it is processed); a replay passes ``out_from = k1``.
 
     The arrays are taken out of their groups once, before the loop: inside
     it only element accesses happen (a helper call or a slice per sample
@@ -272,9 +278,8 @@ def _steps(c, s, d, w, o, k0, k1, apply_slots, outputs):
             pre_x[k, i] = x[i]
             for j in range(n):
                 pre_p[k, i, j] = p[i, j]
-        if apply_slots:
-            _apply_slot(c, d, w, k + 1)
-        if outputs:
+        _apply_slot(c, d, w, k + 1)
+        if k >= out_from:
             _output(c, s, w, o, k)
         elif store_p:
             for i in range(n):
@@ -355,7 +360,7 @@ def _recompute(c, s, d, w, o, step, k):
             o.x[step, i] = x[i]
             for j in range(n):
                 o.p[step, i, j] = p[i, j]
-    _steps(c, s, d, w, o, step + 1, k, True, False)
+    _steps(c, s, d, w, o, step + 1, k, k)
 
 
 # -- the late-detection logic (shared by batch and online) ---------------------------------
@@ -379,7 +384,7 @@ def on_arrival(c, s, d, w, o, j, k):
         d.state[j] = DET_DROPPED
         return DET_DROPPED
     # the step whose interval [t_s, t_s+1) holds the acquisition time
-    lo, hi = 0, k
+    lo, hi = np.int64(0), k
     while lo < hi:
         mid = (lo + hi) // 2
         if t[mid] <= d.time_s[j]:
@@ -412,7 +417,7 @@ def on_sample(c, s, d, w, o, k):
                 touched = True
         if touched:
             _recompute(c, s, d, w, o, k - 1, k)
-    _steps(c, s, d, w, o, k, k + 1, False, False)
+    _steps(c, s, d, w, o, k, k + 1, k + 1)
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired exactly at this sample belong to step k
         for j in range(n_det):
@@ -434,8 +439,9 @@ def run_trial(c, s, d, w, o):
     """
     n_samples = s.time_s.shape[0]
     n_det = d.time_s.shape[0]
-    a_ptr = 0
-    k = 0
+    # np.int64, not 0: a literal 0 would compile literal specialisations of the callees
+    a_ptr = np.int64(0)
+    k = np.int64(0)
     while True:
         while a_ptr < n_det and d.avail_step[d.by_avail[a_ptr]] <= k:
             on_arrival(c, s, d, w, o, d.by_avail[a_ptr], k)
@@ -448,27 +454,57 @@ def run_trial(c, s, d, w, o):
             stop = n_samples
             if a_ptr < n_det:
                 stop = min(stop, d.avail_step[d.by_avail[a_ptr]])
-            _steps(c, s, d, w, o, k, stop, False, True)
+            _steps(c, s, d, w, o, k, stop, k)
             k = stop
             continue
         on_sample(c, s, d, w, o, k)
         k += 1
 
 
-@njit(cache=True)
-def rts_identity(xs, ps, qs):
+def rts_identity(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rauch-Tung-Striebel smoother for ``F = I``: ``xs, ps`` are the filtered
-    (posterior) states, ``qs[k]`` the diagonal process noise added going into step k."""
-    n_samples, n = xs.shape
+    (posterior) states, ``qs[k]`` the diagonal process noise added going into step k.
+
+    The gains ``C_k = P_k (P_{k+1}^-)^{-1}`` depend on the filtered
+    covariances only, so they are one batched LAPACK solve in numpy; the
+    backward recursion is a loop kernel.  (``np.linalg`` and ``@`` inside numba
+    cost ~10 s of compilation on a cold start.)
+    """
+    n = xs.shape[1]
+    pp = ps[:-1].copy()
+    idx = np.arange(n)
+    pp[:, idx, idx] += qs[1:]
+    # C = P_k (P_{k+1}^-)^-1 = (P^-^-1 P_k)^T, both symmetric
+    cs = np.ascontiguousarray(np.linalg.solve(pp, ps[:-1]).transpose(0, 2, 1))
     sx = xs.copy()
     sp = ps.copy()
-    for k in range(n_samples - 2, -1, -1):
-        pp = ps[k].copy()
-        for i in range(n):
-            pp[i, i] += qs[k + 1, i]
-        # C = P_k (P_{k+1}^-)^-1 = (P^-^-1 P_k)^T, both symmetric
-        c = np.linalg.solve(pp, ps[k]).T
-        dx = sx[k + 1] - xs[k]
-        sx[k] = xs[k] + c @ dx
-        sp[k] = ps[k] + c @ (sp[k + 1] - pp) @ c.T
+    _rts_backward(xs, ps, pp, cs, sx, sp)
     return sx, sp
+
+
+@njit(cache=True)
+def _rts_backward(xs, ps, pp, cs, sx, sp):
+    """sx[k] = xs[k] + C_k (sx[k+1] - xs[k]); sp[k] = P_k + C_k (sp[k+1] - P^-_{k+1}) C_kᵀ."""
+    n_samples, n = xs.shape
+    dp = np.empty((n, n))
+    cd = np.empty((n, n))
+    for k in range(n_samples - 2, -1, -1):
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += cs[k, i, j] * (sx[k + 1, j] - xs[k, j])
+            sx[k, i] = xs[k, i] + acc
+            for j in range(n):
+                dp[i, j] = sp[k + 1, i, j] - pp[k, i, j]
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += cs[k, i, m] * dp[m, j]
+                cd[i, j] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += cd[i, m] * cs[k, j, m]
+                sp[k, i, j] = ps[k, i, j] + acc

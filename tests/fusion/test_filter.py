@@ -1,5 +1,6 @@
 """The load-state Kalman filter against filterpy (the reference) and its own contracts."""
 
+import numba
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter, rts_smoother
@@ -7,12 +8,16 @@ from filterpy.kalman import KalmanFilter, rts_smoother
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
 from needlefuse.fusion import _kernels as K
 from needlefuse.fusion._filter import consts_of, work_of
-from needlefuse.model import ForceTorqueStream, LoadModel, Needle, UltrasoundStream
+from needlefuse.model import DataError, ForceTorqueStream, LoadModel, Needle, UltrasoundStream
 
 NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
 L, C, EI = NEEDLE.length_m, NEEDLE.clamp_offset_m, NEEDLE.flexural_rigidity_nm2
 MODEL = LoadModel.polynomial(1, tip_load=True)
 TRUE_P = np.array([-4.0, 9.0, 0.12])  # q0, q1 (N/m), tip load (N)
+# The pure-Python reference pass (NUMBA_DISABLE_JIT=1) runs the kernels as
+# Python loops, ~1000x slower: it uses shorter synthetic insertions.
+PURE_PYTHON = bool(numba.config.DISABLE_JIT)
+SMALL = 600 if PURE_PYTHON else 1500
 
 
 def synthetic(n=3000, seed=0, nan_rows=(5, 100, 2000), us_rate=20.0, latency=0.08, outlier=None):
@@ -43,9 +48,13 @@ def synthetic(n=3000, seed=0, nan_rows=(5, 100, 2000), us_rate=20.0, latency=0.0
 def filterpy_reference(t, depth, w, us, cfg):
     """The same filter written with filterpy's KalmanFilter, detections on time.
 
-    Returns the outputs (at sample k, detections acquired after t_k are not yet
+    The layout follows ``cfg`` (load model from ``model/``, then the bias
+    states); detections are used when ``cfg.use_ultrasound``.  Returns the
+    outputs (at sample k, detections acquired after t_k are not yet
     available) and the full posteriors (all detections of step k applied).
     """
+    model = LoadModel.polynomial(cfg.order, tip_load=cfg.tip_load)
+    nl = model.n_params
     x0, p0 = cfg.prior()
     q = cfg.process_noise()
     n = x0.size
@@ -53,12 +62,14 @@ def filterpy_reference(t, depth, w, us, cfg):
     kf.x = x0.reshape(n, 1).copy()
     kf.P = p0.copy()
     kf.F = np.eye(n)
+    if not cfg.use_ultrasound:
+        us = {k: v[:0] for k, v in us.items()}
     ut, uz, uy = us["us_time_s"], us["us_z_m"], us["us_deflection_m"]
     ur = us["us_sigma_m"] ** 2 + cfg.us_model_sigma_m**2
     slot = np.searchsorted(t, ut, side="right") - 1
     last = None
     xs, ps, post_x, post_p = [], [], [], []
-    h_b = MODEL.base_map(NEEDLE, depth)  # rows from the model layer, not the kernels
+    h_b = model.base_map(NEEDLE, depth)  # rows from the model layer, not the kernels
     for k in range(t.size):
         if np.isfinite(w[k]).all():
             dspan = 0.0 if last is None else abs(depth[k] - depth[last])
@@ -68,8 +79,10 @@ def filterpy_reference(t, depth, w, us, cfg):
             if depth[k] >= cfg.min_depth_m:
                 hv, hm = h_b[k]
                 h = np.zeros((2, n))
-                h[0, :3], h[0, 3] = hv, 1.0
-                h[1, :3], h[1, 4] = hm - C * hv, 1.0
+                h[0, :nl] = hv
+                h[1, :nl] = hm - C * hv
+                if cfg.bias_states:
+                    h[0, nl], h[1, nl + 1] = 1.0, 1.0
                 z = np.array([[w[k, 1]], [w[k, 3]]])
                 kf.update(z, R=np.diag([cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2]), H=h)
             last = k
@@ -80,7 +93,7 @@ def filterpy_reference(t, depth, w, us, cfg):
             tk1 = min(k + 1, t.size - 1)
             b = depth[k] + (depth[tk1] - depth[k]) * ((ut[j] - t[k]) / (t[tk1] - t[k])) if tk1 > k and ut[j] > t[k] else depth[k]
             row = np.zeros((1, n))
-            row[0, :3] = MODEL.shape_map(NEEDLE, b, uz[j])
+            row[0, :nl] = model.shape_map(NEEDLE, b, uz[j])
             kf.update(np.array([[uy[j]]]), R=np.array([[ur[j]]]), H=row)
         if len(xs) == k:
             xs.append(kf.x[:, 0].copy())
@@ -100,29 +113,53 @@ def _run(t, depth, w, *, config=None, smooth=False, us_time_s=None, us_z_m=None,
 
 
 CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0)
+# every shipped layout, with the noise fixed (the reference has no noise estimate)
+LAYOUTS = {
+    "5-state": CFG_PLAIN,
+    "kf": VARIANT_CONFIGS["kf"].with_(noise_window=0),
+    "kf-us": VARIANT_CONFIGS["kf-us"].with_(noise_window=0, gate_chi2=0.0),
+}
 
 
-def test_equal_to_filterpy_kalman_filter():
-    t, depth, w, us, _ = synthetic(n=1500)
-    ref_x, ref_p, _, _ = filterpy_reference(t, depth, w, us, CFG_PLAIN)
+def test_the_shipped_kf_layout_is_the_one_compared():
+    cfg = LAYOUTS["kf"]
+    assert (cfg.order, cfg.tip_load, cfg.bias_states, cfg.use_ultrasound) == (1, False, False, False)
+
+
+def _tip_of(cfg, depth, xs, ps):
+    model = LoadModel.polynomial(cfg.order, tip_load=cfg.tip_load)
+    nl = model.n_params
+    g = model.tip_map(NEEDLE, depth)
+    return (np.einsum("nk,nk->n", g, xs[:, :nl]),
+            np.sqrt(np.einsum("nk,nkl,nl->n", g, ps[:, :nl, :nl], g)))
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_equal_to_filterpy_kalman_filter(layout):
+    cfg = LAYOUTS[layout]
+    t, depth, w, us, _ = synthetic(n=SMALL)
+    ref_x, ref_p, _, _ = filterpy_reference(t, depth, w, us, cfg)
     on_time = dict(us, us_available_time_s=us["us_time_s"])
-    res = _run(t, depth, w, config=CFG_PLAIN, **on_time)
+    res = _run(t, depth, w, config=cfg, **on_time)
+    assert res.state.shape == ref_x.shape
     scale = np.abs(ref_x).max(axis=0) + 1e-12
     assert np.max(np.abs(res.state - ref_x) / scale) < 1e-10
     assert np.allclose(res.final_cov, ref_p[-1], rtol=1e-9, atol=1e-18)
-    g = MODEL.tip_map(NEEDLE, depth)
-    ref_tip = np.einsum("nk,nk->n", g, ref_x[:, :3])
-    ref_sig = np.sqrt(np.einsum("nk,nkl,nl->n", g, ref_p[:, :3, :3], g))
+    ref_tip, ref_sig = _tip_of(cfg, depth, ref_x, ref_p)
     ok = np.isfinite(res.tip_m)
+    assert ok.sum() == np.isfinite(w).all(axis=1).sum()  # only the dropped rows are NaN
     np.testing.assert_allclose(res.tip_m[ok], ref_tip[ok], rtol=1e-10, atol=1e-15)
     np.testing.assert_allclose(res.tip_sigma_m[ok], ref_sig[ok], rtol=1e-8)
 
 
-def test_rts_smoother_equal_to_filterpy():
-    t, depth, w, us, _ = synthetic(n=800)
-    res = _run(t, depth, w, config=CFG_PLAIN, smooth=True, **us)
-    _, _, ref_x, ref_p = filterpy_reference(t, depth, w, us, CFG_PLAIN)
-    q = CFG_PLAIN.process_noise()
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_rts_smoother_equal_to_filterpy(layout):
+    cfg = LAYOUTS[layout]
+    t, depth, w, us, _ = synthetic(n=SMALL // 2)
+    res = _run(t, depth, w, config=cfg, smooth=True, **us)
+    _, _, ref_x, ref_p = filterpy_reference(t, depth, w, us, cfg)
+    n = ref_x.shape[1]
+    q = cfg.process_noise()
     valid = np.isfinite(w).all(axis=1)
     vi = np.flatnonzero(valid)
     dspan = np.zeros(t.size)
@@ -131,11 +168,12 @@ def test_rts_smoother_equal_to_filterpy():
     tspan[vi[1:]] = np.diff(t[vi])
     qs = np.array([np.diag(q[0] * a + q[1] * b) for a, b in zip(dspan, tspan)])
     # filterpy's module-level smoother takes Qs[k] as the noise from k to k + 1
-    sx, _sp, _, _ = rts_smoother(ref_x[:, :, None], ref_p, Fs=[np.eye(5)] * t.size, Qs=list(qs[1:]) + [qs[0]])
-    g = MODEL.tip_map(NEEDLE, depth)
-    ref_tip = np.einsum("nk,nk->n", g, sx[:, :3, 0])
+    sx, sp, _, _ = rts_smoother(ref_x[:, :, None], ref_p, Fs=[np.eye(n)] * t.size, Qs=list(qs[1:]) + [qs[0]])
+    ref_tip, ref_sig = _tip_of(cfg, depth, sx[:, :, 0], sp)
     ok = np.isfinite(res.tip_m)
     np.testing.assert_allclose(res.tip_m[ok], ref_tip[ok], rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(res.tip_sigma_m[ok], ref_sig[ok], rtol=1e-7)
+    np.testing.assert_allclose(res.final_cov, sp[-1], rtol=1e-8, atol=1e-20)
 
 
 def test_kernel_rows_equal_the_model_layer_maps():
@@ -362,3 +400,71 @@ def test_kf_variant_is_the_filtered_model3_and_tracks_it():
     # the directions F/T determines: the filtered loads reproduce the noise-free base loads
     fm_kf = np.einsum("nij,nj->ni", LoadModel.polynomial(1).base_map(NEEDLE, depth), res.params)
     assert np.abs(fm_kf[late, 0] - fm[late, 0]).mean() < 0.2 * 0.005
+
+
+# -- filter_insertion validates its input like add_ft ----------------------------------
+
+
+def _good(n=50):
+    t = np.arange(n) * 1e-3
+    depth = np.full(n, 0.05)
+    w = np.zeros((n, 6))
+    return t, depth, w
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda t, b, w: (t, b, w[:, :4]), "ft.wrench must have shape"),
+        (lambda t, b, w: (t, b, w[0]), "ft.wrench must have shape"),
+        (lambda t, b, w: (t[:-1], b, w), "ft.time_s must be 1-D of length N"),
+        (lambda t, b, w: (t[:, None], b, w), "ft.time_s must be 1-D of length N"),
+        (lambda t, b, w: (t, b[:-2], w), "ft.depth_m must be 1-D of length N"),
+        (lambda t, b, w: (t[::-1].copy(), b, w), "ft.time_s must increase strictly"),
+        (lambda t, b, w: (np.r_[t[:10], t[9], t[11:]], b, w), "ft.time_s must increase strictly"),
+        (lambda t, b, w: (np.r_[t[:10], np.nan, t[11:]], b, w), "ft.time_s must be finite"),
+        (lambda t, b, w: (t, np.r_[b[:-1], 0.5], w), r"ft.depth_m must be within \[0, L\]"),
+        (lambda t, b, w: (t, np.r_[-0.01, b[1:]], w), r"ft.depth_m must be within \[0, L\]"),
+        (lambda t, b, w: (t, np.r_[b[:-1], np.nan], w), r"ft.depth_m must be within \[0, L\]"),
+    ],
+)
+def test_filter_insertion_rejects_bad_force_torque_data(mutate, field):
+    t, b, w = mutate(*_good())
+    with pytest.raises(DataError, match=field) as info:
+        filter_insertion(NEEDLE, ForceTorqueStream(t, b, w))
+    assert "\n" not in str(info.value)  # one line
+
+
+@pytest.mark.parametrize("field", ["z_m", "deflection_m", "sigma_m", "available_time_s"])
+def test_filter_insertion_rejects_detection_arrays_of_another_length(field):
+    t, b, w = _good()
+    arrays = dict(time_s=np.array([0.01, 0.02, 0.03]), z_m=np.full(3, 0.18),
+                  deflection_m=np.zeros(3), sigma_m=np.full(3, 1e-4),
+                  available_time_s=np.array([0.02, 0.03, 0.04]))
+    arrays[field] = arrays[field][:2]
+    with pytest.raises(DataError, match=f"us.{field} must have the length of us.time_s"):
+        filter_insertion(NEEDLE, ForceTorqueStream(t, b, w), UltrasoundStream(**arrays))
+
+
+@pytest.mark.parametrize("field", ["z_m", "deflection_m"])
+def test_filter_insertion_names_a_missing_detection_array(field):
+    t, b, w = _good()
+    arrays = dict(time_s=np.array([0.01, 0.02]), z_m=np.full(2, 0.18), deflection_m=np.zeros(2))
+    arrays[field] = None
+    with pytest.raises(DataError, match=f"us.{field} is missing"):
+        filter_insertion(NEEDLE, ForceTorqueStream(t, b, w), UltrasoundStream(**arrays))
+
+
+def test_filter_insertion_accepts_read_only_and_strided_inputs_with_the_same_result():
+    """The boundary copies to writable C-contiguous float64: a read-only or strided
+    (or float32-free int) input gives bit-for-bit the result of a plain array."""
+    t, depth, w, us, _ = synthetic(n=400)
+    plain = _run(t, depth, w, **us)
+    big = np.zeros((t.size, 12))
+    big[:, ::2] = w
+    ro = [a.copy() for a in (t, depth)]
+    for a in ro:
+        a.setflags(write=False)
+    odd = _run(ro[0], ro[1], big[:, ::2], **us)
+    np.testing.assert_array_equal(odd.tip_m, plain.tip_m)
+    np.testing.assert_array_equal(odd.state, plain.state)
