@@ -127,27 +127,49 @@ class Out(NamedTuple):
     store_p: bool
 
 
+def bound(kernel, *example_args):
+    """The compiled entry point of ``kernel`` for the types of ``example_args``.
+
+    Calling a numba dispatcher first types every argument (for the grouped
+    namedtuples here ~20 µs a call); the online estimator calls the same
+    kernels with the same argument types thousands of times a second, so it
+    resolves the specialisation once.  Falls back to the dispatcher itself
+    (e.g. under ``NUMBA_DISABLE_JIT=1``, where kernels are Python functions).
+    """
+    try:
+        from numba import typeof
+
+        sig = tuple(typeof(a) for a in example_args)
+        kernel.compile(sig)
+        return kernel.overloads[sig].entry_point
+    except Exception:  # not a dispatcher (DISABLE_JIT), or numba internals changed
+        return kernel
+
+
 # -- measurement rows (a kernel copy of model/_loads.py, tested equal) ------------
 
 
-@njit(cache=True)
-def ft_rows(depth_m, c, h_fy, h_mx):
+@njit(cache=True, inline="always", error_model="numpy")
+def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
     """Rows with ``Fy = h_fy @ x`` (eq. 7 plus bias) and ``Mx = h_mx @ x``
-    (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias)."""
+    (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias).
+
+    ``kinds, powers`` are ``Consts.col_kind, col_power``.  The row kernels take
+    the fields, not the group: they run per sample inside the hot loop, where
+    every field read of a group costs a reference-count update.
+    """
     b = depth_m
-    length = c.length_m
-    clamp = c.clamp_m
-    for k in range(c.col_kind.shape[0]):
-        kind = c.col_kind[k]
+    for k in range(kinds.shape[0]):
+        kind = kinds[k]
         if kind == COL_POLY:
-            i = c.col_power[k]
+            i = powers[k]
             d1 = b / (i + 1)
             d2 = b * b / ((i + 1) * (i + 2))
             h_fy[k] = d1
-            h_mx[k] = (d2 - d1 * length) - clamp * d1
+            h_mx[k] = (d2 - d1 * length_m) - clamp_m * d1
         elif kind == COL_TIP:
             h_fy[k] = 1.0
-            h_mx[k] = -length - clamp
+            h_mx[k] = -length_m - clamp_m
         elif kind == COL_BIAS_FY:
             h_fy[k] = 1.0
             h_mx[k] = 0.0
@@ -156,20 +178,18 @@ def ft_rows(depth_m, c, h_fy, h_mx):
             h_mx[k] = 1.0
 
 
-@njit(cache=True)
-def shape_row(z_m, depth_m, c, out):
+@njit(cache=True, inline="always", error_model="numpy")
+def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
     """Row with ``u(z) = out @ x`` (eq. 11, m); bias entries are zero."""
     b = depth_m
-    length = c.length_m
-    ei = c.ei_nm2
-    s = z_m - (length - b)
+    s = z_m - (length_m - b)
     if s < 0.0:
         s = 0.0
     r = s / b if b > 0.0 else 0.0
-    for k in range(c.col_kind.shape[0]):
-        kind = c.col_kind[k]
+    for k in range(kinds.shape[0]):
+        kind = kinds[k]
         if kind == COL_POLY:
-            i = c.col_power[k]
+            i = powers[k]
             d1 = b / (i + 1)
             d2 = b * b / ((i + 1) * (i + 2))
             ri = 1.0
@@ -178,18 +198,33 @@ def shape_row(z_m, depth_m, c, out):
             out[k] = (
                 s**4 * ri / ((i + 1) * (i + 2) * (i + 3) * (i + 4))
                 - d1 * z_m**3 / 6.0
-                - (d2 - d1 * length) * z_m * z_m / 2.0
-            ) / ei
+                - (d2 - d1 * length_m) * z_m * z_m / 2.0
+            ) / ei_nm2
         elif kind == COL_TIP:
-            out[k] = z_m * z_m * (3.0 * length - z_m) / 6.0 / ei
+            out[k] = z_m * z_m * (3.0 * length_m - z_m) / 6.0 / ei_nm2
         else:
             out[k] = 0.0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def tip_readout(x, p, g, depth_m, length_m, ei_nm2, kinds, powers):
+    """Tip deflection ``g x`` (m) and its variance ``g P gᵀ`` at ``depth_m``
+    (``g`` is scratch: it receives the tip row)."""
+    shape_row(length_m, depth_m, length_m, ei_nm2, kinds, powers, g)
+    n = x.shape[0]
+    tip = 0.0
+    var = 0.0
+    for i in range(n):
+        tip += g[i] * x[i]
+        for j in range(n):
+            var += g[i] * p[i, j] * g[j]
+    return tip, var
 
 
 # -- the update ---------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always", error_model="numpy")
 def scalar_update(x, p, h, z, r, gate, ph):
     """Kalman update with one scalar measurement ``z = h @ x + v``, ``v ~ N(0, r)``.
 
@@ -222,25 +257,30 @@ def scalar_update(x, p, h, z, r, gate, ph):
     return nis
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def readout(c, w, depth_m):
-    """Tip deflection ``g x`` (m) and its variance ``g P gᵀ`` at ``depth_m``."""
-    x, p, g = w.x, w.p, w.row
+    """Tip deflection (m) and its variance of the current state at ``depth_m``."""
+    return tip_readout(w.x, w.p, w.row, depth_m, c.length_m, c.ei_nm2, c.col_kind, c.col_power)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _store(k, x, p, tip, var, out_x, out_tip, out_var, out_p, store_p):
+    """Outputs of sample k: mean, tip and its variance, posterior if ``store_p``."""
     n = x.shape[0]
-    shape_row(c.length_m, depth_m, c, g)
-    tip = 0.0
-    var = 0.0
     for i in range(n):
-        tip += g[i] * x[i]
-        for j in range(n):
-            var += g[i] * p[i, j] * g[j]
-    return tip, var
+        out_x[k, i] = x[i]
+    if store_p:
+        for i in range(n):
+            for j in range(n):
+                out_p[k, i, j] = p[i, j]
+    out_tip[k] = tip
+    out_var[k] = var
 
 
 # -- force/torque steps and detection slots -------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _steps(c, s, d, w, o, k0, k1, out_from):
     """Force/torque samples k0..k1-1: predict, update, store the pre-detection
     state; then per sample the detections attached to it, the outputs (mean,
@@ -258,11 +298,12 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
     costs reference-count updates comparable to the Kalman step itself).
     """
     x, p, pre_x, pre_p = w.x, w.p, w.pre_x, w.pre_p
-    h_fy, h_mx, ph = w.h_fy, w.h_mx, w.ph
-    qd = c.qdiag
+    h_fy, h_mx, ph, row = w.h_fy, w.h_mx, w.ph, w.row
+    length, clamp, ei, kinds, powers, qd = c.length_m, c.clamp_m, c.ei_nm2, c.col_kind, c.col_power, c.qdiag
     depth, fy, mx = s.depth_m, s.fy_n, s.mx_nm
     valid, update, dspan, tspan, r_fy, r_mx = s.valid, s.update, s.dspan_m, s.tspan_s, s.r_fy, s.r_mx
-    store_p = o.store_p
+    out_x, out_tip, out_var, out_p, store_p = o.x, o.tip_m, o.var_m2, o.p, o.store_p
+    lo, hi = d.lo, d.hi
     n = x.shape[0]
     for k in range(k0, k1):
         if valid[k]:
@@ -271,48 +312,43 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
             for i in range(n):
                 p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if update[k]:
-                ft_rows(depth[k], c, h_fy, h_mx)
+                ft_rows(depth[k], length, clamp, kinds, powers, h_fy, h_mx)
                 scalar_update(x, p, h_fy, fy[k], r_fy[k], 0.0, ph)
                 scalar_update(x, p, h_mx, mx[k], r_mx[k], 0.0, ph)
         for i in range(n):
             pre_x[k, i] = x[i]
             for j in range(n):
                 pre_p[k, i, j] = p[i, j]
-        _apply_slot(c, d, w, k + 1)
+        if hi[k + 1] > lo[k + 1]:  # most steps have no detection: skip the call
+            _apply_slot(c, d, w, k + 1)
         if k >= out_from:
-            _output(c, s, w, o, k)
+            tip, var = tip_readout(x, p, row, depth[k], length, ei, kinds, powers)
+            _store(k, x, p, tip, var, out_x, out_tip, out_var, out_p, store_p)
         elif store_p:
+            # a replayed step of the smoother: its posterior now has the late detections
             for i in range(n):
-                o.x[k, i] = x[i]
+                out_x[k, i] = x[i]
                 for j in range(n):
-                    o.p[k, i, j] = p[i, j]
+                    out_p[k, i, j] = p[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _output(c, s, w, o, k):
-    x, p = w.x, w.p
-    n = x.shape[0]
-    for i in range(n):
-        o.x[k, i] = x[i]
-    if o.store_p:
-        for i in range(n):
-            for j in range(n):
-                o.p[k, i, j] = p[i, j]
+    """Outputs of sample k from the current state (after its detections)."""
     tip, var = readout(c, w, s.depth_m[k])
-    o.tip_m[k] = tip
-    o.var_m2[k] = var
+    _store(k, w.x, w.p, tip, var, o.x, o.tip_m, o.var_m2, o.p, o.store_p)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _apply_slot(c, d, w, slot):
     """The detections attached to step ``slot - 1`` (acquired in its interval)."""
     for j in range(d.lo[slot], d.hi[slot]):
         if d.state[j] == DET_ATTACHED and d.slot[j] == slot:
-            shape_row(d.z_m[j], d.depth_m[j], c, w.row)
+            shape_row(d.z_m[j], d.depth_m[j], c.length_m, c.ei_nm2, c.col_kind, c.col_power, w.row)
             d.nis[j] = scalar_update(w.x, w.p, w.row, d.y_m[j], d.r_m2[j], c.gate_chi2, w.ph)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _attach(s, d, j, step, n_known):
     """Attach detection j to ``step``: depth at acquisition by linear
     interpolation between samples ``step`` and ``step + 1`` (if known)."""
@@ -340,7 +376,7 @@ def _attach(s, d, j, step, n_known):
             d.hi[slot] = j + 1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _recompute(c, s, d, w, o, step, k):
     """Restart from the state before ``step``'s detections and redo steps up to k-1.
 
@@ -366,7 +402,7 @@ def _recompute(c, s, d, w, o, step, k):
 # -- the late-detection logic (shared by batch and online) ---------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def on_arrival(c, s, d, w, o, j, k):
     """Detection j arrives before sample k is processed (samples 0..k-1 known).
 
@@ -401,7 +437,7 @@ def on_arrival(c, s, d, w, o, j, k):
     return DET_ATTACHED
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def on_sample(c, s, d, w, o, k):
     """Process sample k (its arrays already written) with the pending detections."""
     n_det = d.time_s.shape[0]
@@ -428,7 +464,7 @@ def on_sample(c, s, d, w, o, k):
     _output(c, s, w, o, k)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def run_trial(c, s, d, w, o):
     """Causal replay of a whole trial, event for event what
     :class:`~needlefuse.fusion.OnlineEstimator` does (the same two event kernels).
@@ -482,7 +518,7 @@ def rts_identity(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray) -> tuple[np.nda
     return sx, sp
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rts_backward(xs, ps, pp, cs, sx, sp):
     """sx[k] = xs[k] + C_k (sx[k+1] - xs[k]); sp[k] = P_k + C_k (sp[k+1] - P^-_{k+1}) C_kᵀ."""
     n_samples, n = xs.shape

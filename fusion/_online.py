@@ -17,6 +17,7 @@ from ._filter import consts_of, i64, load_model_of, measure_ft_noise, work_of
 __all__ = ["Estimate", "OnlineEstimator"]
 
 _TRIM_MARGIN_S = 0.5
+_DET_DTYPES = (np.float64,) * 4 + (np.int64, np.int64) + (np.float64,) * 2
 
 
 class Estimate(NamedTuple):
@@ -96,8 +97,10 @@ class OnlineEstimator:
         self._len = 0  # samples in the buffer
         self._base = 0  # global index of buffer slot 0
         self._cap = 0
-        self._set_dets(*(np.zeros(0) for _ in range(4)), np.zeros(0, dtype=np.int64),
-                       np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0))
+        # detection arrays with spare capacity (views [:m] go to the kernels):
+        # time, z, y, r, slot, state, nis, depth -- as in K.Dets
+        self._det = [np.zeros(64, dtype=dt) for dt in _DET_DTYPES]
+        self._m = 0
         self._count = np.zeros(2, dtype=np.int64)
         self._alloc(4096)
         self._last_t = -math.inf
@@ -108,6 +111,11 @@ class OnlineEstimator:
         self._r = (cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2)
         self.n_us_dropped = 0
         self._last_estimate: Estimate | None = None
+        # the kernels' specialisations for these argument types, resolved once
+        args = (self._c, self._s, self._d, self._w, self._o)
+        self._on_sample = K.bound(K.on_sample, *args, 0)
+        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0)
+        self._readout = K.bound(K.readout, self._c, self._w, 0.0)
 
     # -- buffers ------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
@@ -133,12 +141,9 @@ class OnlineEstimator:
         self._cap = cap
         self._reslot()
 
-    def _set_dets(self, t, z, y, r, slot, state, nis, depth) -> None:
-        self._det = [t, z, y, r, slot, state, nis, depth]
-
     def _reslot(self) -> None:
         """Rebuild the kernels' detection group after the detection list or the buffer changed."""
-        t, z, y, r, slot, state, nis, depth = self._det
+        t, z, y, r, slot, state, nis, depth = (a[: self._m] for a in self._det)
         slots = np.arange(self._cap + 1)
         self._d = K.Dets(
             time_s=t, z_m=z, y_m=y, r_m2=r, slot=slot,
@@ -160,12 +165,14 @@ class OnlineEstimator:
             self._base += drop
             self._count[K.CNT_TRIMMED] = self._base
             # detections of the dropped steps are forgotten; the others move with their slots
-            slot = self._det[4]
+            mm = self._m
+            slot = self._det[4][:mm]
             known = slot != K.SLOT_UNKNOWN
-            keep = ~known | (slot - drop >= 1)
-            slot = np.where(known, slot - drop, slot)
-            self._set_dets(*(a[keep] for a in self._det[:4]), i64(slot[keep]),
-                           *(a[keep] for a in self._det[5:]))
+            slot[known] -= drop
+            keep = np.flatnonzero(~known | (slot >= 1))
+            for a in self._det:
+                a[: keep.size] = a[keep]
+            self._m = keep.size
         if self._len >= self._cap * 3 // 4:
             self._alloc(self._cap * 2)
         else:
@@ -241,7 +248,7 @@ class OnlineEstimator:
         self._len += 1
         self._last_t = t
         # pending detections, the step, its detections and the readout: the batch kernel
-        K.on_sample(self._c, smp, self._d, self._w, self._o, pos)
+        self._on_sample(self._c, smp, self._d, self._w, self._o, pos)
         tip = float(self._o.tip_m[pos])
         var = float(self._o.var_m2[pos])
         est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid)
@@ -280,17 +287,25 @@ class OnlineEstimator:
         else:
             slot = int(np.searchsorted(self._s.time_s[: self._len], t, side="right"))
         # keep the detections sorted by acquisition time (equal times: in arrival order)
-        j = int(np.searchsorted(self._det[0], t, side="right"))
+        m = self._m
+        if m == self._det[0].size:
+            self._det = [np.concatenate([a, np.zeros_like(a)]) for a in self._det]
+        j = int(np.searchsorted(self._det[0][:m], t, side="right"))
         new = (t, z, y, r, slot, K.DET_NOT_ARRIVED, math.nan, 0.0)
-        self._set_dets(*(np.insert(a, j, v) for a, v in zip(self._det, new)))
+        for a, v in zip(self._det, new):
+            a[j + 1 : m + 1] = a[j:m]  # numpy copies overlapping slices correctly
+            a[j] = v
+        self._m = m + 1
         self._reslot()
-        state = K.on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
+        state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
         if state == K.DET_DROPPED:
             self.n_us_dropped += 1
-            self._set_dets(*(np.delete(a, j) for a in self._det))
+            for a in self._det:
+                a[j : m] = a[j + 1 : m + 1]
+            self._m = m
             self._reslot()
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
-            tip, var = K.readout(self._c, self._w, self._s.depth_m[self._len - 1])
+            tip, var = self._readout(self._c, self._w, float(self._s.depth_m[self._len - 1]))
             self._last_estimate = self._last_estimate._replace(
                 tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0))
             )
