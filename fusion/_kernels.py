@@ -31,6 +31,12 @@ state ``i`` is (``COL_POLY`` with ``col_power[i]``, ``COL_TIP``, ``COL_BIAS_FY``
 ``COL_BIAS_MX``); the measurement rows are built column by column, so a new
 kind of state is a new column kind, not a new kernel (docs/fusion.md).
 
+Only the entry points (``run_trial``, ``on_arrival``, ``on_sample``,
+``readout``, ``_rts_backward``) get a CPython wrapper: the others are called
+from compiled code alone (``no_cpython_wrapper``; a wrapper is ~0.4 s of a
+cold start each), and the small per-sample pieces are inlined into the hot
+loop (``inline="always"``) where a call would cost reference counting.
+
 Callers must hand in writable C-contiguous float64 / int64 / bool arrays
 (see :func:`needlefuse.fusion._filter.f64`): numba compiles one
 specialisation per distinct argument type, and read-only or strided arrays
@@ -280,7 +286,7 @@ def _store(k, x, p, tip, var, out_x, out_tip, out_var, out_p, store_p):
 # -- force/torque steps and detection slots -------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _steps(c, s, d, w, o, k0, k1, out_from):
     """Force/torque samples k0..k1-1: predict, update, store the pre-detection
     state; then per sample the detections attached to it, the outputs (mean,
@@ -332,14 +338,15 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     out_p[k, i, j] = p[i, j]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy")
 def _output(c, s, w, o, k):
     """Outputs of sample k from the current state (after its detections)."""
-    tip, var = readout(c, w, s.depth_m[k])
-    _store(k, w.x, w.p, tip, var, o.x, o.tip_m, o.var_m2, o.p, o.store_p)
+    x, p = w.x, w.p
+    tip, var = tip_readout(x, p, w.row, s.depth_m[k], c.length_m, c.ei_nm2, c.col_kind, c.col_power)
+    _store(k, x, p, tip, var, o.x, o.tip_m, o.var_m2, o.p, o.store_p)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _apply_slot(c, d, w, slot):
     """The detections attached to step ``slot - 1`` (acquired in its interval)."""
     for j in range(d.lo[slot], d.hi[slot]):
@@ -348,7 +355,7 @@ def _apply_slot(c, d, w, slot):
             d.nis[j] = scalar_update(w.x, w.p, w.row, d.y_m[j], d.r_m2[j], c.gate_chi2, w.ph)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy")
 def _attach(s, d, j, step, n_known):
     """Attach detection j to ``step``: depth at acquisition by linear
     interpolation between samples ``step`` and ``step + 1`` (if known)."""
@@ -376,7 +383,7 @@ def _attach(s, d, j, step, n_known):
             d.hi[slot] = j + 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _recompute(c, s, d, w, o, step, k):
     """Restart from the state before ``step``'s detections and redo steps up to k-1.
 

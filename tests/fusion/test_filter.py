@@ -468,3 +468,54 @@ def test_filter_insertion_accepts_read_only_and_strided_inputs_with_the_same_res
     odd = _run(ro[0], ro[1], big[:, ::2], **us)
     np.testing.assert_array_equal(odd.tip_m, plain.tip_m)
     np.testing.assert_array_equal(odd.state, plain.state)
+
+
+# -- the shape of the core -----------------------------------------------------------
+
+
+def test_no_kernel_takes_more_than_12_parameters():
+    import inspect
+
+    kernels = {name: getattr(K, name) for name in dir(K)
+               if hasattr(getattr(K, name), "py_func") or (PURE_PYTHON and inspect.isfunction(getattr(K, name)))}
+    assert {"run_trial", "on_sample", "on_arrival", "_steps", "scalar_update"} <= set(kernels)
+    for name, fn in kernels.items():
+        n_params = len(inspect.signature(getattr(fn, "py_func", fn)).parameters)
+        assert n_params <= 12, (name, n_params)
+
+
+@pytest.mark.skipif(PURE_PYTHON, reason="specialisations exist only when compiled")
+def test_read_only_strided_and_online_inputs_share_one_specialisation_per_kernel():
+    t, depth, w, us, _ = synthetic(n=300)
+    ro = [a.copy() for a in (t, depth, w)]
+    for a in ro:
+        a.setflags(write=False)
+    _run(ro[0], ro[1], ro[2][:, :], **us)
+    _run(t, depth, np.asfortranarray(w), smooth=True, **us)
+    _feed_online(OnlineEstimator(NEEDLE, "kf-us"), t, depth, w, us)
+    for kernel in (K.run_trial, K._rts_backward):
+        assert len(kernel.signatures) == 1, kernel
+    # the online estimator calls on_sample / on_arrival with the batch path's argument types
+    est = OnlineEstimator(NEEDLE, "kf-us")
+    args = (est._c, est._s, est._d, est._w, est._o)
+    batch_types = tuple(numba.typeof(a) for a in args)
+    assert batch_types == tuple(numba.typeof(a) for a in _batch_groups(t, depth, w, us))
+
+
+def _batch_groups(t, depth, w, us):
+    """The groups filter_insertion hands to run_trial (captured, not rebuilt)."""
+    seen = []
+    orig = K.run_trial
+
+    def spy(*args):
+        seen.append(args)
+        return orig(*args)
+
+    import needlefuse.fusion._filter as F
+
+    F.K.run_trial = spy
+    try:
+        _run(t, depth, w, **us)
+    finally:
+        F.K.run_trial = orig
+    return seen[0]
