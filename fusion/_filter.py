@@ -51,8 +51,7 @@ def consts_of(needle: Needle, config: FilterConfig) -> K.Consts:
         length_m=float(needle.length_m),
         ei_nm2=float(needle.flexural_rigidity_nm2),
         clamp_m=float(needle.clamp_offset_m),
-        col_kind=i64(kinds),
-        col_power=i64(powers),
+        cols=i64([kinds, powers]),
         qdiag=f64(config.process_noise()),
         x0=f64(x0),
         p0=f64(p0),
@@ -67,7 +66,7 @@ def work_of(consts: K.Consts, n_samples: int) -> K.Work:
     return K.Work(
         x=consts.x0.copy(), p=consts.p0.copy(),
         pre_x=np.zeros((n_samples, n)), pre_p=np.zeros((n_samples, n, n)),
-        h_fy=np.zeros(n), h_mx=np.zeros(n), ph=np.zeros(n), row=np.zeros(n),
+        scratch=np.zeros((4, n)),
     )
 
 
@@ -90,24 +89,26 @@ def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[fl
 
 def _ft_samples(t: NDArray, b: NDArray, w: NDArray, config: FilterConfig) -> K.Samples:
     valid = np.isfinite(w).all(axis=1)
-    fy = f64(w[:, 1])
-    mx = f64(w[:, 3])
+    sf = np.zeros((t.size, K.N_S_FIELDS))
+    sf[:, K.S_TIME_S] = t
+    sf[:, K.S_DEPTH_M] = b
+    sf[:, K.S_FY_N] = fy = w[:, 1]
+    sf[:, K.S_MX_NM] = mx = w[:, 3]
     vi = np.flatnonzero(valid)
-    dspan = np.zeros(t.shape)
-    tspan = np.zeros(t.shape)
-    dspan[vi[1:]] = np.abs(b[vi[1:]] - b[vi[:-1]])
-    tspan[vi[1:]] = t[vi[1:]] - t[vi[:-1]]
-    update = valid & (b >= config.min_depth_m)
-    r_fy = np.full(t.shape, config.ft_sigma_fy_n**2)
-    r_mx = np.full(t.shape, config.ft_sigma_mx_nm**2)
+    sf[vi[1:], K.S_DSPAN_M] = np.abs(b[vi[1:]] - b[vi[:-1]])
+    sf[vi[1:], K.S_TSPAN_S] = t[vi[1:]] - t[vi[:-1]]
+    sf[:, K.S_R_FY] = config.ft_sigma_fy_n**2
+    sf[:, K.S_R_MX] = config.ft_sigma_mx_nm**2
     w_n = config.noise_window
     if w_n and vi.size > w_n:
         first = vi[:w_n]
         rf, rm = measure_ft_noise(fy[first], mx[first], config)
-        r_fy[vi[w_n:]] = rf
-        r_mx[vi[w_n:]] = rm
-    return K.Samples(t, b, fy, mx, np.ascontiguousarray(valid), np.ascontiguousarray(update),
-                     dspan, tspan, r_fy, r_mx)
+        sf[vi[w_n:], K.S_R_FY] = rf
+        sf[vi[w_n:], K.S_R_MX] = rm
+    flags = np.zeros((t.size, 2), dtype=np.bool_)
+    flags[:, K.F_VALID] = valid
+    flags[:, K.F_UPDATE] = valid & (b >= config.min_depth_m)
+    return K.Samples(sf, flags)
 
 
 def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray, NDArray]:
@@ -236,34 +237,34 @@ def filter_insertion(
     slots = np.arange(n_samples + 1)
     avail = ua[order]
     m = det_t.size
-    dets = K.Dets(
-        time_s=det_t,
-        z_m=f64(uz[order]),
-        y_m=f64(uy[order]),
-        r_m2=f64(us_sig[order] ** 2 + cfg.us_model_sigma_m**2),
-        slot=det_slot,
-        lo=i64(np.searchsorted(det_slot, slots, side="left")),
-        hi=i64(np.searchsorted(det_slot, slots, side="right")),
-        avail_step=i64(np.searchsorted(t, avail, side="left")),
-        by_avail=i64(np.lexsort((det_t, avail))),
-        state=np.full(m, K.DET_NOT_ARRIVED, dtype=np.int64),
-        nis=np.full(m, np.nan),
-        depth_m=np.zeros(m),
-        count=np.zeros(2, dtype=np.int64),
-    )
+    df = np.zeros((m, K.N_D_FIELDS))
+    df[:, K.D_TIME_S] = det_t
+    df[:, K.D_Z_M] = uz[order]
+    df[:, K.D_Y_M] = uy[order]
+    df[:, K.D_R_M2] = us_sig[order] ** 2 + cfg.us_model_sigma_m**2
+    df[:, K.D_NIS] = np.nan
+    di = np.zeros((m, K.N_I_FIELDS), dtype=np.int64)
+    di[:, K.I_SLOT] = det_slot
+    di[:, K.I_STATE] = K.DET_NOT_ARRIVED
+    di[:, K.I_AVAIL_STEP] = np.searchsorted(t, avail, side="left")
+    di[:, K.I_BY_AVAIL] = np.lexsort((det_t, avail))
+    slot_ranges = np.zeros((n_samples + 1, 2), dtype=np.int64)
+    slot_ranges[:, 0] = np.searchsorted(det_slot, slots, side="left")
+    slot_ranges[:, 1] = np.searchsorted(det_slot, slots, side="right")
+    dets = K.Dets(df, di, slot_ranges, np.zeros(2, dtype=np.int64))
     work = work_of(consts, n_samples)
     out = K.Out(
         x=np.empty((n_samples, n)),
-        tip_m=np.empty(n_samples),
-        var_m2=np.empty(n_samples),
+        tip=np.empty((n_samples, 2)),
         p=np.empty((n_samples if smooth else 1, n, n)),
         store_p=bool(smooth),
     )
     K.run_trial(consts, samples, dets, work, out)
-    out_x, out_tip, out_var = out.x, out.tip_m, out.var_m2
+    out_x, out_tip, out_var = out.x, out.tip[:, 0], out.tip[:, 1]
     if smooth:
         qd = consts.qdiag
-        qs = qd[0][None, :] * samples.dspan_m[:, None] + qd[1][None, :] * samples.tspan_s[:, None]
+        dspan, tspan = samples.f[:, K.S_DSPAN_M], samples.f[:, K.S_TSPAN_S]
+        qs = qd[0][None, :] * dspan[:, None] + qd[1][None, :] * tspan[:, None]
         out_x, out_p = K.rts_identity(out_x, out.p, qs)
         g = load_model_of(cfg).tip_map(needle, b)
         nl = g.shape[1]
@@ -272,15 +273,16 @@ def filter_insertion(
         final_cov = out_p[-1].copy()
     else:
         final_cov = work.p.copy()
-    valid = samples.valid
+    valid = samples.flags[:, K.F_VALID]
     tip = np.where(valid, out_tip, np.nan)
     sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0)), np.nan)
     used = np.zeros(ut.size, dtype=bool)
     nis = np.full(ut.size, np.nan)
     gate = cfg.gate_chi2
-    ok = (dets.state == K.DET_ATTACHED) & ((gate <= 0) | (dets.nis <= gate))
+    det_nis = df[:, K.D_NIS]
+    ok = (di[:, K.I_STATE] == K.DET_ATTACHED) & ((gate <= 0) | (det_nis <= gate))
     used[order] = ok
-    nis[order] = dets.nis
+    nis[order] = det_nis
     model = load_model_of(cfg)
     return TrialEstimate(
         tip_m=tip,

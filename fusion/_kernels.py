@@ -21,13 +21,16 @@ Inputs are grouped in four namedtuples (numba types a namedtuple by its
 fields, so every group is one argument and no kernel takes more than a few):
 
 ``Consts``  needle constants, state layout, tuning, prior and process noise;
-``Samples`` the per-sample force/torque arrays (a buffer online);
-``Dets``    the detection arrays, sorted by acquisition time, and the slots;
+``Samples`` the per-sample force/torque values (a buffer online);
+``Dets``    the detections, sorted by acquisition time, and the slots;
 ``Work``    the filter state, the stored pre-detection states and scratch;
 ``Out``     the per-sample outputs.
 
-The state layout is a list of *columns*: ``Consts.col_kind[i]`` says what
-state ``i`` is (``COL_POLY`` with ``col_power[i]``, ``COL_TIP``, ``COL_BIAS_FY``,
+A group packs its fields as columns of a few 2-D arrays (named column
+indices ``S_*``, ``D_*``, ``I_*``): see the note at ``S_TIME_S``.
+
+The state layout is a list of *columns*: ``Consts.cols[0, i]`` says what
+state ``i`` is (``COL_POLY`` with power ``cols[1, i]``, ``COL_TIP``, ``COL_BIAS_FY``,
 ``COL_BIAS_MX``); the measurement rows are built column by column, so a new
 kind of state is a new column kind, not a new kernel (docs/fusion.md).
 
@@ -71,47 +74,44 @@ CNT_TRIMMED = 1  #: samples dropped from the front of an online buffer (0 in bat
 #: ``Dets.slot`` of a pending detection online (its step is not known yet).
 SLOT_UNKNOWN = np.iinfo(np.int64).max
 
+# Columns of the packed per-sample and per-detection arrays.  Each group holds
+# a few 2-D arrays rather than one array per field on purpose: numba passes
+# every array as ~7 machine words and reference-counts it at every call, so
+# with one array per field a kernel that does nothing took 1.1 s to compile
+# (0.07 s with one array) and 10 µs to call from Python.
+S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX = range(8)
+N_S_FIELDS = 8
+F_VALID, F_UPDATE = range(2)  # Samples.flags: finite wrench; valid and deep enough to update
+D_TIME_S, D_Z_M, D_Y_M, D_R_M2, D_NIS, D_DEPTH_M = range(6)
+N_D_FIELDS = 6
+I_SLOT, I_STATE, I_AVAIL_STEP, I_BY_AVAIL = range(4)
+N_I_FIELDS = 4
+
 
 class Consts(NamedTuple):
     length_m: float
     ei_nm2: float
     clamp_m: float
-    col_kind: np.ndarray  # (n,) int64
-    col_power: np.ndarray  # (n,) int64
+    cols: np.ndarray  # (2, n) int64: kind (COL_*), power of a COL_POLY column
     qdiag: np.ndarray  # (2, n): variance per metre of insertion, per second
-    x0: np.ndarray  # (n,)
-    p0: np.ndarray  # (n, n)
+    x0: np.ndarray  # (n,) prior mean
+    p0: np.ndarray  # (n, n) prior covariance
     gate_chi2: float
     history_s: float
 
 
 class Samples(NamedTuple):
-    time_s: np.ndarray
-    depth_m: np.ndarray
-    fy_n: np.ndarray
-    mx_nm: np.ndarray
-    valid: np.ndarray  # bool: finite wrench (else the sample is skipped)
-    update: np.ndarray  # bool: valid and deep enough to update the loads
-    dspan_m: np.ndarray  # |depth change| since the previous valid sample
-    tspan_s: np.ndarray  # time since the previous valid sample
-    r_fy: np.ndarray  # Fy noise variance, N²
-    r_mx: np.ndarray  # Mx noise variance, (N·m)²
+    f: np.ndarray  # (N, N_S_FIELDS) float64: columns S_*
+    flags: np.ndarray  # (N, 2) bool: columns F_*
 
 
 class Dets(NamedTuple):
-    time_s: np.ndarray  # acquisition time, sorted
-    z_m: np.ndarray
-    y_m: np.ndarray
-    r_m2: np.ndarray  # variance
-    slot: np.ndarray  # int64: step + 1 of the sample interval of acquisition
-    lo: np.ndarray  # int64 per slot: detections of slot s are lo[s]:hi[s]
-    hi: np.ndarray
-    avail_step: np.ndarray  # int64: first sample index at which it is available (batch)
-    by_avail: np.ndarray  # int64: detections ordered by availability (batch)
-    state: np.ndarray  # int64: DET_*
-    nis: np.ndarray  # normalised innovation squared at its last application
-    depth_m: np.ndarray  # depth at acquisition (set on attach)
-    count: np.ndarray  # int64 (2,): CNT_*
+    f: np.ndarray  # (M, N_D_FIELDS) float64, rows sorted by acquisition time: columns D_*
+    i: np.ndarray  # (M, N_I_FIELDS) int64: I_SLOT (step + 1), I_STATE (DET_*),
+    #                I_AVAIL_STEP (first sample index at which it is available; batch),
+    #                I_BY_AVAIL (row j: the j-th detection by availability; batch)
+    slots: np.ndarray  # (N + 1, 2) int64: detections of slot s are rows slots[s, 0]:slots[s, 1]
+    count: np.ndarray  # (2,) int64: CNT_*
 
 
 class Work(NamedTuple):
@@ -119,16 +119,12 @@ class Work(NamedTuple):
     p: np.ndarray  # (n, n) current covariance
     pre_x: np.ndarray  # (N, n) state after step k's F/T update, before its detections
     pre_p: np.ndarray  # (N, n, n)
-    h_fy: np.ndarray  # (n,) scratch rows
-    h_mx: np.ndarray
-    ph: np.ndarray
-    row: np.ndarray
+    scratch: np.ndarray  # (4, n): rows h_fy, h_mx, ph, row
 
 
 class Out(NamedTuple):
     x: np.ndarray  # (N, n) posterior mean per sample
-    tip_m: np.ndarray  # (N,)
-    var_m2: np.ndarray  # (N,)
+    tip: np.ndarray  # (N, 2): tip deflection (m) and its variance (m²)
     p: np.ndarray  # (N, n, n) posteriors when store_p, else (1, n, n)
     store_p: bool
 
@@ -160,7 +156,7 @@ def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
     """Rows with ``Fy = h_fy @ x`` (eq. 7 plus bias) and ``Mx = h_mx @ x``
     (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias).
 
-    ``kinds, powers`` are ``Consts.col_kind, col_power``.  The row kernels take
+    ``kinds, powers`` are ``Consts.cols[0], cols[1]``.  The row kernels take
     the fields, not the group: they run per sample inside the hot loop, where
     every field read of a group costs a reference-count update.
     """
@@ -266,11 +262,11 @@ def scalar_update(x, p, h, z, r, gate, ph):
 @njit(cache=True, error_model="numpy")
 def readout(c, w, depth_m):
     """Tip deflection (m) and its variance of the current state at ``depth_m``."""
-    return tip_readout(w.x, w.p, w.row, depth_m, c.length_m, c.ei_nm2, c.col_kind, c.col_power)
+    return tip_readout(w.x, w.p, w.scratch[3], depth_m, c.length_m, c.ei_nm2, c.cols[0], c.cols[1])
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _store(k, x, p, tip, var, out_x, out_tip, out_var, out_p, store_p):
+def _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p):
     """Outputs of sample k: mean, tip and its variance, posterior if ``store_p``."""
     n = x.shape[0]
     for i in range(n):
@@ -279,8 +275,8 @@ def _store(k, x, p, tip, var, out_x, out_tip, out_var, out_p, store_p):
         for i in range(n):
             for j in range(n):
                 out_p[k, i, j] = p[i, j]
-    out_tip[k] = tip
-    out_var[k] = var
+    out_tip[k, 0] = tip
+    out_tip[k, 1] = var
 
 
 # -- force/torque steps and detection slots -------------------------------------------
@@ -299,37 +295,37 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
     always right (only attached detections are applied, and none is attached
     to a step before it is processed); a replay passes ``out_from = k1``.
 
-    The arrays are taken out of their groups once, before the loop: inside
-    it only element accesses happen (a helper call or a slice per sample
-    costs reference-count updates comparable to the Kalman step itself).
+    The arrays are taken out of their groups once, before the loop, and the
+    per-sample pieces are inlined: a call or a slice per sample costs
+    reference-count updates comparable to the Kalman step itself.
     """
     x, p, pre_x, pre_p = w.x, w.p, w.pre_x, w.pre_p
-    h_fy, h_mx, ph, row = w.h_fy, w.h_mx, w.ph, w.row
-    length, clamp, ei, kinds, powers, qd = c.length_m, c.clamp_m, c.ei_nm2, c.col_kind, c.col_power, c.qdiag
-    depth, fy, mx = s.depth_m, s.fy_n, s.mx_nm
-    valid, update, dspan, tspan, r_fy, r_mx = s.valid, s.update, s.dspan_m, s.tspan_s, s.r_fy, s.r_mx
-    out_x, out_tip, out_var, out_p, store_p = o.x, o.tip_m, o.var_m2, o.p, o.store_p
-    lo, hi = d.lo, d.hi
+    h_fy, h_mx, ph, row = w.scratch[0], w.scratch[1], w.scratch[2], w.scratch[3]
+    length, clamp, ei = c.length_m, c.clamp_m, c.ei_nm2
+    kinds, powers, qd = c.cols[0], c.cols[1], c.qdiag
+    sf, flags = s.f, s.flags
+    out_x, out_tip, out_p, store_p = o.x, o.tip, o.p, o.store_p
+    slots = d.slots
     n = x.shape[0]
     for k in range(k0, k1):
-        if valid[k]:
-            dsp = dspan[k]
-            tsp = tspan[k]
+        if flags[k, F_VALID]:
+            dsp = sf[k, S_DSPAN_M]
+            tsp = sf[k, S_TSPAN_S]
             for i in range(n):
                 p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
-            if update[k]:
-                ft_rows(depth[k], length, clamp, kinds, powers, h_fy, h_mx)
-                scalar_update(x, p, h_fy, fy[k], r_fy[k], 0.0, ph)
-                scalar_update(x, p, h_mx, mx[k], r_mx[k], 0.0, ph)
+            if flags[k, F_UPDATE]:
+                ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
+                scalar_update(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY], 0.0, ph)
+                scalar_update(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX], 0.0, ph)
         for i in range(n):
             pre_x[k, i] = x[i]
             for j in range(n):
                 pre_p[k, i, j] = p[i, j]
-        if hi[k + 1] > lo[k + 1]:  # most steps have no detection: skip the call
+        if slots[k + 1, 1] > slots[k + 1, 0]:  # most steps have no detection: skip the call
             _apply_slot(c, d, w, k + 1)
         if k >= out_from:
-            tip, var = tip_readout(x, p, row, depth[k], length, ei, kinds, powers)
-            _store(k, x, p, tip, var, out_x, out_tip, out_var, out_p, store_p)
+            tip, var = tip_readout(x, p, row, sf[k, S_DEPTH_M], length, ei, kinds, powers)
+            _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p)
         elif store_p:
             # a replayed step of the smoother: its posterior now has the late detections
             for i in range(n):
@@ -342,45 +338,52 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
 def _output(c, s, w, o, k):
     """Outputs of sample k from the current state (after its detections)."""
     x, p = w.x, w.p
-    tip, var = tip_readout(x, p, w.row, s.depth_m[k], c.length_m, c.ei_nm2, c.col_kind, c.col_power)
-    _store(k, x, p, tip, var, o.x, o.tip_m, o.var_m2, o.p, o.store_p)
+    tip, var = tip_readout(x, p, w.scratch[3], s.f[k, S_DEPTH_M], c.length_m, c.ei_nm2,
+                           c.cols[0], c.cols[1])
+    _store(k, x, p, tip, var, o.x, o.tip, o.p, o.store_p)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _apply_slot(c, d, w, slot):
     """The detections attached to step ``slot - 1`` (acquired in its interval)."""
-    for j in range(d.lo[slot], d.hi[slot]):
-        if d.state[j] == DET_ATTACHED and d.slot[j] == slot:
-            shape_row(d.z_m[j], d.depth_m[j], c.length_m, c.ei_nm2, c.col_kind, c.col_power, w.row)
-            d.nis[j] = scalar_update(w.x, w.p, w.row, d.y_m[j], d.r_m2[j], c.gate_chi2, w.ph)
+    df, di = d.f, d.i
+    x, p, row, ph = w.x, w.p, w.scratch[3], w.scratch[2]
+    kinds, powers = c.cols[0], c.cols[1]
+    for j in range(d.slots[slot, 0], d.slots[slot, 1]):
+        if di[j, I_STATE] == DET_ATTACHED and di[j, I_SLOT] == slot:
+            shape_row(df[j, D_Z_M], df[j, D_DEPTH_M], c.length_m, c.ei_nm2, kinds, powers, row)
+            df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], df[j, D_R_M2], c.gate_chi2, ph)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _attach(s, d, j, step, n_known):
     """Attach detection j to ``step``: depth at acquisition by linear
     interpolation between samples ``step`` and ``step + 1`` (if known)."""
-    t_acq = d.time_s[j]
-    t, b = s.time_s, s.depth_m
+    t_acq = d.f[j, D_TIME_S]
+    sf = s.f
     if step < 0:
-        depth = b[0]
-    elif step + 1 < n_known and t_acq > t[step]:
-        wgt = (t_acq - t[step]) / (t[step + 1] - t[step])
-        depth = b[step] + (b[step + 1] - b[step]) * wgt
+        depth = sf[0, S_DEPTH_M]
+    elif step + 1 < n_known and t_acq > sf[step, S_TIME_S]:
+        t0 = sf[step, S_TIME_S]
+        b0 = sf[step, S_DEPTH_M]
+        wgt = (t_acq - t0) / (sf[step + 1, S_TIME_S] - t0)
+        depth = b0 + (sf[step + 1, S_DEPTH_M] - b0) * wgt
     else:
-        depth = b[step]
-    d.depth_m[j] = depth
-    d.state[j] = DET_ATTACHED
+        depth = sf[step, S_DEPTH_M]
+    d.f[j, D_DEPTH_M] = depth
+    d.i[j, I_STATE] = DET_ATTACHED
     slot = step + 1
-    d.slot[j] = slot
+    d.i[j, I_SLOT] = slot
     # keep the slot's range covering j (a no-op in batch, where slots are laid out up front)
-    if d.hi[slot] <= d.lo[slot]:
-        d.lo[slot] = j
-        d.hi[slot] = j + 1
+    sl = d.slots
+    if sl[slot, 1] <= sl[slot, 0]:
+        sl[slot, 0] = j
+        sl[slot, 1] = j + 1
     else:
-        if j < d.lo[slot]:
-            d.lo[slot] = j
-        if j + 1 > d.hi[slot]:
-            d.hi[slot] = j + 1
+        if j < sl[slot, 0]:
+            sl[slot, 0] = j
+        if j + 1 > sl[slot, 1]:
+            sl[slot, 1] = j + 1
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -418,26 +421,27 @@ def on_arrival(c, s, d, w, o, j, k):
     filter rolls back to that step and replays the samples since.  Returns
     the new state of j.
     """
-    t = s.time_s
-    if k == 0 or d.time_s[j] > t[k - 1]:
-        d.state[j] = DET_PENDING
+    sf = s.f
+    t_acq = d.f[j, D_TIME_S]
+    if k == 0 or t_acq > sf[k - 1, S_TIME_S]:
+        d.i[j, I_STATE] = DET_PENDING
         d.count[CNT_PENDING] += 1
         return DET_PENDING
-    if t[k - 1] - d.time_s[j] > c.history_s:
-        d.state[j] = DET_DROPPED
+    if sf[k - 1, S_TIME_S] - t_acq > c.history_s:
+        d.i[j, I_STATE] = DET_DROPPED
         return DET_DROPPED
     # the step whose interval [t_s, t_s+1) holds the acquisition time
     lo, hi = np.int64(0), k
     while lo < hi:
         mid = (lo + hi) // 2
-        if t[mid] <= d.time_s[j]:
+        if sf[mid, S_TIME_S] <= t_acq:
             lo = mid + 1
         else:
             hi = mid
     step = lo - 1
     if step < 0 and d.count[CNT_TRIMMED] > 0:
         # before the oldest kept sample of an online buffer: nothing to replay from
-        d.state[j] = DET_DROPPED
+        d.i[j, I_STATE] = DET_DROPPED
         return DET_DROPPED
     _attach(s, d, j, step, k)
     _recompute(c, s, d, w, o, step, k)
@@ -447,14 +451,15 @@ def on_arrival(c, s, d, w, o, j, k):
 @njit(cache=True, error_model="numpy")
 def on_sample(c, s, d, w, o, k):
     """Process sample k (its arrays already written) with the pending detections."""
-    n_det = d.time_s.shape[0]
-    t_k = s.time_s[k]
+    n_det = d.f.shape[0]
+    t_k = s.f[k, S_TIME_S]
+    di, df = d.i, d.f
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired before this sample belong to step k-1;
         # their depth interpolates towards sample k, which is known now
         touched = False
         for j in range(n_det):
-            if d.state[j] == DET_PENDING and d.time_s[j] < t_k:
+            if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] < t_k:
                 d.count[CNT_PENDING] -= 1
                 _attach(s, d, j, k - 1, k + 1)
                 touched = True
@@ -464,7 +469,7 @@ def on_sample(c, s, d, w, o, k):
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired exactly at this sample belong to step k
         for j in range(n_det):
-            if d.state[j] == DET_PENDING and d.time_s[j] == t_k:
+            if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] == t_k:
                 d.count[CNT_PENDING] -= 1
                 _attach(s, d, j, k, k + 1)
     _apply_slot(c, d, w, k + 1)
@@ -476,18 +481,18 @@ def run_trial(c, s, d, w, o):
     """Causal replay of a whole trial, event for event what
     :class:`~needlefuse.fusion.OnlineEstimator` does (the same two event kernels).
 
-    ``d.by_avail`` orders the detections by availability and
-    ``d.avail_step[j]`` is the first sample index at which j is available: it
-    arrives just before that sample is processed.
+    Detection ``d.i[a, I_BY_AVAIL]`` is the a-th to become available, at
+    sample index ``I_AVAIL_STEP``: it arrives just before that sample is processed.
     """
-    n_samples = s.time_s.shape[0]
-    n_det = d.time_s.shape[0]
+    n_samples = s.f.shape[0]
+    n_det = d.f.shape[0]
+    di = d.i
     # np.int64, not 0: a literal 0 would compile literal specialisations of the callees
     a_ptr = np.int64(0)
     k = np.int64(0)
     while True:
-        while a_ptr < n_det and d.avail_step[d.by_avail[a_ptr]] <= k:
-            on_arrival(c, s, d, w, o, d.by_avail[a_ptr], k)
+        while a_ptr < n_det and di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP] <= k:
+            on_arrival(c, s, d, w, o, di[a_ptr, I_BY_AVAIL], k)
             a_ptr += 1
         if k == n_samples:
             break
@@ -496,7 +501,7 @@ def run_trial(c, s, d, w, o):
             # loop -- with nothing pending, on_sample reduces to exactly this
             stop = n_samples
             if a_ptr < n_det:
-                stop = min(stop, d.avail_step[d.by_avail[a_ptr]])
+                stop = min(stop, di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP])
             _steps(c, s, d, w, o, k, stop, k)
             k = stop
             continue

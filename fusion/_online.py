@@ -12,12 +12,11 @@ from needlefuse.model import DataError, Needle, ParameterError
 
 from . import _kernels as K
 from ._config import VARIANT_CONFIGS, FilterConfig
-from ._filter import consts_of, i64, load_model_of, measure_ft_noise, work_of
+from ._filter import consts_of, load_model_of, measure_ft_noise, work_of
 
 __all__ = ["Estimate", "OnlineEstimator"]
 
 _TRIM_MARGIN_S = 0.5
-_DET_DTYPES = (np.float64,) * 4 + (np.int64, np.int64) + (np.float64,) * 2
 
 
 class Estimate(NamedTuple):
@@ -97,9 +96,9 @@ class OnlineEstimator:
         self._len = 0  # samples in the buffer
         self._base = 0  # global index of buffer slot 0
         self._cap = 0
-        # detection arrays with spare capacity (views [:m] go to the kernels):
-        # time, z, y, r, slot, state, nis, depth -- as in K.Dets
-        self._det = [np.zeros(64, dtype=dt) for dt in _DET_DTYPES]
+        # detection rows with spare capacity (views [:m] go to the kernels), as in K.Dets
+        self._df = np.zeros((64, K.N_D_FIELDS))
+        self._di = np.zeros((64, K.N_I_FIELDS), dtype=np.int64)
         self._m = 0
         self._count = np.zeros(2, dtype=np.int64)
         self._alloc(4096)
@@ -129,48 +128,44 @@ class OnlineEstimator:
                 arr[:m] = old[:m]
             return arr
 
-        self._s = K.Samples(*(
-            grown(None if old_s is None else getattr(old_s, f), (cap,),
-                  np.bool_ if f in ("valid", "update") else np.float64)
-            for f in K.Samples._fields
-        ))
+        self._s = K.Samples(
+            grown(None if old_s is None else old_s.f, (cap, K.N_S_FIELDS)),
+            grown(None if old_s is None else old_s.flags, (cap, 2), np.bool_),
+        )
         w = self._w
         self._w = w._replace(pre_x=grown(w.pre_x, (cap, n)), pre_p=grown(w.pre_p, (cap, n, n)))
         # outputs of the newest sample are read from its slot; no posteriors stored
-        self._o = K.Out(np.zeros((cap, n)), np.zeros(cap), np.zeros(cap), np.zeros((1, n, n)), False)
+        self._o = K.Out(np.zeros((cap, n)), np.zeros((cap, 2)), np.zeros((1, n, n)), False)
         self._cap = cap
         self._reslot()
 
     def _reslot(self) -> None:
         """Rebuild the kernels' detection group after the detection list or the buffer changed."""
-        t, z, y, r, slot, state, nis, depth = (a[: self._m] for a in self._det)
+        m = self._m
+        slot = self._di[:m, K.I_SLOT]
         slots = np.arange(self._cap + 1)
-        self._d = K.Dets(
-            time_s=t, z_m=z, y_m=y, r_m2=r, slot=slot,
-            lo=i64(np.searchsorted(slot, slots, side="left")),
-            hi=i64(np.searchsorted(slot, slots, side="right")),
-            avail_step=np.zeros(0, dtype=np.int64), by_avail=np.zeros(0, dtype=np.int64),
-            state=state, nis=nis, depth_m=depth, count=self._count,
-        )
+        ranges = np.empty((self._cap + 1, 2), dtype=np.int64)
+        ranges[:, 0] = np.searchsorted(slot, slots, side="left")
+        ranges[:, 1] = np.searchsorted(slot, slots, side="right")
+        self._d = K.Dets(self._df[:m], self._di[:m], ranges, self._count)
 
     def _make_room(self) -> None:
         # Drop samples that no admissible late detection can reach.
         keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
-        drop = int(np.searchsorted(self._s.time_s[: self._len], keep_from_t, side="left")) - 1
+        drop = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
         if drop > 0:
             m = self._len - drop
-            for arr in (*self._s, self._w.pre_x, self._w.pre_p):
+            for arr in (self._s.f, self._s.flags, self._w.pre_x, self._w.pre_p):
                 arr[:m] = arr[drop : self._len]
             self._len = m
             self._base += drop
             self._count[K.CNT_TRIMMED] = self._base
             # detections of the dropped steps are forgotten; the others move with their slots
-            mm = self._m
-            slot = self._det[4][:mm]
+            slot = self._di[: self._m, K.I_SLOT]
             known = slot != K.SLOT_UNKNOWN
             slot[known] -= drop
             keep = np.flatnonzero(~known | (slot >= 1))
-            for a in self._det:
+            for a in (self._df, self._di):
                 a[: keep.size] = a[keep]
             self._m = keep.size
         if self._len >= self._cap * 3 // 4:
@@ -230,27 +225,21 @@ class OnlineEstimator:
             self._make_room()
         pos = self._len
         smp = self._s
-        smp.time_s[pos] = t
-        smp.depth_m[pos] = b
-        smp.fy_n[pos] = fy
-        smp.mx_nm[pos] = mx
-        smp.valid[pos] = valid
-        smp.update[pos] = valid and b >= self.config.min_depth_m
+        dspan = tspan = r_fy = r_mx = 0.0  # (unused for a skipped sample)
         if valid:
-            if self._last_valid is None:
-                smp.dspan_m[pos] = 0.0
-                smp.tspan_s[pos] = 0.0
-            else:
-                smp.dspan_m[pos] = abs(b - self._last_valid[1])
-                smp.tspan_s[pos] = t - self._last_valid[0]
+            if self._last_valid is not None:
+                dspan = abs(b - self._last_valid[1])
+                tspan = t - self._last_valid[0]
             self._last_valid = (t, b)
-            smp.r_fy[pos], smp.r_mx[pos] = self._noise(fy, mx)
+            r_fy, r_mx = self._noise(fy, mx)
+        # columns K.S_TIME_S .. K.S_R_MX
+        smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx)
+        smp.flags[pos] = (valid, valid and b >= self.config.min_depth_m)
         self._len += 1
         self._last_t = t
         # pending detections, the step, its detections and the readout: the batch kernel
         self._on_sample(self._c, smp, self._d, self._w, self._o, pos)
-        tip = float(self._o.tip_m[pos])
-        var = float(self._o.var_m2[pos])
+        tip, var = self._o.tip[pos].tolist()
         est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid)
         self._last_estimate = est
         return est
@@ -285,27 +274,29 @@ class OnlineEstimator:
         if self.n_samples == 0 or t > self._last_t:
             slot = K.SLOT_UNKNOWN  # pending: its step is the next sample's
         else:
-            slot = int(np.searchsorted(self._s.time_s[: self._len], t, side="right"))
+            slot = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], t, side="right"))
         # keep the detections sorted by acquisition time (equal times: in arrival order)
         m = self._m
-        if m == self._det[0].size:
-            self._det = [np.concatenate([a, np.zeros_like(a)]) for a in self._det]
-        j = int(np.searchsorted(self._det[0][:m], t, side="right"))
-        new = (t, z, y, r, slot, K.DET_NOT_ARRIVED, math.nan, 0.0)
-        for a, v in zip(self._det, new):
-            a[j + 1 : m + 1] = a[j:m]  # numpy copies overlapping slices correctly
-            a[j] = v
+        if m == self._df.shape[0]:
+            self._df = np.concatenate([self._df, np.zeros_like(self._df)])
+            self._di = np.concatenate([self._di, np.zeros_like(self._di)])
+        j = int(np.searchsorted(self._df[:m, K.D_TIME_S], t, side="right"))
+        # numpy copies overlapping slices correctly
+        self._df[j + 1 : m + 1] = self._df[j:m]
+        self._di[j + 1 : m + 1] = self._di[j:m]
+        self._df[j] = (t, z, y, r, math.nan, 0.0)  # columns K.D_*
+        self._di[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
         self._m = m + 1
         self._reslot()
         state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
         if state == K.DET_DROPPED:
             self.n_us_dropped += 1
-            for a in self._det:
-                a[j : m] = a[j + 1 : m + 1]
+            for a in (self._df, self._di):
+                a[j:m] = a[j + 1 : m + 1]
             self._m = m
             self._reslot()
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
-            tip, var = self._readout(self._c, self._w, float(self._s.depth_m[self._len - 1]))
+            tip, var = self._readout(self._c, self._w, float(self._s.f[self._len - 1, K.S_DEPTH_M]))
             self._last_estimate = self._last_estimate._replace(
                 tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0))
             )
@@ -315,7 +306,7 @@ class OnlineEstimator:
         if self.n_samples == 0:
             raise DataError("no force/torque sample yet: the depth is unknown")
         z = np.asarray(z_m, dtype=float)
-        g = self.load_model.shape_map(self.needle, self._s.depth_m[self._len - 1], z)
+        g = self.load_model.shape_map(self.needle, self._s.f[self._len - 1, K.S_DEPTH_M], z)
         nl = self.load_model.n_params
         mean = g @ self._w.x[:nl]
         var = np.einsum("...k,kl,...l->...", g, self._w.p[:nl, :nl], g)
@@ -324,7 +315,7 @@ class OnlineEstimator:
     def ultrasound_summary(self) -> dict[str, int]:
         """Counts of retained detections: used, rejected by the gate, dropped, pending."""
         gate = self.config.gate_chi2
-        state, nis = self._d.state, self._d.nis
+        state, nis = self._d.i[:, K.I_STATE], self._d.f[:, K.D_NIS]
         attached = state == K.DET_ATTACHED
         rejected = int(np.sum(attached & (gate > 0) & (nis > gate)))
         return {

@@ -196,10 +196,10 @@ def test_kernel_rows_equal_the_model_layer_maps():
                 for _ in range(10):
                     b = rng.uniform(0, L)
                     z = rng.uniform(0, L)
-                    K.shape_row(z, b, L, EI, c.col_kind, c.col_power, row)
+                    K.shape_row(z, b, L, EI, c.cols[0], c.cols[1], row)
                     np.testing.assert_allclose(row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16)
                     assert list(row[nl:]) == [0.0] * (n - nl)
-                    K.ft_rows(b, L, C, c.col_kind, c.col_power, h_fy, h_mx)
+                    K.ft_rows(b, L, C, c.cols[0], c.cols[1], h_fy, h_mx)
                     hv, hm = model.base_map(NEEDLE, b)
                     np.testing.assert_allclose(h_fy[:nl], hv, rtol=1e-12, atol=1e-16)
                     np.testing.assert_allclose(h_mx[:nl], hm - C * hv, rtol=1e-12, atol=1e-16)
