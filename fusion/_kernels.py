@@ -355,7 +355,7 @@ def _apply_slot(c, d, w, slot):
             df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], df[j, D_R_M2], c.gate_chi2, ph)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _attach(s, d, j, step, n_known):
     """Attach detection j to ``step``: depth at acquisition by linear
     interpolation between samples ``step`` and ``step + 1`` (if known)."""
