@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.stats import median_abs_deviation
 
 from needlefuse.model import (
     DataError,
@@ -73,16 +74,17 @@ def work_of(consts: K.Consts, n_samples: int) -> K.Work:
 def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[float, float]:
     """F/T white-noise variances from a block of samples.
 
-    Robust spread (1.4826 MAD) of first differences, divided by sqrt(2): the
-    signal moves by micro-newtons per millisecond, the noise by its full
-    size, so differences see the noise alone.  Floors keep a noise-free
-    (synthetic) block from making the filter infinitely confident.
+    Robust spread of first differences (the median absolute deviation scaled
+    to the normal standard deviation, ``scipy.stats.median_abs_deviation(...,
+    scale="normal")``: 1.482602...·MAD), divided by sqrt(2): the signal moves
+    by micro-newtons per millisecond, the noise by its full size, so
+    differences see the noise alone.  Floors keep a noise-free (synthetic)
+    block from making the filter infinitely confident.
     """
     out = []
     for x, floor in ((fy, 1e-4), (mx, 1e-6)):
         d = np.diff(np.asarray(x, dtype=float))
-        mad = np.median(np.abs(d - np.median(d)))
-        sigma = max(1.4826 * mad / np.sqrt(2.0), floor)
+        sigma = max(float(median_abs_deviation(d, scale="normal")) / np.sqrt(2.0), floor)
         out.append(sigma * sigma * config.ft_noise_inflation)
     return out[0], out[1]
 

@@ -519,3 +519,21 @@ def _batch_groups(t, depth, w, us):
     finally:
         F.K.run_trial = orig
     return seen[0]
+
+
+def test_measured_ft_noise_is_the_normal_scaled_mad_of_differences():
+    """Against an independent formula: sigma = MAD / Phi^-1(3/4) / sqrt(2) (exact scale,
+    1.482602..., not the rounded 1.4826), with the floors."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(9)
+    fy = rng.normal(0, 0.01, 500)
+    mx = rng.normal(0, 4e-4, 500)
+    cfg = FilterConfig(ft_noise_inflation=1.5)
+    rf, rm = measure_ft_noise(fy, mx, cfg)
+    for x, r in ((fy, rf), (mx, rm)):
+        d = np.diff(x)
+        sigma = np.median(np.abs(d - np.median(d))) / norm.ppf(0.75) / np.sqrt(2.0)
+        assert r == pytest.approx(sigma**2 * 1.5, rel=1e-12)
+    rf0, rm0 = measure_ft_noise(np.zeros(100), np.zeros(100), cfg)
+    assert (rf0, rm0) == pytest.approx(((1e-4) ** 2 * 1.5, (1e-6) ** 2 * 1.5))
