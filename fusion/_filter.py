@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.stats import median_abs_deviation
 
 from needlefuse.model import (
+    DataError,
     ForceTorqueStream,
     LoadModel,
     Needle,
@@ -18,7 +20,16 @@ from ._config import FilterConfig
 
 __all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
 
-DET_NOT_ARRIVED, DET_PENDING, DET_USED, DET_TOO_LATE = 0, 1, 2, 3
+
+
+def f64(a: ArrayLike) -> NDArray:
+    """A writable C-contiguous float64 copy (one numba specialisation per kernel)."""
+    return np.array(a, dtype=np.float64, order="C", copy=True)
+
+
+def i64(a: ArrayLike) -> NDArray:
+    """A writable C-contiguous int64 copy."""
+    return np.array(a, dtype=np.int64, order="C", copy=True)
 
 
 def load_model_of(config: FilterConfig) -> LoadModel:
@@ -26,45 +37,123 @@ def load_model_of(config: FilterConfig) -> LoadModel:
     return LoadModel.polynomial(config.order, tip_load=config.tip_load)
 
 
+def consts_of(needle: Needle, config: FilterConfig) -> K.Consts:
+    """The kernels' constants: needle, state layout (columns), tuning, prior, noise."""
+    kinds = [K.COL_POLY] * (config.order + 1)
+    powers = list(range(config.order + 1))
+    if config.tip_load:
+        kinds.append(K.COL_TIP)
+        powers.append(0)
+    if config.bias_states:
+        kinds += [K.COL_BIAS_FY, K.COL_BIAS_MX]
+        powers += [0, 0]
+    x0, p0 = config.prior()
+    return K.Consts(
+        length_m=float(needle.length_m),
+        ei_nm2=float(needle.flexural_rigidity_nm2),
+        clamp_m=float(needle.clamp_offset_m),
+        cols=i64([kinds, powers]),
+        qdiag=f64(config.process_noise()),
+        x0=f64(x0),
+        p0=f64(p0),
+        gate_chi2=float(config.gate_chi2),
+        history_s=float(config.history_s),
+    )
+
+
+def work_of(consts: K.Consts, n_samples: int) -> K.Work:
+    """Filter state at the prior, buffers for ``n_samples`` steps, scratch rows."""
+    n = consts.x0.shape[0]
+    return K.Work(
+        x=consts.x0.copy(), p=consts.p0.copy(),
+        pre_x=np.zeros((n_samples, n)), pre_p=np.zeros((n_samples, n, n)),
+        scratch=np.zeros((4, n)),
+    )
+
+
 def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[float, float]:
     """F/T white-noise variances from a block of samples.
 
-    Robust spread (1.4826 MAD) of first differences, divided by sqrt(2): the
-    signal moves by micro-newtons per millisecond, the noise by its full
-    size, so differences see the noise alone.  Floors keep a noise-free
-    (synthetic) block from making the filter infinitely confident.
+    Robust spread of first differences (the median absolute deviation scaled
+    to the normal standard deviation, ``scipy.stats.median_abs_deviation(...,
+    scale="normal")``: 1.482602...·MAD), divided by sqrt(2): the signal moves
+    by micro-newtons per millisecond, the noise by its full size, so
+    differences see the noise alone.  Floors keep a noise-free (synthetic)
+    block from making the filter infinitely confident.
     """
     out = []
     for x, floor in ((fy, 1e-4), (mx, 1e-6)):
         d = np.diff(np.asarray(x, dtype=float))
-        mad = np.median(np.abs(d - np.median(d)))
-        sigma = max(1.4826 * mad / np.sqrt(2.0), floor)
+        sigma = max(float(median_abs_deviation(d, scale="normal")) / np.sqrt(2.0), floor)
         out.append(sigma * sigma * config.ft_noise_inflation)
     return out[0], out[1]
 
 
-def _ft_arrays(time_s, depth_m, wrench, config: FilterConfig):
-    t = np.ascontiguousarray(time_s, dtype=float)
-    b = np.ascontiguousarray(depth_m, dtype=float)
-    w = np.asarray(wrench, dtype=float)
+def _ft_samples(t: NDArray, b: NDArray, w: NDArray, config: FilterConfig) -> K.Samples:
     valid = np.isfinite(w).all(axis=1)
-    fy = np.ascontiguousarray(w[:, 1])
-    mx = np.ascontiguousarray(w[:, 3])
+    sf = np.zeros((t.size, K.N_S_FIELDS))
+    sf[:, K.S_TIME_S] = t
+    sf[:, K.S_DEPTH_M] = b
+    sf[:, K.S_FY_N] = fy = w[:, 1]
+    sf[:, K.S_MX_NM] = mx = w[:, 3]
     vi = np.flatnonzero(valid)
-    dspan = np.zeros(t.shape)
-    tspan = np.zeros(t.shape)
-    dspan[vi[1:]] = np.abs(b[vi[1:]] - b[vi[:-1]])
-    tspan[vi[1:]] = t[vi[1:]] - t[vi[:-1]]
-    update = valid & (b >= config.min_depth_m)
-    r_fy = np.full(t.shape, config.ft_sigma_fy_n**2)
-    r_mx = np.full(t.shape, config.ft_sigma_mx_nm**2)
+    sf[vi[1:], K.S_DSPAN_M] = np.abs(b[vi[1:]] - b[vi[:-1]])
+    sf[vi[1:], K.S_TSPAN_S] = t[vi[1:]] - t[vi[:-1]]
+    sf[:, K.S_R_FY] = config.ft_sigma_fy_n**2
+    sf[:, K.S_R_MX] = config.ft_sigma_mx_nm**2
     w_n = config.noise_window
     if w_n and vi.size > w_n:
         first = vi[:w_n]
         rf, rm = measure_ft_noise(fy[first], mx[first], config)
-        r_fy[vi[w_n:]] = rf
-        r_mx[vi[w_n:]] = rm
-    return t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx
+        sf[vi[w_n:], K.S_R_FY] = rf
+        sf[vi[w_n:], K.S_R_MX] = rm
+    flags = np.zeros((t.size, 2), dtype=np.bool_)
+    flags[:, K.F_VALID] = valid
+    flags[:, K.F_UPDATE] = valid & (b >= config.min_depth_m)
+    return K.Samples(sf, flags)
+
+
+def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray, NDArray]:
+    """The force/torque arrays as float64 copies, or a DataError naming the field."""
+    w = np.asarray(ft.wrench, dtype=float)
+    if w.ndim != 2 or w.shape[1] != 6:
+        raise DataError(f"ft.wrench must have shape (N, 6), got {w.shape}")
+    n = w.shape[0]
+    t = np.asarray(ft.time_s, dtype=float)
+    b = np.asarray(ft.depth_m, dtype=float)
+    for name, a in (("ft.time_s", t), ("ft.depth_m", b)):
+        if a.shape != (n,):
+            raise DataError(f"{name} must be 1-D of length N = {n} (wrench rows), got shape {a.shape}")
+    if not np.isfinite(t).all():
+        raise DataError(f"ft.time_s must be finite (first bad sample {int(np.argmin(np.isfinite(t)))})")
+    if n > 1 and not (np.diff(t) > 0).all():
+        k = int(np.argmin(np.diff(t) > 0)) + 1
+        raise DataError(f"ft.time_s must increase strictly: sample {k} ({t[k]!r} s) is not after the previous one")
+    bad = ~((b >= 0.0) & (b <= length_m))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise DataError(f"ft.depth_m must be within [0, L] = [0, {length_m}] m: sample {k} is {b[k]!r}")
+    return f64(t), f64(b), w
+
+
+def _check_us(us: UltrasoundStream) -> tuple[NDArray, ...]:
+    """The detection arrays (sigma and availability may be None), or a DataError."""
+    ut = np.asarray(us.time_s, dtype=float) if us.time_s is not None else None
+    if ut is None or ut.ndim != 1:
+        raise DataError(f"us.time_s must be a 1-D array, got {None if ut is None else ut.shape}")
+    out = [ut]
+    for name in ("z_m", "deflection_m", "sigma_m", "available_time_s"):
+        v = getattr(us, name)
+        if v is None:
+            if name in ("z_m", "deflection_m"):
+                raise DataError(f"us.{name} is missing (required with us.time_s)")
+            out.append(None)
+            continue
+        a = np.asarray(v, dtype=float)
+        if a.shape != ut.shape:
+            raise DataError(f"us.{name} must have the length of us.time_s ({ut.size}), got shape {a.shape}")
+        out.append(a)
+    return tuple(out)
 
 
 def filter_insertion(
@@ -87,6 +176,31 @@ def filter_insertion(
     ``smooth`` every detection is applied at its acquisition time and a
     Rauch-Tung-Striebel pass uses the whole insertion (offline).
 
+    Parameters
+    ----------
+    needle : Needle
+    ft : ForceTorqueStream
+        ``time_s`` (s, strictly increasing, finite), ``depth_m`` (m, within
+        ``[0, L]``), ``wrench`` of shape ``(N, 6)`` (a non-finite row is a
+        dropped sample: skipped).
+    us : UltrasoundStream, optional
+        Detections; every array must have the length of ``us.time_s``.
+        Detections outside the needle or non-finite are ignored.
+    config : FilterConfig, optional
+    smooth : bool
+        Offline Rauch-Tung-Striebel smoothing instead of the causal replay.
+
+    Returns
+    -------
+    TrialEstimate
+        Per sample: tip (m), its 1-sigma, the state; per detection: used, NIS.
+
+    Raises
+    ------
+    DataError
+        Input arrays of the wrong shape or length, non-increasing or
+        non-finite time, depth outside ``[0, L]``; the message names the field.
+
     Examples
     --------
     >>> import numpy as np
@@ -103,69 +217,72 @@ def filter_insertion(
     ((1000,), True)
     """
     cfg = config or FilterConfig()
-    time_s, depth_m, wrench = ft.time_s, ft.depth_m, ft.wrench
-    t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx = _ft_arrays(time_s, depth_m, wrench, cfg)
+    t, b, w = _check_ft(ft, needle.length_m)
+    samples = _ft_samples(t, b, w, cfg)
     n_samples = t.size
-    x0, p0 = cfg.prior()
-    qdiag = cfg.process_noise()
-    n = x0.size
+    consts = consts_of(needle, cfg)
+    n = consts.x0.size
 
     if cfg.use_ultrasound and us is not None and len(us):
-        ut = np.asarray(us.time_s, dtype=float)
-        uz = np.asarray(us.z_m, dtype=float)
-        uy = np.asarray(us.deflection_m, dtype=float)
-        us_sig = (
-            np.full(ut.shape, cfg.us_sigma_m) if us.sigma_m is None else np.asarray(us.sigma_m, float)
-        )
-        ua = np.asarray(us.available_s, dtype=float)
+        ut, uz, uy, us_sig, ua = _check_us(us)
+        if us_sig is None:
+            us_sig = np.full(ut.shape, cfg.us_sigma_m)
+        if ua is None or smooth:
+            ua = ut  # offline: every detection at its acquisition time
     else:
         ut = uz = uy = us_sig = ua = np.zeros(0)
-    if smooth:
-        ua = ut
     usable = (uz >= 0) & (uz <= needle.length_m) & np.isfinite(uy) & np.isfinite(ut)
     idx = np.flatnonzero(usable)
     order = idx[np.argsort(ut[idx], kind="stable")]
-    det_t = np.ascontiguousarray(ut[order])
-    det_z = np.ascontiguousarray(uz[order])
-    det_y = np.ascontiguousarray(uy[order])
-    det_r = np.ascontiguousarray(us_sig[order] ** 2 + cfg.us_model_sigma_m**2)
-    det_slot = np.searchsorted(t, det_t, side="right").astype(np.int64)
+    det_t = f64(ut[order])
+    det_slot = i64(np.searchsorted(t, det_t, side="right"))
     slots = np.arange(n_samples + 1)
-    det_lo = np.searchsorted(det_slot, slots, side="left").astype(np.int64)
-    det_hi = np.searchsorted(det_slot, slots, side="right").astype(np.int64)
     avail = ua[order]
-    det_avail_step = np.searchsorted(t, avail, side="left").astype(np.int64)
-    det_by_avail = np.lexsort((det_t, avail)).astype(np.int64)
-    det_state = np.zeros(det_t.size, dtype=np.int64)
-    det_nis = np.full(det_t.size, np.nan)
-    det_depth = np.zeros(det_t.size)
-
-    out_x = np.empty((n_samples, n))
-    out_tip = np.empty(n_samples)
-    out_var = np.empty(n_samples)
-    out_p = np.empty((n_samples if smooth else 1, n, n))
-    final_p = K.run_online(
-        x0, p0, qdiag, t, b, fy, mx, valid, update, dspan, tspan, r_fy, r_mx,
-        needle.length_m, needle.flexural_rigidity_nm2, needle.clamp_offset_m,
-        cfg.order, cfg.tip_load, cfg.bias_states,
-        det_t, det_z, det_y, det_r, det_lo, det_hi, det_slot, det_avail_step, det_by_avail,
-        cfg.gate_chi2, cfg.history_s, out_x, out_tip, out_var, out_p, smooth,
-        det_state, det_nis, det_depth,
+    m = det_t.size
+    df = np.zeros((m, K.N_D_FIELDS))
+    df[:, K.D_TIME_S] = det_t
+    df[:, K.D_Z_M] = uz[order]
+    df[:, K.D_Y_M] = uy[order]
+    df[:, K.D_R_M2] = us_sig[order] ** 2 + cfg.us_model_sigma_m**2
+    df[:, K.D_NIS] = np.nan
+    di = np.zeros((m, K.N_I_FIELDS), dtype=np.int64)
+    di[:, K.I_SLOT] = det_slot
+    di[:, K.I_STATE] = K.DET_NOT_ARRIVED
+    di[:, K.I_AVAIL_STEP] = np.searchsorted(t, avail, side="left")
+    di[:, K.I_BY_AVAIL] = np.lexsort((det_t, avail))
+    slot_ranges = np.zeros((n_samples + 1, 2), dtype=np.int64)
+    slot_ranges[:, 0] = np.searchsorted(det_slot, slots, side="left")
+    slot_ranges[:, 1] = np.searchsorted(det_slot, slots, side="right")
+    dets = K.Dets(df, di, slot_ranges, np.zeros(2, dtype=np.int64))
+    work = work_of(consts, n_samples)
+    out = K.Out(
+        x=np.empty((n_samples, n)),
+        tip=np.empty((n_samples, 2)),
+        p=np.empty((n_samples if smooth else 1, n, n)),
+        store_p=bool(smooth),
     )
+    K.run_trial(consts, samples, dets, work, out)
+    out_x, out_tip, out_var = out.x, out.tip[:, 0], out.tip[:, 1]
     if smooth:
-        qs = qdiag[0][None, :] * dspan[:, None] + qdiag[1][None, :] * tspan[:, None]
-        out_x, out_p = K.rts_identity(out_x, out_p, qs)
+        qd = consts.qdiag
+        dspan, tspan = samples.f[:, K.S_DSPAN_M], samples.f[:, K.S_TSPAN_S]
+        qs = qd[0][None, :] * dspan[:, None] + qd[1][None, :] * tspan[:, None]
+        out_x, out_p = K.rts_identity(out_x, out.p, qs)
         g = load_model_of(cfg).tip_map(needle, b)
         nl = g.shape[1]
         out_tip = np.einsum("nk,nk->n", g, out_x[:, :nl])
         out_var = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
-    final_cov = out_p[-1].copy() if smooth else final_p
+        final_cov = out_p[-1].copy()
+    else:
+        final_cov = work.p.copy()
+    valid = samples.flags[:, K.F_VALID]
     tip = np.where(valid, out_tip, np.nan)
     sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0)), np.nan)
     used = np.zeros(ut.size, dtype=bool)
     nis = np.full(ut.size, np.nan)
     gate = cfg.gate_chi2
-    ok = (det_state == DET_USED) & ((gate <= 0) | (det_nis <= gate))
+    det_nis = df[:, K.D_NIS]
+    ok = (di[:, K.I_STATE] == K.DET_ATTACHED) & ((gate <= 0) | (det_nis <= gate))
     used[order] = ok
     nis[order] = det_nis
     model = load_model_of(cfg)
@@ -173,8 +290,8 @@ def filter_insertion(
         tip_m=tip,
         params=out_x[:, : model.n_params],
         load_model=model,
-        time_s=np.asarray(time_s),
-        depth_m=np.asarray(depth_m),
+        time_s=np.asarray(ft.time_s),
+        depth_m=np.asarray(ft.depth_m),
         tip_sigma_m=sigma,
         final_cov=final_cov,
         state=out_x,

@@ -1,59 +1,232 @@
-"""Compiled inner loops of the Kalman filter (numba).
+"""The one compiled core of the Kalman filter (numba).
 
-These are a lean implementation of the linear Kalman filter for the load
-state; ``tests/fusion/test_filter.py`` proves them equal to filterpy's
-``KalmanFilter`` (predict with ``F = I`` and ``Q``, update with a per-call
-``H`` and full ``R``) and ``rts_smoother`` on the same inputs.  They exist for
-speed only: filterpy costs ~60 µs per step, these well under 1 µs.
+A lean implementation of the linear Kalman filter for the load state;
+``tests/fusion/test_filter.py`` proves it equal to filterpy's ``KalmanFilter``
+(predict with ``F = I`` and ``Q``, update with a per-call ``H`` and full
+``R``) and ``rts_smoother`` on the same inputs, for every shipped layout.  It
+exists for speed only: filterpy costs ~60 µs per step, this well under 1 µs.
 
-State layout: the load magnitudes of a polynomial load model of order ``m``
-(``q_0..q_m``, N/m), then the tip load (N) if present, then two sensor-bias
-states (Fy in N, Mx in N·m) if present.  Force/torque samples are two scalar
-measurements, ``Fy`` and ``Mx`` (independent sensor channels, so processing
-them one after the other is the exact joint update).
+Every piece is written once:
+
+* :func:`ft_rows` / :func:`shape_row` -- the measurement rows (equal to
+  ``needlefuse.model.LoadModel.base_map`` / ``shape_map``, tested to 1e-12);
+* :func:`scalar_update` -- the Kalman update with one scalar measurement;
+* :func:`_steps` -- the sequential force/torque step over a range of samples;
+* :func:`_apply_slot` -- the detections attached to one step;
+* :func:`on_arrival` / :func:`on_sample` -- the late-detection logic (arrival,
+  pending, attach, roll back and replay), used by *both* the batch replay
+  :func:`run_trial` and :class:`~needlefuse.fusion.OnlineEstimator`.
+
+Inputs are grouped in four namedtuples (numba types a namedtuple by its
+fields, so every group is one argument and no kernel takes more than a few):
+
+``Consts``  needle constants, state layout, tuning, prior and process noise;
+``Samples`` the per-sample force/torque values (a buffer online);
+``Dets``    the detections, sorted by acquisition time, and the slots;
+``Work``    the filter state, the stored pre-detection states and scratch;
+``Out``     the per-sample outputs.
+
+A group packs its fields as columns of a few 2-D arrays (named column
+indices ``S_*``, ``D_*``, ``I_*``): see the note at ``S_TIME_S``.
+
+The state layout is a list of *columns*: ``Consts.cols[0, i]`` says what
+state ``i`` is (``COL_POLY`` with power ``cols[1, i]``, ``COL_TIP``, ``COL_BIAS_FY``,
+``COL_BIAS_MX``); the measurement rows are built column by column, so a new
+kind of state is a new column kind, not a new kernel (docs/fusion.md).
+
+Only the entry points (``run_trial``, ``on_arrival``, ``on_sample``,
+``readout``, ``_rts_backward``) get a CPython wrapper: the others are called
+from compiled code alone (``no_cpython_wrapper``; a wrapper is ~0.4 s of a
+cold start each), and the small per-sample pieces are inlined into the hot
+loop (``inline="always"``) where a call would cost reference counting.
+
+Callers must hand in writable C-contiguous float64 / int64 / bool arrays
+(see :func:`needlefuse.fusion._filter.f64`): numba compiles one
+specialisation per distinct argument type, and read-only or strided arrays
+would each compile (and cache) another one.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
-# -- measurement rows (the closed forms of model/_loads.py; the force/torque
-# rows, eqs. 7 and 9, are written inline in _steps) ---------------------------
+# -- named constants --------------------------------------------------------------
+
+#: Detection states (``Dets.state``).
+DET_NOT_ARRIVED = 0  #: known to the caller, not yet available to the filter
+DET_PENDING = 1  #: arrived, acquired after the newest sample: waits for the next one
+DET_ATTACHED = 2  #: attached to a step (and applied, unless the gate rejected it)
+DET_DROPPED = 3  #: arrived more than ``history_s`` after its acquisition
+
+#: Column kinds of the state layout (``Consts.col_kind``).
+COL_POLY = 0  #: distributed load of power ``col_power`` (N/m), eq. 3
+COL_TIP = 1  #: tip load (N)
+COL_BIAS_FY = 2  #: Fy sensor bias (N)
+COL_BIAS_MX = 3  #: Mx sensor bias (N·m)
+
+#: ``Dets.count`` entries.
+CNT_PENDING = 0  #: detections in state DET_PENDING
+CNT_TRIMMED = 1  #: samples dropped from the front of an online buffer (0 in batch)
+
+#: ``Dets.slot`` of a pending detection online (its step is not known yet).
+SLOT_UNKNOWN = np.iinfo(np.int64).max
+
+# Columns of the packed per-sample and per-detection arrays.  Each group holds
+# a few 2-D arrays rather than one array per field on purpose: numba passes
+# every array as ~7 machine words and reference-counts it at every call, so
+# with one array per field a kernel that does nothing took 1.1 s to compile
+# (0.07 s with one array) and 10 µs to call from Python.
+S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX = range(8)
+N_S_FIELDS = 8
+F_VALID, F_UPDATE = range(2)  # Samples.flags: finite wrench; valid and deep enough to update
+D_TIME_S, D_Z_M, D_Y_M, D_R_M2, D_NIS, D_DEPTH_M = range(6)
+N_D_FIELDS = 6
+I_SLOT, I_STATE, I_AVAIL_STEP, I_BY_AVAIL = range(4)
+N_I_FIELDS = 4
 
 
-@njit(cache=True, inline="always")
-def shape_row(z_m, depth_m, length_m, ei, order, tip, out):
-    """Row with ``u(z) = out @ x`` (eq. 11); bias entries are zero."""
+class Consts(NamedTuple):
+    length_m: float
+    ei_nm2: float
+    clamp_m: float
+    cols: np.ndarray  # (2, n) int64: kind (COL_*), power of a COL_POLY column
+    qdiag: np.ndarray  # (2, n): variance per metre of insertion, per second
+    x0: np.ndarray  # (n,) prior mean
+    p0: np.ndarray  # (n, n) prior covariance
+    gate_chi2: float
+    history_s: float
+
+
+class Samples(NamedTuple):
+    f: np.ndarray  # (N, N_S_FIELDS) float64: columns S_*
+    flags: np.ndarray  # (N, 2) bool: columns F_*
+
+
+class Dets(NamedTuple):
+    f: np.ndarray  # (M, N_D_FIELDS) float64, rows sorted by acquisition time: columns D_*
+    i: np.ndarray  # (M, N_I_FIELDS) int64: I_SLOT (step + 1), I_STATE (DET_*),
+    #                I_AVAIL_STEP (first sample index at which it is available; batch),
+    #                I_BY_AVAIL (row j: the j-th detection by availability; batch)
+    slots: np.ndarray  # (N + 1, 2) int64: detections of slot s are rows slots[s, 0]:slots[s, 1]
+    count: np.ndarray  # (2,) int64: CNT_*
+
+
+class Work(NamedTuple):
+    x: np.ndarray  # (n,) current mean
+    p: np.ndarray  # (n, n) current covariance
+    pre_x: np.ndarray  # (N, n) state after step k's F/T update, before its detections
+    pre_p: np.ndarray  # (N, n, n)
+    scratch: np.ndarray  # (4, n): rows h_fy, h_mx, ph, row
+
+
+class Out(NamedTuple):
+    x: np.ndarray  # (N, n) posterior mean per sample
+    tip: np.ndarray  # (N, 2): tip deflection (m) and its variance (m²)
+    p: np.ndarray  # (N, n, n) posteriors when store_p, else (1, n, n)
+    store_p: bool
+
+
+def bound(kernel, *example_args):
+    """The compiled entry point of ``kernel`` for the types of ``example_args``.
+
+    Calling a numba dispatcher first types every argument (for the grouped
+    namedtuples here ~20 µs a call); the online estimator calls the same
+    kernels with the same argument types thousands of times a second, so it
+    resolves the specialisation once.  Falls back to the dispatcher itself
+    (e.g. under ``NUMBA_DISABLE_JIT=1``, where kernels are Python functions).
+    """
+    try:
+        from numba import typeof
+
+        sig = tuple(typeof(a) for a in example_args)
+        kernel.compile(sig)
+        return kernel.overloads[sig].entry_point
+    except Exception:  # not a dispatcher (DISABLE_JIT), or numba internals changed
+        return kernel
+
+
+# -- measurement rows (a kernel copy of model/_loads.py, tested equal) ------------
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
+    """Rows with ``Fy = h_fy @ x`` (eq. 7 plus bias) and ``Mx = h_mx @ x``
+    (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias).
+
+    ``kinds, powers`` are ``Consts.cols[0], cols[1]``.  The row kernels take
+    the fields, not the group: they run per sample inside the hot loop, where
+    every field read of a group costs a reference-count update.
+    """
     b = depth_m
-    a = length_m - b
-    s = z_m - a
+    for k in range(kinds.shape[0]):
+        kind = kinds[k]
+        if kind == COL_POLY:
+            i = powers[k]
+            d1 = b / (i + 1)
+            d2 = b * b / ((i + 1) * (i + 2))
+            h_fy[k] = d1
+            h_mx[k] = (d2 - d1 * length_m) - clamp_m * d1
+        elif kind == COL_TIP:
+            h_fy[k] = 1.0
+            h_mx[k] = -length_m - clamp_m
+        elif kind == COL_BIAS_FY:
+            h_fy[k] = 1.0
+            h_mx[k] = 0.0
+        else:  # COL_BIAS_MX
+            h_fy[k] = 0.0
+            h_mx[k] = 1.0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
+    """Row with ``u(z) = out @ x`` (eq. 11, m); bias entries are zero."""
+    b = depth_m
+    s = z_m - (length_m - b)
     if s < 0.0:
         s = 0.0
     r = s / b if b > 0.0 else 0.0
-    ri = 1.0
-    k = 0
-    for i in range(order + 1):
-        d1 = b / (i + 1)
-        d2 = b * b / ((i + 1) * (i + 2))
-        out[k] = (
-            s**4 * ri / ((i + 1) * (i + 2) * (i + 3) * (i + 4))
-            - d1 * z_m**3 / 6.0
-            - (d2 - d1 * length_m) * z_m * z_m / 2.0
-        ) / ei
-        ri *= r
-        k += 1
-    if tip:
-        out[k] = z_m * z_m * (3.0 * length_m - z_m) / 6.0 / ei
-        k += 1
-    for j in range(k, out.shape[0]):
-        out[j] = 0.0
+    for k in range(kinds.shape[0]):
+        kind = kinds[k]
+        if kind == COL_POLY:
+            i = powers[k]
+            d1 = b / (i + 1)
+            d2 = b * b / ((i + 1) * (i + 2))
+            ri = 1.0
+            for _ in range(i):
+                ri *= r  # r**i by repeated products (model/ uses a power: equal to 1e-15)
+            out[k] = (
+                s**4 * ri / ((i + 1) * (i + 2) * (i + 3) * (i + 4))
+                - d1 * z_m**3 / 6.0
+                - (d2 - d1 * length_m) * z_m * z_m / 2.0
+            ) / ei_nm2
+        elif kind == COL_TIP:
+            out[k] = z_m * z_m * (3.0 * length_m - z_m) / 6.0 / ei_nm2
+        else:
+            out[k] = 0.0
 
 
-# -- filter steps --------------------------------------------------------------
+@njit(cache=True, inline="always", error_model="numpy")
+def tip_readout(x, p, g, depth_m, length_m, ei_nm2, kinds, powers):
+    """Tip deflection ``g x`` (m) and its variance ``g P gᵀ`` at ``depth_m``
+    (``g`` is scratch: it receives the tip row)."""
+    shape_row(length_m, depth_m, length_m, ei_nm2, kinds, powers, g)
+    n = x.shape[0]
+    tip = 0.0
+    var = 0.0
+    for i in range(n):
+        tip += g[i] * x[i]
+        for j in range(n):
+            var += g[i] * p[i, j] * g[j]
+    return tip, var
 
 
-@njit(cache=True, inline="always")
+# -- the update ---------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def scalar_update(x, p, h, z, r, gate, ph):
     """Kalman update with one scalar measurement ``z = h @ x + v``, ``v ~ N(0, r)``.
 
@@ -86,322 +259,300 @@ def scalar_update(x, p, h, z, r, gate, ph):
     return nis
 
 
-@njit(cache=True, inline="always")
-def store_state(x, p, dst_x, dst_p, k):
-    """dst_x[k] = x, dst_p[k] = p.
+@njit(cache=True, error_model="numpy")
+def readout(c, w, depth_m):
+    """Tip deflection (m) and its variance of the current state at ``depth_m``."""
+    return tip_readout(w.x, w.p, w.scratch[3], depth_m, c.length_m, c.ei_nm2, c.cols[0], c.cols[1])
 
-    Written as element loops on purpose: a slice such as ``dst_p[k]`` is a new
-    array view whose reference counting (atomic increments) cost more than the
-    whole Kalman step.
-    """
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p):
+    """Outputs of sample k: mean, tip and its variance, posterior if ``store_p``."""
     n = x.shape[0]
     for i in range(n):
-        dst_x[k, i] = x[i]
-        for j in range(n):
-            dst_p[k, i, j] = p[i, j]
+        out_x[k, i] = x[i]
+    if store_p:
+        for i in range(n):
+            for j in range(n):
+                out_p[k, i, j] = p[i, j]
+    out_tip[k, 0] = tip
+    out_tip[k, 1] = var
 
 
-@njit(cache=True, inline="always")
-def load_state(src_x, src_p, k, x, p):
-    """x = src_x[k], p = src_p[k] (see :func:`store_state`)."""
-    n = x.shape[0]
-    for i in range(n):
-        x[i] = src_x[k, i]
-        for j in range(n):
-            p[i, j] = src_p[k, i, j]
+# -- force/torque steps and detection slots -------------------------------------------
 
 
-@njit(cache=True, inline="always")
-def quad_form(p, g, n_used):
-    acc = 0.0
-    for i in range(n_used):
-        for j in range(n_used):
-            acc += g[i] * p[i, j] * g[j]
-    return acc
-
-
-@njit(cache=True)
-def online_step(x, p, pos, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-                r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row, no_det, no_slot):
-    """One force/torque sample of :class:`OnlineEstimator` (buffer slot ``pos``):
-    the same step as :func:`run_online`; returns tip deflection and its variance."""
-    _steps(x, p, pos, pos + 1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-           no_det, no_det, no_det, no_slot, no_slot, no_slot, no_det, no_det, 0.0,
-           pre_x, no_det, no_det, pre_p, False, False, False)
-    return tip_readout(x, p, depth_m[pos], length_m, ei, order, tip, row)
-
-
-@njit(cache=True, inline="always")
-def tip_readout(x, p, depth, length_m, ei, order, tip, row):
-    n = x.shape[0]
-    shape_row(length_m, depth, length_m, ei, order, tip, row)
-    acc = 0.0
-    for i in range(n):
-        acc += row[i] * x[i]
-    return acc, quad_form(p, row, n)
-
-
-# -- whole-trial runs -----------------------------------------------------------
-
-
-@njit(cache=True, inline="always")
-def depth_at(t_acq, s, time_s, depth_m):
-    """Depth at acquisition time by linear interpolation between samples s, s+1."""
-    if s < 0:
-        return depth_m[0]
-    if s + 1 < time_s.shape[0] and t_acq > time_s[s]:
-        w = (t_acq - time_s[s]) / (time_s[s + 1] - time_s[s])
-        return depth_m[s] + (depth_m[s + 1] - depth_m[s]) * w
-    return depth_m[s]
-
-
-@njit(cache=True)
-def _steps(x, p, k0, k1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-           det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-           out_x, out_tip, out_var, out_p, apply_slots, outputs, store_post):
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _steps(c, s, d, w, o, k0, k1, out_from):
     """Force/torque samples k0..k1-1: predict, update, store the pre-detection
-    state; then per sample the detections attached to it (``apply_slots``),
-    the outputs (``outputs``: mean, tip and its variance) and the posterior
-    for smoothing (``store_post``).
+    state; then per sample the detections attached to it, the outputs (mean,
+    tip and its variance; from sample ``out_from`` on) and, with
+    ``o.store_p``, the posterior for smoothing.
 
-    The hot loop is written flat: every array handed to a helper costs atomic
-    reference-count updates, more than the arithmetic of a Kalman step.  Its
-    arithmetic is that of :func:`ft_step` (predict) and :func:`scalar_update`.
+    No flag arguments on purpose: numba types a constant ``True`` / ``0`` at a
+    call site as a literal and compiles one specialisation per literal
+    combination (seven of this function before).  Applying the slots is
+    always right (only attached detections are applied, and none is attached
+    to a step before it is processed); a replay passes ``out_from = k1``.
+
+    The arrays are taken out of their groups once, before the loop, and the
+    per-sample pieces are inlined: a call or a slice per sample costs
+    reference-count updates comparable to the Kalman step itself.
     """
+    x, p, pre_x, pre_p = w.x, w.p, w.pre_x, w.pre_p
+    h_fy, h_mx, ph, row = w.scratch[0], w.scratch[1], w.scratch[2], w.scratch[3]
+    length, clamp, ei = c.length_m, c.clamp_m, c.ei_nm2
+    kinds, powers, qd = c.cols[0], c.cols[1], c.qdiag
+    sf, flags = s.f, s.flags
+    out_x, out_tip, out_p, store_p = o.x, o.tip, o.p, o.store_p
+    slots = d.slots
     n = x.shape[0]
     for k in range(k0, k1):
-        if valid[k]:
-            dsp = dspan[k]
-            tsp = tspan[k]
+        if flags[k, F_VALID]:
+            dsp = sf[k, S_DSPAN_M]
+            tsp = sf[k, S_TSPAN_S]
             for i in range(n):
-                p[i, i] += qdiag[0, i] * dsp + qdiag[1, i] * tsp
-            if update[k]:
-                # measurement rows: Fy = F_b (eq. 7), Mx = M_b - c F_b (eq. 9)
-                b = depth_m[k]
-                c = 0
-                for i in range(order + 1):
-                    d1 = b / (i + 1)
-                    d2 = b * b / ((i + 1) * (i + 2))
-                    hh[0, c] = d1
-                    hh[1, c] = (d2 - d1 * length_m) - clamp_m * d1
-                    c += 1
-                if tip:
-                    hh[0, c] = 1.0
-                    hh[1, c] = -length_m - clamp_m
-                    c += 1
-                if bias:
-                    hh[0, c] = 1.0
-                    hh[1, c] = 0.0
-                    hh[0, c + 1] = 0.0
-                    hh[1, c + 1] = 1.0
-                for m in range(2):
-                    z = fy[k] if m == 0 else mx[k]
-                    r = r_fy[k] if m == 0 else r_mx[k]
-                    # as scalar_update(), without the gate
-                    innov = z
-                    for i in range(n):
-                        innov -= hh[m, i] * x[i]
-                        acc = 0.0
-                        for j in range(n):
-                            acc += p[i, j] * hh[m, j]
-                        ph[i] = acc
-                    s = r
-                    for i in range(n):
-                        s += hh[m, i] * ph[i]
-                    inv_s = 1.0 / s
-                    gain = innov * inv_s
-                    for i in range(n):
-                        x[i] += ph[i] * gain
-                    for i in range(n):
-                        phi = ph[i]
-                        for j in range(n):
-                            p[i, j] -= (phi * ph[j]) * inv_s
+                p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
+            if flags[k, F_UPDATE]:
+                ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
+                scalar_update(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY], 0.0, ph)
+                scalar_update(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX], 0.0, ph)
         for i in range(n):
             pre_x[k, i] = x[i]
             for j in range(n):
                 pre_p[k, i, j] = p[i, j]
-        if apply_slots and det_hi[k + 1] > det_lo[k + 1]:
-            _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
-                        det_depth, gate, length_m, ei, order, tip, ph, row)
-        if outputs:
-            tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
-            out_tip[k] = tip_m
-            out_var[k] = var
-        if outputs or store_post:
+        if slots[k + 1, 1] > slots[k + 1, 0]:  # most steps have no detection: skip the call
+            _apply_slot(c, d, w, k + 1)
+        if k >= out_from:
+            tip, var = tip_readout(x, p, row, sf[k, S_DEPTH_M], length, ei, kinds, powers)
+            _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p)
+        elif store_p:
+            # a replayed step of the smoother: its posterior now has the late detections
             for i in range(n):
                 out_x[k, i] = x[i]
-        if store_post:
-            for i in range(n):
                 for j in range(n):
                     out_p[k, i, j] = p[i, j]
 
 
-@njit(cache=True)
-def run_online(x0, p0, qdiag, time_s, depth_m, fy, mx, valid, update, dspan, tspan,
-               r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
-               det_t, det_z, det_y, det_r, det_lo, det_hi, det_slot, det_avail_step, det_by_avail,
-               gate, history_s, out_x, out_tip, out_var, out_p, store_p,
-               det_state, det_nis, det_depth):
-    """Causal replay of a whole trial, step for step what :class:`OnlineEstimator` does.
-
-    Detections are sorted by acquisition time ``det_t``; those acquired in
-    ``[t_s, t_{s+1})`` are ``det_lo[s+1]:det_hi[s+1]`` (slot 0: before the first
-    sample) and ``det_slot[j]`` is the slot of detection j.  ``det_by_avail``
-    orders them by availability and ``det_avail_step[j]`` is the first sample
-    index at which j is available: it arrives just before that sample is
-    processed.  On arrival the filter rolls back to the acquisition step,
-    applies the detection and replays the force/torque samples since.
-    ``det_state``: 0 not arrived, 1 pending, 2 attached, 3 dropped (more than
-    ``history_s`` late).  Returns the final covariance.
-    """
-    n = x0.shape[0]
-    n_samples = time_s.shape[0]
-    n_det = det_t.shape[0]
-    x = x0.copy()
-    p = p0.copy()
-    pre_x = np.empty((n_samples, n))
-    pre_p = np.empty((n_samples, n, n))
-    hh = np.zeros((2, n))
-    ph = np.zeros(n)
-    row = np.zeros(n)
-    a_ptr = 0
-    n_pending = 0
-    k = 0
-    while True:
-        # 1. arrivals before sample k (k == n_samples: after the last one)
-        while a_ptr < n_det and det_avail_step[det_by_avail[a_ptr]] <= k:
-            j = det_by_avail[a_ptr]
-            a_ptr += 1
-            if k == 0 or det_t[j] > time_s[k - 1]:
-                det_state[j] = 1
-                n_pending += 1
-                continue
-            if time_s[k - 1] - det_t[j] > history_s:
-                det_state[j] = 3
-                continue
-            s = det_slot[j] - 1
-            _attach(j, s, det_t, time_s, depth_m, det_depth, det_state)
-            _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update,
-                       dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
-                       det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                       hh, ph, row, out_x, out_tip, out_var, out_p, store_p)
-        if k == n_samples:
-            break
-        if n_pending == 0:
-            # the common case: the samples up to the next arrival, in a tight
-            # loop (no detection can be attached to them before it arrives)
-            stop = n_samples
-            if a_ptr < n_det:
-                stop = min(stop, det_avail_step[det_by_avail[a_ptr]])
-            _steps(x, p, k, stop, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
-                   tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-                   det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                   out_x, out_tip, out_var, out_p, False, True, store_p)
-            k = stop
-            continue
-        # 2. pending detections acquired before this sample belong to step k-1
-        touched = False
-        for j in range(n_det):
-            if det_state[j] == 1 and det_t[j] < time_s[k]:
-                n_pending -= 1
-                # its depth interpolates towards sample k, which is known now
-                _attach(j, k - 1, det_t, time_s, depth_m, det_depth, det_state)
-                touched = True
-        if touched:
-            _recompute(x, p, k - 1, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid,
-                       update, dspan, tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias,
-                       det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-                       hh, ph, row, out_x, out_tip, out_var, out_p, store_p)
-        # 3. the sample itself
-        _steps(x, p, k, k + 1, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
-               tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-               det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-               out_x, out_tip, out_var, out_p, False, False, False)
-        # 4. pending detections acquired exactly at this sample
-        for j in range(n_det):
-            if det_state[j] == 1 and det_t[j] == time_s[k]:
-                n_pending -= 1
-                _attach(j, k, det_t, time_s, depth_m, det_depth, det_state)
-        _apply_slot(x, p, k + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis,
-                    det_depth, gate, length_m, ei, order, tip, ph, row)
-        _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
-                store_p)
-        k += 1
-    return p
+@njit(cache=True, inline="always", error_model="numpy")
+def _output(c, s, w, o, k):
+    """Outputs of sample k from the current state (after its detections)."""
+    x, p = w.x, w.p
+    tip, var = tip_readout(x, p, w.scratch[3], s.f[k, S_DEPTH_M], c.length_m, c.ei_nm2,
+                           c.cols[0], c.cols[1])
+    _store(k, x, p, tip, var, o.x, o.tip, o.p, o.store_p)
 
 
-@njit(cache=True, inline="always")
-def _output(x, p, k, depth_m, length_m, ei, order, tip, row, out_x, out_tip, out_var, out_p,
-            store_p):
-    n = x.shape[0]
-    if store_p:
-        store_state(x, p, out_x, out_p, k)
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _apply_slot(c, d, w, slot):
+    """The detections attached to step ``slot - 1`` (acquired in its interval)."""
+    df, di = d.f, d.i
+    x, p, row, ph = w.x, w.p, w.scratch[3], w.scratch[2]
+    kinds, powers = c.cols[0], c.cols[1]
+    for j in range(d.slots[slot, 0], d.slots[slot, 1]):
+        if di[j, I_STATE] == DET_ATTACHED and di[j, I_SLOT] == slot:
+            shape_row(df[j, D_Z_M], df[j, D_DEPTH_M], c.length_m, c.ei_nm2, kinds, powers, row)
+            df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], df[j, D_R_M2], c.gate_chi2, ph)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _attach(s, d, j, step, n_known):
+    """Attach detection j to ``step``: depth at acquisition by linear
+    interpolation between samples ``step`` and ``step + 1`` (if known)."""
+    t_acq = d.f[j, D_TIME_S]
+    sf = s.f
+    if step < 0:
+        depth = sf[0, S_DEPTH_M]
+    elif step + 1 < n_known and t_acq > sf[step, S_TIME_S]:
+        t0 = sf[step, S_TIME_S]
+        b0 = sf[step, S_DEPTH_M]
+        wgt = (t_acq - t0) / (sf[step + 1, S_TIME_S] - t0)
+        depth = b0 + (sf[step + 1, S_DEPTH_M] - b0) * wgt
     else:
-        for i in range(n):
-            out_x[k, i] = x[i]
-    tip_m, var = tip_readout(x, p, depth_m[k], length_m, ei, order, tip, row)
-    out_tip[k] = tip_m
-    out_var[k] = var
+        depth = sf[step, S_DEPTH_M]
+    d.f[j, D_DEPTH_M] = depth
+    d.i[j, I_STATE] = DET_ATTACHED
+    slot = step + 1
+    d.i[j, I_SLOT] = slot
+    # keep the slot's range covering j (a no-op in batch, where slots are laid out up front)
+    sl = d.slots
+    if sl[slot, 1] <= sl[slot, 0]:
+        sl[slot, 0] = j
+        sl[slot, 1] = j + 1
+    else:
+        if j < sl[slot, 0]:
+            sl[slot, 0] = j
+        if j + 1 > sl[slot, 1]:
+            sl[slot, 1] = j + 1
 
 
-@njit(cache=True, inline="always")
-def _attach(j, s, det_t, time_s, depth_m, det_depth, det_state):
-    det_depth[j] = depth_at(det_t[j], s, time_s, depth_m)
-    det_state[j] = 2
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _recompute(c, s, d, w, o, step, k):
+    """Restart from the state before ``step``'s detections and redo steps up to k-1.
 
-
-@njit(cache=True, inline="always")
-def _apply_slot(x, p, slot, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
-                gate, length_m, ei, order, tip, ph, row):
-    for j in range(det_lo[slot], det_hi[slot]):
-        if det_state[j] == 2:
-            shape_row(det_z[j], det_depth[j], length_m, ei, order, tip, row)
-            det_nis[j] = scalar_update(x, p, row, det_y[j], det_r[j], gate, ph)
-
-
-@njit(cache=True)
-def _recompute(x, p, s, k, x0, p0, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan,
-               tspan, r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, det_z, det_y, det_r,
-               det_lo, det_hi, det_state, det_nis, det_depth, gate, hh, ph, row,
-               out_x, out_tip, out_var, out_p, store_post):
-    """Restart from the state before step s's detections and redo steps s..k-1.
-
-    With ``store_post`` (offline smoothing) the posteriors of the redone steps
+    With ``o.store_p`` (offline smoothing) the posteriors of the redone steps
     are rewritten, so that each step's posterior includes every detection
     acquired before the next sample.
     """
-    if s < 0:
-        x[:] = x0
-        p[:, :] = p0
-    else:
-        load_state(pre_x, pre_p, s, x, p)
-    _apply_slot(x, p, s + 1, det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth,
-                gate, length_m, ei, order, tip, ph, row)
-    if store_post and s >= 0:
-        store_state(x, p, out_x, out_p, s)
-    _steps(x, p, s + 1, k, pre_x, pre_p, qdiag, depth_m, fy, mx, valid, update, dspan, tspan,
-           r_fy, r_mx, length_m, ei, clamp_m, order, tip, bias, hh, ph, row,
-           det_z, det_y, det_r, det_lo, det_hi, det_state, det_nis, det_depth, gate,
-           out_x, out_tip, out_var, out_p, True, False, store_post)
+    x, p = w.x, w.p
+    n = x.shape[0]
+    for i in range(n):
+        x[i] = c.x0[i] if step < 0 else w.pre_x[step, i]
+        for j in range(n):
+            p[i, j] = c.p0[i, j] if step < 0 else w.pre_p[step, i, j]
+    _apply_slot(c, d, w, step + 1)
+    if o.store_p and step >= 0:
+        for i in range(n):
+            o.x[step, i] = x[i]
+            for j in range(n):
+                o.p[step, i, j] = p[i, j]
+    _steps(c, s, d, w, o, step + 1, k, k)
 
 
-@njit(cache=True)
-def rts_identity(xs, ps, qs):
+# -- the late-detection logic (shared by batch and online) ---------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def on_arrival(c, s, d, w, o, j, k):
+    """Detection j arrives before sample k is processed (samples 0..k-1 known).
+
+    Acquired after the newest sample: pending until the next one.  More than
+    ``history_s`` late: dropped.  Otherwise attached to its step, then the
+    filter rolls back to that step and replays the samples since.  Returns
+    the new state of j.
+    """
+    sf = s.f
+    t_acq = d.f[j, D_TIME_S]
+    if k == 0 or t_acq > sf[k - 1, S_TIME_S]:
+        d.i[j, I_STATE] = DET_PENDING
+        d.count[CNT_PENDING] += 1
+        return DET_PENDING
+    if sf[k - 1, S_TIME_S] - t_acq > c.history_s:
+        d.i[j, I_STATE] = DET_DROPPED
+        return DET_DROPPED
+    # the step whose interval [t_s, t_s+1) holds the acquisition time
+    lo, hi = np.int64(0), k
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if sf[mid, S_TIME_S] <= t_acq:
+            lo = mid + 1
+        else:
+            hi = mid
+    step = lo - 1
+    if step < 0 and d.count[CNT_TRIMMED] > 0:
+        # before the oldest kept sample of an online buffer: nothing to replay from
+        d.i[j, I_STATE] = DET_DROPPED
+        return DET_DROPPED
+    _attach(s, d, j, step, k)
+    _recompute(c, s, d, w, o, step, k)
+    return DET_ATTACHED
+
+
+@njit(cache=True, error_model="numpy")
+def on_sample(c, s, d, w, o, k):
+    """Process sample k (its arrays already written) with the pending detections."""
+    n_det = d.f.shape[0]
+    t_k = s.f[k, S_TIME_S]
+    di, df = d.i, d.f
+    if d.count[CNT_PENDING] > 0:
+        # pending detections acquired before this sample belong to step k-1;
+        # their depth interpolates towards sample k, which is known now
+        touched = False
+        for j in range(n_det):
+            if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] < t_k:
+                d.count[CNT_PENDING] -= 1
+                _attach(s, d, j, k - 1, k + 1)
+                touched = True
+        if touched:
+            _recompute(c, s, d, w, o, k - 1, k)
+    _steps(c, s, d, w, o, k, k + 1, k + 1)
+    if d.count[CNT_PENDING] > 0:
+        # pending detections acquired exactly at this sample belong to step k
+        for j in range(n_det):
+            if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] == t_k:
+                d.count[CNT_PENDING] -= 1
+                _attach(s, d, j, k, k + 1)
+    _apply_slot(c, d, w, k + 1)
+    _output(c, s, w, o, k)
+
+
+@njit(cache=True, error_model="numpy")
+def run_trial(c, s, d, w, o):
+    """Causal replay of a whole trial, event for event what
+    :class:`~needlefuse.fusion.OnlineEstimator` does (the same two event kernels).
+
+    Detection ``d.i[a, I_BY_AVAIL]`` is the a-th to become available, at
+    sample index ``I_AVAIL_STEP``: it arrives just before that sample is processed.
+    """
+    n_samples = s.f.shape[0]
+    n_det = d.f.shape[0]
+    di = d.i
+    # np.int64, not 0: a literal 0 would compile literal specialisations of the callees
+    a_ptr = np.int64(0)
+    k = np.int64(0)
+    while True:
+        while a_ptr < n_det and di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP] <= k:
+            on_arrival(c, s, d, w, o, di[a_ptr, I_BY_AVAIL], k)
+            a_ptr += 1
+        if k == n_samples:
+            break
+        if d.count[CNT_PENDING] == 0:
+            # the common case: the samples up to the next arrival in one tight
+            # loop -- with nothing pending, on_sample reduces to exactly this
+            stop = n_samples
+            if a_ptr < n_det:
+                stop = min(stop, di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP])
+            _steps(c, s, d, w, o, k, stop, k)
+            k = stop
+            continue
+        on_sample(c, s, d, w, o, k)
+        k += 1
+
+
+def rts_identity(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rauch-Tung-Striebel smoother for ``F = I``: ``xs, ps`` are the filtered
-    (posterior) states, ``qs[k]`` the diagonal process noise added going into step k."""
-    n_samples, n = xs.shape
+    (posterior) states, ``qs[k]`` the diagonal process noise added going into step k.
+
+    The gains ``C_k = P_k (P_{k+1}^-)^{-1}`` depend on the filtered
+    covariances only, so they are one batched LAPACK solve in numpy; the
+    backward recursion is a loop kernel.  (``np.linalg`` and ``@`` inside numba
+    cost ~10 s of compilation on a cold start.)
+    """
+    n = xs.shape[1]
+    pp = ps[:-1].copy()
+    idx = np.arange(n)
+    pp[:, idx, idx] += qs[1:]
+    # C = P_k (P_{k+1}^-)^-1 = (P^-^-1 P_k)^T, both symmetric
+    cs = np.ascontiguousarray(np.linalg.solve(pp, ps[:-1]).transpose(0, 2, 1))
     sx = xs.copy()
     sp = ps.copy()
-    for k in range(n_samples - 2, -1, -1):
-        pp = ps[k].copy()
-        for i in range(n):
-            pp[i, i] += qs[k + 1, i]
-        # C = P_k (P_{k+1}^-)^-1 = (P^-^-1 P_k)^T, both symmetric
-        c = np.linalg.solve(pp, ps[k]).T
-        dx = sx[k + 1] - xs[k]
-        sx[k] = xs[k] + c @ dx
-        sp[k] = ps[k] + c @ (sp[k + 1] - pp) @ c.T
+    _rts_backward(xs, ps, pp, cs, sx, sp)
     return sx, sp
 
+
+@njit(cache=True, error_model="numpy")
+def _rts_backward(xs, ps, pp, cs, sx, sp):
+    """sx[k] = xs[k] + C_k (sx[k+1] - xs[k]); sp[k] = P_k + C_k (sp[k+1] - P^-_{k+1}) C_kᵀ."""
+    n_samples, n = xs.shape
+    dp = np.empty((n, n))
+    cd = np.empty((n, n))
+    for k in range(n_samples - 2, -1, -1):
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += cs[k, i, j] * (sx[k + 1, j] - xs[k, j])
+            sx[k, i] = xs[k, i] + acc
+            for j in range(n):
+                dp[i, j] = sp[k + 1, i, j] - pp[k, i, j]
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += cs[k, i, m] * dp[m, j]
+                cd[i, j] = acc
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for m in range(n):
+                    acc += cd[i, m] * cs[k, j, m]
+                sp[k, i, j] = ps[k, i, j] + acc
