@@ -119,7 +119,7 @@ class FilterConfig:
         if not (np.isfinite(self.ft_noise_inflation) and self.ft_noise_inflation >= 1.0):
             raise ValueError(f"ft_noise_inflation must be >= 1, got {self.ft_noise_inflation!r}")
 
-    def with_(self, **changes) -> "FilterConfig":
+    def with_(self, **changes) -> FilterConfig:
         return replace(self, **changes)
 
     # -- derived arrays --------------------------------------------------------

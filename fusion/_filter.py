@@ -128,7 +128,9 @@ def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray,
         raise DataError(f"ft.time_s must be finite (first bad sample {int(np.argmin(np.isfinite(t)))})")
     if n > 1 and not (np.diff(t) > 0).all():
         k = int(np.argmin(np.diff(t) > 0)) + 1
-        raise DataError(f"ft.time_s must increase strictly: sample {k} ({t[k]!r} s) is not after the previous one")
+        raise DataError(
+            f"ft.time_s must increase strictly: sample {k} ({t[k]!r} s) is not after the previous one"
+        )
     bad = ~((b >= 0.0) & (b <= length_m))
     if bad.any():
         k = int(np.argmax(bad))

@@ -5,7 +5,13 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, filter_insertion, measure_ft_noise
+from needlefuse.fusion import (
+    VARIANT_CONFIGS,
+    FilterConfig,
+    OnlineEstimator,
+    filter_insertion,
+    measure_ft_noise,
+)
 from needlefuse.fusion import _kernels as K
 from needlefuse.fusion._filter import consts_of, work_of
 from needlefuse.model import DataError, ForceTorqueStream, LoadModel, Needle, UltrasoundStream
@@ -35,7 +41,8 @@ def synthetic(n=3000, seed=0, nan_rows=(5, 100, 2000), us_rate=20.0, latency=0.0
     ut = np.arange(0.013, t[-1] - 0.2, 1.0 / us_rate)
     b_acq = np.interp(ut, t, depth)
     uz = L - 0.004
-    truth = np.einsum("nk,nk->n", MODEL.shape_map(NEEDLE, b_acq, np.full((ut.size, 1), uz))[:, 0], np.interp(ut, t, scale)[:, None] * TRUE_P)
+    g_us = MODEL.shape_map(NEEDLE, b_acq, np.full((ut.size, 1), uz))[:, 0]
+    truth = np.einsum("nk,nk->n", g_us, np.interp(ut, t, scale)[:, None] * TRUE_P)
     uy = truth + rng.normal(0, 0.15e-3, ut.size)
     if outlier is not None:
         uy[outlier] += 3e-3
@@ -91,7 +98,10 @@ def filterpy_reference(t, depth, w, us, cfg):
                 xs.append(kf.x[:, 0].copy())
                 ps.append(kf.P.copy())
             tk1 = min(k + 1, t.size - 1)
-            b = depth[k] + (depth[tk1] - depth[k]) * ((ut[j] - t[k]) / (t[tk1] - t[k])) if tk1 > k and ut[j] > t[k] else depth[k]
+            if tk1 > k and ut[j] > t[k]:
+                b = depth[k] + (depth[tk1] - depth[k]) * ((ut[j] - t[k]) / (t[tk1] - t[k]))
+            else:
+                b = depth[k]
             row = np.zeros((1, n))
             row[0, :nl] = model.shape_map(NEEDLE, b, uz[j])
             kf.update(np.array([[uy[j]]]), R=np.array([[ur[j]]]), H=row)
@@ -197,7 +207,9 @@ def test_kernel_rows_equal_the_model_layer_maps():
                     b = rng.uniform(0, L)
                     z = rng.uniform(0, L)
                     K.shape_row(z, b, L, EI, c.cols[0], c.cols[1], row)
-                    np.testing.assert_allclose(row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16)
+                    np.testing.assert_allclose(
+                        row[:nl], model.shape_map(NEEDLE, b, z), rtol=1e-12, atol=1e-16
+                    )
                     assert list(row[nl:]) == [0.0] * (n - nl)
                     K.ft_rows(b, L, C, c.cols[0], c.cols[1], h_fy, h_mx)
                     hv, hm = model.base_map(NEEDLE, b)
@@ -320,7 +332,9 @@ def test_measured_ft_noise_recovers_white_noise_under_a_slow_signal():
     rng = np.random.default_rng(5)
     n = 4000
     slow = np.linspace(0, 0.3, n)
-    rf, rm = measure_ft_noise(slow + rng.normal(0, 0.007, n), 0.01 * slow + rng.normal(0, 3e-4, n), FilterConfig())
+    rf, rm = measure_ft_noise(
+        slow + rng.normal(0, 0.007, n), 0.01 * slow + rng.normal(0, 3e-4, n), FilterConfig()
+    )
     assert np.sqrt(rf) == pytest.approx(0.007, rel=0.05)
     assert np.sqrt(rm) == pytest.approx(3e-4, rel=0.05)
 
@@ -477,7 +491,8 @@ def test_no_kernel_takes_more_than_12_parameters():
     import inspect
 
     kernels = {name: getattr(K, name) for name in dir(K)
-               if hasattr(getattr(K, name), "py_func") or (PURE_PYTHON and inspect.isfunction(getattr(K, name)))}
+               if hasattr(getattr(K, name), "py_func")
+               or (PURE_PYTHON and inspect.isfunction(getattr(K, name)))}
     assert {"run_trial", "on_sample", "on_arrival", "_steps", "scalar_update"} <= set(kernels)
     for name, fn in kernels.items():
         n_params = len(inspect.signature(getattr(fn, "py_func", fn)).parameters)
