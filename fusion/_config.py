@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from needlefuse.model import MIN_DEPTH_M
+from needlefuse.model import MIN_DEPTH_M, ParameterError
 
 __all__ = ["FilterConfig", "VARIANT_CONFIGS"]
 
@@ -38,12 +38,17 @@ class FilterConfig:
     rw_q_n_per_m_per_sqrt_m, rw_tip_n_per_sqrt_m : float
         Random-walk intensity of the loads per metre of insertion: the
         variance added is ``rw**2 * |db|``.  The loads build up from zero to
-        their final size over ~0.13 m, i.e. ``rw ~ size / sqrt(0.13 m)``.
+        their final size over ~0.13 m, i.e. ``rw ~ size / sqrt(0.13 m)``:
+        60 N/m/sqrt(m) for |q| ~ 25 N/m; 0.7 N/sqrt(m) for the tip load, whose
+        paper bound F_t < 0.5 N is read as 2 sigma (0.25 N at 0.13 m).
     rw_time_fraction : float
         Extra random walk per second of time, as a fraction of the per-metre
         intensity, so that loads can relax while the needle rests.
     prior_sigma_bias_fy_n, prior_sigma_bias_mx_nm : float
-        1-sigma of the bias right after taring.
+        1-sigma of the bias right after taring: the error of a tare averaged
+        over a few hundred samples at rest (JR3 noise 0.007 N / 0.4 mN·m over
+        256 samples: 0.4 mN / 25 µN·m), doubled for what changes between the
+        tare and the start; not the sensor's full offset.
     rw_bias_fy_n_per_sqrt_s, rw_bias_mx_nm_per_sqrt_s : float
         Bias drift: a drift of ~0.01 N / 0.5 mN·m over a 26 s insertion.
     ft_sigma_fy_n, ft_sigma_mx_nm : float
@@ -71,6 +76,14 @@ class FilterConfig:
     min_depth_m : float
         Below this depth force/torque samples do not update the loads (the
         base map is near singular); the state holds its prior.
+    sigma_includes_tip_load, sigma_includes_bias : bool
+        For a filter without the tip load or the bias states (``kf``): the
+        reported sigma is that of its actual error in a world that has them
+        (with this config's priors and random walks for them), not the
+        filter's own covariance, which knows nothing of what it leaves out
+        (``fusion/_errormodel.py``, docs/fusion.md).  The estimate itself is
+        unchanged.  Only without ultrasound (a filter that fuses detections
+        should carry the states instead).
     """
 
     order: int = 1
@@ -80,10 +93,10 @@ class FilterConfig:
     prior_sigma_q_n_per_m: float = 20.0
     prior_sigma_tip_n: float = 0.3
     rw_q_n_per_m_per_sqrt_m: float = 60.0
-    rw_tip_n_per_sqrt_m: float = 1.0
+    rw_tip_n_per_sqrt_m: float = 0.7
     rw_time_fraction: float = 0.002
-    prior_sigma_bias_fy_n: float = 0.005
-    prior_sigma_bias_mx_nm: float = 0.0005
+    prior_sigma_bias_fy_n: float = 0.001
+    prior_sigma_bias_mx_nm: float = 0.00005
     rw_bias_fy_n_per_sqrt_s: float = 0.002
     rw_bias_mx_nm_per_sqrt_s: float = 0.0001
     ft_sigma_fy_n: float = 0.01
@@ -95,10 +108,17 @@ class FilterConfig:
     gate_chi2: float = 10.83
     history_s: float = 2.0
     min_depth_m: float = MIN_DEPTH_M
+    sigma_includes_tip_load: bool = False
+    sigma_includes_bias: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 0:
             raise ValueError(f"order must be an integer >= 0, got {self.order!r}")
+        if self.use_ultrasound and self.has_error_model:
+            raise ParameterError(
+                "sigma_includes_tip_load / sigma_includes_bias need use_ultrasound=False: "
+                "a filter that fuses detections carries those states (tip_load, bias_states)"
+            )
         for name in (
             "prior_sigma_q_n_per_m", "prior_sigma_tip_n", "prior_sigma_bias_fy_n",
             "prior_sigma_bias_mx_nm", "ft_sigma_fy_n", "ft_sigma_mx_nm", "us_sigma_m",
@@ -123,6 +143,23 @@ class FilterConfig:
         return replace(self, **changes)
 
     # -- derived arrays --------------------------------------------------------
+    @property
+    def has_error_model(self) -> bool:
+        """Whether the reported sigma comes from :meth:`world` (states left out of the filter)."""
+        return (self.sigma_includes_tip_load and not self.tip_load) or (
+            self.sigma_includes_bias and not self.bias_states
+        )
+
+    def world(self) -> FilterConfig:
+        """The fuller layout whose error the reported sigma measures (``self`` if none)."""
+        return replace(
+            self,
+            tip_load=self.tip_load or self.sigma_includes_tip_load,
+            bias_states=self.bias_states or self.sigma_includes_bias,
+            sigma_includes_tip_load=False,
+            sigma_includes_bias=False,
+        )
+
     @property
     def n_loads(self) -> int:
         return self.order + 1 + int(self.tip_load)
@@ -166,8 +203,12 @@ class FilterConfig:
 #: filtered).  With the extra states but no detections, the unobservable
 #: directions only drift: on the project's simulator with low F/T noise the
 #: 5-state filter was up to 1.4x worse than Model 3, the 2-state one 0.94-0.99x
-#: (docs/fusion.md).
+#: (docs/fusion.md).  What it leaves out still makes its error, so its sigma is
+#: that of its error in the 5-state world (``sigma_includes_*``).
 VARIANT_CONFIGS: dict[str, FilterConfig] = {
-    "kf": FilterConfig(use_ultrasound=False, tip_load=False, bias_states=False),
+    "kf": FilterConfig(
+        use_ultrasound=False, tip_load=False, bias_states=False,
+        sigma_includes_tip_load=True, sigma_includes_bias=True,
+    ),
     "kf-us": FilterConfig(),
 }

@@ -11,14 +11,17 @@ from needlefuse.model import (
     ForceTorqueStream,
     LoadModel,
     Needle,
+    ParameterError,
     TrialEstimate,
     UltrasoundStream,
 )
 
+from . import _errormodel as E
 from . import _kernels as K
 from ._config import FilterConfig
 
 __all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
+
 
 
 
@@ -59,6 +62,23 @@ def consts_of(needle: Needle, config: FilterConfig) -> K.Consts:
         gate_chi2=float(config.gate_chi2),
         history_s=float(config.history_s),
     )
+
+
+def error_model_of(needle: Needle, config: FilterConfig) -> tuple[E.ErrorModel, E.ErrorState] | None:
+    """The world-model error propagation of a reduced filter (``kf``), or None."""
+    if not config.has_error_model:
+        return None
+    cf = consts_of(needle, config)
+    cw = consts_of(needle, config.world())
+    nf, nw = cf.x0.size, cw.x0.size
+    em = E.ErrorModel(
+        length_m=cf.length_m, ei_nm2=cf.ei_nm2, clamp_m=cf.clamp_m,
+        cols_f=cf.cols, cols_w=cw.cols, qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
+    )
+    joint = np.zeros((nw + nf, nw + nf))
+    joint[:nw, :nw] = cw.p0  # the estimate starts at the prior mean: no spread of its own
+    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((7, nw + nf)))
+    return em, st
 
 
 def work_of(consts: K.Consts, n_samples: int) -> K.Work:
@@ -219,6 +239,11 @@ def filter_insertion(
     ((1000,), True)
     """
     cfg = config or FilterConfig()
+    if smooth and cfg.has_error_model:
+        raise ParameterError(
+            "smooth=True with sigma_includes_tip_load / sigma_includes_bias is not supported: "
+            "the world-model error is propagated causally only"
+        )
     t, b, w = _check_ft(ft, needle.length_m)
     samples = _ft_samples(t, b, w, cfg)
     n_samples = t.size
@@ -277,6 +302,11 @@ def filter_insertion(
         final_cov = out_p[-1].copy()
     else:
         final_cov = work.p.copy()
+    err = error_model_of(needle, cfg)
+    if err is not None:
+        # the reported variance: of the estimate's error in the fuller world
+        out_var = np.empty(n_samples)
+        E.error_steps(err[0], samples, err[1], 0, n_samples, out_var)
     valid = samples.flags[:, K.F_VALID]
     tip = np.where(valid, out_tip, np.nan)
     sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0)), np.nan)

@@ -10,9 +10,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from needlefuse.model import DataError, Needle, ParameterError
 
+from . import _errormodel as E
 from . import _kernels as K
 from ._config import VARIANT_CONFIGS, FilterConfig
-from ._filter import consts_of, load_model_of, measure_ft_noise, work_of
+from ._filter import consts_of, error_model_of, load_model_of, measure_ft_noise, work_of
 
 __all__ = ["Estimate", "OnlineEstimator"]
 
@@ -115,6 +116,11 @@ class OnlineEstimator:
         self._on_sample = K.bound(K.on_sample, *args, 0)
         self._on_arrival = K.bound(K.on_arrival, *args, 0, 0)
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
+        # kf: the reported sigma is that of the error in the fuller world model
+        self._err = error_model_of(needle, cfg)
+        self._evar = np.zeros(1)
+        if self._err is not None:
+            self._error_steps = K.bound(E.error_steps, *self._err, self._s, 0, 0, self._evar)
 
     # -- buffers ------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
@@ -240,6 +246,9 @@ class OnlineEstimator:
         # pending detections, the step, its detections and the readout: the batch kernel
         self._on_sample(self._c, smp, self._d, self._w, self._o, pos)
         tip, var = self._o.tip[pos].tolist()
+        if self._err is not None:
+            self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar)
+            var = float(self._evar[0])
         est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid)
         self._last_estimate = est
         return est
@@ -309,7 +318,15 @@ class OnlineEstimator:
         g = self.load_model.shape_map(self.needle, self._s.f[self._len - 1, K.S_DEPTH_M], z)
         nl = self.load_model.n_params
         mean = g @ self._w.x[:nl]
-        var = np.einsum("...k,kl,...l->...", g, self._w.p[:nl, :nl], g)
+        if self._err is None:
+            var = np.einsum("...k,kl,...l->...", g, self._w.p[:nl, :nl], g)
+        else:
+            world = self.config.world()
+            gw = load_model_of(world).shape_map(self.needle, self._s.f[self._len - 1, K.S_DEPTH_M], z)
+            pad = world.n_states - gw.shape[-1]  # bias columns: no deflection of their own
+            gw = np.concatenate([gw, np.zeros(gw.shape[:-1] + (pad,))], axis=-1)
+            gf = np.concatenate([g, np.zeros(g.shape[:-1] + (self._n_state - nl,))], axis=-1)
+            var = E.shape_error_variance(self._err[1].c, gw, gf)
         return mean, np.sqrt(np.maximum(var, 0.0))
 
     def ultrasound_summary(self) -> dict[str, int]:

@@ -126,7 +126,11 @@ CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0)
 # every shipped layout, with the noise fixed (the reference has no noise estimate)
 LAYOUTS = {
     "5-state": CFG_PLAIN,
-    "kf": VARIANT_CONFIGS["kf"].with_(noise_window=0),
+    # the filter's own covariance; the sigma kf reports (its error in the fuller
+    # world) is checked against a Monte Carlo in test_errormodel.py
+    "kf": VARIANT_CONFIGS["kf"].with_(
+        noise_window=0, sigma_includes_tip_load=False, sigma_includes_bias=False
+    ),
     "kf-us": VARIANT_CONFIGS["kf-us"].with_(noise_window=0, gate_chi2=0.0),
 }
 

@@ -1,0 +1,147 @@
+"""The honest 1-sigma of a reduced filter: its error covariance under a fuller world model.
+
+The ``kf`` variant estimates only the two load directions that force/torque
+determine (the load model of the paper's Model 3).  Its own covariance says
+how well those two parameters are pinned by the sensor noise, not how wrong
+the tip deflection is: the real error is dominated by what the two-parameter
+model cannot see from the base (a tip load from the bevel, a sensor bias that
+drifts after taring).  Reporting that covariance made ``kf`` cover 5-25 % of
+the reference samples instead of ~68 %.
+
+So ``kf`` reports the covariance of its *actual* error under the fuller world
+model that ``kf-us`` uses (loads, tip load, Fy/Mx biases, with the same
+priors and random walks): the classical sensitivity analysis of a suboptimal
+linear filter (Gelb, *Applied Optimal Estimation*, 1974, section 7.2).  The
+joint covariance ``C`` of ``[x_world, x_hat]`` is propagated along with the
+filter: a prediction adds the world's process noise to the world block; a
+scalar measurement ``z = h_w x_world + v`` updated with the filter's gain
+``K`` (row ``h_f``) maps ``x_hat -> x_hat + K (z - h_f x_hat)``, i.e.
+``C -> A C A^T + r u u^T`` with ``A = I + u w^T``, ``u = [0; K]``,
+``w = [h_w; -h_f]``.  The tip error is ``e = g_w x_world - g_f x_hat``, its
+variance ``c C c^T`` with ``c = [g_w; -g_f]``.  The mean is untouched, so the
+estimate (and its MAE) is exactly the reduced filter's.
+
+Everything here is linear and needs no data beyond the samples' depths, time
+steps and noise variances, which is why it runs as its own small loop.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from . import _kernels as K
+
+__all__ = ["ErrorModel", "ErrorState", "error_steps", "shape_error_variance"]
+
+
+class ErrorModel(NamedTuple):
+    length_m: float
+    ei_nm2: float
+    clamp_m: float
+    cols_f: np.ndarray  # (2, nf) int64: the filter's columns (kind, power)
+    cols_w: np.ndarray  # (2, nw) int64: the world model's columns
+    qdiag_f: np.ndarray  # (2, nf): the filter's process noise per metre, per second
+    qdiag_w: np.ndarray  # (2, nw): the world's
+
+
+class ErrorState(NamedTuple):
+    p: np.ndarray  # (nf, nf): the filter's own covariance (recomputed: gains need it)
+    c: np.ndarray  # (nw + nf, nw + nf): joint covariance of [x_world, x_hat]
+    scratch: np.ndarray  # (7, nw + nf): h_f rows (2), h_w rows (2), ph, cw, tip row
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _joint_update(p, cm, hf, hw, r, nw, ph, cw):
+    """One scalar measurement of noise variance ``r``: filter row ``hf``, world row ``hw``."""
+    nf = p.shape[0]
+    n = nw + nf
+    s = r
+    for i in range(nf):
+        acc = 0.0
+        for j in range(nf):
+            acc += p[i, j] * hf[j]
+        ph[i] = acc
+        s += hf[i] * acc
+    inv_s = 1.0 / s
+    # cw = C w with w = [hw; -hf]; a = w^T C w + r
+    for i in range(n):
+        acc = 0.0
+        for j in range(nw):
+            acc += cm[i, j] * hw[j]
+        for j in range(nf):
+            acc -= cm[i, nw + j] * hf[j]
+        cw[i] = acc
+    a = r
+    for j in range(nw):
+        a += hw[j] * cw[j]
+    for j in range(nf):
+        a -= hf[j] * cw[nw + j]
+    # C += u cw^T + cw u^T + a u u^T, u = [0; K], K = ph / s
+    for i in range(nf):
+        ki = ph[i] * inv_s
+        for j in range(n):
+            cm[nw + i, j] += ki * cw[j]
+    for i in range(n):
+        for j in range(nf):
+            cm[i, nw + j] += cw[i] * (ph[j] * inv_s)
+    for i in range(nf):
+        ki = ph[i] * inv_s
+        for j in range(nf):
+            cm[nw + i, nw + j] += a * ki * (ph[j] * inv_s)
+    # the filter's own update (as K.scalar_update, without the mean)
+    for i in range(nf):
+        phi = ph[i]
+        for j in range(nf):
+            p[i, j] -= (phi * ph[j]) * inv_s
+
+
+@njit(cache=True, error_model="numpy")
+def error_steps(e, s, st, k0, k1, out_var):
+    """Samples ``k0..k1-1`` of :class:`~needlefuse.fusion._kernels.Samples` ``s``:
+    propagate the joint covariance; ``out_var[k - k0]`` = variance of the tip error (m²)."""
+    p, cm = st.p, st.c
+    sc = st.scratch
+    hf_fy, hf_mx, hw_fy, hw_mx, ph, cw, g = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6]
+    nf = p.shape[0]
+    nw = cm.shape[0] - nf
+    sf, flags = s.f, s.flags
+    kf, pf = e.cols_f[0], e.cols_f[1]
+    kw, pw = e.cols_w[0], e.cols_w[1]
+    for k in range(k0, k1):
+        if flags[k, K.F_VALID]:
+            dsp = sf[k, K.S_DSPAN_M]
+            tsp = sf[k, K.S_TSPAN_S]
+            for i in range(nf):
+                p[i, i] += e.qdiag_f[0, i] * dsp + e.qdiag_f[1, i] * tsp
+            for i in range(nw):
+                cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
+            if flags[k, K.F_UPDATE]:
+                b = sf[k, K.S_DEPTH_M]
+                K.ft_rows(b, e.length_m, e.clamp_m, kf, pf, hf_fy, hf_mx)
+                K.ft_rows(b, e.length_m, e.clamp_m, kw, pw, hw_fy, hw_mx)
+                _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
+                _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
+        # tip error row c = [g_w; -g_f]
+        b = sf[k, K.S_DEPTH_M]
+        K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kw, pw, g)
+        K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kf, pf, cw)
+        for j in range(nf):
+            g[nw + j] = -cw[j]
+        var = 0.0
+        for i in range(nw + nf):
+            acc = 0.0
+            for j in range(nw + nf):
+                acc += cm[i, j] * g[j]
+            var += g[i] * acc
+        out_var[k - k0] = var
+
+
+def shape_error_variance(
+    c: np.ndarray, g_world: np.ndarray, g_filter: np.ndarray
+) -> np.ndarray:
+    """Variance of ``g_world x_world - g_filter x_hat`` for rows ``(..., nw)``, ``(..., nf)``."""
+    row = np.concatenate([g_world, -g_filter], axis=-1)
+    return np.einsum("...i,ij,...j->...", row, c, row)
