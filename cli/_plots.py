@@ -3,26 +3,38 @@
 :func:`plot_tissue` draws, for every trial of a tissue and the estimates of
 each requested variant,
 
-* ``<tissue>-tip-path.png`` (Fig. 7): the mean over trials of the measured
-  and estimated tip deflection against insertion depth, and below it the
-  error of each variant's mean;
-* ``<tissue>-final-shape.png`` (Fig. 8): for the tissue's last trial, the
+* ``<tissue>-tip-path.<fmt>`` (Fig. 7): the mean over trials of the measured
+  and estimated tip deflection against insertion depth, with the 1-sigma
+  band of the variants that report one (the Kalman filters), and below it
+  the error of each variant's mean;
+* ``<tissue>-final-shape.<fmt>`` (Fig. 8): for the tissue's last trial, the
   measured needle shape at the last reference shape snapshot with each
   variant's estimated shape, and below it each variant's estimated load
   distribution (distributed load in N/m, point loads in N).
 
+``<fmt>`` is ``png``, ``pdf`` or ``svg`` (:data:`FORMATS`).  Every variant
+has one fixed colour, dash pattern and marker (:data:`VARIANT_STYLES`), the
+same in every figure and run whichever variants are drawn, so curves that
+overlap stay apart in print and in greyscale.
+
 The numbers come from :mod:`needlefuse.cli.evaluation` (:func:`tip_path`,
-:func:`final_shape`); this module only draws them.  Figures are
-:class:`matplotlib.figure.Figure` objects rendered by the Agg canvas: no
-pyplot, no global backend selected, style settings local to each figure.
-Every PNG is written atomically (:func:`needlefuse.data.atomic_output`).
+:func:`final_shape`); this module only draws them (SI inside, mm on the
+axes).  Figures are :class:`matplotlib.figure.Figure` objects with an Agg
+canvas (PDF and SVG through matplotlib's PDF and SVG canvases at save
+time): no pyplot, no global backend selected, style settings local to each
+figure.  Every file is written atomically
+(:func:`needlefuse.data.atomic_output`); PDF and SVG output is byte-stable
+(no creation date, fixed SVG ids).
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
+import zlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,17 +43,40 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 
 from needlefuse.data import atomic_output
 from needlefuse.model import ParameterError
 
 from .evaluation import PlotRun, final_shape, tip_path, variant_order
 
-__all__ = ["plot_tissue", "variant_label"]
+__all__ = [
+    "DEFAULT_DPI",
+    "DPI_RANGE",
+    "FORMATS",
+    "VARIANT_STYLES",
+    "LineStyle",
+    "check_plot_options",
+    "final_shape_figure",
+    "plot_tissue",
+    "tip_path_figure",
+    "variant_label",
+    "variant_style",
+]
 
 #: Minimum size of every figure, pixels.
 _MIN_PX = (800, 500)
+
+#: File formats of :func:`plot_tissue`.
+FORMATS = ("png", "pdf", "svg")
+
+#: Default resolution, dots per inch (PNG pixels; rasterised parts of PDF/SVG).
+DEFAULT_DPI = 150
+
+#: Accepted resolutions, inclusive.
+DPI_RANGE = (50, 1200)
 
 _LABELS = {
     "model1": "Model 1",
@@ -52,18 +87,76 @@ _LABELS = {
     "kf-us-smoothed": "KF + US, RTS-smoothed",
 }
 
-# Okabe-Ito palette (colour-blind safe); black is reserved for measurements.
-_PALETTE = (
-    "#0072B2",  # blue
-    "#D55E00",  # vermillion
-    "#009E73",  # bluish green
-    "#CC79A7",  # reddish purple
-    "#E69F00",  # orange
-    "#56B4E9",  # sky blue
-    "#F0E442",  # yellow
-    "#7F7F7F",  # grey
-)
-_MEASURED = "black"
+
+
+@dataclass(frozen=True)
+class LineStyle:
+    """How one variant (or the measurement) is drawn, in every figure.
+
+    Attributes
+    ----------
+    color : str
+        Matplotlib colour.
+    dashes : tuple of float, or None
+        On/off dash lengths in points (scaled by the line width); None: solid.
+    marker : str or None
+        Matplotlib marker, placed every :attr:`mark_step` of the axes
+        diagonal starting at :attr:`mark_start` (fractions), so markers of
+        different variants on the same curve do not sit on top of each other.
+    mark_start, mark_step : float
+        See :attr:`marker`.
+    linewidth : float
+        Points.
+    """
+
+    color: str
+    dashes: tuple[float, ...] | None
+    marker: str | None
+    mark_start: float = 0.0
+    mark_step: float = 0.11
+    linewidth: float = 1.8
+
+    @property
+    def linestyle(self) -> str | tuple[float, tuple[float, ...]]:
+        """The matplotlib ``linestyle`` (``"-"`` or ``(0, dashes)``)."""
+        return "-" if self.dashes is None else (0.0, self.dashes)
+
+    def line_kwargs(self, *, lw_scale: float = 1.0, markers: bool = True) -> dict[str, Any]:
+        """Keyword arguments of :meth:`matplotlib.axes.Axes.plot` for this style."""
+        kw: dict[str, Any] = {
+            "color": self.color,
+            "ls": self.linestyle,
+            "lw": self.linewidth * lw_scale,
+            "dash_capstyle": "butt",
+        }
+        if markers and self.marker is not None:
+            kw.update(marker=self.marker, ms=5.5, mec="white", mew=0.7,
+                      markevery=(self.mark_start, self.mark_step))
+        return kw
+
+
+# Okabe-Ito palette (colour-blind safe); black is the measurement.  Each
+# variant also has its own dash pattern and marker (redundant with the
+# colour, for greyscale print and curves on top of each other), and its
+# markers start at their own offset along the curve.
+VARIANT_STYLES: dict[str, LineStyle] = {
+    "model1": LineStyle("#E69F00", (1.2, 1.6), "s", 0.000),          # orange, dotted
+    "model2": LineStyle("#56B4E9", (5.0, 2.0), "^", 0.016),          # sky blue, dashed
+    "model3": LineStyle("#0072B2", (7.0, 1.8, 1.6, 1.8), "D", 0.032),  # blue, dash-dot
+    "kf": LineStyle("#D55E00", (3.0, 1.4, 1.0, 1.4, 1.0, 1.4), "v", 0.048),  # vermillion
+    "kf-us": LineStyle("#009E73", None, "o", 0.064),                 # bluish green, solid
+    "kf-us-smoothed": LineStyle("#CC79A7", (9.0, 2.5), "P", 0.080),  # purple, long dash
+    "reference": LineStyle("#000000", None, "o", 0.0, 0.11, 2.6),    # measured: black
+}
+"""Colour, dash pattern and marker of every variant and of the measurement
+(``"reference"``), the same in every figure and run."""
+
+# variants outside the table: a style picked by a stable hash of the name
+_FALLBACK_COLORS = ("#7F7F7F", "#8C564B", "#BCBD22", "#17BECF", "#393B79")
+_FALLBACK_DASHES: tuple[tuple[float, ...] | None, ...] = ((2.0, 2.0), (6.0, 1.5, 1.5, 1.5, 1.5, 1.5), None)
+_FALLBACK_MARKERS = ("X", "*", "h", "<", ">")
+
+_MEASURED = VARIANT_STYLES["reference"].color
 
 _STYLE: dict[Any, Any] = {  # rcParams keys (matplotlib types them as literals)
     "font.size": 11,
@@ -80,12 +173,68 @@ _STYLE: dict[Any, Any] = {  # rcParams keys (matplotlib types them as literals)
     "legend.framealpha": 0.9,
     "savefig.facecolor": "white",
     "figure.facecolor": "white",
+    "pdf.fonttype": 42,  # TrueType in PDFs (journals refuse Type 3 fonts)
+    "svg.hashsalt": "needlefuse",  # stable ids: the same SVG every run
 }
+
+#: Band of the Kalman filters' 1-sigma (alpha) and of the measured trial spread.
+_BAND_ALPHA = 0.2
 
 
 def variant_label(name: str) -> str:
     """Human label of a variant name (``"model2"`` -> ``"Model 2"``)."""
     return _LABELS.get(name, name)
+
+
+def variant_style(name: str) -> LineStyle:
+    """The fixed :class:`LineStyle` of a variant (or ``"reference"``).
+
+    Variants in :data:`VARIANT_STYLES` get their entry; any other name a style
+    chosen by a stable hash of the name (the same in every run).
+    """
+    style = VARIANT_STYLES.get(name)
+    if style is not None:
+        return style
+    h = zlib.crc32(name.encode("utf-8"))
+    return LineStyle(
+        _FALLBACK_COLORS[h % len(_FALLBACK_COLORS)],
+        _FALLBACK_DASHES[(h // 7) % len(_FALLBACK_DASHES)],
+        _FALLBACK_MARKERS[(h // 49) % len(_FALLBACK_MARKERS)],
+        mark_start=0.096,
+    )
+
+
+def check_plot_options(fmt: str, dpi: int) -> tuple[str, int]:
+    """Validate and normalise the file format and resolution of :func:`plot_tissue`.
+
+    Parameters
+    ----------
+    fmt : str
+        ``"png"``, ``"pdf"`` or ``"svg"`` (any case, an optional leading dot).
+    dpi : int
+        Dots per inch within :data:`DPI_RANGE`.
+
+    Returns
+    -------
+    (str, int)
+        The lower-case format and the resolution.
+
+    Raises
+    ------
+    needlefuse.model.ParameterError
+        For an unknown format or a resolution out of range (one line).
+    """
+    f = str(fmt).strip().lower().lstrip(".")
+    if f not in FORMATS:
+        hint = difflib.get_close_matches(f, FORMATS, n=1)
+        extra = f"; did you mean {hint[0]!r}?" if hint else ""
+        raise ParameterError(f"unknown figure format {fmt!r} (use png, pdf or svg){extra}")
+    if isinstance(dpi, bool) or int(dpi) != dpi:
+        raise ParameterError(f"dpi must be a whole number, got {dpi!r}")
+    lo, hi = DPI_RANGE
+    if not lo <= int(dpi) <= hi:
+        raise ParameterError(f"dpi must be within {lo}-{hi}, got {dpi}")
+    return f, int(dpi)
 
 
 # -- drawing helpers -----------------------------------------------------------
@@ -106,9 +255,18 @@ def _figure(dpi: int, w_in: float, h_in: float) -> Figure:
     return fig
 
 
-def _save_atomic(fig: Figure, path: Path, dpi: int) -> Path:
-    with atomic_output(path, suffix=".png.tmp") as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+#: Metadata that would change from run to run, removed.
+_METADATA: dict[str, dict[str, Any]] = {
+    "png": {},
+    "pdf": {"CreationDate": None, "ModDate": None},
+    "svg": {"Date": None},
+}
+
+
+def _save_atomic(fig: Figure, path: Path, fmt: str, dpi: int) -> Path:
+    # savefig picks the canvas of ``fmt`` (Agg, PDF, SVG) for this figure only
+    with atomic_output(path, suffix=f".{fmt}.tmp") as tmp:
+        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
     return path
 
 
@@ -135,41 +293,113 @@ def _no_estimate_handle(label: str, color: str) -> Line2D:
     return Line2D([], [], color=color, lw=2.0, ls=":", alpha=0.6, label=f"{label} (no estimate)")
 
 
+def _legend_cols(n: int) -> int:
+    return 1 if n <= 1 else 2
+
+
 # -- Fig. 7 ------------------------------------------------------------------
 
 
-def _plot_tip_path(tissue: str, runs: Sequence[PlotRun], names: Sequence[str],
-                   colors: dict[str, str], path: Path, dpi: int) -> Path:
+def _band_handle(line: Line2D, color: str) -> tuple[Patch, Line2D]:
+    return (Patch(facecolor=color, alpha=_BAND_ALPHA, lw=0), line)
+
+
+def tip_path_figure(
+    tissue: str,
+    runs: Sequence[PlotRun],
+    *,
+    names: Sequence[str] | None = None,
+    dpi: int = DEFAULT_DPI,
+) -> Figure:
+    """Fig. 7 of one tissue as a figure (not saved): mean tip path and its error.
+
+    Parameters
+    ----------
+    tissue : str
+        Tissue name, for the title.
+    runs : sequence of (log, trial, estimates)
+        Every trial of the tissue.
+    names : sequence of str, optional
+        Variants to draw, in this order (default: :func:`variant_order`).
+    dpi : int
+        Resolution the figure is sized for (never smaller than 800 x 500 px).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        With an Agg canvas.  Each variant's curves carry the gid
+        ``"tip:<name>"`` and ``"error:<name>"``, its 1-sigma band
+        ``"band:<name>"``; the measured mean ``"tip:reference"``.
+
+    Notes
+    -----
+    The top panel shows the measured mean with the trial-to-trial spread
+    (grey, +-1 standard deviation over trials) and each variant's mean
+    estimate; variants whose estimates report a 1-sigma (``tip_sigma_m``)
+    get the band ``mean +- sigma`` with sigma the mean over trials of the
+    binned per-trial 1-sigma (:attr:`TipPath.sigma`).  The same band is
+    drawn around the error in the lower panel, so where it contains zero
+    the measurement lies within the filter's 1-sigma.
+    """
+    runs = list(runs)
+    names = variant_order(runs) if names is None else list(names)
+    with mpl.rc_context(_STYLE):
+        return _tip_path_figure(tissue, runs, names, int(dpi))
+
+
+def _tip_path_figure(tissue: str, runs: Sequence[PlotRun], names: Sequence[str],
+                     dpi: int) -> Figure:
     tp = tip_path(runs, names)
     x = tp.grid_m * 1e3
     n = tp.n_trials
-    fig = _figure(dpi, 7.2, 6.0)
+    fig = _figure(dpi, 7.2, 6.8)
     ax, ax_err = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2.3, 1.0]})
+    handles: list[Any] = []
     if tp.measured is not None:
         mean, std = tp.measured
+        ref = variant_style("reference")
+        line = ax.plot(x, mean * 1e3, gid="tip:reference", zorder=3,
+                       **ref.line_kwargs(markers=False))[0]
+        label = "measured (mean)"
         if np.isfinite(std).any():
-            ax.fill_between(x, (mean - std) * 1e3, (mean + std) * 1e3, color="0.6",
-                            alpha=0.3, lw=0, label="measured ± 1 std")
-        ax.plot(x, mean * 1e3, color=_MEASURED, lw=2.8, label="measured (mean)", zorder=3)
-    extra: list[Line2D] = []
+            ax.fill_between(x, (mean - std) * 1e3, (mean + std) * 1e3, color="0.55",
+                            alpha=0.28, lw=0, zorder=1, gid="band:reference")
+            handles.append(((Patch(facecolor="0.55", alpha=0.28, lw=0), line),
+                            "measured (mean ± 1 std over trials)"))
+        else:
+            handles.append((line, label))
     for name in names:
+        st = variant_style(name)
         label = variant_label(name)
         if name not in tp.estimated:
-            extra.append(_no_estimate_handle(label, colors[name]))
+            h = _no_estimate_handle(label, st.color)
+            handles.append((h, h.get_label()))
             continue
         if tp.n_estimated[name] < n:
             label = f"{label} ({tp.n_estimated[name]} of {n} trials)"
-        ax.plot(x, tp.estimated[name] * 1e3, color=colors[name], lw=1.8, label=label,
-                zorder=4)
+        est = tp.estimated[name]
+        line = ax.plot(x, est * 1e3, gid=f"tip:{name}", zorder=4, **st.line_kwargs())[0]
+        sig = tp.sigma.get(name)
+        if sig is not None and np.isfinite(sig).any():
+            ax.fill_between(x, (est - sig) * 1e3, (est + sig) * 1e3, color=st.color,
+                            alpha=_BAND_ALPHA, lw=0, zorder=2, gid=f"band:{name}")
+            handles.append((_band_handle(line, st.color), f"{label} ± 1σ"))
+        else:
+            handles.append((line, label))
         if name in tp.error:
-            ax_err.plot(x, tp.error[name] * 1e3, color=colors[name], lw=1.6)
+            err = tp.error[name]
+            ax_err.plot(x, err * 1e3, gid=f"error:{name}", zorder=4,
+                        **st.line_kwargs(lw_scale=0.9))
+            if sig is not None and np.isfinite(sig).any():
+                ax_err.fill_between(x, (err - sig) * 1e3, (err + sig) * 1e3, color=st.color,
+                                    alpha=_BAND_ALPHA * 0.75, lw=0, zorder=2,
+                                    gid=f"error-band:{name}")
     ax_err.axhline(0.0, color=_MEASURED, lw=1.0, zorder=1)
 
-    handles, labels = ax.get_legend_handles_labels()
-    handles += extra
-    labels += [h.get_label() for h in extra]
     if handles:
-        ax.legend(handles, labels, loc="best", ncol=1 if len(handles) <= 4 else 2)
+        fig.legend([h for h, _ in handles], [lab for _, lab in handles],
+                   loc="outside lower center", ncol=_legend_cols(len(handles)),
+                   handler_map={tuple: HandlerTuple(ndivide=1)}, handlelength=3.2)
     if tp.measured is None:
         ax_err.text(0.5, 0.5, "no measured tip deflection", transform=ax_err.transAxes,
                     ha="center", va="center", color="0.4")
@@ -190,19 +420,50 @@ def _plot_tip_path(tissue: str, runs: Sequence[PlotRun], names: Sequence[str],
         ax.set_xlim(x[0], x[-1])
     ax.margins(y=0.08)
     fig.align_ylabels([ax, ax_err])
-    return _save_atomic(fig, path, dpi)
+    return fig
 
 
 # -- Fig. 8 ------------------------------------------------------------------
 
 
-def _plot_final_shape(tissue: str, run: PlotRun, names: Sequence[str],
-                      colors: dict[str, str], path: Path, dpi: int) -> Path:
+def final_shape_figure(
+    tissue: str,
+    run: PlotRun,
+    *,
+    names: Sequence[str] | None = None,
+    dpi: int = DEFAULT_DPI,
+) -> Figure:
+    """Fig. 8 of one trial as a figure (not saved): final shape and estimated loads.
+
+    Parameters
+    ----------
+    tissue : str
+        Tissue name, for the title.
+    run : (log, trial, estimates)
+        The trial to draw.
+    names : sequence of str, optional
+        Variants to draw, in this order (default: every key of ``estimates``).
+    dpi : int
+        Resolution the figure is sized for (never smaller than 800 x 500 px).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        With an Agg canvas.  Each variant's estimated shape carries the gid
+        ``"shape:<name>"``, its distributed load ``"load:<name>"``; the
+        measured shape ``"shape:reference"``.
+    """
+    names = list(run[2]) if names is None else list(names)
+    with mpl.rc_context(_STYLE):
+        return _final_shape_figure(tissue, run, names, int(dpi))
+
+
+def _final_shape_figure(tissue: str, run: PlotRun, names: Sequence[str], dpi: int) -> Figure:
     fs = final_shape(run, names)
     L, depth, entry = fs.length_m, fs.depth_m, fs.entry_m
     zmm = fs.z_m * 1e3
 
-    fig = _figure(dpi, 7.2, 7.2)
+    fig = _figure(dpi, 7.2, 7.6)
     ax, ax_q = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [1.6, 1.0]})
     for a in (ax, ax_q):
         a.axvspan(entry * 1e3, L * 1e3, color="#F2E3C6", alpha=0.55, lw=0, zorder=0)
@@ -210,20 +471,24 @@ def _plot_final_shape(tissue: str, run: PlotRun, names: Sequence[str],
 
     if fs.measured is not None:
         zs, us = fs.measured
+        ref = variant_style("reference")
         step = max(1, int(math.ceil(zs.size / 40)))  # keep markers readable
-        ax.plot(zs[::step] * 1e3, us[::step] * 1e3, ls="none", marker="o", ms=5.5,
-                mfc="white", mec=_MEASURED, mew=1.4, color=_MEASURED, label="measured",
-                zorder=5)
+        ax.plot(zs[::step] * 1e3, us[::step] * 1e3, ls="none", marker=ref.marker, ms=5.5,
+                mfc="white", mec=ref.color, mew=1.4, color=ref.color, label="measured",
+                zorder=5, gid="shape:reference")
 
     extra: list[Line2D] = []
     for name in names:
+        st = variant_style(name)
         label = variant_label(name)
         if name not in fs.sample:
-            extra.append(_no_estimate_handle(label, colors[name]))
+            extra.append(_no_estimate_handle(label, st.color))
             continue
-        ax.plot(zmm, fs.deflection_m[name] * 1e3, color=colors[name], lw=1.9, label=label, zorder=4)
+        ax.plot(zmm, fs.deflection_m[name] * 1e3, label=label, zorder=4, gid=f"shape:{name}",
+                **st.line_kwargs())
         if name in fs.load_n_per_m:
-            ax_q.plot(zmm, fs.load_n_per_m[name], color=colors[name], lw=1.9, zorder=4)
+            ax_q.plot(zmm, fs.load_n_per_m[name], zorder=4, gid=f"load:{name}",
+                      **st.line_kwargs())
     ax_q.axhline(0.0, color="0.2", lw=0.9, zorder=2)
 
     if fs.point_loads:
@@ -234,19 +499,20 @@ def _plot_final_shape(tissue: str, run: PlotRun, names: Sequence[str],
         f_max = max(abs(f) for *_, f in fs.point_loads)
         seen: dict[str, int] = {}
         for name, kind, zp, f in fs.point_loads:
+            color = variant_style(name).color
             # coincident stems (several tip loads at z = L) side by side
             k = seen[kind] = seen.get(kind, -1) + 1
             xs = zp * 1e3 - k * 0.02 * L * 1e3
             marker = "^" if kind == "tip" else "s"
             if f < 0 and kind == "tip":
                 marker = "v"
-            ax_f.plot([xs, xs], [0.0, f], color=colors[name], lw=2.4,
+            ax_f.plot([xs, xs], [0.0, f], color=color, lw=2.4,
                       solid_capstyle="butt", zorder=5)
-            ax_f.plot([xs], [f], marker=marker, ms=8.5, color=colors[name],
+            ax_f.plot([xs], [f], marker=marker, ms=8.5, color=color,
                       mec="white", mew=0.8, ls="none", zorder=6)
             what = "tip load $F_t$" if kind == "tip" else "centroid load $F_q$"
             point_handles.append(Line2D(
-                [], [], color=colors[name], marker=marker, ms=7.5, lw=0,
+                [], [], color=color, marker=marker, ms=7.5, lw=0,
                 label=f"{variant_label(name)} {what} = {f:+.3f} N"))
         ax_f.set_ylabel("Point load [N]")
         lo, hi = ax_f.get_ylim()
@@ -268,7 +534,7 @@ def _plot_final_shape(tissue: str, run: PlotRun, names: Sequence[str],
     handles, labels = ax.get_legend_handles_labels()
     handles += extra + [entry_handle]
     labels += [str(h.get_label()) for h in extra] + [str(entry_handle.get_label())]
-    ax.legend(handles, labels, loc="best")
+    ax.legend(handles, labels, loc="best", handlelength=3.2)
 
     where = f"depth {depth * 1e3:.0f} mm"
     if fs.snapshot_time_s is not None:
@@ -283,7 +549,7 @@ def _plot_final_shape(tissue: str, run: PlotRun, names: Sequence[str],
     ax.set_xlim(0.0, L * 1e3 * 1.03)
     ax.margins(y=0.08)
     fig.align_ylabels([ax, ax_q])
-    return _save_atomic(fig, path, dpi)
+    return fig
 
 
 # -- entry point ---------------------------------------------------------------
@@ -294,44 +560,61 @@ def plot_tissue(
     runs: Sequence[PlotRun],
     out_dir: Path,
     *,
-    dpi: int = 150,
+    fmt: str = "png",
+    dpi: int = DEFAULT_DPI,
 ) -> list[Path]:
-    """Write the Fig. 7 and Fig. 8 PNGs of one tissue and return their paths.
+    """Write the Fig. 7 and Fig. 8 files of one tissue and return their paths.
 
     Parameters
     ----------
-    tissue : tissue name, used in titles and file names (characters other
-        than letters, digits, ``.``, ``_`` and ``-`` become ``_`` in file names).
-    runs : every trial of the tissue as ``(log, trial, estimates)`` with
-        ``estimates`` keyed by variant name in the order to draw them.
-    out_dir : output folder (created if missing).
-    dpi : resolution; figures are never smaller than 800 x 500 pixels.
+    tissue : str
+        Tissue name, used in titles and file names (characters other than
+        letters, digits, ``.``, ``_`` and ``-`` become ``_`` in file names).
+    runs : sequence of (log, trial, estimates)
+        Every trial of the tissue, ``estimates`` keyed by variant name in the
+        order to draw them.
+    out_dir : Path
+        Output folder (created if missing).
+    fmt : {"png", "pdf", "svg"}
+        File format (and extension).
+    dpi : int
+        Resolution within :data:`DPI_RANGE`; figures are never smaller than
+        800 x 500 pixels (at 150 dpi a PNG is 1080 x 960 px, at 300 dpi
+        twice that).
 
     Returns
     -------
-    ``[<out_dir>/<tissue>-tip-path.png, <out_dir>/<tissue>-final-shape.png]``.
+    list of Path
+        ``[<out_dir>/<tissue>-tip-path.<fmt>, <out_dir>/<tissue>-final-shape.<fmt>]``.
 
+    Raises
+    ------
+    needlefuse.model.ParameterError
+        No runs, an unknown format or a resolution out of range.
+
+    Notes
+    -----
     The tip-path figure averages over trials on a depth grid every 0.5 mm
     from the largest starting depth to the smallest final depth, taking each
     trial's curve where the depth is first reached.  The error panel is the
     mean over the trials that have both a measured tip and the estimate of
     (estimated - measured).  Trials without a reference tip are left out of
     the measured mean; variants without any finite estimate are listed as
-    "(no estimate)".  The shape figure uses the last trial in ``runs``.
+    "(no estimate)".  Variants that report a 1-sigma are drawn with their
+    band (:func:`tip_path_figure`).  The shape figure uses the last trial in
+    ``runs``.  Styles come from :func:`variant_style`.
     """
     runs = list(runs)
     if not runs:
         raise ParameterError(f"no trials to plot for tissue {tissue!r}")
-    dpi = int(dpi)
-    if dpi <= 0:
-        raise ParameterError(f"dpi must be positive, got {dpi}")
+    fmt, dpi = check_plot_options(fmt, dpi)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = variant_order(runs)
-    colors = {name: _PALETTE[k % len(_PALETTE)] for k, name in enumerate(names)}
     stem = _safe_name(tissue)
     with mpl.rc_context(_STYLE):
-        p7 = _plot_tip_path(tissue, runs, names, colors, out_dir / f"{stem}-tip-path.png", dpi)
-        p8 = _plot_final_shape(tissue, runs[-1], names, colors,
-                               out_dir / f"{stem}-final-shape.png", dpi)
+        fig7 = _tip_path_figure(tissue, runs, names, dpi)
+        p7 = _save_atomic(fig7, out_dir / f"{stem}-tip-path.{fmt}", fmt, dpi)
+        fig8 = _final_shape_figure(tissue, runs[-1], names, dpi)
+        p8 = _save_atomic(fig8, out_dir / f"{stem}-final-shape.{fmt}", fmt, dpi)
     return [p7, p8]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -163,6 +163,14 @@ class TipPath:
         Trials with an estimate, per variant.
     error : dict of str to ndarray
         Mean of (estimated - measured) over the trials that have both.
+    sigma : dict of str to ndarray
+        Per variant whose estimates report a 1-sigma (``tip_sigma_m``: the
+        Kalman filter variants), the mean over those trials of the binned
+        per-trial 1-sigma: the filter's typical uncertainty of one trial,
+        drawn as a band ``estimated +- sigma`` (not the uncertainty of the
+        mean over trials, which would shrink with the number of trials).
+    n_sigma : dict of str to int
+        Trials with a 1-sigma, per variant in ``sigma``.
     """
 
     grid_m: NDArray
@@ -172,6 +180,8 @@ class TipPath:
     estimated: dict[str, NDArray]
     n_estimated: dict[str, int]
     error: dict[str, NDArray]
+    sigma: dict[str, NDArray] = field(default_factory=dict)
+    n_sigma: dict[str, int] = field(default_factory=dict)
 
 
 def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> TipPath:
@@ -181,6 +191,8 @@ def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> Tip
     :func:`on_depth_grid` (where the depth is first reached; bin means).
     Trials without a reference tip are left out of the measured mean;
     variants without any finite estimate are left out of ``estimated``.
+    The 1-sigma of variants that report one (``tip_sigma_m``) is binned the
+    same way, per trial, and averaged over trials (``TipPath.sigma``).
 
     Parameters
     ----------
@@ -200,23 +212,33 @@ def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> Tip
     estimated: dict[str, NDArray] = {}
     n_est: dict[str, int] = {}
     error: dict[str, NDArray] = {}
+    sigma: dict[str, NDArray] = {}
+    n_sigma: dict[str, int] = {}
     for name in names:
-        rows, diffs = [], []
+        rows, diffs, sigmas = [], [], []
         for (_, _, ests), meas in zip(runs, meas_rows):
             est = ests.get(name)
             if est is None or not _has_estimate(est):
                 continue
-            row = on_depth_grid(grid, np.asarray(est.depth_m, float), np.asarray(est.tip_m, float))
+            depth = np.asarray(est.depth_m, float)
+            row = on_depth_grid(grid, depth, np.asarray(est.tip_m, float))
             rows.append(row)
             if meas is not None:
                 diffs.append(row - meas)
+            if est.tip_sigma_m is not None:
+                # the sigma of the samples the tip was taken from (first reach, finite tip)
+                sig = np.where(np.isfinite(est.tip_m), np.asarray(est.tip_sigma_m, float), np.nan)
+                sigmas.append(on_depth_grid(grid, depth, sig))
         if not rows:
             continue
         estimated[name] = _nanmean_std(rows)[0]
         n_est[name] = len(rows)
         if diffs:
             error[name] = _nanmean_std(diffs)[0]
-    return TipPath(grid, measured, len(have), len(runs), estimated, n_est, error)
+        if sigmas:
+            sigma[name] = _nanmean_std(sigmas)[0]
+            n_sigma[name] = len(sigmas)
+    return TipPath(grid, measured, len(have), len(runs), estimated, n_est, error, sigma, n_sigma)
 
 
 def _last_shape(trial: Trial) -> tuple[float, NDArray, NDArray] | None:
