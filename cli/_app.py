@@ -363,11 +363,15 @@ def plot(
     models: list[str] | None = typer.Option(
         None, "--models", "-m", help="Comma-separated variants (default: model1,model2,model3)."
     ),
+    fmt: str = typer.Option("png", "--format", help="File format: png, pdf or svg."),
+    dpi: int = typer.Option(150, "--dpi", help="Resolution, dots per inch (50-1200)."),
 ) -> None:
-    """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG."""
-    from ._plots import plot_tissue
+    """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
+    from ._plots import check_plot_options, plot_tissue
     from .evaluation import get_variant
 
+    with _domain_errors():  # before any estimate runs: a bad option fails at once
+        fmt, dpi = check_plot_options(fmt, dpi)
     names = _resolve_models(models, ["model1", "model2", "model3"])
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
@@ -388,7 +392,7 @@ def plot(
                     progress(done, total)
         written = []
         for tissue, runs in by_tissue.items():
-            written.extend(plot_tissue(tissue, runs, out))
+            written.extend(plot_tissue(tissue, runs, out, fmt=fmt, dpi=dpi))
     o = _stdout()
     for p in written:
         o.print(str(p), markup=False)

@@ -1,7 +1,8 @@
-"""Paper figures (Fig. 7 tip path, Fig. 8 final shape): files, sizes, robustness."""
+"""Paper figures (Fig. 7 tip path, Fig. 8 final shape): files, formats, styles, robustness."""
 
 import os
 import stat
+import xml.etree.ElementTree as ET
 from dataclasses import replace
 
 import matplotlib
@@ -9,8 +10,19 @@ import matplotlib.image as mpimg
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
+from matplotlib.collections import PolyCollection
+from typer.testing import CliRunner
 
-from needlefuse.cli._plots import plot_tissue
+from needlefuse.cli import app
+from needlefuse.cli._plots import (
+    DEFAULT_DPI,
+    VARIANT_STYLES,
+    check_plot_options,
+    final_shape_figure,
+    plot_tissue,
+    tip_path_figure,
+    variant_style,
+)
 from needlefuse.cli.evaluation import (
     DEPTH_STEP_M,
     depth_grid,
@@ -20,7 +32,7 @@ from needlefuse.cli.evaluation import (
     tip_path,
 )
 from needlefuse.data import Reference
-from needlefuse.model import ForceTorqueStream
+from needlefuse.model import ForceTorqueStream, ParameterError
 
 VARIANTS = ("model2", "model3", "kf-us")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -125,6 +137,34 @@ def _shifted(runs, delta_m):
     return out
 
 
+def _hand_binned(grid, depth, value, ambiguous):
+    """Per grid point, the mean of the first-reach samples in [g - h, g + h), by plain loops.
+
+    Sets ``ambiguous[k]`` when a sample sits on a bin edge (to rounding).
+    """
+    out = np.full(grid.size, np.nan)
+    best = -np.inf
+    d_keep, v_keep = [], []
+    for d, v in zip(depth, value):  # first reach, by a plain loop
+        if np.isfinite(d) and np.isfinite(v) and d > best:
+            d_keep.append(d)
+            v_keep.append(v)
+            best = d
+    d_keep, v_keep = np.array(d_keep), np.array(v_keep)
+    for k, g in enumerate(grid):
+        sel = (d_keep >= g - DEPTH_STEP_M / 2) & (d_keep < g + DEPTH_STEP_M / 2)  # [g - h, g + h)
+        ambiguous[k] |= bool(np.any(np.abs(np.abs(d_keep - g) - DEPTH_STEP_M / 2) < 1e-12))
+        if sel.any():
+            out[k] = v_keep[sel].mean()
+        elif d_keep[0] <= g <= d_keep[-1]:
+            out[k] = np.interp(g, d_keep, v_keep)
+    return out
+
+
+def same(got, want, rtol=1e-12):
+    np.testing.assert_allclose(got, want, rtol=rtol, atol=1e-15)
+
+
 def test_tip_path_is_the_mean_of_hand_binned_trials(runs):
     """Fig. 7's numbers: per trial, bin means of the first-reach samples; then the mean over trials."""
     runs = _shifted(runs, 0.1234e-3)
@@ -140,26 +180,7 @@ def test_tip_path_is_the_mean_of_hand_binned_trials(runs):
     ambiguous = np.zeros(grid.size, dtype=bool)  # a sample on a bin edge (to rounding)
 
     def binned(depth, value):
-        out = np.full(grid.size, np.nan)
-        best = -np.inf
-        d_keep, v_keep = [], []
-        for d, v in zip(depth, value):  # first reach, by a plain loop
-            if np.isfinite(d) and np.isfinite(v) and d > best:
-                d_keep.append(d)
-                v_keep.append(v)
-                best = d
-        d_keep, v_keep = np.array(d_keep), np.array(v_keep)
-        for k, g in enumerate(grid):
-            sel = (d_keep >= g - DEPTH_STEP_M / 2) & (d_keep < g + DEPTH_STEP_M / 2)  # [g - h, g + h)
-            ambiguous[k] |= bool(np.any(np.abs(np.abs(d_keep - g) - DEPTH_STEP_M / 2) < 1e-12))
-            if sel.any():
-                out[k] = v_keep[sel].mean()
-            elif d_keep[0] <= g <= d_keep[-1]:
-                out[k] = np.interp(g, d_keep, v_keep)
-        return out
-
-    def same(got, want, rtol=1e-12):
-        np.testing.assert_allclose(got, want, rtol=rtol, atol=1e-15)
+        return _hand_binned(grid, depth, value, ambiguous)
 
     for name in VARIANTS:
         rows = [binned(e[name].depth_m, e[name].tip_m) for _, _, e in runs]
@@ -177,6 +198,25 @@ def test_tip_path_is_the_mean_of_hand_binned_trials(runs):
     diffs = [binned(e["model3"].depth_m, e["model3"].tip_m) - m for (_, _, e), m in zip(runs, meas_rows)]
     same(tp.error["model3"], np.mean(diffs, axis=0), rtol=1e-9)
     assert (tp.n_measured, tp.n_trials) == (2, 2)
+    assert not ambiguous.any()
+
+
+def test_tip_path_sigma_band_is_the_mean_of_hand_binned_sigmas(runs):
+    """The 1-sigma band of Fig. 7: per trial the binned tip_sigma_m (like the tip), then the mean."""
+    runs = _shifted(runs, 0.1234e-3)
+    tp = tip_path(runs)
+    grid = tp.grid_m
+    ambiguous = np.zeros(grid.size, dtype=bool)
+    rows = []
+    for _, _, e in runs:
+        est = e["kf-us"]
+        assert est.tip_sigma_m is not None
+        sig = np.where(np.isfinite(est.tip_m), est.tip_sigma_m, np.nan)  # samples with a tip
+        rows.append(_hand_binned(grid, est.depth_m, sig, ambiguous))
+    same(tp.sigma["kf-us"], np.mean(rows, axis=0))
+    assert tp.n_sigma == {"kf-us": 2}
+    assert np.all(tp.sigma["kf-us"][np.isfinite(tp.sigma["kf-us"])] > 0)
+    assert "model2" not in tp.sigma and "model3" not in tp.sigma  # closed forms: no sigma
     assert not ambiguous.any()
 
 
@@ -221,11 +261,189 @@ def test_drawing_does_not_touch_pyplot_or_the_backend():
     import sys
 
     code = (
-        "import sys, matplotlib; b = matplotlib.rcParams._get_backend_or_none(); "
-        "import needlefuse.cli._plots; "
+        "import sys, tempfile, pathlib, matplotlib; b = matplotlib.rcParams._get_backend_or_none(); "
+        "import needlefuse.cli._plots as P; "
+        "assert 'matplotlib.pyplot' not in sys.modules; "
+        "assert matplotlib.rcParams._get_backend_or_none() == b; "
+        # drawing and saving in every format selects no backend either
+        "from needlefuse.data import InsertionProtocol, simulate_log; "
+        "from needlefuse.cli.evaluation import get_variant; "
+        "log = simulate_log('gelatin-160', n_trials=1, seed=1, "
+        "protocol=InsertionProtocol(final_depth_m=0.02, rest_before_s=0.1, rest_after_s=0.1)); "
+        "t = next(iter(log.trials.values())); "
+        "runs = [(log, t, {'kf': get_variant('kf').run(log.needle, t)})]; "
+        "d = pathlib.Path(tempfile.mkdtemp()); "
+        "[P.plot_tissue('g', runs, d, fmt=f, dpi=50) for f in P.FORMATS]; "
+        "assert len(list(d.iterdir())) == 6; "
         "assert 'matplotlib.pyplot' not in sys.modules; "
         "assert matplotlib.rcParams._get_backend_or_none() == b; print('ok')"
     )
     env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+# -- formats, resolution, styles -----------------------------------------------
+
+
+def test_pdf_and_svg_are_valid_and_byte_stable(runs, tmp_path):
+    one = runs[:1]
+    pdfs = plot_tissue("gelatin-160", one, tmp_path / "a", fmt="pdf")
+    svgs = plot_tissue("gelatin-160", one, tmp_path / "a", fmt="svg")
+    assert [p.name for p in pdfs] == ["gelatin-160-tip-path.pdf", "gelatin-160-final-shape.pdf"]
+    assert [p.name for p in svgs] == ["gelatin-160-tip-path.svg", "gelatin-160-final-shape.svg"]
+    for p in pdfs:
+        data = p.read_bytes()
+        assert data.startswith(b"%PDF-") and data.rstrip().endswith(b"%%EOF")
+        assert b"/FontFile2" in data  # TrueType fonts embedded (pdf.fonttype 42), not Type 3
+    for p in svgs:
+        root = ET.parse(p).getroot()
+        assert root.tag.rsplit("}", 1)[-1] == "svg"
+        assert root.tag.startswith("{http://www.w3.org/2000/svg}")
+    # the same figure twice: the same bytes (no dates, fixed ids)
+    again = plot_tissue("gelatin-160", one, tmp_path / "b", fmt="pdf")
+    again += plot_tissue("gelatin-160", one, tmp_path / "b", fmt="svg")
+    for p, q in zip(pdfs + svgs, again):
+        assert p.read_bytes() == q.read_bytes(), p.name
+    assert not list((tmp_path / "a").glob("*.tmp")) and plt.get_fignums() == []
+
+
+def test_png_size_follows_dpi(runs, tmp_path):
+    one = runs[:1]
+    sizes = {}
+    for dpi in (150, 300):
+        for p in plot_tissue("g", one, tmp_path / str(dpi), dpi=dpi):
+            sizes[p.name, dpi] = mpimg.imread(p).shape[:2]
+    for name in ("g-tip-path.png", "g-final-shape.png"):
+        h, w = sizes[name, 150]
+        assert sizes[name, 300] == (2 * h, 2 * w)
+    fig = tip_path_figure("g", one, dpi=150)
+    w_in, h_in = fig.get_size_inches()
+    assert sizes["g-tip-path.png", 150] == (round(h_in * 150), round(w_in * 150))
+
+
+@pytest.mark.parametrize(("fmt", "dpi", "match"), [
+    ("png", 49, "dpi must be within 50-1200"),
+    ("png", 1201, "dpi must be within 50-1200"),
+    ("png", 2.5, "whole number"),
+    ("jpg", 150, "unknown figure format 'jpg'"),
+    ("pnf", 150, "did you mean 'png'"),
+])
+def test_bad_format_or_dpi_is_a_parameter_error(runs, tmp_path, fmt, dpi, match):
+    with pytest.raises(ParameterError, match=match):
+        plot_tissue("g", runs[:1], tmp_path / "out", fmt=fmt, dpi=dpi)
+    assert not (tmp_path / "out").exists()
+
+
+def test_check_plot_options_normalises():
+    assert check_plot_options("PDF", 50) == ("pdf", 50)
+    assert check_plot_options(".svg", 1200) == ("svg", 1200)
+    assert check_plot_options("png", DEFAULT_DPI) == ("png", 150)
+
+
+def _styles(fig):
+    """{gid: (colour, linestyle, dash pattern, marker, markevery, width)} of the figure's lines."""
+    out = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            gid = line.get_gid()
+            if gid:
+                out[gid] = (matplotlib.colors.to_hex(line.get_color()), line.get_linestyle(),
+                            line._unscaled_dash_pattern,  # matplotlib's stored (offset, dashes)
+                            line.get_marker(), line.get_markevery(), line.get_linewidth())
+    return out
+
+
+def _bands(fig):
+    return {c.get_gid(): c for ax in fig.axes for c in ax.collections
+            if isinstance(c, PolyCollection) and c.get_gid()}
+
+
+def test_variant_style_is_fixed_across_figures_and_subsets(runs):
+    """Two figures with other variants, in another order: each variant drawn the same way."""
+    sub_a = [(lg, t, {n: e[n] for n in ("kf-us", "model2")}) for lg, t, e in runs]
+    sub_b = [(lg, t, {n: e[n] for n in ("model3", "model2", "kf-us")}) for lg, t, e in runs]
+    figs_a = [tip_path_figure("g", sub_a), final_shape_figure("g", sub_a[-1])]
+    figs_b = [tip_path_figure("g", sub_b), final_shape_figure("g", sub_b[-1])]
+    a = {k: v for f in figs_a for k, v in _styles(f).items()}
+    b = {k: v for f in figs_b for k, v in _styles(f).items()}
+    assert {"tip:kf-us", "tip:model2", "error:model2", "shape:kf-us", "tip:reference"} <= a.keys()
+    assert "tip:model3" in b and "tip:model3" not in a
+
+    def base(style):  # the error panel is drawn 0.9x as wide, otherwise alike
+        return style[:5]
+
+    for kind in ("tip", "error", "shape"):
+        for name in ("kf-us", "model2"):
+            assert a[f"{kind}:{name}"] == b[f"{kind}:{name}"], (kind, name)
+    for name in ("kf-us", "model2", "model3"):
+        st = VARIANT_STYLES[name]
+        got = b[f"tip:{name}"]
+        assert got[0] == matplotlib.colors.to_hex(st.color) and got[3] == st.marker
+        assert got[4] == (st.mark_start, st.mark_step) and got[5] == st.linewidth
+        assert base(b[f"error:{name}"]) == base(got) == base(b[f"shape:{name}"])
+    assert a["tip:kf-us"][1] == "-" and a["tip:model2"][1] == "--"  # solid vs dashed
+    assert a["tip:reference"][0] == "#000000"
+    # the Kalman filter has its 1-sigma band in its own colour; the closed forms have none
+    for figs in (figs_a, figs_b):
+        bands = _bands(figs[0])
+        assert "band:kf-us" in bands and "band:model2" not in bands and "band:model3" not in bands
+        colour = matplotlib.colors.to_hex(bands["band:kf-us"].get_facecolor()[0], keep_alpha=False)
+        assert colour == matplotlib.colors.to_hex(VARIANT_STYLES["kf-us"].color)
+    assert plt.get_fignums() == []
+
+
+def test_band_drawn_is_mean_plus_minus_sigma(runs):
+    tp = tip_path(runs)
+    fig = tip_path_figure("g", runs)
+    band = _bands(fig)["band:kf-us"]
+    verts = np.concatenate([p.vertices for p in band.get_paths()])
+    est, sig = tp.estimated["kf-us"], tp.sigma["kf-us"]
+    ok = np.isfinite(est) & np.isfinite(sig)
+    assert verts[:, 1].max() == pytest.approx(np.max((est + sig)[ok]) * 1e3, rel=1e-9)
+    assert verts[:, 1].min() == pytest.approx(np.min((est - sig)[ok]) * 1e3, rel=1e-9)
+    assert fig.legends, "legend outside the axes (below them)"
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "KF + US ± 1σ" in texts and "Model 2" in texts
+    for ax in fig.axes:
+        assert "[mm]" in ax.get_ylabel()
+    assert fig.axes[1].get_xlabel() == "Insertion depth [mm]"
+
+
+def test_table_styles_are_distinct_and_unknown_names_stable():
+    names = ["model1", "model2", "model3", "kf", "kf-us", "kf-us-smoothed", "reference"]
+    assert set(VARIANT_STYLES) == set(names)
+    for key in ("color", "marker", "mark_start"):
+        vals = [getattr(VARIANT_STYLES[n], key) for n in names if n != "reference"]
+        assert len(set(vals)) == len(vals), key
+    dashes = [VARIANT_STYLES[n].dashes for n in names if n != "reference"]
+    assert len(set(dashes)) == len(dashes)
+    assert variant_style("my-variant") == variant_style("my-variant")
+    assert variant_style("my-variant").color not in {s.color for s in VARIANT_STYLES.values()}
+
+
+def test_plot_cli_format_and_dpi(short_log_path, tmp_path):
+    out = tmp_path / "figs"
+    r = CliRunner().invoke(app, ["plot", str(short_log_path), "--out", str(out), "--models",
+                                 "model3,kf", "--format", "svg", "--dpi", "100"])
+    assert r.exit_code == 0, r.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["gelatin-160-final-shape.svg", "gelatin-160-tip-path.svg"]
+    assert r.stdout.split() == [str(out / "gelatin-160-tip-path.svg"),
+                                str(out / "gelatin-160-final-shape.svg")]
+    for p in out.iterdir():
+        assert ET.parse(p).getroot().tag.endswith("svg")
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--dpi", "20"], "error: dpi must be within 50-1200, got 20"),
+    (["--dpi", "5000"], "error: dpi must be within 50-1200, got 5000"),
+    (["--format", "jpeg"], "error: unknown figure format 'jpeg'"),
+])
+def test_plot_cli_bad_format_or_dpi_is_one_line_exit_2(short_log_path, tmp_path, args, match):
+    out = tmp_path / "figs"
+    r = CliRunner().invoke(app, ["plot", str(short_log_path), "--out", str(out), *args])
+    assert r.exit_code == 2
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()]
+    assert r.stderr.startswith(match)
+    assert not out.exists(), "nothing written for a bad option"
