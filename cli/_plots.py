@@ -579,7 +579,7 @@ def plot_tissue(
         File format (and extension).
     dpi : int
         Resolution within :data:`DPI_RANGE`; figures are never smaller than
-        800 x 500 pixels (at 150 dpi a PNG is 1080 x 960 px, at 300 dpi
+        800 x 500 pixels (at 150 dpi the Fig. 7 PNG is 1080 x 1020 px, at 300 dpi
         twice that).
 
     Returns
