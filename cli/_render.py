@@ -14,7 +14,11 @@ def _fmt(x: float | None, digits: int = 3) -> str:
 def evaluation_tables(report: EvaluationReport) -> list[Table]:
     """Table III (tip-path errors) and Table II (t-tests) in the paper's spirit."""
     has_cov = any("coverage_1sigma" in r for r in report.results)
-    t3 = Table(title="Table III: tip-path error, estimated vs measured tip")
+    t3 = Table(
+        title="Table III: tip-path error, estimated vs measured tip, in mm",
+        caption="MAE, RMSE and max of |estimated − measured| tip deflection, pooled over trials, in mm"
+        + ("; 1σ coverage: fraction of samples with |error| ≤ the reported σ" if has_cov else ""),
+    )
     for col in ("tissue", "model", "trials", "samples"):
         t3.add_column(col, justify="left" if col in ("tissue", "model") else "right", no_wrap=True)
     for col in ("MAE [mm]", "RMSE [mm]", "max [mm]"):

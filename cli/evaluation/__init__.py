@@ -4,7 +4,8 @@
 * tip-path metrics and t-tests (Tables II-III): :func:`evaluate_logs`;
 * load-shape identification (Table I): :func:`identify_logs`;
 * the estimates file of ``needlefuse estimate``: :func:`write_results`;
-* the built-in synthetic benchmark, cached: :func:`benchmark_logs`;
+* the built-in synthetic benchmark, cached: :func:`benchmark_logs`
+  (:func:`benchmark_provenance` says how it was made);
 * the numbers behind the figures (Figs. 7-8): :func:`tip_path`, :func:`final_shape`.
 
 Examples
@@ -14,7 +15,15 @@ Examples
 ['model1', 'model2', 'model3', 'kf', 'kf-us', 'kf-us-smoothed']
 """
 
-from ._benchmark import BENCHMARK_SEED, benchmark_cached, benchmark_dir, benchmark_logs, cache_root
+from ._benchmark import (
+    BENCHMARK_SEED,
+    BENCHMARK_TRIALS,
+    benchmark_cached,
+    benchmark_dir,
+    benchmark_logs,
+    benchmark_provenance,
+    cache_root,
+)
 from ._evaluation import (
     DEFAULT_TTEST_DEPTHS_MM,
     EvaluationReport,
@@ -42,6 +51,7 @@ from ._variants import VARIANTS, Variant, get_variant, variant_names
 
 __all__ = [
     "BENCHMARK_SEED",
+    "BENCHMARK_TRIALS",
     "DEFAULT_TTEST_DEPTHS_MM",
     "DEPTH_STEP_M",
     "EvaluationReport",
@@ -56,6 +66,7 @@ __all__ = [
     "benchmark_cached",
     "benchmark_dir",
     "benchmark_logs",
+    "benchmark_provenance",
     "cache_root",
     "depth_grid",
     "evaluate_logs",

@@ -19,10 +19,38 @@ from platformdirs import user_cache_dir
 
 from needlefuse.data import SIMULATOR_VERSION, TISSUES, simulate_benchmark, write_log
 
-__all__ = ["BENCHMARK_SEED", "benchmark_cached", "benchmark_dir", "benchmark_logs", "cache_root"]
+__all__ = [
+    "BENCHMARK_SEED",
+    "BENCHMARK_TRIALS",
+    "benchmark_cached",
+    "benchmark_dir",
+    "benchmark_logs",
+    "benchmark_provenance",
+    "cache_root",
+]
 
 #: Fixed seed of the built-in benchmark (the paper's year).
 BENCHMARK_SEED = 2016
+#: Trials per tissue of the built-in benchmark.
+TRIALS_PER_TISSUE = 6
+#: Trials of the built-in benchmark in all (the progress total while simulating it).
+BENCHMARK_TRIALS = TRIALS_PER_TISSUE * len(TISSUES)
+
+
+def benchmark_provenance() -> dict[str, object]:
+    """How the built-in benchmark was made: simulator version, seed, trials per tissue.
+
+    Examples
+    --------
+    >>> benchmark_provenance()["seed"]
+    2016
+    """
+    return {
+        "simulator_version": SIMULATOR_VERSION,
+        "seed": BENCHMARK_SEED,
+        "trials_per_tissue": TRIALS_PER_TISSUE,
+        "tissues": list(TISSUES),
+    }
 
 
 def cache_root() -> Path:
@@ -77,7 +105,7 @@ def benchmark_logs(progress: Callable[[int, int], None] | None = None) -> list[P
             return paths
         folder = benchmark_dir()
         folder.mkdir(parents=True, exist_ok=True)
-        logs = simulate_benchmark(seed=BENCHMARK_SEED, progress=progress)
+        logs = simulate_benchmark(seed=BENCHMARK_SEED, n_trials=TRIALS_PER_TISSUE, progress=progress)
         for name, log in logs.items():
             write_log(log, folder / f"{name}.h5")  # atomic (needlefuse.data.atomic_output)
     return paths

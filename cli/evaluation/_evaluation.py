@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import time
@@ -151,7 +152,14 @@ class EvaluationReport:
     files : list of str
         The evaluated logs, in input order.
     warnings : list of str
-        One line per skipped trial.
+        One line per problem: a skipped trial (naming file and trial), an
+        ultrasound variant on a log without ultrasound, a t-test depth no trial
+        reaches, a tissue with too few trials for a t-test.
+    provenance : dict
+        ``needlefuse_version``; ``files``, one ``{"path", "sha256"}`` per input
+        (``sha256`` is None for an in-memory log without a file); for the
+        built-in benchmark the command adds ``benchmark`` (simulator version,
+        seed).
     """
 
     results: list[dict[str, Any]] = field(default_factory=list)
@@ -159,18 +167,26 @@ class EvaluationReport:
     timing: dict[str, dict[str, Any]] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    provenance: dict[str, Any] = field(default_factory=dict)
 
-    def to_json(self) -> dict[str, Any]:
-        """The JSON report (``report: needlefuse-evaluation``, version 1)."""
-        return {
+    def to_json(self, *, timing: bool = True) -> dict[str, Any]:
+        """The JSON report (``report: needlefuse-evaluation``, version 1; docs/evaluation.md).
+
+        ``timing=False`` leaves out the timing block, the only part that
+        changes from run to run: the report is then byte-stable.
+        """
+        doc: dict[str, Any] = {
             "report": "needlefuse-evaluation",
             "version": 1,
+            "provenance": self.provenance,
             "files": self.files,
             "results": self.results,
             "ttests": self.ttests,
-            "timing": self.timing,
-            "warnings": self.warnings,
         }
+        if timing:
+            doc["timing"] = self.timing
+        doc["warnings"] = self.warnings
+        return doc
 
 
 def _metrics(errors: Sequence[TrialErrors]) -> dict[str, Any]:
@@ -215,14 +231,31 @@ def _ttests(
     return rows
 
 
-_Row = tuple[str, str, str, "TrialErrors | None", float, int]
+_Row = tuple[str, str, str, "TrialErrors | None", float, int, str]
 
 
-def _run_log(source: LogSource, models: Sequence[str]) -> list[_Row]:
-    """Every variant on every trial of one log: rows of
-    ``(tissue, trial name, variant, TrialErrors | None, seconds, n_samples)``.
+def _skip_reason(trial: Trial) -> str:
+    """Why a trial gives no errors, most basic cause first."""
+    if not trial.ft.valid.any():
+        return "no usable force/torque sample (every wrench row is NaN)"
+    keep = reference_tip_mask(trial)
+    if keep is None:
+        return "no reference tip"
+    if not keep.any():
+        return "no reference tip samples within the force/torque time span"
+    return "no valid estimate"
 
-    A path is read here, so a worker process reads its own log."""
+
+def _has_ultrasound(log: ExperimentLog) -> bool:
+    return any(t.us is not None and len(t.us) > 0 for t in log.trials.values())
+
+
+def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool]:
+    """Every variant on every trial of one log.
+
+    Returns rows of ``(tissue, trial name, variant, TrialErrors | None,
+    seconds, n_samples, skip reason)`` and whether the log has ultrasound
+    detections.  A path is read here, so a worker process reads its own log."""
     log = source if isinstance(source, ExperimentLog) else read_log(source)
     variants = [get_variant(m) for m in models]
     rows = []
@@ -231,12 +264,56 @@ def _run_log(source: LogSource, models: Sequence[str]) -> list[_Row]:
             t0 = time.perf_counter()
             est = v.run(log.needle, trial)
             seconds = time.perf_counter() - t0
-            rows.append((trial.tissue, trial.name, v.name, trial_errors(trial, est), seconds, len(trial.ft)))
-    return rows
+            errs = trial_errors(trial, est)
+            reason = "" if errs is not None else _skip_reason(trial)
+            rows.append((trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason))
+    return rows, _has_ultrasound(log)
 
 
 def _name(source: LogSource) -> str:
     return str(source.path) if isinstance(source, ExperimentLog) else os.fspath(source)
+
+
+def _sha256(source: LogSource) -> str | None:
+    path = source.path if isinstance(source, ExperimentLog) else source
+    if path is None or not os.path.isfile(path):
+        return None
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _version() -> str:
+    from needlefuse import __version__
+
+    return __version__
+
+
+def _depth_warnings(
+    report: EvaluationReport, per: dict[tuple[str, str], list[TrialErrors]], depths_mm: Sequence[float]
+) -> None:
+    """Warn about t-test depths no trial reaches and tissues with one trial."""
+    if not per:
+        return
+    deepest_mm = max(float(np.max(e.depth_m)) * 1e3 for errs in per.values() for e in errs if e.depth_m.size)
+    for d_mm in depths_mm:
+        rows = [r for r in report.ttests if r["depth_mm"] == float(d_mm)]
+        if rows and all(r["n_trials"] == 0 for r in rows):
+            report.warnings.append(
+                f"t-test depth {d_mm:g} mm is outside every trial's depth range "
+                f"(deepest {deepest_mm:.1f} mm): no t-test there"
+            )
+    if not depths_mm:
+        return
+    seen = set()
+    for (tissue, _model), errs in per.items():
+        if tissue not in seen and len(errs) == 1:
+            report.warnings.append(
+                f"{tissue}: only 1 trial: no t-test (a two-sample t-test needs at least 2 trials per tissue)"
+            )
+        seen.add(tissue)
 
 
 def evaluate_logs(
@@ -292,7 +369,11 @@ def evaluate_logs(
         raise ParameterError(f"jobs must be an integer >= 1, got {jobs!r}")
     names = [_name(s) for s in sources]
     report = EvaluationReport(files=names)
-    per_file: list[list[_Row]] = [[] for _ in sources]
+    report.provenance = {
+        "needlefuse_version": _version(),
+        "files": [{"path": n, "sha256": _sha256(s)} for n, s in zip(names, sources)],
+    }
+    per_file: list[tuple[list[_Row], bool]] = [([], True) for _ in sources]
     if jobs == 1 or len(sources) == 1:
         for i, src in enumerate(sources):
             per_file[i] = _run_log(src, models)
@@ -313,18 +394,24 @@ def evaluate_logs(
     tissues: list[str] = []
     seconds = {m: 0.0 for m in models}
     samples = {m: 0 for m in models}
-    for name, rows in zip(names, per_file):
-        for tissue, trial_name, model, errs, sec, n in rows:
+    us_models = [m for m in models if get_variant(m).uses_ultrasound]
+    for name, (rows, has_us) in zip(names, per_file):
+        if us_models and not has_us:
+            report.warnings.append(
+                f"{name}: no ultrasound detections: {', '.join(us_models)} "
+                "ran on force/torque only (the same as kf)"
+            )
+        for tissue, trial_name, model, errs, sec, n, reason in rows:
             if tissue not in tissues:
                 tissues.append(tissue)
             seconds[model] += sec
             samples[model] += n
             if errs is None:
-                if model == models[0]:
-                    report.warnings.append(
-                        f"{name}: /trials/{trial_name}: no reference tip samples "
-                        "within the force/torque time span (or no estimate); skipped"
-                    )
+                # a problem of the trial once; a variant without an estimate per variant
+                if reason == "no valid estimate":
+                    report.warnings.append(f"{name}: /trials/{trial_name}: {model}: {reason}; skipped")
+                elif model == models[0]:
+                    report.warnings.append(f"{name}: /trials/{trial_name}: {reason}; skipped")
             else:
                 per.setdefault((tissue, model), []).append(errs)
     for tissue in tissues:
@@ -334,6 +421,7 @@ def evaluate_logs(
                 continue
             report.results.append({"tissue": tissue, "model": m, **_metrics(errors)})
             report.ttests.extend(_ttests(tissue, m, errors, depths_mm))
+    _depth_warnings(report, per, depths_mm)
     for m in models:
         n = samples[m]
         report.timing[m] = {

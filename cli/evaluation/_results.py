@@ -4,8 +4,10 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
 
     /                      attrs: format = "needlefuse-estimates", format_version = "1.0",
                                   model, model_description, needlefuse_version
-    /trials/<k>            one group per trial, k = 0, 1, ... in input order;
-                           attrs: file, trial, tissue, parameter_names, parameter_units
+    /trials/trial-<kkk>    one group per trial, trial-000, trial-001, ... in input order
+                           (names sort as they were written);
+                           attrs: file, trial (the trial's name in its log), tissue,
+                                  parameter_names, parameter_units
         time_s      (N,)   force/torque sample times
         depth_m     (N,)   inserted length
         tip_m       (N,)   estimated tip deflection (NaN: no estimate)
@@ -14,39 +16,50 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
         final_shape/       attrs: time_s, depth_m (the last sample with an estimate)
             z_m          (P,)  positions along the needle, 0..L
             deflection_m (P,)  estimated shape
+
+Every dataset is chunked and compressed (gzip) with a Fletcher-32 checksum,
+so h5py reports a corrupted chunk instead of returning wrong numbers.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
+from needlefuse import __version__
 from needlefuse.data import ExperimentLog, Trial, atomic_output
 from needlefuse.model import TrialEstimate
 
 from ._variants import Variant, series
 
-__all__ = ["FORMAT", "write_results", "SHAPE_POINTS"]
+__all__ = ["FORMAT", "SHAPE_POINTS", "trial_group_name", "write_results"]
 
 FORMAT = "needlefuse-estimates"
 SHAPE_POINTS = 96
+#: Dataset storage: chunked, gzip-compressed, Fletcher-32 checksummed.
+STORAGE: dict[str, Any] = {"chunks": True, "compression": "gzip", "compression_opts": 4, "fletcher32": True}
 
 
-def _version() -> str:
-    try:
-        return version("needlefuse")
-    except PackageNotFoundError:  # pragma: no cover - running from a source tree
-        return "unknown"
+def trial_group_name(k: int) -> str:
+    """The group name of the k-th trial: ``trial-000``, ... (names sort in input order).
+
+    Examples
+    --------
+    >>> trial_group_name(7)
+    'trial-007'
+    """
+    return f"trial-{k:03d}"
 
 
-def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> None:
-    ds = group.create_dataset(name, data=np.asarray(data, dtype=float))
+def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> h5py.Dataset:
+    arr = np.asarray(data, dtype=float)
+    ds = group.create_dataset(name, data=arr, **(STORAGE if arr.size else {}))
     ds.attrs["unit"] = unit
+    return ds
 
 
 def write_results(
@@ -70,11 +83,11 @@ def write_results(
         f.attrs["format_version"] = "1.0"
         f.attrs["model"] = variant.name
         f.attrs["model_description"] = variant.description
-        f.attrs["needlefuse_version"] = _version()
+        f.attrs["needlefuse_version"] = __version__
         trials = f.create_group("trials")
         for k, (log, trial, est) in enumerate(runs):
             time_s, depth_m = series(est)
-            g = trials.create_group(str(k))
+            g = trials.create_group(trial_group_name(k))
             g.attrs["file"] = str(log.path)
             g.attrs["trial"] = trial.name
             g.attrs["tissue"] = trial.tissue
@@ -85,8 +98,7 @@ def write_results(
             _dataset(g, "tip_m", est.tip_m, "m")
             if est.tip_sigma_m is not None:
                 _dataset(g, "tip_sigma_m", est.tip_sigma_m, "m")
-            ds = g.create_dataset("params", data=np.asarray(est.params, dtype=float))
-            ds.attrs["unit"] = ", ".join(est.load_model.parameter_units)
+            _dataset(g, "params", est.params, ", ".join(est.load_model.parameter_units))
             last = est.last_valid
             shape = g.create_group("final_shape")
             z = np.linspace(0.0, log.needle.length_m, SHAPE_POINTS)
