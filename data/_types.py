@@ -76,6 +76,32 @@ class Trial:
     reference: Reference | None = None
     description: str = ""
 
+    def summary(self) -> str:
+        """One line: name, tissue, samples, duration, depth, detections, reference."""
+        ft = self.ft
+        n = len(ft)
+        dropped = n - int(ft.valid.sum())
+        span = float(ft.time_s[-1] - ft.time_s[0]) if n else 0.0
+        depth_mm = float(ft.depth_m.max()) * 1e3 if n else 0.0
+        parts = [
+            f"{self.name} ({self.tissue}): {n} force/torque samples"
+            + (f" ({dropped} dropped)" if dropped else ""),
+            f"{span:.1f} s",
+            f"to {depth_mm:.1f} mm",
+            f"{len(self.us) if self.us is not None else 0} ultrasound detections",
+        ]
+        ref = self.reference
+        if ref is not None:
+            tip = len(ref.tip.time_s) if ref.tip is not None else 0
+            shapes = len(ref.shape.time_s) if ref.shape is not None else 0
+            parts.append(f"reference ({ref.source}): {tip} tip, {shapes} shapes")
+        return ", ".join(parts)
+
+    def __repr__(self) -> str:
+        return f"<Trial {self.summary()}>"
+
+    __str__ = summary
+
 
 @dataclass(frozen=True, eq=False)
 class ExperimentLog:
@@ -87,3 +113,16 @@ class ExperimentLog:
     path: str | None = None
     #: Young's modulus and diameters, when the file gives them (written back).
     needle_geometry: dict[str, float] | None = None
+
+    def summary(self) -> str:
+        """A few lines: file, format version, needle, then one line per trial (no arrays)."""
+        head = (
+            f"ExperimentLog {self.path or '(in memory)'}: format {self.format_version}, "
+            f"needle {self.needle.length_m * 1e3:g} mm, {len(self.trials)} trials"
+        )
+        return "\n".join([head, *(f"  {t.summary()}" for t in self.trials.values())])
+
+    def __repr__(self) -> str:
+        return f"<{self.summary()}>"
+
+    __str__ = summary
