@@ -51,6 +51,8 @@ for sub in ("model", "data", "fusion", "cli", "cli.evaluation"):
         assert hasattr(mod, name), f"{mod.__name__}.{name}"
 for bare in ("model", "data", "fusion", "cli"):
     assert importlib.util.find_spec(bare) is None, f"a top-level {bare!r} is importable"
+import needlefuse
+assert isinstance(needlefuse.__version__, str) and needlefuse.__version__, needlefuse.__version__
 print("ok")
 """
 
@@ -90,7 +92,11 @@ def test_wheel_holds_only_the_needlefuse_package(tmp_path):
         assert f"needlefuse/{sub}/__init__.py" in names
         assert f"needlefuse/{sub}/py.typed" in names  # PEP 561: typed packages
     assert "needlefuse/cli/evaluation/__init__.py" in names
-    assert not any(n.startswith("needlefuse/__init__") for n in names)  # a namespace package
+    # the package itself: only __version__ (from cli/_root, the top level gains no folder)
+    assert "needlefuse/__init__.py" in names
+    root_init = zipfile.ZipFile(wheel).read("needlefuse/__init__.py").decode()
+    assert "__version__" in root_init and "import numpy" not in root_init
+    assert not any(n.startswith("needlefuse/_root") or "/_root/" in n for n in names)
     assert not any(n.startswith(("needlefuse/tests", "tests/", "benchmarks/")) for n in names)
     licenses = [n for n in names if n.endswith("/LICENSE") and ".dist-info/" in n]
     assert licenses, "LICENSE not shipped in the wheel's metadata"

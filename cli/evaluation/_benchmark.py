@@ -105,7 +105,8 @@ def benchmark_logs(progress: Callable[[int, int], None] | None = None) -> list[P
             return paths
         folder = benchmark_dir()
         folder.mkdir(parents=True, exist_ok=True)
-        logs = simulate_benchmark(seed=BENCHMARK_SEED, n_trials=TRIALS_PER_TISSUE, progress=progress)
+        # TRIALS_PER_TISSUE is simulate_benchmark's default (kept implicit: the cache key is unchanged)
+        logs = simulate_benchmark(seed=BENCHMARK_SEED, progress=progress)
         for name, log in logs.items():
             write_log(log, folder / f"{name}.h5")  # atomic (needlefuse.data.atomic_output)
     return paths

@@ -155,7 +155,8 @@ def test_ultrasound_variant_without_ultrasound_warns(runner, tmp_path, simulated
 
 
 def test_depths_beyond_every_trial_warn(runner, short_log_path):
-    res = runner.invoke(app, ["evaluate", str(short_log_path), "-m", "model3", "--depths", "30,500", "--json"])
+    args = ["evaluate", str(short_log_path), "-m", "model3", "--depths", "30,500", "--json"]
+    res = runner.invoke(app, args)
     assert res.exit_code == 0, res.stderr
     warnings = json.loads(res.stdout)["warnings"]
     assert [w for w in warnings if "500 mm" in w and "outside every trial" in w], warnings

@@ -153,8 +153,8 @@ def test_estimate_writes_the_documented_layout(sim_log, tmp_path, model):
     assert r.exit_code == 0, r.stderr
     with h5py.File(out, "r") as f:
         assert f.attrs["format"] == "needlefuse-estimates" and f.attrs["model"] == model
-        assert sorted(f["trials"]) == ["0", "1", "2"]
-        g = f["trials/0"]
+        assert sorted(f["trials"]) == ["trial-000", "trial-001", "trial-002"]
+        g = f["trials/trial-000"]
         assert g.attrs["trial"] == "t1" and g.attrs["tissue"] == "gelatin-194"
         n = g["time_s"].shape[0]
         assert g["depth_m"].shape == (n,) and g["tip_m"].shape == (n,)
