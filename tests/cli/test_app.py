@@ -240,6 +240,22 @@ def test_internal_error_is_one_line_and_exit_1(good_log, monkeypatch, capsys):
         app_mod.main()
 
 
+def _python_prints_ok(code: str) -> None:
+    """Run ``code`` in a fresh interpreter; it must exit 0 and print ``ok``."""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_cli_start_up_imports_nothing_heavy():
+    """Issue 8: ``needlefuse --help`` stays fast: the app module loads no numerics."""
+    _python_prints_ok(
+        "import sys, needlefuse.cli._app; "
+        "heavy = sorted(m for m in ('numba', 'scipy.stats', 'scipy', 'matplotlib', 'h5py', 'numpy', "
+        "'needlefuse.model', 'needlefuse.data', 'needlefuse.fusion', 'needlefuse.cli.evaluation') "
+        "if m in sys.modules); assert not heavy, heavy; print('ok')"
+    )
+
+
 def test_evaluation_library_imports_without_typer_or_rich():
     code = (
         "import sys, needlefuse.cli, needlefuse.cli.evaluation; "
@@ -247,8 +263,7 @@ def test_evaluation_library_imports_without_typer_or_rich():
         "assert not heavy, heavy; "
         "assert 'needlefuse.cli._app' not in sys.modules; print('ok')"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+    _python_prints_ok(code)
     import needlefuse.cli
 
     assert needlefuse.cli.app is app  # loaded on first access

@@ -221,18 +221,7 @@ def _short(tmp_path: Path) -> Path:
     return p
 
 
-# item 7 -------------------------------------------------------------------------------------------
-
-
-def test_cli_start_up_imports_nothing_heavy():
-    code = (
-        "import sys, needlefuse.cli._app; "
-        "heavy = sorted(m for m in ('numba', 'scipy.stats', 'scipy', 'matplotlib', 'h5py', 'numpy', "
-        "'needlefuse.model', 'needlefuse.data', 'needlefuse.fusion', 'needlefuse.cli.evaluation') "
-        "if m in sys.modules); assert not heavy, heavy; print('ok')"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+# item 7: test_app.py::test_cli_start_up_imports_nothing_heavy (structural), benchmarks/bench_cli_startup.py
 
 
 # item 8 -------------------------------------------------------------------------------------------
