@@ -45,13 +45,12 @@ def main(n: int = 20000) -> dict:
         e = est.add_ft(ft.time_s[i], ft.depth_m[i], ft.wrench[i])
         readout.append(e.tip_m + e.tip_sigma_m)
 
-    # warm up (numba compilation / cache load) on a separate estimator
-    warm = OnlineEstimator(log.needle, "kf-us")
-    for i in range(50):
-        warm.add_ft(ft.time_s[i], ft.depth_m[i], ft.wrench[i])
-    warm.add_us(ft.time_s[40], 0.18, 0.0)
+    # no separate warm-up: the constructor's (OnlineEstimator.warm_up) is what is measured
 
-    # add_ft alone (arrivals excluded from the timed region, measured separately)
+    # add_ft alone (arrivals excluded from the timed region, measured separately);
+    # every sample is timed, the first ones included: the constructor's warm-up
+    # must leave no first-call stall (and the noise measurement at sample 256
+    # must not be one either)
     times_ft = []
     times_us = []
     for i in range(m):
@@ -86,6 +85,8 @@ def main(n: int = 20000) -> dict:
     res = {
         "add_ft_median_us": ours,
         "add_ft_p99_us": float(np.percentile(times_ft, 99) / 1e3),
+        "add_ft_first_us": float(times_ft[0] / 1e3),
+        "add_ft_max_first_1000_us": float(np.max(times_ft[:1000]) / 1e3),
         "add_us_median_us": float(np.median(times_us) / 1e3) if times_us else None,
         "filterpy_2state_predict_update_median_us": theirs,
         "ratio": ours / theirs,

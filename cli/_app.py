@@ -77,8 +77,11 @@ class _Group(TyperGroup):
     def get_params(self, ctx: Any) -> list[Any]:
         return _hide_flag_types(super().get_params(ctx))
 
-    def main(self, args: Sequence[str] | None = None, *a: Any, standalone_mode: bool = True,
-             **kwargs: Any) -> Any:
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True,
+             windows_expand_args: bool = True, **kwargs: Any) -> Any:
+        a = (prog_name, complete_var)
+        kwargs["windows_expand_args"] = windows_expand_args
         if not standalone_mode:
             return super().main(args, *a, standalone_mode=False, **kwargs)
         from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer bundles click

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import median_abs_deviation
+from scipy.stats import norm
 
 from needlefuse.model import (
     DataError,
@@ -21,6 +21,13 @@ from . import _kernels as K
 from ._config import FilterConfig
 
 __all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
+
+#: ``scipy.stats.median_abs_deviation(d, scale="normal")`` is ``MAD / this``
+#: (the normal distribution's MAD per unit sigma).  The online estimator
+#: measures its noise at sample ``noise_window`` inside a 1 kHz loop, where
+#: scipy's function costs ~0.6 ms a call (array-API dispatch); the same
+#: arithmetic in two ``np.median`` calls costs ~20 µs and is tested equal.
+_NORMAL_MAD = float(norm.ppf(0.75))
 
 
 
@@ -104,7 +111,8 @@ def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[fl
     out = []
     for x, floor in ((fy, 1e-4), (mx, 1e-6)):
         d = np.diff(np.asarray(x, dtype=float))
-        sigma = max(float(median_abs_deviation(d, scale="normal")) / np.sqrt(2.0), floor)
+        mad = float(np.median(np.abs(d - np.median(d)))) / _NORMAL_MAD
+        sigma = max(mad / np.sqrt(2.0), floor)
         out.append(sigma * sigma * config.ft_noise_inflation)
     return out[0], out[1]
 

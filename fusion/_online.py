@@ -52,6 +52,9 @@ class OnlineEstimator:
         ``"kf"`` ignores detections.
     config : FilterConfig, optional
         Overrides the variant's tuning.
+    warm_up : bool
+        Run :meth:`warm_up` now (default), so that the first :meth:`add_ft`
+        of a control loop is as fast as the rest.
 
     Examples
     --------
@@ -78,6 +81,7 @@ class OnlineEstimator:
         variant: str = "kf-us",
         *,
         config: FilterConfig | None = None,
+        warm_up: bool = True,
     ) -> None:
         if variant not in VARIANT_CONFIGS:
             raise ParameterError(
@@ -110,6 +114,8 @@ class OnlineEstimator:
         self._noise_mx: list[float] = []
         self._r = (cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2)
         self.n_us_dropped = 0
+        self._forgotten_used = 0
+        self._forgotten_rejected = 0
         self._last_estimate: Estimate | None = None
         # the kernels' specialisations for these argument types, resolved once
         args = (self._c, self._s, self._d, self._w, self._o)
@@ -121,6 +127,31 @@ class OnlineEstimator:
         self._evar = np.zeros(1)
         if self._err is not None:
             self._error_steps = K.bound(E.error_steps, *self._err, self._s, 0, 0, self._evar)
+        if warm_up:
+            self.warm_up()
+
+    def warm_up(self) -> None:
+        """Run every code path once on a throwaway copy, so the first real call is fast.
+
+        The constructor calls it (``warm_up=False`` to skip).  The compiled
+        kernels load from numba's cache at construction, but their first
+        calls, the F/T noise measurement after ``noise_window`` samples
+        (scipy) and a late detection's replay still cost milliseconds once:
+        a 1 kHz control loop must not see that stall.  This estimator's
+        state is untouched.
+        """
+        dummy = OnlineEstimator(self.needle, self.variant, config=self.config, warm_up=False)
+        b = 0.5 * self.needle.length_m
+        wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
+        n = max(self.config.noise_window, 16) + 8
+        for k in range(n):
+            dummy.add_ft(k * 1e-3, b, wrench)
+        dummy.add_us((n - 5) * 1e-3, self.needle.length_m, 0.0)  # late: a replay
+        dummy.add_us(n * 1e-3, self.needle.length_m, 0.0)  # ahead: pending
+        dummy.add_ft(n * 1e-3 + 1e-3, b, wrench)
+        dummy.add_ft(n * 1e-3 + 2e-3, b, [math.nan] * 6)
+        dummy.deflection([0.0, self.needle.length_m])
+        dummy.ultrasound_summary()
 
     # -- buffers ------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
@@ -171,6 +202,11 @@ class OnlineEstimator:
             known = slot != K.SLOT_UNKNOWN
             slot[known] -= drop
             keep = np.flatnonzero(~known | (slot >= 1))
+            # forgotten detections still count in ultrasound_summary() (totals since the start)
+            gone = np.flatnonzero(known & (slot < 1))
+            used, rejected = self._used_rejected(gone)
+            self._forgotten_used += used
+            self._forgotten_rejected += rejected
             for a in (self._df, self._di):
                 a[: keep.size] = a[keep]
             self._m = keep.size
@@ -330,17 +366,27 @@ class OnlineEstimator:
         return mean, np.sqrt(np.maximum(var, 0.0))
 
     def ultrasound_summary(self) -> dict[str, int]:
-        """Counts of retained detections: used, rejected by the gate, dropped, pending."""
-        gate = self.config.gate_chi2
-        state, nis = self._d.i[:, K.I_STATE], self._d.f[:, K.D_NIS]
-        attached = state == K.DET_ATTACHED
-        rejected = int(np.sum(attached & (gate > 0) & (nis > gate)))
+        """Detections since the start: used, rejected by the gate, dropped (too late), pending.
+
+        Totals, including detections whose samples have left the replay
+        history: ``used + rejected + dropped + pending`` is every detection
+        passed to :meth:`add_us` (by a variant that fuses them).
+        """
+        state = self._d.i[:, K.I_STATE]
+        used, rejected = self._used_rejected(np.arange(self._m))
         return {
-            "used": int(attached.sum()) - rejected,
-            "rejected": rejected,
+            "used": used + self._forgotten_used,
+            "rejected": rejected + self._forgotten_rejected,
             "dropped": self.n_us_dropped,
             "pending": int(np.sum(state == K.DET_PENDING)),
         }
+
+    def _used_rejected(self, rows: NDArray) -> tuple[int, int]:
+        """Among detection rows ``rows``: attached and used, attached and rejected by the gate."""
+        gate = self.config.gate_chi2
+        attached = self._di[rows, K.I_STATE] == K.DET_ATTACHED
+        rejected = int(np.sum(attached & (gate > 0) & (self._df[rows, K.D_NIS] > gate)))
+        return int(attached.sum()) - rejected, rejected
 
     # -- internals ----------------------------------------------------------------
     def _noise(self, fy: float, mx: float) -> tuple[float, float]:

@@ -390,6 +390,13 @@ def test_long_online_run_with_a_bounded_history_matches_the_batch_path():
     expected = int(np.sum(newest - us["us_time_s"][arrived] > 0.5))
     assert est.n_us_dropped == expected > 0
     assert est._len < t.size  # the buffer really was trimmed
+    # the summary counts every detection since the start, not only those still in the history
+    summary = est.ultrasound_summary()
+    # (the batch path also applies detections arriving after the last sample: not fed here)
+    assert summary["used"] == int(res.us_used[arrived].sum()) > 100
+    gate = cfg.gate_chi2
+    assert summary["rejected"] == int(np.sum(~res.us_used[arrived] & (res.us_nis[arrived] > gate)))
+    assert sum(summary.values()) == int(arrived.sum())
 
 
 def test_kf_variant_is_the_filtered_model3_and_tracks_it():
@@ -556,3 +563,35 @@ def test_measured_ft_noise_is_the_normal_scaled_mad_of_differences():
         assert r == pytest.approx(sigma**2 * 1.5, rel=1e-12)
     rf0, rm0 = measure_ft_noise(np.zeros(100), np.zeros(100), cfg)
     assert (rf0, rm0) == pytest.approx(((1e-4) ** 2 * 1.5, (1e-6) ** 2 * 1.5))
+
+
+def test_measured_noise_is_scipys_normal_scaled_mad():
+    """measure_ft_noise does scipy's median_abs_deviation(scale="normal") in plain numpy
+    (scipy's costs ~0.6 ms a call inside the 1 kHz loop): equal bit for bit."""
+    from scipy.stats import median_abs_deviation
+
+    rng = np.random.default_rng(5)
+    cfg = FilterConfig()
+    for _ in range(50):
+        n = int(rng.integers(16, 600))
+        fy = rng.normal(0, 0.01, n).cumsum() * 0.01 + rng.normal(0, 0.007, n)
+        mx = rng.normal(0, 4e-4, n)
+        rf, rm = measure_ft_noise(fy, mx, cfg)
+        want_f = max(float(median_abs_deviation(np.diff(fy), scale="normal")) / np.sqrt(2), 1e-4) ** 2
+        want_m = max(float(median_abs_deviation(np.diff(mx), scale="normal")) / np.sqrt(2), 1e-6) ** 2
+        assert (rf, rm) == (want_f, want_m)
+
+
+@pytest.mark.parametrize("variant", ["kf", "kf-us"])
+def test_warm_up_leaves_the_estimator_as_new(variant):
+    """The constructor's warm-up runs every path on a throwaway copy: this one is untouched."""
+    warm = OnlineEstimator(NEEDLE, variant)
+    cold = OnlineEstimator(NEEDLE, variant, warm_up=False)
+    warm.warm_up()  # again, explicitly
+    assert warm.n_samples == 0 and warm.ultrasound_summary() == cold.ultrasound_summary()
+    np.testing.assert_array_equal(warm.state, cold.state)
+    np.testing.assert_array_equal(warm.covariance, cold.covariance)
+    t, depth, w, us, _ = synthetic(n=400)
+    a = [warm.add_ft(*row).tip_sigma_m for row in zip(t, depth, w)]
+    b = [cold.add_ft(*row).tip_sigma_m for row in zip(t, depth, w)]
+    np.testing.assert_array_equal(a, b)
