@@ -53,7 +53,20 @@ class ErrorState(NamedTuple):
     scratch: np.ndarray  # (7, nw + nf): h_f rows (2), h_w rows (2), ph, cw, tip row
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+# Not inlined on purpose (neither are the row helpers below): this loop runs
+# once per trial, and inlining its four row calls and two updates tripled its
+# cold compile time (~4.7 s -> see docs/performance.md) for ~20 ns a sample.
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _ft_rows(b, length_m, clamp_m, kinds, powers, h_fy, h_mx):
+    K.ft_rows(b, length_m, clamp_m, kinds, powers, h_fy, h_mx)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _tip_row(b, length_m, ei_nm2, kinds, powers, out):
+    K.shape_row(length_m, b, length_m, ei_nm2, kinds, powers, out)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _joint_update(p, cm, hf, hw, r, nw, ph, cw):
     """One scalar measurement of noise variance ``r``: filter row ``hf``, world row ``hw``."""
     nf = p.shape[0]
@@ -120,14 +133,14 @@ def error_steps(e, s, st, k0, k1, out_var):
                 cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
             if flags[k, K.F_UPDATE]:
                 b = sf[k, K.S_DEPTH_M]
-                K.ft_rows(b, e.length_m, e.clamp_m, kf, pf, hf_fy, hf_mx)
-                K.ft_rows(b, e.length_m, e.clamp_m, kw, pw, hw_fy, hw_mx)
+                _ft_rows(b, e.length_m, e.clamp_m, kf, pf, hf_fy, hf_mx)
+                _ft_rows(b, e.length_m, e.clamp_m, kw, pw, hw_fy, hw_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
                 _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
         # tip error row c = [g_w; -g_f]
         b = sf[k, K.S_DEPTH_M]
-        K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kw, pw, g)
-        K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kf, pf, cw)
+        _tip_row(b, e.length_m, e.ei_nm2, kw, pw, g)
+        _tip_row(b, e.length_m, e.ei_nm2, kf, pf, cw)
         for j in range(nf):
             g[nw + j] = -cw[j]
         var = 0.0
