@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from needlefuse.model import Needle
 
 from ._atomic import atomic_output
+from ._heapguard import PROBE_TIMEOUT_S, probe_metadata, suspicious_heaps
 from ._types import (
     ExperimentLog,
     ForceTorqueStream,
@@ -44,6 +45,27 @@ _DEPTH_TOL_M = 1e-12
 _RIGIDITY_RTOL = 0.01
 
 _GEOMETRY_ATTRS = ("youngs_modulus_pa", "outer_diameter_m", "inner_diameter_m")
+
+#: Physically sensible needle values (inclusive ranges, SI); see docs/log-format.md.
+NEEDLE_RANGES: dict[str, tuple[float, float]] = {
+    "length_m": (1e-3, 2.0),
+    "clamp_offset_m": (0.0, 1.0),
+    "flexural_rigidity_nm2": (1e-6, 10.0),
+    "youngs_modulus_pa": (1e6, 1e13),
+    "outer_diameter_m": (1e-5, 0.05),
+    "inner_diameter_m": (0.0, 0.05),
+}
+
+#: The most rows a stream may declare (documented in docs/log-format.md).
+MAX_FT_SAMPLES = 10**8
+MAX_US_DETECTIONS = 10**7
+MAX_TIP_SAMPLES = 10**8
+MAX_SHAPE_SNAPSHOTS = 10**6
+MAX_SHAPE_ELEMENTS = 10**8
+#: Chunked datasets above this many elements must have every chunk stored.
+_SPARSE_CHECK_ELEMENTS = 1 << 20
+#: Format versions that a number may spell (a float cannot say 1.10 from 1.1).
+_NUMERIC_VERSIONS = {1.0: "1.0", 1.1: "1.1"}
 
 # ---------------------------------------------------------------------------
 # units
@@ -176,20 +198,38 @@ class _Reader:
     """Validates one open file; ``self.obj`` is the object being read (for
     translating unexpected h5py errors into a :class:`LogFormatError`)."""
 
-    def __init__(self, file: str, h5: h5py.File) -> None:
+    def __init__(self, file: str, h5: h5py.File, file_size: int) -> None:
         self.file = file
         self.h5 = h5
+        self.file_size = file_size
         self.obj = "/"
 
     def fail(self, obj: str, problem: str) -> LogFormatError:
         return LogFormatError(self.file, obj, problem)
 
+    def lookup(self, parent: h5py.Group, name: str, path: str) -> Any:
+        """The object linked as ``name``, or ``None`` if there is no such link.
+
+        A hard link whose object cannot be opened is a corrupt file (not a
+        missing object); a soft or external link that leads nowhere is missing.
+        """
+        self.obj = path
+        key = name.encode("utf-8", "surrogateescape")
+        if not parent.id.links.exists(key):
+            return None
+        hard = parent.id.links.get_info(key).type == h5py.h5l.TYPE_HARD
+        try:
+            return parent[name]
+        except KeyError as exc:
+            if not hard:
+                return None
+            raise self.fail(path, f"unreadable object (corrupt header?): {_one_line(exc)}") from None
+
     # -- objects -----------------------------------------------------------
 
     def group(self, parent: h5py.Group, parent_path: str, name: str, *, required: bool = True):
         path = _join(parent_path, name)
-        self.obj = path
-        item = parent.get(name)
+        item = self.lookup(parent, name, path)
         if item is None:
             if required:
                 raise self.fail(path, "missing required group")
@@ -198,21 +238,22 @@ class _Reader:
             raise self.fail(path, "expected a group, found a dataset")
         return item, path
 
-    def dataset(
+    def meta(
         self,
         parent: h5py.Group,
         parent_path: str,
         name: str,
         ndim: int,
         *,
+        max_rows: int,
         columns: int | None = None,
         required: bool = True,
         expected: str | None = None,
-    ) -> tuple[NDArray | None, str]:
-        """A numeric dataset as float64, with its shape, dtype and unit checked."""
+    ) -> tuple[h5py.Dataset | None, str]:
+        """A numeric dataset, its shape, dtype, unit and storage checked from
+        the metadata alone (nothing of its data is read)."""
         path = _join(parent_path, name)
-        self.obj = path
-        item = parent.get(name)
+        item = self.lookup(parent, name, path)
         if item is None:
             if required:
                 raise self.fail(path, "missing required dataset")
@@ -227,9 +268,46 @@ class _Reader:
             raise self.fail(path, f"expected shape {expected}, got {_shape_str(item.shape)}")
         if item.dtype.kind not in "iuf":
             raise self.fail(path, f"not numeric (dtype {item.dtype})")
+        if item.shape[0] > max_rows:
+            raise self.fail(
+                path, f"declares {item.shape[0]} rows, more than the limit of {max_rows:.0e}"
+            )
         self.check_unit(item, path, name)
-        data = np.asarray(item[()], dtype=np.float64)
-        return data, path
+        self.check_storage(item, path)
+        return item, path
+
+    def check_storage(self, item: h5py.Dataset, path: str) -> None:
+        """Refuse declared data that the file cannot hold (before allocating it)."""
+        size = int(item.size)
+        if size == 0:
+            return
+        plist = item.id.get_create_plist()
+        layout = plist.get_layout()
+        if layout == h5py.h5d.CONTIGUOUS and plist.get_external_count() == 0:
+            offset = item.id.get_offset()
+            nbytes = size * item.dtype.itemsize
+            if offset is not None and offset + nbytes > self.file_size:
+                raise self.fail(
+                    path,
+                    f"declares {nbytes} bytes of data at byte {offset}, beyond the end of the "
+                    f"file ({self.file_size} bytes; truncated or corrupt?)",
+                )
+        elif layout == h5py.h5d.CHUNKED and size > _SPARSE_CHECK_ELEMENTS and item.chunks:
+            expected = 1
+            for n, c in zip(item.shape, item.chunks):
+                expected *= -(-n // c)
+            stored = item.id.get_num_chunks()
+            if stored < expected:
+                raise self.fail(
+                    path,
+                    f"declares shape {_shape_str(item.shape)} but stores only {stored} of "
+                    f"{expected} chunks (sparse or incomplete dataset)",
+                )
+
+    def data(self, item: h5py.Dataset, path: str) -> NDArray:
+        """The data of a dataset checked by :meth:`meta`, as float64."""
+        self.obj = path
+        return np.asarray(item[()], dtype=np.float64)
 
     def check_unit(self, item: h5py.Dataset, path: str, name: str) -> None:
         if "unit" not in item.attrs:
@@ -290,14 +368,13 @@ class _Reader:
                     f"not strictly increasing (index {i}: {_fmt(t[i])} after {_fmt(t[i - 1])})",
                 )
 
-    def time(self, g: h5py.Group, path: str, name: str = "time_s") -> tuple[NDArray, str]:
-        t, tpath = self.dataset(g, path, name, 1)
-        assert t is not None
+    def time(self, item: h5py.Dataset, tpath: str) -> NDArray:
+        t = self.data(item, tpath)
         self.finite(t, tpath)
         self.increasing(t, tpath)
-        return t, tpath
+        return t
 
-    def same_length(self, a: NDArray, path: str, n: int, ref: str = "time_s") -> None:
+    def same_length(self, a: NDArray | h5py.Dataset, path: str, n: int, ref: str = "time_s") -> None:
         if a.shape[0] != n:
             raise self.fail(path, f"length {a.shape[0]} disagrees with {ref} ({n})")
 
@@ -328,11 +405,17 @@ class _Reader:
         text = _decode_str(raw)
         if text is None:
             arr = np.asarray(raw)
-            if arr.size == 1 and arr.dtype.kind in "iuf":
-                value = arr.reshape(()).item()
-                text = str(value)
-            else:
+            if arr.size != 1 or arr.dtype.kind not in "iuf":
                 raise self.fail("/", "attribute 'format_version' is not a string")
+            value = float(arr.reshape(()).item())
+            # liberal on spelling (1, 1.0, 1.1 as numbers), strict on meaning
+            if value not in _NUMERIC_VERSIONS:
+                raise self.fail(
+                    "/",
+                    f"unsupported numeric format_version {_fmt(value)} "
+                    f"(a number may only say 1, 1.0 or 1.1; write other versions as text \"1.x\")",
+                )
+            return _NUMERIC_VERSIONS[value]
         text = text.strip()
         m = re.fullmatch(r"v?(\d+)(?:\.(\d+))?(?:\.\d+)?", text)
         if m is None:
@@ -394,6 +477,20 @@ class _Reader:
                     f"inconsistent rigidity: flexural_rigidity_nm2 = {_fmt(rigidity)} but "
                     f"the tube geometry gives {_fmt(from_geometry)} ({off:.3g} % off, limit 1 %)",
                 )
+        values = {"length_m": length, "clamp_offset_m": offset, "flexural_rigidity_nm2": rigidity}
+        if geometry:
+            values.update(geometry)
+        for name, value in values.items():
+            lo, hi = NEEDLE_RANGES[name]
+            if not lo <= value <= hi:
+                what = "rigidity from the tube geometry" if (
+                    name == "flexural_rigidity_nm2" and name not in g.attrs
+                ) else f"attribute {name!r}"
+                raise self.fail(
+                    path,
+                    f"{what} = {_fmt(value)} is outside the physically sensible range "
+                    f"[{lo:g}, {hi:g}]",
+                )
         needle = Needle(length_m=length, clamp_offset_m=offset, flexural_rigidity_nm2=rigidity)
         return needle, geometry
 
@@ -420,15 +517,19 @@ class _Reader:
 
     def ft(self, trial: h5py.Group, trial_path: str, needle: Needle) -> ForceTorqueStream:
         g, path = self.group(trial, trial_path, "ft")
-        t, tpath = self.dataset(g, path, "time_s", 1)
-        depth, dpath = self.dataset(g, path, "depth_m", 1)
-        wrench, wpath = self.dataset(g, path, "wrench", 2, columns=6)
-        assert t is not None and depth is not None and wrench is not None
-        n = t.shape[0]
+        cap = MAX_FT_SAMPLES
+        t_item, tpath = self.meta(g, path, "time_s", 1, max_rows=cap)
+        d_item, dpath = self.meta(g, path, "depth_m", 1, max_rows=cap)
+        w_item, wpath = self.meta(g, path, "wrench", 2, columns=6, max_rows=cap)
+        assert t_item is not None and d_item is not None and w_item is not None
+        n = t_item.shape[0]
         if n == 0:
             raise self.fail(tpath, "no samples (the ft stream needs at least one)")
-        self.same_length(depth, dpath, n)
-        self.same_length(wrench, wpath, n)
+        self.same_length(d_item, dpath, n)
+        self.same_length(w_item, wpath, n)
+        t = self.data(t_item, tpath)
+        depth = self.data(d_item, dpath)
+        wrench = self.data(w_item, wpath)
         self.finite(t, tpath)
         self.increasing(t, tpath)
         self.finite(depth, dpath)
@@ -454,26 +555,31 @@ class _Reader:
         g, path = self.group(trial, trial_path, "us", required=False)
         if g is None:
             return None
-        t, tpath = self.time(g, path)
-        k = t.shape[0]
-        z, zpath = self.dataset(g, path, "z_m", 1)
-        d, dpath = self.dataset(g, path, "deflection_m", 1)
-        assert z is not None and d is not None
-        self.same_length(z, zpath, k)
-        self.same_length(d, dpath, k)
+        cap = MAX_US_DETECTIONS
+        t_item, tpath = self.meta(g, path, "time_s", 1, max_rows=cap)
+        z_item, zpath = self.meta(g, path, "z_m", 1, max_rows=cap)
+        d_item, dpath = self.meta(g, path, "deflection_m", 1, max_rows=cap)
+        s_item, spath = self.meta(g, path, "sigma_m", 1, max_rows=cap, required=False)
+        a_item, apath = self.meta(g, path, "available_time_s", 1, max_rows=cap, required=False)
+        assert t_item is not None and z_item is not None and d_item is not None
+        k = t_item.shape[0]
+        for item, ipath in ((z_item, zpath), (d_item, dpath), (s_item, spath), (a_item, apath)):
+            if item is not None:
+                self.same_length(item, ipath, k)
+        t = self.time(t_item, tpath)
+        z = self.data(z_item, zpath)
+        d = self.data(d_item, dpath)
         self.finite(z, zpath)
         self.finite(d, dpath)
-        sigma, spath = self.dataset(g, path, "sigma_m", 1, required=False)
+        sigma = None if s_item is None else self.data(s_item, spath)
         if sigma is not None:
-            self.same_length(sigma, spath, k)
             self.finite(sigma, spath)
             if (sigma <= 0).any():
                 i = int(np.flatnonzero(sigma <= 0)[0])
                 raise self.fail(spath, f"value {_fmt(sigma[i])} at index {i} is not > 0")
             sigma = _readonly(sigma)
-        avail, apath = self.dataset(g, path, "available_time_s", 1, required=False)
+        avail = None if a_item is None else self.data(a_item, apath)
         if avail is not None:
-            self.same_length(avail, apath, k)
             self.finite(avail, apath)
             early = avail < t
             if early.any():
@@ -500,24 +606,39 @@ class _Reader:
         tip = None
         tg, tip_path = self.group(g, path, "tip", required=False)
         if tg is not None:
-            t, _ = self.time(tg, tip_path)
-            d, dpath = self.dataset(tg, tip_path, "deflection_m", 1)
-            assert d is not None
-            self.same_length(d, dpath, t.shape[0])
+            cap = MAX_TIP_SAMPLES
+            t_item, tpath = self.meta(tg, tip_path, "time_s", 1, max_rows=cap)
+            d_item, dpath = self.meta(tg, tip_path, "deflection_m", 1, max_rows=cap)
+            assert t_item is not None and d_item is not None
+            self.same_length(d_item, dpath, t_item.shape[0])
+            t = self.time(t_item, tpath)
+            d = self.data(d_item, dpath)
             self.finite(d, dpath)
             tip = TipReference(time_s=_readonly(t), deflection_m=_readonly(d))
         shape = None
         sg, shape_path = self.group(g, path, "shape", required=False)
         if sg is not None:
-            t, _ = self.time(sg, shape_path)
-            z, zpath = self.dataset(sg, shape_path, "z_m", 2, expected="(S, P)")
-            d, dpath = self.dataset(sg, shape_path, "deflection_m", 2, expected="(S, P)")
-            assert z is not None and d is not None
-            self.same_length(z, zpath, t.shape[0])
-            if d.shape != z.shape:
+            cap = MAX_SHAPE_SNAPSHOTS
+            t_item, tpath = self.meta(sg, shape_path, "time_s", 1, max_rows=cap)
+            z_item, zpath = self.meta(sg, shape_path, "z_m", 2, expected="(S, P)", max_rows=cap)
+            d_item, dpath = self.meta(
+                sg, shape_path, "deflection_m", 2, expected="(S, P)", max_rows=cap
+            )
+            assert t_item is not None and z_item is not None and d_item is not None
+            self.same_length(z_item, zpath, t_item.shape[0])
+            if d_item.shape != z_item.shape:
                 raise self.fail(
-                    dpath, f"shape {_shape_str(d.shape)} disagrees with z_m {_shape_str(z.shape)}"
+                    dpath,
+                    f"shape {_shape_str(d_item.shape)} disagrees with z_m {_shape_str(z_item.shape)}",
                 )
+            if z_item.size > MAX_SHAPE_ELEMENTS:
+                raise self.fail(
+                    zpath,
+                    f"declares {z_item.size} values, more than the limit of {MAX_SHAPE_ELEMENTS:.0e}",
+                )
+            t = self.time(t_item, tpath)
+            z = self.data(z_item, zpath)
+            d = self.data(d_item, dpath)
             self.finite(z, zpath, allow_nan=True)
             self.finite(d, dpath, allow_nan=True)
             shape = ShapeReference(time_s=_readonly(t), z_m=_readonly(z), deflection_m=_readonly(d))
@@ -525,7 +646,10 @@ class _Reader:
 
 
 #: Errors from h5py / the OS / numpy conversions that mean "bad file".
-_TRANSLATED = (OSError, KeyError, TypeError, ValueError, RuntimeError, IndexError, EOFError)
+_TRANSLATED = (
+    OSError, KeyError, TypeError, ValueError, RuntimeError, IndexError, EOFError,
+    OverflowError, AttributeError, UnicodeError,
+)
 
 
 def _open_readonly(path: str | os.PathLike) -> h5py.File:
@@ -602,16 +726,32 @@ def read_log(path: str | os.PathLike) -> ExperimentLog:
     except _TRANSLATED as exc:
         raise LogFormatError(file, "", f"cannot read: {_one_line(exc)}") from None
 
+    # HDF5 can spin forever (holding the GIL) on a corrupt global heap: check
+    # the heaps' structure first, and only if that is suspicious, let a child
+    # interpreter try the metadata under a time limit (see _heapguard).
+    try:
+        suspicious = suspicious_heaps(path)
+    except (OSError, ValueError) as exc:
+        raise LogFormatError(file, "", f"cannot read: {_one_line(exc)}") from None
+    if suspicious and not probe_metadata(path):
+        raise LogFormatError(
+            file, "",
+            f"corrupt global heap collection at byte {suspicious[0]}: reading the file's "
+            f"metadata does not terminate (stopped after {PROBE_TIMEOUT_S:g} s)",
+        )
+
     try:
         h5 = _open_readonly(path)
     except _TRANSLATED as exc:
         raise LogFormatError(file, "", _open_problem(exc)) from None
-    reader = _Reader(file, h5)
+    reader = _Reader(file, h5, int(st.st_size))
     try:
         with h5:
             return reader.read()
     except LogFormatError:
         raise
+    except MemoryError:
+        raise LogFormatError(file, reader.obj, "too large to read (out of memory)") from None
     except _TRANSLATED as exc:
         raise LogFormatError(
             file, reader.obj, f"unreadable (truncated or corrupt?): {_one_line(exc)}"
@@ -624,8 +764,16 @@ def read_log(path: str | os.PathLike) -> ExperimentLog:
 
 
 def _write_array(group: h5py.Group, name: str, data: Any, unit: str) -> None:
+    """One float64 dataset; gzip + shuffle + fletcher32 (a checksum: corrupt
+    chunks are detected when read), contiguous when empty (no chunks)."""
     arr = np.ascontiguousarray(data, dtype=np.float64)
-    ds = group.create_dataset(name, data=arr)
+    if arr.size:
+        ds = group.create_dataset(
+            name, data=arr, chunks=True, compression="gzip", compression_opts=4,
+            shuffle=True, fletcher32=True,
+        )
+    else:
+        ds = group.create_dataset(name, data=arr)
     ds.attrs["unit"] = unit
 
 
