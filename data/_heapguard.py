@@ -26,7 +26,7 @@ import sys
 __all__ = ["PROBE_TIMEOUT_S", "probe_metadata", "suspicious_heaps"]
 
 #: Time limit of the metadata probe in a child interpreter (s).
-PROBE_TIMEOUT_S = 8.0
+PROBE_TIMEOUT_S = 5.0
 
 _SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _GCOL = b"GCOL"
