@@ -7,6 +7,7 @@ Imports only the ``model`` layer.  Every rejected log raises
 
 from ._atomic import atomic_output
 from ._logformat import read_log, write_log
+from ._plausibility import plausibility_warnings
 from ._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
 from ._sim_insertion import (
     SIMULATOR_VERSION,
@@ -48,6 +49,7 @@ __all__ = [
     "UltrasoundStream",
     "atomic_output",
     "paper_needle",
+    "plausibility_warnings",
     "read_log",
     "simulate_benchmark",
     "simulate_log",

@@ -273,7 +273,6 @@ class _Reader:
                 path, f"declares {item.shape[0]} rows, more than the limit of {max_rows:.0e}"
             )
         self.check_unit(item, path, name)
-        self.check_storage(item, path)
         return item, path
 
     def check_storage(self, item: h5py.Dataset, path: str) -> None:
@@ -286,6 +285,12 @@ class _Reader:
         if layout == h5py.h5d.CONTIGUOUS and plist.get_external_count() == 0:
             offset = item.id.get_offset()
             nbytes = size * item.dtype.itemsize
+            if offset is None and size > _SPARSE_CHECK_ELEMENTS:
+                raise self.fail(
+                    path,
+                    f"declares shape {_shape_str(item.shape)} but stores no data "
+                    f"(unallocated dataset)",
+                )
             if offset is not None and offset + nbytes > self.file_size:
                 raise self.fail(
                     path,
@@ -307,6 +312,7 @@ class _Reader:
     def data(self, item: h5py.Dataset, path: str) -> NDArray:
         """The data of a dataset checked by :meth:`meta`, as float64."""
         self.obj = path
+        self.check_storage(item, path)
         return np.asarray(item[()], dtype=np.float64)
 
     def check_unit(self, item: h5py.Dataset, path: str, name: str) -> None:
@@ -408,7 +414,10 @@ class _Reader:
             if arr.size != 1 or arr.dtype.kind not in "iuf":
                 raise self.fail("/", "attribute 'format_version' is not a string")
             value = float(arr.reshape(()).item())
-            # liberal on spelling (1, 1.0, 1.1 as numbers), strict on meaning
+            # liberal on spelling (1, 1.0, 1.1 as numbers of any width: float32
+            # 1.1 is 1.10000002), strict on meaning
+            if math.isfinite(value):
+                value = round(value, 6)
             if value not in _NUMERIC_VERSIONS:
                 raise self.fail(
                     "/",
@@ -424,22 +433,37 @@ class _Reader:
             raise self.fail("/", f"unsupported format_version {text!r} (major version must be 1)")
         return text
 
+    def in_range(self, path: str, name: str, value: float, *, derived: bool = False) -> None:
+        """Refuse a needle value outside :data:`NEEDLE_RANGES` (physically absurd)."""
+        lo, hi = NEEDLE_RANGES[name]
+        if not lo <= value <= hi:
+            what = "the rigidity from the tube geometry" if derived else f"attribute {name!r}"
+            raise self.fail(
+                path,
+                f"{what} = {_fmt(value)} is outside the physically sensible range "
+                f"[{lo:g}, {hi:g}] ({name})",
+            )
+
     def needle(self, root: h5py.File) -> tuple[Needle, dict[str, float] | None]:
         g, path = self.group(root, "/", "needle")
         length = self.num_attr(g, path, "length_m")
         assert length is not None
         if length <= 0:
             raise self.fail(path, f"attribute 'length_m' must be > 0, got {_fmt(length)}")
+        self.in_range(path, "length_m", length)
         offset = self.num_attr(g, path, "clamp_offset_m")
         assert offset is not None
         if offset < 0:
             raise self.fail(path, f"attribute 'clamp_offset_m' must be >= 0, got {_fmt(offset)}")
+        self.in_range(path, "clamp_offset_m", offset)
 
         rigidity = self.num_attr(g, path, "flexural_rigidity_nm2", required=False)
         if rigidity is not None and rigidity <= 0:
             raise self.fail(
                 path, f"attribute 'flexural_rigidity_nm2' must be > 0, got {_fmt(rigidity)}"
             )
+        if rigidity is not None:
+            self.in_range(path, "flexural_rigidity_nm2", rigidity)
         present = [a for a in _GEOMETRY_ATTRS if a in g.attrs]
         geometry: dict[str, float] | None = None
         if rigidity is None and not present:
@@ -467,6 +491,8 @@ class _Reader:
                     f"attribute 'inner_diameter_m' ({_fmt(idm)}) must be smaller than "
                     f"'outer_diameter_m' ({_fmt(od)})",
                 )
+            for name in _GEOMETRY_ATTRS:
+                self.in_range(path, name, geometry[name])
             from_geometry = Needle.tube_rigidity(od, idm, e)
             if rigidity is None:
                 rigidity = from_geometry
@@ -477,20 +503,7 @@ class _Reader:
                     f"inconsistent rigidity: flexural_rigidity_nm2 = {_fmt(rigidity)} but "
                     f"the tube geometry gives {_fmt(from_geometry)} ({off:.3g} % off, limit 1 %)",
                 )
-        values = {"length_m": length, "clamp_offset_m": offset, "flexural_rigidity_nm2": rigidity}
-        if geometry:
-            values.update(geometry)
-        for name, value in values.items():
-            lo, hi = NEEDLE_RANGES[name]
-            if not lo <= value <= hi:
-                what = "rigidity from the tube geometry" if (
-                    name == "flexural_rigidity_nm2" and name not in g.attrs
-                ) else f"attribute {name!r}"
-                raise self.fail(
-                    path,
-                    f"{what} = {_fmt(value)} is outside the physically sensible range "
-                    f"[{lo:g}, {hi:g}]",
-                )
+        self.in_range(path, "flexural_rigidity_nm2", rigidity, derived=True)
         needle = Needle(length_m=length, clamp_offset_m=offset, flexural_rigidity_nm2=rigidity)
         return needle, geometry
 
