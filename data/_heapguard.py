@@ -29,7 +29,8 @@ __all__ = ["PROBE_TIMEOUT_S", "probe_metadata", "suspicious_heaps"]
 PROBE_TIMEOUT_S = 5.0
 
 _SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_GCOL = b"GCOL"
+#: A collection header: signature, version 1, three reserved zero bytes.
+_GCOL = b"GCOL\x01\x00\x00\x00"
 
 
 def _sizeof_lengths(buf: mmap.mmap | bytes) -> int:
@@ -92,7 +93,7 @@ def suspicious_heaps(path: str | os.PathLike) -> list[int]:
             i = buf.find(_GCOL)
             while i >= 0:
                 hdr = buf[i: i + 8 + sl]
-                if len(hdr) == 8 + sl and hdr[4] == 1 and hdr[5:8] == b"\0\0\0":
+                if len(hdr) == 8 + sl:
                     csize = int.from_bytes(hdr[8:], "little")
                     if 8 + sl <= csize <= size - i and not _walk_ok(buf, i, csize, sl):
                         bad.append(i)
