@@ -4,7 +4,7 @@ Imports only the ``model`` layer.
 """
 
 from ._config import VARIANT_CONFIGS, FilterConfig
-from ._filter import filter_insertion, load_model_of, measure_ft_noise
+from ._filter import FilterRun, filter_insertion, ft_counts, load_model_of, measure_ft_noise, run_filter
 from ._online import Estimate, OnlineEstimator
 
 __all__ = [
@@ -12,7 +12,10 @@ __all__ = [
     "OnlineEstimator",
     "VARIANT_CONFIGS",
     "FilterConfig",
+    "FilterRun",
     "filter_insertion",
+    "ft_counts",
+    "run_filter",
     "load_model_of",
     "measure_ft_noise",
 ]

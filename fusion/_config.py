@@ -8,7 +8,15 @@ import numpy as np
 
 from needlefuse.model import MIN_DEPTH_M, ParameterError
 
-__all__ = ["FilterConfig", "VARIANT_CONFIGS"]
+__all__ = ["FilterConfig", "VARIANT_CONFIGS", "FT_GATE_CHI2", "MAX_GATE_RUN_S"]
+
+#: Default F/T innovation gate (NIS, chi-square 1 dof): a 10-sigma innovation.
+FT_GATE_CHI2 = 100.0
+
+#: Upper bound of ``ft_gate_max_run_s``.  The gate's look-back must stay
+#: inside the samples an online buffer keeps before any replayed step
+#: (0.5 s margin, ``fusion/_online.py``), so that online and batch decide alike.
+MAX_GATE_RUN_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -71,8 +79,36 @@ class FilterConfig:
     gate_chi2 : float
         Innovation gate: a detection with normalised innovation squared above
         this is rejected (10.83 = chi-square 1 dof at 99.9 %).  0 disables.
+    ft_gate_chi2 : float
+        Force/torque innovation gate: a sample whose normalised innovation
+        squared (NIS) on Fy or on Mx, against the prediction, exceeds this is
+        not used (the prediction still happens) and is counted as rejected.
+        A sensor glitch (EMI, a saturated sample) must not poison the state
+        and, through it, the detection gate.  100 is a 10-sigma innovation:
+        Gaussian noise exceeds it once in ~6e22 samples, and the largest NIS
+        on the project's clean simulated and committed logs is ~22
+        (docs/fusion.md); a 10 mN spike on a 7 mN-noise sensor is already
+        beyond it.  0 disables.
+    ft_gate_max_run_s : float
+        A glitch is short: when every sample of this long a window was beyond
+        the gate, the change is taken as real (a puncture, a model error) and
+        the gate opens (samples used) until one passes it again, so that the
+        gate can never lock the filter out.  At most ``MAX_GATE_RUN_S``.
+    ft_max_fy_n, ft_max_mx_nm : float
+        Physical plausibility bound on |Fy| (N) and |Mx| (N·m): a sample
+        beyond either is never used, even through an open gate (a saturated
+        or corrupt reading, e.g. 1.7e308).  50 N and 10 N·m are ~30x the
+        lateral load that already bends an 18G needle's tip by its own
+        length (1.7 N as a cantilever, ~0.4 N·m about the sensor) and above
+        the lateral range of the small 6-axis sensors used for insertion.
     history_s : float
         How late a detection may arrive and still be replayed.
+    us_future_horizon_s : float
+        How far after the newest force/torque sample a detection may be
+        stamped (s).  A detection further ahead is a wrong clock (an epoch
+        time by mistake): ``OnlineEstimator.add_us`` raises ``DataError``,
+        ``filter_insertion`` ignores it.  Detections are at most a frame
+        ahead of the F/T stream in practice (milliseconds).
     min_depth_m : float
         Below this depth force/torque samples do not update the loads (the
         base map is near singular); the state holds its prior.
@@ -106,7 +142,12 @@ class FilterConfig:
     us_sigma_m: float = 0.2e-3
     us_model_sigma_m: float = 0.05e-3
     gate_chi2: float = 10.83
+    ft_gate_chi2: float = FT_GATE_CHI2
+    ft_gate_max_run_s: float = 0.05
+    ft_max_fy_n: float = 50.0
+    ft_max_mx_nm: float = 10.0
     history_s: float = 2.0
+    us_future_horizon_s: float = 1.0
     min_depth_m: float = MIN_DEPTH_M
     sigma_includes_tip_load: bool = False
     sigma_includes_bias: bool = False
@@ -129,11 +170,20 @@ class FilterConfig:
         for name in (
             "rw_q_n_per_m_per_sqrt_m", "rw_tip_n_per_sqrt_m", "rw_time_fraction",
             "rw_bias_fy_n_per_sqrt_s", "rw_bias_mx_nm_per_sqrt_s", "us_model_sigma_m",
-            "gate_chi2", "history_s", "min_depth_m",
+            "gate_chi2", "history_s", "min_depth_m", "ft_gate_chi2", "ft_gate_max_run_s",
+            "us_future_horizon_s",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        for name in ("ft_max_fy_n", "ft_max_mx_nm"):
+            v = getattr(self, name)
+            if not (v > 0):  # inf allowed: no bound
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if self.ft_gate_max_run_s > MAX_GATE_RUN_S:
+            raise ValueError(
+                f"ft_gate_max_run_s must be <= {MAX_GATE_RUN_S} s, got {self.ft_gate_max_run_s!r}"
+            )
         if self.noise_window < 0 or (0 < self.noise_window < 16):
             raise ValueError(f"noise_window must be 0 or >= 16, got {self.noise_window!r}")
         if not (np.isfinite(self.ft_noise_inflation) and self.ft_noise_inflation >= 1.0):

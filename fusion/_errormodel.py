@@ -45,6 +45,8 @@ class ErrorModel(NamedTuple):
     cols_w: np.ndarray  # (2, nw) int64: the world model's columns
     qdiag_f: np.ndarray  # (2, nf): the filter's process noise per metre, per second
     qdiag_w: np.ndarray  # (2, nw): the world's
+    p0_f: np.ndarray  # (nf, nf): the filter's prior covariance (restart)
+    c0: np.ndarray  # (nw + nf, nw + nf): the joint covariance at the start (restart)
 
 
 class ErrorState(NamedTuple):
@@ -118,12 +120,23 @@ def error_steps(e, s, st, k0, k1, out_var):
                 p[i, i] += e.qdiag_f[0, i] * dsp + e.qdiag_f[1, i] * tsp
             for i in range(nw):
                 cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
-            if flags[k, K.F_UPDATE]:
+            # a sample the filter's gate rejected was not used: neither is it here
+            if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
                 b = sf[k, K.S_DEPTH_M]
                 K.ft_rows(b, e.length_m, e.clamp_m, kf, pf, hf_fy, hf_mx)
                 K.ft_rows(b, e.length_m, e.clamp_m, kw, pw, hw_fy, hw_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
                 _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
+            if flags[k, K.F_RESET]:
+                # the filter restarted from its prior: so does its error, as at the
+                # start of an insertion (a world that broke the filter's numbers,
+                # e.g. after a 1e300 s gap, has no finite error to carry either)
+                for i in range(nf):
+                    for j in range(nf):
+                        p[i, j] = e.p0_f[i, j]
+                for i in range(nw + nf):
+                    for j in range(nw + nf):
+                        cm[i, j] = e.c0[i, j]
         # tip error row c = [g_w; -g_f]
         b = sf[k, K.S_DEPTH_M]
         K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kw, pw, g)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import norm
@@ -20,7 +22,7 @@ from . import _errormodel as E
 from . import _kernels as K
 from ._config import FilterConfig
 
-__all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
+__all__ = ["FilterRun", "filter_insertion", "ft_counts", "load_model_of", "measure_ft_noise", "run_filter"]
 
 #: ``scipy.stats.median_abs_deviation(d, scale="normal")`` is ``MAD / this``
 #: (the normal distribution's MAD per unit sigma).  The online estimator
@@ -30,6 +32,85 @@ __all__ = ["filter_insertion", "measure_ft_noise", "load_model_of"]
 _NORMAL_MAD = float(norm.ppf(0.75))
 
 
+
+
+#: Keys of the force/torque counts (``ft_counts``, ``FilterRun.ft_summary``,
+#: ``OnlineEstimator.ft_summary``); every sample is in exactly one of them.
+FT_COUNT_KEYS = ("used", "rejected", "implausible", "shallow", "nonfinite", "reset")
+
+
+def ft_counts(flags: NDArray) -> dict[str, int]:
+    """What happened to each force/torque sample, counted from ``Samples.flags`` rows.
+
+    ``used``: updated the state (also through an open gate); ``rejected``: beyond
+    the innovation gate; ``implausible``: beyond the physical bound;
+    ``shallow``: below ``min_depth_m`` (prediction only); ``nonfinite``: a
+    non-finite wrench (skipped); ``reset``: the state stopped being finite
+    and restarted from the prior.  A sample is counted once, in that order
+    of precedence from the last: a reset sample is only ``reset``.
+    """
+    f = np.asarray(flags, dtype=bool)
+    reset = f[:, K.F_RESET]
+    valid = f[:, K.F_VALID] & ~reset
+    rejected = valid & f[:, K.F_REJECTED]
+    implausible = valid & f[:, K.F_IMPLAUSIBLE]
+    used = valid & f[:, K.F_UPDATE] & ~rejected
+    shallow = valid & ~f[:, K.F_UPDATE] & ~implausible
+    return {
+        "used": int(used.sum()),
+        "rejected": int(rejected.sum()),
+        "implausible": int(implausible.sum()),
+        "shallow": int(shallow.sum()),
+        "nonfinite": int((~f[:, K.F_VALID]).sum()),
+        "reset": int(reset.sum()),
+    }
+
+
+def new_counts() -> NDArray:
+    """The kernels' ``Dets.count`` at the start: nothing pending, no F/T update yet."""
+    cnt = np.zeros(K.N_COUNTS, dtype=np.int64)
+    cnt[K.CNT_FIRST_UPDATE] = -1
+    return cnt
+
+
+@dataclass(frozen=True, eq=False)
+class FilterRun:
+    """A batch run of the filter (:func:`run_filter`): the estimate and what the
+    protections did.
+
+    Attributes
+    ----------
+    estimate : TrialEstimate
+        What :func:`filter_insertion` returns.
+    ft_rejected : (N,) bool
+        Samples the force/torque innovation gate rejected (not used; the
+        prediction still happened).
+    ft_implausible : (N,) bool
+        Samples beyond the plausibility bound ``ft_max_fy_n`` / ``ft_max_mx_nm``.
+    reset : (N,) bool
+        Samples at which the state stopped being finite and restarted from
+        the prior; their estimate is NaN.
+    ft_nis : (N,) float
+        The larger of the Fy and Mx normalised innovations squared of each
+        updating sample (NaN where none was computed).
+    counts : dict
+        :func:`ft_counts` of the run.
+    us_held : (K,) bool
+        Detections (input order) still held at the end because no F/T sample
+        ever updated the state (they were not fused).
+    """
+
+    estimate: TrialEstimate
+    ft_rejected: NDArray
+    ft_implausible: NDArray
+    reset: NDArray
+    ft_nis: NDArray
+    counts: dict
+    us_held: NDArray
+
+    def ft_summary(self) -> dict[str, int]:
+        """Force/torque samples per outcome (keys ``FT_COUNT_KEYS``), as online."""
+        return dict(self.counts)
 
 
 def f64(a: ArrayLike) -> NDArray:
@@ -68,6 +149,8 @@ def consts_of(needle: Needle, config: FilterConfig) -> K.Consts:
         p0=f64(p0),
         gate_chi2=float(config.gate_chi2),
         history_s=float(config.history_s),
+        ft_gate_chi2=float(config.ft_gate_chi2),
+        ft_gate_max_run_s=float(config.ft_gate_max_run_s),
     )
 
 
@@ -78,12 +161,13 @@ def error_model_of(needle: Needle, config: FilterConfig) -> tuple[E.ErrorModel, 
     cf = consts_of(needle, config)
     cw = consts_of(needle, config.world())
     nf, nw = cf.x0.size, cw.x0.size
+    joint = np.zeros((nw + nf, nw + nf))
+    joint[:nw, :nw] = cw.p0  # the estimate starts at the prior mean: no spread of its own
     em = E.ErrorModel(
         length_m=cf.length_m, ei_nm2=cf.ei_nm2, clamp_m=cf.clamp_m,
         cols_f=cf.cols, cols_w=cw.cols, qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
+        p0_f=cf.p0.copy(), c0=joint.copy(),
     )
-    joint = np.zeros((nw + nf, nw + nf))
-    joint[:nw, :nw] = cw.p0  # the estimate starts at the prior mean: no spread of its own
     st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((7, nw + nf)))
     return em, st
 
@@ -135,9 +219,12 @@ def _ft_samples(t: NDArray, b: NDArray, w: NDArray, config: FilterConfig) -> K.S
         rf, rm = measure_ft_noise(fy[first], mx[first], config)
         sf[vi[w_n:], K.S_R_FY] = rf
         sf[vi[w_n:], K.S_R_MX] = rm
-    flags = np.zeros((t.size, 2), dtype=np.bool_)
+    flags = np.zeros((t.size, K.N_F_FIELDS), dtype=np.bool_)
+    deep = valid & (b >= config.min_depth_m)
+    implausible = deep & ~((np.abs(fy) <= config.ft_max_fy_n) & (np.abs(mx) <= config.ft_max_mx_nm))
     flags[:, K.F_VALID] = valid
-    flags[:, K.F_UPDATE] = valid & (b >= config.min_depth_m)
+    flags[:, K.F_UPDATE] = deep & ~implausible
+    flags[:, K.F_IMPLAUSIBLE] = implausible
     return K.Samples(sf, flags)
 
 
@@ -246,6 +333,39 @@ def filter_insertion(
     >>> res.tip_m.shape, bool(res.tip_sigma_m[-1] < res.tip_sigma_m[0])
     ((1000,), True)
     """
+    return run_filter(needle, ft, us, config=config, smooth=smooth).estimate
+
+
+def run_filter(
+    needle: Needle,
+    ft: ForceTorqueStream,
+    us: UltrasoundStream | None = None,
+    *,
+    config: FilterConfig | None = None,
+    smooth: bool = False,
+) -> FilterRun:
+    """:func:`filter_insertion` with what the protections did per sample.
+
+    Same arguments and the same estimate (``.estimate``); the rest of the
+    :class:`FilterRun` says which force/torque samples the innovation gate
+    rejected, which were implausible, where the state was restarted, and
+    which detections are still held.  ``run.ft_summary()`` gives the counts
+    that :meth:`OnlineEstimator.ft_summary` gives online.
+
+    Parameters
+    ----------
+    needle, ft, us, config, smooth
+        As for :func:`filter_insertion`.
+
+    Returns
+    -------
+    FilterRun
+
+    Raises
+    ------
+    DataError
+        As :func:`filter_insertion`.
+    """
     cfg = config or FilterConfig()
     if smooth and cfg.has_error_model:
         raise ParameterError(
@@ -266,7 +386,16 @@ def filter_insertion(
             ua = ut  # offline: every detection at its acquisition time
     else:
         ut = uz = uy = us_sig = ua = np.zeros(0)
-    usable = (uz >= 0) & (uz <= needle.length_m) & np.isfinite(uy) & np.isfinite(ut)
+    usable = (
+        (uz >= 0) & (uz <= needle.length_m) & np.isfinite(uy) & np.isfinite(ut)
+        # a non-finite or non-positive sigma would make the update itself NaN
+        & np.isfinite(us_sig) & (us_sig > 0)
+    )
+    # a detection stamped more than the horizon after the newest F/T sample
+    # when it arrives has a wrong clock: ignored (the online API raises)
+    arrive = np.searchsorted(t, ua, side="left")
+    newest = t[np.maximum(arrive - 1, 0)] if t.size else np.zeros(ua.shape)
+    usable &= ~((arrive > 0) & (ut > newest + cfg.us_future_horizon_s))
     idx = np.flatnonzero(usable)
     order = idx[np.argsort(ut[idx], kind="stable")]
     det_t = f64(ut[order])
@@ -288,7 +417,7 @@ def filter_insertion(
     slot_ranges = np.zeros((n_samples + 1, 2), dtype=np.int64)
     slot_ranges[:, 0] = np.searchsorted(det_slot, slots, side="left")
     slot_ranges[:, 1] = np.searchsorted(det_slot, slots, side="right")
-    dets = K.Dets(df, di, slot_ranges, np.zeros(2, dtype=np.int64))
+    dets = K.Dets(df, di, slot_ranges, new_counts())
     work = work_of(consts, n_samples)
     out = K.Out(
         x=np.empty((n_samples, n)),
@@ -298,11 +427,18 @@ def filter_insertion(
     )
     K.run_trial(consts, samples, dets, work, out)
     out_x, out_tip, out_var = out.x, out.tip[:, 0], out.tip[:, 1]
+    flags = samples.flags
+    reset = flags[:, K.F_RESET]
     if smooth:
         qd = consts.qdiag
         dspan, tspan = samples.f[:, K.S_DSPAN_M], samples.f[:, K.S_TSPAN_S]
         qs = qd[0][None, :] * dspan[:, None] + qd[1][None, :] * tspan[:, None]
-        out_x, out_p = K.rts_identity(out_x, out.p, qs)
+        # a restart from the prior cuts the chain: each stretch is smoothed alone
+        cuts = [0, *np.flatnonzero(reset).tolist(), n_samples]
+        for a, z in zip(cuts[:-1], cuts[1:]):
+            if z > a:
+                out_x[a:z], out.p[a:z] = K.rts_identity(out_x[a:z], out.p[a:z], qs[a:z])
+        out_p = out.p
         g = load_model_of(cfg).tip_map(needle, b)
         nl = g.shape[1]
         out_tip = np.einsum("nk,nk->n", g, out_x[:, :nl])
@@ -315,7 +451,8 @@ def filter_insertion(
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)
         E.error_steps(err[0], samples, err[1], 0, n_samples, out_var)
-    valid = samples.flags[:, K.F_VALID]
+    # a sample whose state was restarted has no estimate (like a dropped row)
+    valid = flags[:, K.F_VALID] & ~reset
     tip = np.where(valid, out_tip, np.nan)
     sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0)), np.nan)
     used = np.zeros(ut.size, dtype=bool)
@@ -326,7 +463,7 @@ def filter_insertion(
     used[order] = ok
     nis[order] = det_nis
     model = load_model_of(cfg)
-    return TrialEstimate(
+    estimate = TrialEstimate(
         tip_m=tip,
         params=out_x[:, : model.n_params],
         load_model=model,
@@ -338,4 +475,15 @@ def filter_insertion(
         state_names=cfg.state_names(),
         us_used=used,
         us_nis=nis,
+    )
+    held = np.zeros(ut.size, dtype=bool)
+    held[order] = di[:, K.I_STATE] == K.DET_HELD
+    return FilterRun(
+        estimate=estimate,
+        ft_rejected=flags[:, K.F_REJECTED].copy(),
+        ft_implausible=flags[:, K.F_IMPLAUSIBLE] & ~reset,
+        reset=reset.copy(),
+        ft_nis=samples.f[:, K.S_FT_NIS].copy(),
+        counts=ft_counts(flags),
+        us_held=held,
     )

@@ -60,6 +60,10 @@ DET_NOT_ARRIVED = 0  #: known to the caller, not yet available to the filter
 DET_PENDING = 1  #: arrived, acquired after the newest sample: waits for the next one
 DET_ATTACHED = 2  #: attached to a step (and applied, unless the gate rejected it)
 DET_DROPPED = 3  #: arrived more than ``history_s`` after its acquisition
+#: acquired before the state had any force/torque data (before the first
+#: accepted F/T update): gating it against the bare prior would let an outlier
+#: in, so it waits and is applied right after that first update
+DET_HELD = 4
 
 #: Column kinds of the state layout (``Consts.col_kind``).
 COL_POLY = 0  #: distributed load of power ``col_power`` (N/m), eq. 3
@@ -70,18 +74,30 @@ COL_BIAS_MX = 3  #: Mx sensor bias (N·m)
 #: ``Dets.count`` entries.
 CNT_PENDING = 0  #: detections in state DET_PENDING
 CNT_TRIMMED = 1  #: samples dropped from the front of an online buffer (0 in batch)
+CNT_FIRST_UPDATE = 2  #: step of the first accepted F/T update (buffer index), -1 before it
+CNT_HELD = 3  #: detections in state DET_HELD
+N_COUNTS = 4
 
 #: ``Dets.slot`` of a pending detection online (its step is not known yet).
 SLOT_UNKNOWN = np.iinfo(np.int64).max
+#: What :func:`_attach` returns for a held detection (no step yet).
+STEP_HELD = -2
 
 # Columns of the packed per-sample and per-detection arrays.  Each group holds
 # a few 2-D arrays rather than one array per field on purpose: numba passes
 # every array as ~7 machine words and reference-counts it at every call, so
 # with one array per field a kernel that does nothing took 1.1 s to compile
 # (0.07 s with one array) and 10 µs to call from Python.
-S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX = range(8)
-N_S_FIELDS = 8
-F_VALID, F_UPDATE = range(2)  # Samples.flags: finite wrench; valid and deep enough to update
+S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX, S_FT_NIS = range(9)
+N_S_FIELDS = 9
+# Samples.flags.  Inputs (set at the boundary): F_VALID finite wrench;
+# F_UPDATE valid, deep enough and physically plausible; F_IMPLAUSIBLE valid and
+# deep enough but beyond FilterConfig.ft_max_*.  Written by _steps (outputs,
+# rewritten on every replay): F_REJECTED the F/T innovation gate rejected the
+# sample; F_GATE_OPEN used although beyond the gate (a persistent change, not a
+# glitch); F_RESET the state stopped being finite and restarted from the prior.
+F_VALID, F_UPDATE, F_IMPLAUSIBLE, F_REJECTED, F_GATE_OPEN, F_RESET = range(6)
+N_F_FIELDS = 6
 D_TIME_S, D_Z_M, D_Y_M, D_R_M2, D_NIS, D_DEPTH_M = range(6)
 N_D_FIELDS = 6
 I_SLOT, I_STATE, I_AVAIL_STEP, I_BY_AVAIL = range(4)
@@ -98,11 +114,13 @@ class Consts(NamedTuple):
     p0: np.ndarray  # (n, n) prior covariance
     gate_chi2: float
     history_s: float
+    ft_gate_chi2: float  # F/T innovation gate (NIS per channel); 0 disables
+    ft_gate_max_run_s: float  # a rejected run longer than this opens the gate
 
 
 class Samples(NamedTuple):
     f: np.ndarray  # (N, N_S_FIELDS) float64: columns S_*
-    flags: np.ndarray  # (N, 2) bool: columns F_*
+    flags: np.ndarray  # (N, N_F_FIELDS) bool: columns F_*
 
 
 class Dets(NamedTuple):
@@ -111,7 +129,7 @@ class Dets(NamedTuple):
     #                I_AVAIL_STEP (first sample index at which it is available; batch),
     #                I_BY_AVAIL (row j: the j-th detection by availability; batch)
     slots: np.ndarray  # (N + 1, 2) int64: detections of slot s are rows slots[s, 0]:slots[s, 1]
-    count: np.ndarray  # (2,) int64: CNT_*
+    count: np.ndarray  # (N_COUNTS,) int64: CNT_*
 
 
 class Work(NamedTuple):
@@ -279,6 +297,75 @@ def _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p):
     out_tip[k, 1] = var
 
 
+# -- force/torque protections --------------------------------------------------------
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def innovation_nis(x, p, h, z, r):
+    """Normalised innovation squared of ``z = h @ x + v``, ``v ~ N(0, r)``, without updating."""
+    n = x.shape[0]
+    innov = z
+    s = r
+    for i in range(n):
+        innov -= h[i] * x[i]
+        acc = 0.0
+        for j in range(n):
+            acc += p[i, j] * h[j]
+        s += h[i] * acc
+    return innov * innov / s
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _gate_opens(sf, flags, k, max_run_s):
+    """Whether sample k, beyond the F/T gate, is used anyway: a persistent change.
+
+    A glitch is short; an innovation that stays beyond the gate for longer
+    than ``max_run_s`` is a real change of the loads (or a model error) that
+    a gate must not lock out forever.  The gate opens when the previous valid
+    sample was used through an open gate, or when every valid sample of the
+    last ``max_run_s`` was rejected.  The walk back stops at the window's
+    edge, so it costs at most the samples of ``max_run_s``, and only on a
+    rejected sample.
+    """
+    t_k = sf[k, S_TIME_S]
+    j = k - 1
+    while j >= 0:
+        if flags[j, F_VALID]:
+            if flags[j, F_GATE_OPEN]:
+                return True
+            if not flags[j, F_REJECTED]:
+                return False  # an accepted sample inside the window: a short run
+            if t_k - sf[j, S_TIME_S] > max_run_s:
+                return True  # rejected for longer than the window
+        elif t_k - sf[j, S_TIME_S] > max_run_s:
+            return False  # only dropped rows back to the window's edge
+        j -= 1
+    return False
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _restart_if_not_finite(x, p, x0, p0):
+    """Restart from the prior (True) when the state stopped being finite.
+
+    Finite inputs can still overflow (a time gap of 1e300 s makes the
+    covariance infinite, then NaN); a non-finite state would stay so forever.
+    One sum catches every entry: a NaN or an infinity makes it non-finite.
+    """
+    n = x.shape[0]
+    acc = 0.0
+    for i in range(n):
+        acc += x[i]
+        for j in range(n):
+            acc += p[i, j]
+    if np.isfinite(acc):
+        return False
+    for i in range(n):
+        x[i] = x0[i]
+        for j in range(n):
+            p[i, j] = p0[i, j]
+    return True
+
+
 # -- force/torque steps and detection slots -------------------------------------------
 
 
@@ -305,9 +392,15 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
     kinds, powers, qd = c.cols[0], c.cols[1], c.qdiag
     sf, flags = s.f, s.flags
     out_x, out_tip, out_p, store_p = o.x, o.tip, o.p, o.store_p
-    slots = d.slots
+    slots, cnt = d.slots, d.count
+    gate, max_run, x0, p0 = c.ft_gate_chi2, c.ft_gate_max_run_s, c.x0, c.p0
     n = x.shape[0]
     for k in range(k0, k1):
+        # this step's verdicts: outputs, rewritten when a replay redoes the step
+        flags[k, F_REJECTED] = False
+        flags[k, F_GATE_OPEN] = False
+        flags[k, F_RESET] = False
+        sf[k, S_FT_NIS] = np.nan
         if flags[k, F_VALID]:
             dsp = sf[k, S_DSPAN_M]
             tsp = sf[k, S_TSPAN_S]
@@ -315,8 +408,30 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                 p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if flags[k, F_UPDATE]:
                 ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
-                scalar_update(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY], 0.0, ph)
-                scalar_update(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX], 0.0, ph)
+                # the gate: each channel's NIS against the prediction (both before
+                # either update, so that one glitching channel cannot move the
+                # state that judges the other); the larger decides
+                nis = innovation_nis(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY])
+                nis_mx = innovation_nis(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX])
+                if nis_mx > nis:
+                    nis = nis_mx
+                sf[k, S_FT_NIS] = nis
+                use = True
+                if gate > 0.0 and nis > gate:
+                    use = _gate_opens(sf, flags, k, max_run)
+                    flags[k, F_GATE_OPEN] = use
+                    flags[k, F_REJECTED] = not use
+                if use:
+                    scalar_update(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY], 0.0, ph)
+                    scalar_update(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX], 0.0, ph)
+                    if cnt[CNT_FIRST_UPDATE] < 0:
+                        cnt[CNT_FIRST_UPDATE] = k
+                        if cnt[CNT_HELD] > 0:
+                            _release_held(c, s, d, k)
+            if _restart_if_not_finite(x, p, x0, p0):
+                flags[k, F_RESET] = True
+                flags[k, F_REJECTED] = False
+                flags[k, F_GATE_OPEN] = False
         for i in range(n):
             pre_x[k, i] = x[i]
             for j in range(n):
@@ -358,7 +473,13 @@ def _apply_slot(c, d, w, slot):
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _attach(s, d, j, step, n_known):
     """Attach detection j to ``step``: depth at acquisition by linear
-    interpolation between samples ``step`` and ``step + 1`` (if known)."""
+    interpolation between samples ``step`` and ``step + 1`` (if known).
+
+    A detection acquired before the first accepted F/T update is applied
+    right after it (its depth stays that of its acquisition); before that
+    update it is held (``DET_HELD``).  Returns the step it was attached to,
+    or ``STEP_HELD``.
+    """
     t_acq = d.f[j, D_TIME_S]
     sf = s.f
     if step < 0:
@@ -371,8 +492,23 @@ def _attach(s, d, j, step, n_known):
     else:
         depth = sf[step, S_DEPTH_M]
     d.f[j, D_DEPTH_M] = depth
+    first = d.count[CNT_FIRST_UPDATE]
+    if first < 0:
+        # no F/T data yet: held until the first accepted F/T update
+        d.i[j, I_STATE] = DET_HELD
+        d.i[j, I_SLOT] = SLOT_UNKNOWN
+        d.count[CNT_HELD] += 1
+        return np.int64(STEP_HELD)
+    if step < first:
+        step = first  # acquired before any F/T data: applied after the first update
+    _slot_in(d, j, step + 1)
+    return step
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _slot_in(d, j, slot):
+    """Attach detection j to ``slot`` (applied after step ``slot - 1``)."""
     d.i[j, I_STATE] = DET_ATTACHED
-    slot = step + 1
     d.i[j, I_SLOT] = slot
     # keep the slot's range covering j (a no-op in batch, where slots are laid out up front)
     sl = d.slots
@@ -384,6 +520,25 @@ def _attach(s, d, j, step, n_known):
             sl[slot, 0] = j
         if j + 1 > sl[slot, 1]:
             sl[slot, 1] = j + 1
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _release_held(c, s, d, k):
+    """The first accepted F/T update was step k: attach the held detections to it.
+
+    Those acquired more than ``history_s`` before it are dropped, as a late
+    arrival would be.  Runs once per trial (held rows are scanned once).
+    """
+    di, df = d.i, d.f
+    t_k = s.f[k, S_TIME_S]
+    for j in range(df.shape[0]):
+        if di[j, I_STATE] == DET_HELD:
+            d.count[CNT_HELD] -= 1
+            if t_k - df[j, D_TIME_S] > c.history_s:
+                di[j, I_STATE] = DET_DROPPED
+                di[j, I_SLOT] = k + 1  # leaves an online buffer with its step
+            else:
+                _slot_in(d, j, k + 1)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -443,7 +598,9 @@ def on_arrival(c, s, d, w, o, j, k):
         # before the oldest kept sample of an online buffer: nothing to replay from
         d.i[j, I_STATE] = DET_DROPPED
         return DET_DROPPED
-    _attach(s, d, j, step, k)
+    step = _attach(s, d, j, step, k)
+    if step == STEP_HELD:
+        return DET_HELD
     _recompute(c, s, d, w, o, step, k)
     return DET_ATTACHED
 
@@ -454,24 +611,42 @@ def on_sample(c, s, d, w, o, k):
     n_det = d.f.shape[0]
     t_k = s.f[k, S_TIME_S]
     di, df = d.i, d.f
+    # Every pending detection was acquired after sample k-1 (that is why it
+    # waits), and the rows are sorted by acquisition time: only rows from the
+    # first one after t_{k-1} up to t_k can attach now.  A binary search finds
+    # them, so far-future pending rows cost nothing per sample.
+    lo = np.int64(0)
+    if d.count[CNT_PENDING] > 0 and k > 0:
+        t_prev = s.f[k - 1, S_TIME_S]
+        hi = np.int64(n_det)
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if df[mid, D_TIME_S] <= t_prev:
+                lo = mid + 1
+            else:
+                hi = mid
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired before this sample belong to step k-1;
         # their depth interpolates towards sample k, which is known now
         touched = False
-        for j in range(n_det):
-            if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] < t_k:
+        j = lo
+        while j < n_det and df[j, D_TIME_S] < t_k:
+            if di[j, I_STATE] == DET_PENDING:
                 d.count[CNT_PENDING] -= 1
-                _attach(s, d, j, k - 1, k + 1)
-                touched = True
+                if _attach(s, d, j, k - 1, k + 1) != STEP_HELD:
+                    touched = True
+            j += 1
         if touched:
             _recompute(c, s, d, w, o, k - 1, k)
     _steps(c, s, d, w, o, k, k + 1, k + 1)
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired exactly at this sample belong to step k
-        for j in range(n_det):
+        j = lo
+        while j < n_det and df[j, D_TIME_S] <= t_k:
             if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] == t_k:
                 d.count[CNT_PENDING] -= 1
                 _attach(s, d, j, k, k + 1)
+            j += 1
     _apply_slot(c, d, w, k + 1)
     _output(c, s, w, o, k)
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -13,18 +15,61 @@ from needlefuse.model import DataError, Needle, ParameterError
 from . import _errormodel as E
 from . import _kernels as K
 from ._config import VARIANT_CONFIGS, FilterConfig
-from ._filter import consts_of, error_model_of, load_model_of, measure_ft_noise, work_of
+from ._filter import (
+    FT_COUNT_KEYS,
+    consts_of,
+    error_model_of,
+    ft_counts,
+    load_model_of,
+    measure_ft_noise,
+    new_counts,
+    work_of,
+)
 
 __all__ = ["Estimate", "OnlineEstimator"]
 
+#: Samples kept before the oldest step a late detection can reach (s).  The
+#: F/T gate looks back up to ``ft_gate_max_run_s`` (<= MAX_GATE_RUN_S, 0.25 s)
+#: from a replayed step: this margin keeps that look-back inside the buffer.
 _TRIM_MARGIN_S = 0.5
+
+
+def _real(name: str, value: object) -> float:
+    """``value`` as a float if it is a real number (not a string, not a bool), else DataError."""
+    if type(value) is float:  # the common case first: no ABC check
+        return value
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise DataError(f"{name} must be a real number, got {value!r}")
+    return float(value)
+
+
+def _wrench(wrench: object) -> list[float]:
+    """The six wrench components as floats, or DataError (a string is not six numbers)."""
+    if isinstance(wrench, np.ndarray):
+        if wrench.ndim != 1 or wrench.dtype.kind not in "fiu":
+            raise DataError(
+                f"wrench must be 6 real numbers, got an array of shape {wrench.shape}, dtype {wrench.dtype}"
+            )
+        if wrench.shape[0] != 6:
+            raise DataError(f"wrench must have 6 components, got {wrench.shape[0]}")
+        vals = wrench.tolist()
+        return vals if wrench.dtype.kind == "f" else [float(v) for v in vals]
+    if isinstance(wrench, (str, bytes)) or not isinstance(wrench, Sequence):
+        raise DataError(f"wrench must be a sequence of 6 real numbers, got {type(wrench).__name__}")
+    if len(wrench) != 6:
+        raise DataError(f"wrench must have 6 components, got {len(wrench)}")
+    return [_real("wrench component", v) for v in wrench]
 
 
 class Estimate(NamedTuple):
     """The estimate right after one force/torque sample.
 
-    ``skipped`` is True when the sample was not used (non-finite wrench): the
-    state is untouched and the values are those of the previous estimate.
+    ``skipped`` is True when the sample gives no estimate: a non-finite wrench
+    (the state is untouched, the values are the current state's), or a state
+    that stopped being finite at this sample and was restarted from the prior
+    (the values are the prior's; counted as ``reset`` in
+    :meth:`OnlineEstimator.ft_summary`).  A sample the force/torque gate
+    rejected is not skipped: its estimate is the prediction.
     """
 
     time_s: float
@@ -105,7 +150,7 @@ class OnlineEstimator:
         self._df = np.zeros((64, K.N_D_FIELDS))
         self._di = np.zeros((64, K.N_I_FIELDS), dtype=np.int64)
         self._m = 0
-        self._count = np.zeros(2, dtype=np.int64)
+        self._count = new_counts()
         self._alloc(4096)
         self._last_t = -math.inf
         self._last_valid: tuple[float, float] | None = None
@@ -116,6 +161,10 @@ class OnlineEstimator:
         self.n_us_dropped = 0
         self._forgotten_used = 0
         self._forgotten_rejected = 0
+        self._forgotten_dropped = 0
+        # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
+        self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
+        self._ft_max = (cfg.ft_max_fy_n, cfg.ft_max_mx_nm)
         self._last_estimate: Estimate | None = None
         # the kernels' specialisations for these argument types, resolved once
         args = (self._c, self._s, self._d, self._w, self._o)
@@ -150,8 +199,10 @@ class OnlineEstimator:
         dummy.add_us(n * 1e-3, self.needle.length_m, 0.0)  # ahead: pending
         dummy.add_ft(n * 1e-3 + 1e-3, b, wrench)
         dummy.add_ft(n * 1e-3 + 2e-3, b, [math.nan] * 6)
+        dummy.add_ft(n * 1e-3 + 3e-3, b, [0.0, 1.0, 0.0, -1.0, 0.0, 0.0])  # a glitch: gated
         dummy.deflection([0.0, self.needle.length_m])
         dummy.ultrasound_summary()
+        dummy.ft_summary()
 
     # -- buffers ------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
@@ -167,7 +218,7 @@ class OnlineEstimator:
 
         self._s = K.Samples(
             grown(None if old_s is None else old_s.f, (cap, K.N_S_FIELDS)),
-            grown(None if old_s is None else old_s.flags, (cap, 2), np.bool_),
+            grown(None if old_s is None else old_s.flags, (cap, K.N_F_FIELDS), np.bool_),
         )
         w = self._w
         self._w = w._replace(pre_x=grown(w.pre_x, (cap, n)), pre_p=grown(w.pre_p, (cap, n, n)))
@@ -191,12 +242,17 @@ class OnlineEstimator:
         keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
         drop = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
         if drop > 0:
+            for key, v in ft_counts(self._s.flags[:drop]).items():
+                self._forgotten_ft[key] += v
             m = self._len - drop
             for arr in (self._s.f, self._s.flags, self._w.pre_x, self._w.pre_p):
                 arr[:m] = arr[drop : self._len]
             self._len = m
             self._base += drop
             self._count[K.CNT_TRIMMED] = self._base
+            if self._count[K.CNT_FIRST_UPDATE] >= 0:
+                # older than the buffer: any detection that can still arrive is after it
+                self._count[K.CNT_FIRST_UPDATE] = max(self._count[K.CNT_FIRST_UPDATE] - drop, 0)
             # detections of the dropped steps are forgotten; the others move with their slots
             slot = self._di[: self._m, K.I_SLOT]
             known = slot != K.SLOT_UNKNOWN
@@ -207,6 +263,7 @@ class OnlineEstimator:
             used, rejected = self._used_rejected(gone)
             self._forgotten_used += used
             self._forgotten_rejected += rejected
+            self._forgotten_dropped += int(np.sum(self._di[gone, K.I_STATE] == K.DET_DROPPED))
             for a in (self._df, self._di):
                 a[: keep.size] = a[keep]
             self._m = keep.size
@@ -248,8 +305,8 @@ class OnlineEstimator:
             ``[Fx, Fy, Fz, Mx, My, Mz]`` as in the log format.  A non-finite
             wrench is skipped: the state is untouched and the estimate flagged.
         """
-        t = float(time_s)
-        b = float(depth_m)
+        t = _real("time_s", time_s)
+        b = _real("depth_m", depth_m)
         if not math.isfinite(t):
             raise DataError(f"time_s must be finite, got {time_s!r}")
         if t <= self._last_t:
@@ -258,11 +315,10 @@ class OnlineEstimator:
             )
         if not (0.0 <= b <= self.needle.length_m):
             raise DataError(f"depth_m must be within [0, L] = [0, {self.needle.length_m}], got {depth_m!r}")
-        if len(wrench) != 6:
-            raise DataError(f"wrench must have 6 components, got {len(wrench)}")
-        fy = float(wrench[1])
-        mx = float(wrench[3])
-        valid = all(math.isfinite(float(v)) for v in wrench)
+        w = _wrench(wrench)
+        fy = w[1]
+        mx = w[3]
+        valid = all(math.isfinite(v) for v in w)
         if self._len == self._cap:
             self._make_room()
         pos = self._len
@@ -274,9 +330,13 @@ class OnlineEstimator:
                 tspan = t - self._last_valid[0]
             self._last_valid = (t, b)
             r_fy, r_mx = self._noise(fy, mx)
-        # columns K.S_TIME_S .. K.S_R_MX
-        smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx)
-        smp.flags[pos] = (valid, valid and b >= self.config.min_depth_m)
+        # columns K.S_TIME_S .. K.S_FT_NIS (written by the kernel)
+        smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan)
+        # as _filter._ft_samples: deep enough, and within the plausibility bound
+        deep = valid and b >= self.config.min_depth_m
+        implausible = deep and not (abs(fy) <= self._ft_max[0] and abs(mx) <= self._ft_max[1])
+        # columns K.F_VALID, F_UPDATE, F_IMPLAUSIBLE; the kernel's verdicts after them
+        smp.flags[pos] = (valid, deep and not implausible, implausible, False, False, False)
         self._len += 1
         self._last_t = t
         # pending detections, the step, its detections and the readout: the batch kernel
@@ -285,7 +345,8 @@ class OnlineEstimator:
         if self._err is not None:
             self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar)
             var = float(self._evar[0])
-        est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid)
+        # a restarted state is no estimate of this sample (flagged, counted)
+        est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid or bool(smp.flags[pos, K.F_RESET]))
         self._last_estimate = est
         return est
 
@@ -303,16 +364,23 @@ class OnlineEstimator:
         lateral position there, ``sigma_m`` its 1-sigma (default
         ``config.us_sigma_m``).  Ignored by the ``kf`` variant.
         """
-        t = float(time_s)
-        z = float(z_m)
-        y = float(deflection_m)
+        t = _real("time_s", time_s)
+        z = _real("z_m", z_m)
+        y = _real("deflection_m", deflection_m)
         if not (math.isfinite(t) and math.isfinite(y)):
             raise DataError(f"detection time and deflection must be finite, got {time_s!r}, {deflection_m!r}")
         if not (0.0 <= z <= self.needle.length_m):
             raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
-        sig = self.config.us_sigma_m if sigma_m is None else float(sigma_m)
+        sig = self.config.us_sigma_m if sigma_m is None else _real("sigma_m", sigma_m)
         if not (math.isfinite(sig) and sig > 0):
             raise DataError(f"sigma_m must be finite and > 0, got {sigma_m!r}")
+        horizon = self.config.us_future_horizon_s
+        if self.n_samples and t > self._last_t + horizon:
+            # a wrong clock (an epoch time?): it would wait for ever
+            raise DataError(
+                f"detection time {t!r} s is more than us_future_horizon_s = {horizon} s after "
+                f"the newest force/torque sample ({self._last_t!r} s)"
+            )
         if not self.config.use_ultrasound:
             return
         r = sig * sig + self.config.us_model_sigma_m**2
@@ -350,7 +418,13 @@ class OnlineEstimator:
         """Current needle shape and its 1-sigma at positions ``z_m`` (m)."""
         if self.n_samples == 0:
             raise DataError("no force/torque sample yet: the depth is unknown")
-        z = np.asarray(z_m, dtype=float)
+        z = np.asarray(z_m)
+        if z.dtype.kind not in "fiu":
+            raise DataError(f"z_m must be real numbers, got dtype {z.dtype}")
+        z = z.astype(float)
+        if not ((z >= 0.0) & (z <= self.needle.length_m)).all():
+            # as add_us: the shape is defined on the needle only
+            raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
         g = self.load_model.shape_map(self.needle, self._s.f[self._len - 1, K.S_DEPTH_M], z)
         nl = self.load_model.n_params
         mean = g @ self._w.x[:nl]
@@ -370,16 +444,33 @@ class OnlineEstimator:
 
         Totals, including detections whose samples have left the replay
         history: ``used + rejected + dropped + pending`` is every detection
-        passed to :meth:`add_us` (by a variant that fuses them).
+        passed to :meth:`add_us` (by a variant that fuses them).  ``pending``
+        includes detections held until the first force/torque update.
         """
         state = self._d.i[:, K.I_STATE]
         used, rejected = self._used_rejected(np.arange(self._m))
         return {
             "used": used + self._forgotten_used,
             "rejected": rejected + self._forgotten_rejected,
-            "dropped": self.n_us_dropped,
-            "pending": int(np.sum(state == K.DET_PENDING)),
+            "dropped": self.n_us_dropped + self._forgotten_dropped
+            + int(np.sum(state == K.DET_DROPPED)),
+            "pending": int(np.sum((state == K.DET_PENDING) | (state == K.DET_HELD))),
         }
+
+    def ft_summary(self) -> dict[str, int]:
+        """Force/torque samples since the start, by what happened to them.
+
+        ``used`` (updated the state), ``rejected`` (beyond the innovation gate
+        ``config.ft_gate_chi2``: prediction only), ``implausible`` (beyond
+        ``config.ft_max_fy_n`` / ``ft_max_mx_nm``: prediction only),
+        ``shallow`` (below ``min_depth_m``), ``nonfinite`` (skipped) and
+        ``reset`` (the state stopped being finite and restarted from the
+        prior).  They add up to :attr:`n_samples`.  A late detection's replay
+        may change the verdicts of the replayed samples; these are the current
+        ones, equal to :func:`~needlefuse.fusion.run_filter`'s.
+        """
+        counts = ft_counts(self._s.flags[: self._len])
+        return {key: v + self._forgotten_ft[key] for key, v in counts.items()}
 
     def _used_rejected(self, rows: NDArray) -> tuple[int, int]:
         """Among detection rows ``rows``: attached and used, attached and rejected by the gate."""
