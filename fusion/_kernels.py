@@ -65,6 +65,14 @@ DET_DROPPED = 3  #: arrived more than ``history_s`` after its acquisition
 #: in, so it waits and is applied right after that first update
 DET_HELD = 4
 
+#: An open F/T gate closes at the first sample whose NIS is below this
+#: fraction of ``ft_gate_chi2`` (10 for the default 100: a ~3-sigma innovation,
+#: which a clean sample is below 99.8 % of the time).  Hysteresis: closing at
+#: the gate itself would shut the filter out again, 50 ms at a time, while it
+#: converges to a new load.  Clean logs never open the gate, so this never
+#: changes their results.
+GATE_CLOSE_FRACTION = 0.1
+
 #: Column kinds of the state layout (``Consts.col_kind``).
 COL_POLY = 0  #: distributed load of power ``col_power`` (N/m), eq. 3
 COL_TIP = 1  #: tip load (N)
@@ -316,31 +324,30 @@ def innovation_nis(x, p, h, z, r):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _gate_opens(sf, flags, k, max_run_s):
-    """Whether sample k, beyond the F/T gate, is used anyway: a persistent change.
+def _gate_open(sf, flags, k, max_run_s, beyond):
+    """Whether sample k is used through an open F/T gate (a persistent change).
 
     A glitch is short; an innovation that stays beyond the gate for longer
     than ``max_run_s`` is a real change of the loads (or a model error) that
-    a gate must not lock out forever.  The gate opens when the previous valid
-    sample was used through an open gate, or when every valid sample of the
-    last ``max_run_s`` was rejected.  The walk back stops at the window's
-    edge, so it costs at most the samples of ``max_run_s``, and only on a
-    rejected sample.
+    a gate must not lock out forever.  The gate opens when every valid sample
+    of the last ``max_run_s`` was rejected, and stays open (samples used)
+    while the NIS stays above ``GATE_CLOSE_FRACTION`` of the gate, so that the
+    filter is not shut out again while it converges to the new load.
+    ``beyond``: sample k's NIS exceeds the gate itself.  The walk back stops
+    at the window's edge: it costs at most the samples of ``max_run_s``, and
+    runs only for a sample above the closing level.
     """
     t_k = sf[k, S_TIME_S]
     j = k - 1
-    while j >= 0:
+    while j >= 0 and t_k - sf[j, S_TIME_S] <= max_run_s:
         if flags[j, F_VALID]:
             if flags[j, F_GATE_OPEN]:
                 return True
-            if not flags[j, F_REJECTED]:
-                return False  # an accepted sample inside the window: a short run
-            if t_k - sf[j, S_TIME_S] > max_run_s:
-                return True  # rejected for longer than the window
-        elif t_k - sf[j, S_TIME_S] > max_run_s:
-            return False  # only dropped rows back to the window's edge
+            if not beyond or not flags[j, F_REJECTED]:
+                return False  # closed, and an accepted sample inside the window
         j -= 1
-    return False
+    # the edge of the window: open if a rejected run reaches beyond it
+    return beyond and j >= 0 and flags[j, F_VALID] and flags[j, F_REJECTED]
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -417,9 +424,11 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     nis = nis_mx
                 sf[k, S_FT_NIS] = nis
                 use = True
-                if gate > 0.0 and nis > gate:
-                    use = _gate_opens(sf, flags, k, max_run)
-                    flags[k, F_GATE_OPEN] = use
+                if gate > 0.0 and nis > gate * GATE_CLOSE_FRACTION:
+                    beyond = nis > gate
+                    opened = _gate_open(sf, flags, k, max_run, beyond)
+                    flags[k, F_GATE_OPEN] = opened
+                    use = opened or not beyond
                     flags[k, F_REJECTED] = not use
                 if use:
                     scalar_update(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY], 0.0, ph)
