@@ -34,10 +34,15 @@ __all__ = ["Estimate", "OnlineEstimator"]
 _TRIM_MARGIN_S = 0.5
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _real(name: str, value: object) -> float:
     """``value`` as a float if it is a real number (not a string, not a bool), else DataError."""
-    if type(value) is float:  # the common case first: no ABC check
-        return value
+    # the common cases first (float, numpy float64: a float subclass), without the
+    # ABC check, which costs ~1 µs a call inside a 1 kHz loop
+    if isinstance(value, float):
+        return float(value)
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise DataError(f"{name} must be a real number, got {value!r}")
     return float(value)
@@ -45,6 +50,8 @@ def _real(name: str, value: object) -> float:
 
 def _wrench(wrench: object) -> list[float]:
     """The six wrench components as floats, or DataError (a string is not six numbers)."""
+    if type(wrench) is np.ndarray and wrench.dtype is _F64 and wrench.shape == (6,):
+        return wrench.tolist()  # the common case (a row of a log's wrench array), fast
     if isinstance(wrench, np.ndarray):
         if wrench.ndim != 1 or wrench.dtype.kind not in "fiu":
             raise DataError(
@@ -52,8 +59,7 @@ def _wrench(wrench: object) -> list[float]:
             )
         if wrench.shape[0] != 6:
             raise DataError(f"wrench must have 6 components, got {wrench.shape[0]}")
-        vals = wrench.tolist()
-        return vals if wrench.dtype.kind == "f" else [float(v) for v in vals]
+        return [float(v) for v in wrench.tolist()]
     if isinstance(wrench, (str, bytes)) or not isinstance(wrench, Sequence):
         raise DataError(f"wrench must be a sequence of 6 real numbers, got {type(wrench).__name__}")
     if len(wrench) != 6:
@@ -165,6 +171,7 @@ class OnlineEstimator:
         # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
         self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
         self._ft_max = (cfg.ft_max_fy_n, cfg.ft_max_mx_nm)
+        self._min_depth = cfg.min_depth_m
         self._last_estimate: Estimate | None = None
         # the kernels' specialisations for these argument types, resolved once
         args = (self._c, self._s, self._d, self._w, self._o)
@@ -318,7 +325,9 @@ class OnlineEstimator:
         w = _wrench(wrench)
         fy = w[1]
         mx = w[3]
-        valid = all(math.isfinite(v) for v in w)
+        # a finite sum means every component is finite (a NaN or an infinity makes
+        # it non-finite); only a non-finite sum, possibly an overflow, needs the loop
+        valid = math.isfinite(sum(w)) or all(math.isfinite(v) for v in w)
         if self._len == self._cap:
             self._make_room()
         pos = self._len
@@ -333,7 +342,7 @@ class OnlineEstimator:
         # columns K.S_TIME_S .. K.S_FT_NIS (written by the kernel)
         smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan)
         # as _filter._ft_samples: deep enough, and within the plausibility bound
-        deep = valid and b >= self.config.min_depth_m
+        deep = valid and b >= self._min_depth
         implausible = deep and not (abs(fy) <= self._ft_max[0] and abs(mx) <= self._ft_max[1])
         # columns K.F_VALID, F_UPDATE, F_IMPLAUSIBLE; the kernel's verdicts after them
         smp.flags[pos] = (valid, deep and not implausible, implausible, False, False, False)
@@ -346,7 +355,7 @@ class OnlineEstimator:
             self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar)
             var = float(self._evar[0])
         # a restarted state is no estimate of this sample (flagged, counted)
-        est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid or bool(smp.flags[pos, K.F_RESET]))
+        est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid or smp.flags.item(pos, K.F_RESET))
         self._last_estimate = est
         return est
 
