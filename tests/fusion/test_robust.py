@@ -135,7 +135,7 @@ def test_a_few_finite_ft_spikes_do_not_poison_the_filter(trial, variant):
 
 def test_online_ft_summary_and_estimates_equal_the_batch_path_with_spikes(trial):
     needle, ft, us, _, _ = trial
-    n = 3000 if PURE_PYTHON else 7000
+    n = 4000 if PURE_PYTHON else 7000
     sp = _spiked(ft)
     t, b, w = sp.time_s[:n], sp.depth_m[:n], np.array(sp.wrench)[:n]
     keep = us.time_s < t[-1] - 0.2
