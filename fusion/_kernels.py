@@ -11,6 +11,9 @@ Every piece is written once:
 * :func:`ft_rows` / :func:`shape_row` -- the measurement rows (equal to
   ``needlefuse.model.LoadModel.base_map`` / ``shape_map``, tested to 1e-12);
 * :func:`scalar_update` -- the Kalman update with one scalar measurement;
+* :func:`innovation_nis`, :func:`_gate_open`, :func:`_restart_if_not_finite` --
+  the force/torque protections: innovation gate (which opens for a persistent
+  change) and the restart of a state that stopped being finite;
 * :func:`_steps` -- the sequential force/torque step over a range of samples;
 * :func:`_apply_slot` -- the detections attached to one step;
 * :func:`on_arrival` / :func:`on_sample` -- the late-detection logic (arrival,
