@@ -7,17 +7,28 @@ code (see :data:`EXIT_CODES`).
 
 from __future__ import annotations
 
-import json
-import sys
-import traceback
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
-from pathlib import Path
-from typing import Any
+from . import _startup
 
-import typer
-from rich.console import Console
-from typer.core import TyperCommand, TyperGroup
+if _startup.is_console_script():
+    _startup.install()  # first: Ctrl-C while typer and rich load is one line, exit 130
+
+import errno  # noqa: E402 - after the start-up SIGINT handler
+import gc  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import sys  # noqa: E402
+import traceback  # noqa: E402
+from collections.abc import Callable, Iterator, Sequence  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from typer.core import TyperCommand, TyperGroup  # noqa: E402
+
+from ._startup import EXIT_INTERRUPTED, Interrupted  # noqa: E402
+from ._text import printable  # noqa: E402
 
 # Start-up stays light (``needlefuse --help`` well under 0.5 s): numpy, scipy,
 # numba, h5py, matplotlib and the model/data/fusion layers are imported inside
@@ -27,11 +38,14 @@ EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_USAGE = 2
 EXIT_DATA = 3
+EXIT_WRITE = 4
 EXIT_CODES = {
     EXIT_OK: "success",
     EXIT_INTERNAL: "internal error (a bug: please report it; --debug shows the traceback)",
     EXIT_USAGE: "usage error (bad option or argument, output exists without --force)",
     EXIT_DATA: "bad input data (a log that is missing, unreadable or not valid format 1.x)",
+    EXIT_WRITE: "cannot write output (disk full, read-only, no permission, a file where a folder "
+    "should be, stdout closed or full; nothing is left half-written)",
 }
 
 _EXIT_HELP = "Exit codes: " + "; ".join(f"{k} {v.split(' (')[0]}" for k, v in EXIT_CODES.items()) + "."
@@ -56,7 +70,7 @@ def _usage_error(err: Any) -> str:
     message = " ".join(err.format_message().split())
     ctx = getattr(err, "ctx", None)
     where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
-    return f"error: {message}{where}"
+    return printable(f"error: {message}{where}")
 
 
 class _Command(TyperCommand):
@@ -87,8 +101,12 @@ class _Group(TyperGroup):
         from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer bundles click
         from typer.exceptions import Abort
 
+        previous_hook = sys.unraisablehook
+        sys.unraisablehook = _quiet_unraisable
         try:
             rv = super().main(args, *a, standalone_mode=False, **kwargs)
+        except (Interrupted, KeyboardInterrupt):
+            _interrupted()
         except NoArgsIsHelpError as err:
             # the help is already printed (rich) or in the message (plain)
             if err.format_message().strip():
@@ -98,9 +116,37 @@ class _Group(TyperGroup):
             sys.stderr.write(_usage_error(err) + "\n")
             sys.exit(err.exit_code if err.exit_code != 1 else EXIT_USAGE)
         except Abort:
-            sys.stderr.write("aborted\n")
-            sys.exit(130)
+            _interrupted()
+        finally:
+            gc.collect()  # h5py objects of a failed write go now, while their noise is dropped
+            sys.unraisablehook = previous_hook
         sys.exit(rv if isinstance(rv, int) else EXIT_OK)
+
+    def invoke(self, ctx: Any) -> Any:
+        # typer turns a KeyboardInterrupt inside a command into a silent exit 130: say so
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            raise Interrupted() from None
+
+
+def _interrupted() -> None:
+    """Ctrl-C: one line, exit 130 (temporary files are already removed by the unwinding)."""
+    try:
+        sys.stderr.write("interrupted\n")
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        pass
+    sys.exit(EXIT_INTERRUPTED)
+
+
+def _quiet_unraisable(info: Any) -> None:
+    """Drop h5py's "Exception ignored in ... __dealloc__" tracebacks (left by a failed write).
+
+    The failure itself is reported as one ``error:`` line; ``--debug`` keeps them.
+    """
+    if _state["debug"] or "h5py" not in str(getattr(info, "object", "")):
+        sys.__unraisablehook__(info)
 
 
 app = typer.Typer(
@@ -120,19 +166,70 @@ _state = {"debug": False}
 
 
 def _stderr() -> Console:
-    return Console(stderr=True, highlight=False, soft_wrap=True)
+    return Console(stderr=True, highlight=False, soft_wrap=True, emoji=False)
+
+
+class _ResultsConsole(Console):
+    """stdout: a closed pipe is an error to report (exit 4), not rich's silent exit 1."""
+
+    def on_broken_pipe(self) -> None:
+        raise BrokenPipeError(errno.EPIPE, os.strerror(errno.EPIPE))
 
 
 def _stdout() -> Console:
     # a pipe or file gets 120 columns rather than rich's 80, so tables do not wrap
     width = None if sys.stdout.isatty() else 120
-    return Console(highlight=False, soft_wrap=False, width=width)
+    return _ResultsConsole(highlight=False, soft_wrap=False, width=width, emoji=False)
+
+
+def _err_line(text: str) -> None:
+    """One line on stderr, control characters escaped (names from files cannot forge lines)."""
+    _stderr().print(printable(text), markup=False)
 
 
 def _fail(message: str, code: int) -> typer.Exit:
-    # one line, no markup interpretation of file names
-    _stderr().print(f"error: {message}", markup=False)
+    # one line, no markup interpretation of file names, control characters escaped
+    _err_line(f"error: {message}")
     return typer.Exit(code)
+
+
+def _silence_stdout() -> None:
+    # stdout is closed or full: later flushes (at exit too) go to /dev/null, quietly
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):  # no real file descriptor (tests)
+        pass
+
+
+def _stdout_failed(err: OSError) -> typer.Exit:
+    _silence_stdout()
+    reason = os.strerror(err.errno) if err.errno else str(err)
+    return _fail(f"<stdout>: cannot write output ({reason})", EXIT_WRITE)
+
+
+def _write_out(text: str) -> None:
+    """Write ``text`` to stdout and flush; a closed or full stdout is one line and exit 4."""
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except OSError as err:
+        raise _stdout_failed(err) from None
+
+
+def _print_out(*items: Any, plain: bool = True) -> None:
+    """Print result lines (``plain``: escaped text, no markup) or rich renderables on stdout.
+
+    A closed or full stdout (``| head -c 10``, ``> /dev/full``) is one line and exit 4.
+    """
+    try:
+        out = _stdout()
+        for item in items:
+            out.print(printable(item) if plain else item, markup=False if plain else None)
+        sys.stdout.flush()
+    except OSError as err:
+        raise _stdout_failed(err) from None
 
 
 @contextmanager
@@ -144,19 +241,38 @@ def _domain_errors() -> Iterator[None]:
     and every other :class:`~needlefuse.model.NeedlefuseError` is bad input data.
     With ``--debug`` the traceback comes first; the exit code stays the same.
     """
+    from needlefuse.data._atomic import OutputError
     from needlefuse.model import NeedlefuseError, ParameterError
 
     try:
         yield
+    except OutputError as err:  # any failed write: disk full, read-only, no permission, ...
+        if _state["debug"]:
+            traceback.print_exc(file=sys.stderr)
+        raise _fail(str(err), EXIT_WRITE) from None
     except NeedlefuseError as err:
         if _state["debug"]:
             traceback.print_exc(file=sys.stderr)
         code = EXIT_USAGE if isinstance(err, ParameterError) else EXIT_DATA
-        raise _fail(" ".join(str(err).splitlines()) or type(err).__name__, code) from None
+        raise _fail(str(err).strip() or type(err).__name__, code) from None
+
+
+@contextmanager
+def _writing(target: object) -> Iterator[None]:
+    """A failure to create ``target`` (a folder, the cache's lock) is one line and exit 4."""
+    try:
+        yield
+    except OSError as err:
+        if _state["debug"]:
+            traceback.print_exc(file=sys.stderr)
+        if hasattr(err, "reason") and hasattr(err, "path"):  # an OutputError: names its file
+            raise _fail(str(err), EXIT_WRITE) from None
+        reason = os.strerror(err.errno) if err.errno else str(err)
+        raise _fail(f"{target}: cannot write output ({reason})", EXIT_WRITE) from None
 
 
 def _warn(message: str) -> None:
-    _stderr().print(f"warning: {message}", markup=False)
+    _err_line(f"warning: {message}")
 
 
 def _require_folder(path: Path) -> None:
@@ -268,10 +384,8 @@ def simulate(
     existing = [p for p in targets if p.exists()]
     if existing and not force:
         raise _fail(f"{existing[0]}: exists (use --force to overwrite)", EXIT_USAGE)
-    try:
+    with _writing(out_dir):
         out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise _fail(f"{out_dir}: cannot create folder ({err.strerror})", EXIT_USAGE) from None
     sensors = SensorModel(us_rate_hz=us_rate_hz) if us_rate_hz > 0 else SensorModel(include_us=False)
     protocol = InsertionProtocol(final_depth_m=final_depth_mm / 1e3)
     with _domain_errors(), _progress("simulating", len(names) * trials) as progress:
@@ -281,9 +395,8 @@ def simulate(
                 name, n_trials=trials, seed=seed, sensors=sensors, protocol=protocol, progress=step
             )
             write_log(log, path)
-    out = _stdout()  # after the bar: result lines never mix with it
-    for name, path in zip(names, targets):
-        out.print(f"{path}  {name}  {trials} trials", markup=False)
+    # after the bar: result lines never mix with it
+    _print_out(*(f"{path}  {name}  {trials} trials" for name, path in zip(names, targets)))
 
 
 @app.command(cls=_Command)
@@ -296,21 +409,19 @@ def check(
     rows are all dropped) gets a warning line on stderr; the exit code stays 0."""
     from needlefuse.data import LogFormatError, read_log
 
-    out, err = _stdout(), _stderr()
     bad = 0
     for path in logs:
         try:
             log = read_log(path)
         except LogFormatError as e:
             bad += 1
-            err.print(f"invalid: {e}", markup=False)
+            _err_line(f"invalid: {e}")
             continue
         tissues = sorted({t.tissue for t in log.trials.values()})
         n_ft = sum(len(t.ft) for t in log.trials.values())
-        out.print(
+        _print_out(
             f"ok: {path}: format {log.format_version}, {len(log.trials)} trials, "
-            f"{n_ft} force/torque samples, tissues: {', '.join(tissues)}",
-            markup=False,
+            f"{n_ft} force/torque samples, tissues: {', '.join(tissues)}"
         )
         for t in log.trials.values():
             if not t.ft.valid.any():
@@ -325,11 +436,9 @@ def _emit(report: Any, as_json: bool, tables: list[Any], *, timing: bool = True)
         _warn(w)
     if as_json:
         doc = report.to_json() if timing else report.to_json(timing=False)
-        sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+        _write_out(json.dumps(doc, indent=2) + "\n")  # one write: all of it or an error
         return
-    out = _stdout()
-    for table in tables:
-        out.print(table)
+    _print_out(*tables, plain=False)
 
 
 def _resolve_models(models: list[str] | None, default: list[str]) -> list[str]:
@@ -350,15 +459,21 @@ def _load_logs(paths: list[Path]) -> list[Any]:
 
 
 def _default_logs() -> list[Path]:
-    from .evaluation import BENCHMARK_TRIALS, benchmark_cached, benchmark_dir, benchmark_logs
+    from .evaluation import BENCHMARK_TRIALS, benchmark_dir, benchmark_logs
 
-    if not benchmark_cached():
-        _stderr().print(
-            f"simulating the built-in benchmark once (cached in {benchmark_dir()}) ...",
-            markup=False,
-        )
-    with _domain_errors(), _progress("simulating benchmark", BENCHMARK_TRIALS) as progress:
-        return benchmark_logs(progress=progress)
+    def notify(problem: str | None) -> None:
+        # called (under the cache's lock) only when the benchmark is simulated
+        if problem is None:
+            _err_line(f"simulating the built-in benchmark once (cached in {benchmark_dir()}) ...")
+        else:
+            _warn(f"{benchmark_dir()}: {problem}: rebuilding the cached benchmark ...")
+
+    with (
+        _writing(benchmark_dir()),
+        _domain_errors(),
+        _progress("simulating benchmark", BENCHMARK_TRIALS) as progress,
+    ):
+        return benchmark_logs(progress=progress, notify=notify)
 
 
 _JSON_HELP = f"Print the JSON report only (layout in {_EVALUATION_DOC})."
@@ -447,6 +562,8 @@ def _check_output(path: Path, force: bool) -> None:
         raise _fail(f"{path}: is a directory; --out takes a results file name (e.g. results.h5)", EXIT_USAGE)
     if path.exists() and not force:
         raise _fail(f"{path}: exists (use --force to overwrite)", EXIT_USAGE)
+    if path.parent.exists() and not path.parent.is_dir():
+        raise _fail(f"{path}: cannot write output ({path.parent} is a file, not a folder)", EXIT_WRITE)
     if not path.parent.is_dir():
         raise _fail(f"{path.parent}: no such folder", EXIT_USAGE)
 
@@ -478,11 +595,9 @@ def estimate(
                 runs.append((lg, trial, variant.run(lg.needle, trial)))
                 if progress:
                     progress(len(runs), total)
-    try:
+    with _writing(out):  # an OutputError (disk full, read-only, ...): one line, exit 4
         write_results(out, variant, runs)
-    except OSError as e:
-        raise _fail(f"{out}: cannot write ({e.strerror or e})", EXIT_USAGE) from None
-    _stdout().print(f"{out}  {variant.name}  {len(runs)} trials", markup=False)
+    _print_out(f"{out}  {variant.name}  {len(runs)} trials")
 
 
 @app.command(cls=_Command)
@@ -502,7 +617,7 @@ def plot(
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
-    from ._plots import check_plot_options, plot_tissue
+    from ._plots import check_plot_options, plot_stems, plot_tissue
     from .evaluation import get_variant
 
     with _domain_errors():  # before any estimate runs: a bad option fails at once
@@ -510,10 +625,8 @@ def plot(
     names = _resolve_models(models, ["model1", "model2", "model3"])
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
-    try:
+    with _writing(out):
         out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise _fail(f"{out}: cannot create folder ({e.strerror})", EXIT_USAGE) from None
     by_tissue: dict[str, list[Any]] = {}
     total = sum(len(lg.trials) for lg in loaded)
     with _domain_errors(), _progress("plotting", total) as progress:
@@ -525,28 +638,41 @@ def plot(
                 done += 1
                 if progress:
                     progress(done, total)
-        written = []
+        # unique file names: "gel/160" and "gel_160" never share a file
+        stems = plot_stems(list(by_tissue))
+        written: list[tuple[Path, str]] = []
         for tissue, runs in by_tissue.items():
-            written.extend(plot_tissue(tissue, runs, out, fmt=fmt, dpi=dpi))
-    o = _stdout()
-    for p in written:
-        o.print(str(p), markup=False)
+            paths = plot_tissue(tissue, runs, out, fmt=fmt, dpi=dpi, stem=stems[tissue])
+            written.extend((p, tissue) for p in paths)
+    # which tissue went to which file
+    _print_out(*(f"{p}  {tissue}" for p, tissue in written))
 
 
 def main() -> None:
     """Console-script entry point: no traceback for unexpected errors unless --debug."""
+    _startup.running()  # from here on Ctrl-C unwinds (temporary files removed), then exit 130
+    sys.unraisablehook = _quiet_unraisable  # also for h5py objects freed at exit
     try:
         app()
-    except SystemExit:
+    except SystemExit as done:
+        if done.code == EXIT_WRITE:
+            # after a failed write h5py may hold a broken file that the HDF5 library's
+            # exit handler would crash on (segfault): leave without it
+            _flush_and_exit(EXIT_WRITE)
         raise
-    except KeyboardInterrupt:
-        _stderr().print("interrupted", markup=False)
-        raise SystemExit(130) from None
+    except (KeyboardInterrupt, Interrupted):
+        _interrupted()
     except Exception as err:  # noqa: BLE001 - the last line of defence
         if _state["debug"] or "--debug" in sys.argv[1:]:
             raise
-        _stderr().print(
-            f"internal error: {type(err).__name__}: {err} (run with --debug for the traceback)",
-            markup=False,
-        )
+        _err_line(f"internal error: {type(err).__name__}: {err} (run with --debug for the traceback)")
         raise SystemExit(EXIT_INTERNAL) from None
+
+
+def _flush_and_exit(code: int) -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)

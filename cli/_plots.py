@@ -30,9 +30,11 @@ figure.  Every file is written atomically
 from __future__ import annotations
 
 import difflib
+import hashlib
 import math
 import re
 import zlib
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +62,7 @@ __all__ = [
     "LineStyle",
     "check_plot_options",
     "final_shape_figure",
+    "plot_stems",
     "plot_tissue",
     "tip_path_figure",
     "variant_label",
@@ -247,6 +250,50 @@ def _figsize(dpi: int, w_in: float, h_in: float) -> tuple[float, float]:
 def _safe_name(tissue: str) -> str:
     name = re.sub(r"[^A-Za-z0-9._-]+", "_", tissue).strip("._")
     return name or "tissue"
+
+
+def _name_hash(tissue: str) -> str:
+    return hashlib.sha256(tissue.encode("utf-8", "surrogatepass")).hexdigest()[:6]
+
+
+def plot_stems(tissues: Sequence[str]) -> dict[str, str]:
+    """A unique file-name stem for every tissue (the figures are ``<stem>-tip-path.<fmt>``, ...).
+
+    A tissue whose name is a safe file name (letters, digits, ``.``, ``_``,
+    ``-``) keeps it; any other gets the sanitised name plus ``-`` and the
+    first 6 hex digits of the SHA-256 of the original name, so that
+    ``"gel/160"`` and ``"gel_160"`` never share a file.  Stems that would
+    still coincide, also ignoring case (case-insensitive filesystems), all
+    get the hash.
+
+    Parameters
+    ----------
+    tissues : sequence of str
+        Tissue names (duplicates are ignored).
+
+    Returns
+    -------
+    dict
+        Tissue name -> stem, the same in every run.
+
+    Examples
+    --------
+    >>> plot_stems(["gel_160", "gel/160"])
+    {'gel_160': 'gel_160', 'gel/160': 'gel_160-2d1b5e'}
+    """
+    names = list(dict.fromkeys(tissues))
+    stems = {}
+    for t in names:
+        safe = _safe_name(t)
+        stems[t] = safe if safe == t else f"{safe}-{_name_hash(t)}"
+    for _ in range(2):  # a hash suffix could (pathologically) meet another name
+        folded = Counter(s.casefold() for s in stems.values())
+        clashes = [t for t in names if folded[stems[t].casefold()] > 1]
+        if not clashes:
+            break
+        for t in clashes:
+            stems[t] = f"{_safe_name(t)}-{_name_hash(t)}"
+    return stems
 
 
 def _figure(dpi: int, w_in: float, h_in: float) -> Figure:
@@ -562,6 +609,7 @@ def plot_tissue(
     *,
     fmt: str = "png",
     dpi: int = DEFAULT_DPI,
+    stem: str | None = None,
 ) -> list[Path]:
     """Write the Fig. 7 and Fig. 8 files of one tissue and return their paths.
 
@@ -569,7 +617,8 @@ def plot_tissue(
     ----------
     tissue : str
         Tissue name, used in titles and file names (characters other than
-        letters, digits, ``.``, ``_`` and ``-`` become ``_`` in file names).
+        letters, digits, ``.``, ``_`` and ``-`` become ``_`` in file names,
+        followed by a short hash of the name: :func:`plot_stems`).
     runs : sequence of (log, trial, estimates)
         Every trial of the tissue, ``estimates`` keyed by variant name in the
         order to draw them.
@@ -581,11 +630,14 @@ def plot_tissue(
         Resolution within :data:`DPI_RANGE`; figures are never smaller than
         800 x 500 pixels (at 150 dpi the Fig. 7 PNG is 1080 x 1020 px, at 300 dpi
         twice that).
+    stem : str, optional
+        The file-name stem (default: ``plot_stems([tissue])[tissue]``); pass
+        :func:`plot_stems` of all tissues written to one folder.
 
     Returns
     -------
     list of Path
-        ``[<out_dir>/<tissue>-tip-path.<fmt>, <out_dir>/<tissue>-final-shape.<fmt>]``.
+        ``[<out_dir>/<stem>-tip-path.<fmt>, <out_dir>/<stem>-final-shape.<fmt>]``.
 
     Raises
     ------
@@ -611,7 +663,10 @@ def plot_tissue(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = variant_order(runs)
-    stem = _safe_name(tissue)
+    if stem is None:
+        stem = plot_stems([tissue])[tissue]
+    elif _safe_name(stem) != stem:
+        raise ParameterError(f"not a safe file-name stem: {stem!r}")
     with mpl.rc_context(_STYLE):
         fig7 = _tip_path_figure(tissue, runs, names, dpi)
         p7 = _save_atomic(fig7, out_dir / f"{stem}-tip-path.{fmt}", fmt, dpi)

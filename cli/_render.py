@@ -1,10 +1,23 @@
-"""Rich tables for the human output (results in mm, as in the paper)."""
+"""Rich tables for the human output (results in mm, as in the paper).
+
+Names from the input files (tissues, models) go into the tables as plain
+:class:`rich.text.Text` with control characters escaped
+(:func:`~needlefuse.cli._text.printable`): never rich markup, never raw
+terminal escapes.
+"""
 
 from __future__ import annotations
 
 from rich.table import Table
+from rich.text import Text
 
+from ._text import printable
 from .evaluation import EvaluationReport, IdentificationReport
+
+
+def _name(x: object) -> Text:
+    """A table cell from a name in a file: escaped, no markup."""
+    return Text(printable(x))
 
 
 def _fmt(x: float | None, digits: int = 3) -> str:
@@ -28,8 +41,8 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
     last = None
     for r in report.results:
         row = [
-            r["tissue"] if r["tissue"] != last else "",
-            r["model"],
+            _name(r["tissue"] if r["tissue"] != last else ""),
+            _name(r["model"]),
             str(r["n_trials"]),
             str(r["n_samples"]),
             _fmt(r["mae_mm"]),
@@ -64,7 +77,8 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
             if last is not None and tissue != last:
                 t2.add_section()
             t2.add_row(
-                tissue if tissue != last else "", model, *[by_depth.get(d, "–") for d in depths]
+                _name(tissue if tissue != last else ""), _name(model),
+                *[by_depth.get(d, "–") for d in depths],
             )
             last = tissue
         tables.append(t2)
@@ -81,7 +95,7 @@ def identification_table(report: IdentificationReport) -> Table:
     t.add_column("m", justify="right")
     t.add_column("F_t", justify="center")
     for tissue in tissues:
-        t.add_column(f"{tissue}\nMAE", justify="right", no_wrap=True)
+        t.add_column(Text(printable(tissue) + "\nMAE"), justify="right", no_wrap=True)
         t.add_column("\nσ", justify="right")
     rows: dict[tuple[int, bool], dict[str, dict]] = {}
     for r in report.results:

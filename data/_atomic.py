@@ -2,23 +2,139 @@
 
 The one helper behind every file needlefuse writes (logs, results files,
 figures, the benchmark cache), so that a reader never sees a half-written
-file.
+file.  Any failure to write (disk full, read-only filesystem, no permission,
+a file where a folder should be) is raised as one :class:`OutputError` that
+names the target, and the temporary file is removed.
+
+A process killed mid-write (SIGKILL, a power cut) cannot remove its temporary
+file.  Temporary names carry the writer's process id
+(``.<name>.needlefuse-<pid>-<hex>.tmp``), and every later write to the same
+folder removes the leftovers of writers that are gone (see
+:func:`remove_stale_temp_files`).
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import re
 import secrets
 import stat
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["TEMP_MARK", "atomic_output"]
+__all__ = ["TEMP_MARK", "OutputError", "atomic_output", "remove_stale_temp_files"]
 
 #: Part of every temporary file's name, so that leftovers (a process killed
-#: mid-write) are recognisable: ``.<name>.needlefuse-<hex>.tmp``.
+#: mid-write) are recognisable: ``.<name>.needlefuse-<pid>-<hex>.tmp``.
 TEMP_MARK = ".needlefuse-"
+
+#: A leftover of a writer whose process is gone is removed once it is this old (s):
+#: a grace period for a writer on another host sharing the folder (its pid means
+#: nothing here), whose temporary files live only while a file is written.
+DEAD_WRITER_AGE_S = 60.0
+
+#: A leftover without a process id (written before ids were part of the name)
+#: is removed once it is this old (s).
+LEGACY_AGE_S = 3600.0
+
+_TEMP_RE = re.compile(
+    r"^\..+" + re.escape(TEMP_MARK) + r"(?:(?P<pid>[0-9]+)-)?[0-9a-f]{12}(?:\.[A-Za-z0-9]+)*\.tmp$"
+)
+
+
+class OutputError(OSError):
+    """An output file could not be written: ``str()`` is one line naming the file.
+
+    An :class:`OSError` (``errno`` and ``filename`` set when known), raised by
+    :func:`atomic_output` for any failure to write, whatever raised it (the OS,
+    h5py, matplotlib).
+    """
+
+    def __init__(self, path: str | os.PathLike, reason: str, err_no: int | None = None) -> None:
+        super().__init__(err_no if err_no is not None else errno.EIO, reason, os.fspath(path))
+        self.path = os.fspath(path)
+        self.reason = reason
+
+    def __str__(self) -> str:
+        return f"{self.path}: cannot write output ({self.reason})"
+
+
+def _reason(exc: BaseException) -> tuple[str, int | None]:
+    """A short reason and errno for a write failure (h5py messages run over many lines)."""
+    if isinstance(exc, OSError) and exc.errno:
+        return os.strerror(exc.errno), exc.errno
+    text = " ".join(str(exc).split())
+    m = re.search(r"errno = (\d+)", text)  # h5py: "... errno = 28, error message = ..."
+    if m:
+        code = int(m.group(1))
+        return os.strerror(code), code
+    if len(text) > 160:
+        text = text[:157] + "..."
+    return text or type(exc).__name__, None
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return True  # not a process id: never treated as gone
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: it exists (another user's)
+        return True
+    return True
+
+
+def remove_stale_temp_files(folder: str | os.PathLike, *, now: float | None = None) -> list[Path]:
+    """Remove leftover temporary files of writers that were killed mid-write.
+
+    A file in ``folder`` named like :func:`atomic_output`'s temporary files is
+    removed when its writer's process is gone (and the file is older than
+    :data:`DEAD_WRITER_AGE_S`), or, for names without a process id, when it is
+    older than :data:`LEGACY_AGE_S`.  A temporary file of a live process is
+    never removed, nor anything that is not a regular file.  Errors (a file
+    that vanished, no permission) are ignored.
+
+    Parameters
+    ----------
+    folder : path
+        The folder to clean.
+    now : float, optional
+        The current time (``time.time()``), for tests.
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    removed: list[Path] = []
+    now = time.time() if now is None else now
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        m = _TEMP_RE.match(entry.name)
+        if m is None:
+            continue
+        try:
+            if not entry.is_file(follow_symlinks=False):
+                continue
+            age = now - entry.stat(follow_symlinks=False).st_mtime
+            pid = m.group("pid")
+            if pid is None:
+                stale = age > LEGACY_AGE_S
+            else:
+                stale = int(pid) != os.getpid() and not _alive(int(pid)) and age > DEAD_WRITER_AGE_S
+            if stale:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
 
 
 def _new_file_mode(target: Path) -> int:
@@ -37,7 +153,11 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
     """Yield a temporary path next to ``path``; on success rename it onto ``path``.
 
     On any error (or interruption) the temporary file is removed and ``path``
-    is left as it was.
+    is left as it was.  A failure to write (an :class:`OSError` or h5py's
+    :class:`RuntimeError`, raised while creating, writing or renaming the
+    file) becomes an :class:`OutputError` naming ``path``.  Before the
+    temporary file is created, stale leftovers of killed writers in the same
+    folder are removed (:func:`remove_stale_temp_files`).
 
     Examples
     --------
@@ -50,20 +170,29 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
     """
     path = Path(path)
     mode = _new_file_mode(path)
+    remove_stale_temp_files(path.parent)
     while True:
-        tmp = path.parent / f".{path.name}{TEMP_MARK}{secrets.token_hex(6)}{suffix}"
+        tmp = path.parent / f".{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(6)}{suffix}"
         try:
             os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
             break
         except FileExistsError:  # pragma: no cover - 48 random bits collided
             continue
+        except OSError as exc:
+            reason, code = _reason(exc)
+            raise OutputError(path, reason, code) from exc
     try:
         yield tmp
         os.chmod(tmp, mode)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
-        except FileNotFoundError:
+        except OSError:
             pass
+        if isinstance(exc, OutputError):
+            raise
+        if isinstance(exc, (OSError, RuntimeError)):
+            reason, code = _reason(exc)
+            raise OutputError(path, reason, code) from exc
         raise

@@ -6,10 +6,19 @@ The cache folder is ``$NEEDLEFUSE_CACHE_DIR`` if set, else platformdirs'
 (``<folder>.lock``), so two processes that start at once do not both
 simulate: one builds, the other waits and then reuses its logs.  Every log is
 written atomically, so the cache never holds a half-written file.
+
+A manifest (``manifest.json``: each log's size and SHA-256, written last) is
+checked on every use.  A cache whose manifest is missing or does not match,
+or whose files cannot be read, is rebuilt (the ``notify`` callback of
+:func:`benchmark_logs` says why), so one damaged file never makes every later
+``evaluate`` fail.  A cache built before manifests existed is adopted when
+every log reads as valid.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -17,7 +26,15 @@ from pathlib import Path
 from filelock import FileLock
 from platformdirs import user_cache_dir
 
-from needlefuse.data import SIMULATOR_VERSION, TISSUES, simulate_benchmark, write_log
+from needlefuse.data import (
+    SIMULATOR_VERSION,
+    TISSUES,
+    LogFormatError,
+    atomic_output,
+    read_log,
+    simulate_benchmark,
+    write_log,
+)
 
 __all__ = [
     "BENCHMARK_SEED",
@@ -25,6 +42,7 @@ __all__ = [
     "benchmark_cached",
     "benchmark_dir",
     "benchmark_logs",
+    "benchmark_problem",
     "benchmark_provenance",
     "cache_root",
 ]
@@ -72,9 +90,84 @@ def _paths() -> list[Path]:
     return [benchmark_dir() / f"{name}.h5" for name in TISSUES]
 
 
+#: The manifest of the cache folder: each log's size and SHA-256.
+MANIFEST = "manifest.json"
+_MANIFEST_KIND = "needlefuse-benchmark-manifest"
+#: :func:`benchmark_problem` of a cache without a manifest.
+NO_MANIFEST = "no manifest"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest_entries(paths: list[Path]) -> dict[str, dict[str, object]]:
+    return {p.name: {"size": p.stat().st_size, "sha256": _sha256(p)} for p in paths}
+
+
+def _write_manifest(folder: Path, paths: list[Path]) -> None:
+    doc = {"kind": _MANIFEST_KIND, "version": 1, **benchmark_provenance(), "files": _manifest_entries(paths)}
+    with atomic_output(folder / MANIFEST) as tmp:
+        tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+
+
+def _adopt(folder: Path, paths: list[Path]) -> str | None:
+    """A cache without a manifest (older needlefuse): adopt it if every log reads as valid."""
+    for p in paths:
+        try:
+            read_log(p)
+        except LogFormatError:
+            return f"{p.name} is not a valid log"
+    try:
+        _write_manifest(folder, paths)
+    except OSError:
+        pass  # a read-only cache is used as it is (checked again next time)
+    return None
+
+
+def benchmark_problem() -> str | None:
+    """Why the cached benchmark cannot be used as it is, or None if it can.
+
+    Returns
+    -------
+    str or None
+        None: every log is there and matches the manifest; ``"missing"``:
+        nothing (or not every log) is cached; otherwise the problem found
+        (e.g. ``"gelatin-160.h5 does not match the manifest"``;
+        :data:`NO_MANIFEST` for a cache of an older needlefuse, which
+        :func:`benchmark_logs` adopts if its logs are valid).
+    """
+    folder, paths = benchmark_dir(), _paths()
+    if not all(p.is_file() for p in paths):
+        return "missing"
+    try:
+        doc = json.loads((folder / MANIFEST).read_text())
+    except FileNotFoundError:
+        return NO_MANIFEST
+    except (OSError, ValueError):
+        return "the manifest is unreadable"
+    files = doc.get("files") if isinstance(doc, dict) else None
+    if not isinstance(files, dict) or doc.get("kind") != _MANIFEST_KIND:
+        return "the manifest is unreadable"
+    for p in paths:
+        entry = files.get(p.name)
+        if not isinstance(entry, dict):
+            return f"{p.name} is not in the manifest"
+        try:
+            if p.stat().st_size != entry.get("size") or _sha256(p) != entry.get("sha256"):
+                return f"{p.name} does not match the manifest (corrupt or changed)"
+        except OSError as err:
+            return f"{p.name} is unreadable ({err.strerror or err})"
+    return None
+
+
 def benchmark_cached() -> bool:
-    """Whether every benchmark log is in the cache."""
-    return all(p.is_file() for p in _paths())
+    """Whether every benchmark log is in the cache and matches its manifest."""
+    return benchmark_problem() is None
 
 
 def benchmark_lock(timeout_s: float = -1) -> FileLock:
@@ -84,29 +177,53 @@ def benchmark_lock(timeout_s: float = -1) -> FileLock:
     return FileLock(str(folder) + ".lock", timeout=timeout_s)
 
 
-def benchmark_logs(progress: Callable[[int, int], None] | None = None) -> list[Path]:
+def benchmark_logs(
+    progress: Callable[[int, int], None] | None = None,
+    notify: Callable[[str | None], None] | None = None,
+) -> list[Path]:
     """Paths of the benchmark logs (one per tissue), simulating them if needed.
+
+    The cache is verified against its manifest (:func:`benchmark_problem`)
+    and rebuilt when it does not match.
 
     Parameters
     ----------
     progress : callable, optional
         Called as ``progress(done, total)`` while simulating.
+    notify : callable, optional
+        Called once before simulating, as ``notify(None)`` when nothing was
+        cached and ``notify(problem)`` when a damaged cache is rebuilt.
 
     Returns
     -------
     list of Path
         One log per tissue of :data:`needlefuse.data.TISSUES`, in that order.
+
+    Raises
+    ------
+    needlefuse.data._atomic.OutputError
+        The cache cannot be written (an ``OSError``).
     """
     paths = _paths()
-    if benchmark_cached():
+    if benchmark_problem() is None:
         return paths
     with benchmark_lock():
-        if benchmark_cached():  # another process built it while we waited
+        problem = benchmark_problem()  # another process may have built it while we waited
+        if problem == NO_MANIFEST:
+            problem = _adopt(benchmark_dir(), paths)
+        if problem is None:
             return paths
+        if notify is not None:
+            notify(None if problem == "missing" else problem)
         folder = benchmark_dir()
         folder.mkdir(parents=True, exist_ok=True)
+        try:  # the manifest goes first and comes back last: a half-rebuilt cache never verifies
+            (folder / MANIFEST).unlink()
+        except FileNotFoundError:
+            pass
         # TRIALS_PER_TISSUE is simulate_benchmark's default (kept implicit: the cache key is unchanged)
         logs = simulate_benchmark(seed=BENCHMARK_SEED, progress=progress)
         for name, log in logs.items():
             write_log(log, folder / f"{name}.h5")  # atomic (needlefuse.data.atomic_output)
+        _write_manifest(folder, paths)
     return paths

@@ -19,10 +19,16 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
 
 Every dataset is chunked and compressed (gzip) with a Fletcher-32 checksum,
 so h5py reports a corrupted chunk instead of returning wrong numbers.
+
+The file is built in memory and written with plain file I/O: HDF5 itself
+never writes to disk, so a full or failing disk is one
+:class:`~needlefuse.data._atomic.OutputError` (an ``OSError``), never a
+crash of the HDF5 library (which segfaults at exit after a failed close).
 """
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -78,7 +84,18 @@ def write_results(
     runs : sequence of (ExperimentLog, Trial, TrialEstimate)
         One entry per trial, in output order.
     """
-    with atomic_output(Path(path)) as tmp, h5py.File(tmp, "w") as f:
+    image = _results_image(variant, runs)
+    with atomic_output(Path(path)) as tmp, open(tmp, "wb") as out:
+        out.write(image)
+
+
+def _results_image(
+    variant: Variant,
+    runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate]],
+) -> bytes:
+    """The bytes of the results file, built in memory (HDF5 never touches the disk)."""
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as f:
         f.attrs["format"] = FORMAT
         f.attrs["format_version"] = "1.0"
         f.attrs["model"] = variant.name
@@ -111,3 +128,4 @@ def write_results(
                 _dataset(shape, "deflection_m", est.shape_at(log.needle, last, z), "m")
                 shape.attrs["time_s"] = float(time_s[last])
                 shape.attrs["depth_m"] = float(depth_m[last])
+    return buffer.getvalue()
