@@ -386,6 +386,8 @@ def simulate(
         raise _fail(f"{existing[0]}: exists (use --force to overwrite)", EXIT_USAGE)
     with _writing(out_dir):
         out_dir.mkdir(parents=True, exist_ok=True)
+    from .evaluation._space import ensure_room_for_log
+
     sensors = SensorModel(us_rate_hz=us_rate_hz) if us_rate_hz > 0 else SensorModel(include_us=False)
     protocol = InsertionProtocol(final_depth_m=final_depth_mm / 1e3)
     with _domain_errors(), _progress("simulating", len(names) * trials) as progress:
@@ -394,6 +396,7 @@ def simulate(
             log = simulate_log(
                 name, n_trials=trials, seed=seed, sensors=sensors, protocol=protocol, progress=step
             )
+            ensure_room_for_log(log, path)  # HDF5 can crash on a full disk: check first
             write_log(log, path)
     # after the bar: result lines never mix with it
     _print_out(*(f"{path}  {name}  {trials} trials" for name, path in zip(names, targets)))

@@ -25,7 +25,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["TEMP_MARK", "OutputError", "atomic_output", "remove_stale_temp_files"]
+__all__ = ["TEMP_MARK", "OutputError", "atomic_output", "ensure_room", "remove_stale_temp_files"]
 
 #: Part of every temporary file's name, so that leftovers (a process killed
 #: mid-write) are recognisable: ``.<name>.needlefuse-<pid>-<hex>.tmp``.
@@ -135,6 +135,46 @@ def remove_stale_temp_files(folder: str | os.PathLike, *, now: float | None = No
         except OSError:
             continue
     return removed
+
+
+def ensure_room(path: str | os.PathLike, nbytes: int) -> None:
+    """Raise :class:`OutputError` now if a file of about ``nbytes`` cannot fit at ``path``.
+
+    Checks the free space of ``path``'s filesystem (what an unprivileged
+    user may use) and the process's file-size limit (``RLIMIT_FSIZE``).
+    Used before writers that cannot fail cleanly on a full disk (HDF5 may
+    crash when it closes a file whose writes failed); it is a best effort
+    (another process may fill the disk meanwhile), not a guarantee.
+
+    Parameters
+    ----------
+    path : path
+        The file to be written (its folder must exist).
+    nbytes : int
+        Its expected size, bytes.
+    """
+    folder = Path(path).parent
+    try:
+        st = os.statvfs(folder)
+    except (OSError, AttributeError):  # no statvfs (Windows) or no folder: the write will tell
+        st = None
+    if st is not None and st.f_bavail * st.f_frsize < nbytes:
+        free_mb = st.f_bavail * st.f_frsize / 1e6
+        raise OutputError(
+            path, f"{os.strerror(errno.ENOSPC)}: {free_mb:.1f} MB free, about {nbytes / 1e6:.1f} MB needed",
+            errno.ENOSPC,
+        )
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    except (ImportError, OSError, ValueError):  # pragma: no cover - not POSIX
+        return
+    if soft != resource.RLIM_INFINITY and soft < nbytes:
+        raise OutputError(
+            path, f"{os.strerror(errno.EFBIG)}: file-size limit {soft} bytes, about {nbytes} needed",
+            errno.EFBIG,
+        )
 
 
 def _new_file_mode(target: Path) -> int:

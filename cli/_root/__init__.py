@@ -5,7 +5,17 @@ The layers are subpackages: :mod:`needlefuse.model`, :mod:`needlefuse.data`,
 library :mod:`needlefuse.cli.evaluation`).  This module imports nothing heavy.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+import os as _os
+import sys as _sys
+
+if _sys.argv and _os.path.basename(_sys.argv[0] or "") in ("needlefuse", "needlefuse.exe"):
+    # the console script: Ctrl-C from here on is one line and exit 130 (the library never
+    # touches signals; see needlefuse.cli._startup)
+    from needlefuse.cli import _startup
+
+    _startup.install()
+
+from importlib.metadata import PackageNotFoundError, version  # noqa: E402
 
 try:
     __version__: str = version("needlefuse")

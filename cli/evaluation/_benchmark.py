@@ -35,6 +35,9 @@ from needlefuse.data import (
     simulate_benchmark,
     write_log,
 )
+from needlefuse.data._atomic import ensure_room
+
+from ._space import ensure_room_for_log, log_nbytes
 
 __all__ = [
     "BENCHMARK_SEED",
@@ -223,7 +226,9 @@ def benchmark_logs(
             pass
         # TRIALS_PER_TISSUE is simulate_benchmark's default (kept implicit: the cache key is unchanged)
         logs = simulate_benchmark(seed=BENCHMARK_SEED, progress=progress)
+        ensure_room(folder / MANIFEST, sum(log_nbytes(log) for log in logs.values()))
         for name, log in logs.items():
+            ensure_room_for_log(log, folder / f"{name}.h5")  # HDF5 can crash on a full disk
             write_log(log, folder / f"{name}.h5")  # atomic (needlefuse.data.atomic_output)
         _write_manifest(folder, paths)
     return paths

@@ -37,8 +37,10 @@ def _copy(src: Path, dst: Path) -> Path:
 def test_help_documents_exit_codes(runner):
     res = runner.invoke(app, ["--help"])
     assert res.exit_code == 0
-    for code in ("0 success", "1 internal error", "2 usage error", "3 bad input data"):
-        assert code in res.output
+    text = " ".join(res.output.split())  # the help wraps
+    for code in ("0 success", "1 internal error", "2 usage error", "3 bad input data",
+                 "4 cannot write output"):
+        assert code in text
 
 
 def test_version(runner):
@@ -300,7 +302,8 @@ def test_library_errors_map_to_exit_codes(good_log, runner, monkeypatch, error, 
     monkeypatch.setattr(ev, "evaluate_logs", fail)
     res = runner.invoke(app, ["evaluate", str(good_log)])
     assert res.exit_code == code
-    assert res.stderr == "error: bad thing second line\n"
+    # one line: the message's newline is escaped (a name in it cannot forge a second line)
+    assert res.stderr == "error: bad thing\\nsecond line\n"
 
 
 def test_log_format_error_in_a_worker_is_exit_3(good_log, runner, tmp_path):

@@ -203,7 +203,7 @@ def test_benchmark_provenance_names_simulator_and_seed(runner, tmp_path, monkeyp
     # a tiny stand-in for the cached benchmark: only the provenance is under test here
     p = tmp_path / "gelatin-160.h5"
     write_log(read_log(_short(tmp_path)), p)
-    monkeypatch.setattr(ev, "benchmark_logs", lambda progress=None: [p])
+    monkeypatch.setattr(ev, "benchmark_logs", lambda progress=None, notify=None: [p])
     monkeypatch.setattr(ev, "benchmark_cached", lambda: True)
     res = runner.invoke(app, ["evaluate", "-m", "model1", "--json", "--no-timing"])
     assert res.exit_code == 0, res.stderr

@@ -19,6 +19,7 @@ from needlefuse.cli._plots import (
     VARIANT_STYLES,
     check_plot_options,
     final_shape_figure,
+    plot_stems,
     plot_tissue,
     tip_path_figure,
     variant_style,
@@ -79,7 +80,8 @@ def test_replaces_old_file_creates_out_dir_and_sanitises_name(runs, tmp_path):
     stale = out / "porcine_loin-tip-path.png"
     stale.write_bytes(b"old")
     paths = plot_tissue("../porcine loin", runs, out / "c")
-    _check_pngs(paths, out / "c", "porcine_loin")
+    _check_pngs(paths, out / "c", plot_stems(["../porcine loin"])["../porcine loin"])
+    assert paths[0].name.startswith("porcine_loin-")  # sanitised, plus a hash of the real name
     paths = plot_tissue("porcine_loin", runs[:1], out, dpi=60)  # small dpi: still >= 800x500
     _check_pngs(paths, out, "porcine_loin")
     assert sorted(p.name for p in out.iterdir() if p.is_file()) == sorted(p.name for p in paths)
@@ -429,8 +431,8 @@ def test_plot_cli_format_and_dpi(short_log_path, tmp_path):
     assert r.exit_code == 0, r.stderr
     names = sorted(p.name for p in out.iterdir())
     assert names == ["gelatin-160-final-shape.svg", "gelatin-160-tip-path.svg"]
-    assert r.stdout.split() == [str(out / "gelatin-160-tip-path.svg"),
-                                str(out / "gelatin-160-final-shape.svg")]
+    assert r.stdout.splitlines() == [f"{out / 'gelatin-160-tip-path.svg'}  gelatin-160",
+                                     f"{out / 'gelatin-160-final-shape.svg'}  gelatin-160"]
     for p in out.iterdir():
         assert ET.parse(p).getroot().tag.endswith("svg")
 
