@@ -40,7 +40,7 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
         t3.add_column("1σ coverage", justify="right")
     last = None
     for r in report.results:
-        row = [
+        row: list[Text | str] = [
             _name(r["tissue"] if r["tissue"] != last else ""),
             _name(r["model"]),
             str(r["n_trials"]),

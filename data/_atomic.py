@@ -76,6 +76,12 @@ def _reason(exc: BaseException) -> tuple[str, int | None]:
     return text or type(exc).__name__, None
 
 
+def _is_h5py_io_error(exc: RuntimeError) -> bool:
+    """Whether a RuntimeError is h5py reporting a failed write (any other is a bug: left alone)."""
+    text = str(exc)
+    return bool(re.search(r"errno = \d+", text)) or "write failed" in text
+
+
 def _alive(pid: int) -> bool:
     if pid <= 0:
         return True  # not a process id: never treated as gone
@@ -193,9 +199,10 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
     """Yield a temporary path next to ``path``; on success rename it onto ``path``.
 
     On any error (or interruption) the temporary file is removed and ``path``
-    is left as it was.  A failure to write (an :class:`OSError` or h5py's
-    :class:`RuntimeError`, raised while creating, writing or renaming the
-    file) becomes an :class:`OutputError` naming ``path``.  Before the
+    is left as it was.  A failure to write (an :class:`OSError`, or h5py's
+    :class:`RuntimeError` for a failed write, raised while creating, writing
+    or renaming the file) becomes an :class:`OutputError` naming ``path``;
+    any other exception passes unchanged.  Before the
     temporary file is created, stale leftovers of killed writers in the same
     folder are removed (:func:`remove_stale_temp_files`).
 
@@ -232,7 +239,7 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
             pass
         if isinstance(exc, OutputError):
             raise
-        if isinstance(exc, (OSError, RuntimeError)):
+        if isinstance(exc, OSError) or (isinstance(exc, RuntimeError) and _is_h5py_io_error(exc)):
             reason, code = _reason(exc)
             raise OutputError(path, reason, code) from exc
         raise

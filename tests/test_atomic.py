@@ -118,3 +118,13 @@ def test_recently_dead_writer_and_legacy_names(tmp_path):
     assert remove_stale_temp_files(tmp_path) == [legacy_old]
     assert remove_stale_temp_files(tmp_path, now=time.time() + DEAD_WRITER_AGE_S + 5) == [fresh]
     assert legacy_new.exists() and unrelated.exists()
+
+
+def test_other_errors_pass_unchanged(tmp_path):
+    """Only failed writes become OutputError: a bug's RuntimeError stays what it is."""
+    with pytest.raises(RuntimeError, match="a bug") as info:
+        with atomic_output(tmp_path / "x.txt") as tmp:
+            tmp.write_text("partial")
+            raise RuntimeError("a bug")
+    assert not isinstance(info.value, OSError)
+    assert _temps(tmp_path) == [] and not (tmp_path / "x.txt").exists()
