@@ -46,6 +46,7 @@ EXIT_CODES = {
     EXIT_DATA: "bad input data (a log that is missing, unreadable or not valid format 1.x)",
     EXIT_WRITE: "cannot write output (disk full, read-only, no permission, a file where a folder "
     "should be, stdout closed or full; nothing is left half-written)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C: one line, temporary files removed)",
 }
 
 _EXIT_HELP = "Exit codes: " + "; ".join(f"{k} {v.split(' (')[0]}" for k, v in EXIT_CODES.items()) + "."

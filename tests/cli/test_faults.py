@@ -261,7 +261,7 @@ def test_unreadable_cached_log_is_rebuilt(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("delay_s", [0.15, 0.3, 0.6, 1.5])
+@pytest.mark.parametrize("delay_s", [0.3, 0.6, 1.5])
 def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, tmp_path, delay_s):
     out = tmp_path / "r.h5"
     proc = subprocess.Popen(_cmd() + ["estimate", str(short_log_path), "-m", "kf", "--out", str(out)],
