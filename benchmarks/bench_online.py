@@ -96,7 +96,29 @@ def main(n: int = 20000) -> dict:
     return res
 
 
+def pending_cost(n_pending: int = 10000, n: int = 400) -> dict:
+    """Median add_ft with ``n_pending`` detections queued ahead (issue 9: a scan per
+    call made 20k pending cost 0.9 ms); the binary search keeps it flat."""
+    from needlefuse.model import Needle
+
+    needle = Needle(length_m=0.19, flexural_rigidity_nm2=0.0207, clamp_offset_m=0.05275)
+
+    def median_add_ft(m: int) -> float:
+        est = OnlineEstimator(needle, "kf-us")
+        wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
+        est.add_ft(0.0, 0.05, wrench)
+        for i in range(m):  # within the future horizon, after every sample fed below
+            est.add_us(0.9 + i * 1e-7, 0.19, 0.0)
+        return _median_us(lambda k: est.add_ft((k + 1) * 1e-3, 0.05, wrench), n)
+
+    base, loaded = median_add_ft(0), median_add_ft(n_pending)
+    return {"add_ft_median_us_no_pending": base, f"add_ft_median_us_{n_pending}_pending": loaded,
+            "pending_ratio": loaded / base}
+
+
 if __name__ == "__main__":
+    for k, v in pending_cost().items():
+        print(f"{k}: {v:.3f}")
     r = main()
     for k, v in r.items():
         print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")

@@ -15,6 +15,7 @@ if _startup.is_console_script():
 import errno  # noqa: E402 - after the start-up SIGINT handler
 import gc  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
 import traceback  # noqa: E402
@@ -410,8 +411,9 @@ def check(
     """Validate logs against format 1.x: exit 0 if all are valid, else 3 (one line per bad file).
 
     A valid log that cannot be evaluated (e.g. a trial whose force/torque
-    rows are all dropped) gets a warning line on stderr; the exit code stays 0."""
-    from needlefuse.data import LogFormatError, read_log
+    rows are all dropped) or holds physically implausible samples (docs/log-format.md)
+    gets a warning line on stderr; the exit code stays 0."""
+    from needlefuse.data import LogFormatError, plausibility_warnings, read_log
 
     bad = 0
     for path in logs:
@@ -430,17 +432,47 @@ def check(
         for t in log.trials.values():
             if not t.ft.valid.any():
                 _warn(f"{path}: /trials/{t.name}: no usable force/torque sample (every wrench row is NaN)")
+        for w in plausibility_warnings(log):  # thresholds: docs/log-format.md
+            _warn(w)
     if bad:
         raise typer.Exit(EXIT_DATA)
 
 
+def _finite_json(doc: Any, path: str = "") -> tuple[Any, list[str]]:
+    """``doc`` with every non-finite float replaced by None, and where they were.
+
+    JSON has no NaN or Infinity (``json.dumps`` would write them, and strict
+    parsers reject the file); an extreme log can make a metric overflow.
+    """
+    if isinstance(doc, float) and not math.isfinite(doc):
+        return None, [path or "/"]
+    if isinstance(doc, dict):
+        out, where = {}, []
+        for k, v in doc.items():
+            out[k], w = _finite_json(v, f"{path}/{k}")
+            where += w
+        return out, where
+    if isinstance(doc, list):
+        items = [_finite_json(v, f"{path}/{i}") for i, v in enumerate(doc)]
+        return [v for v, _ in items], [p for _, w in items for p in w]
+    return doc, []
+
+
 def _emit(report: Any, as_json: bool, tables: list[Any], *, timing: bool = True) -> None:
     """Warnings on stderr; the JSON report or the rich tables on stdout."""
+    doc, where = None, []
+    if as_json:
+        doc, where = _finite_json(report.to_json() if timing else report.to_json(timing=False))
+        if where:
+            note = (f"{len(where)} non-finite value(s) in the report written as null "
+                    f"(first at {where[0]})")
+            doc["warnings"] = [*doc.get("warnings", []), note]
+            report.warnings.append(note)
     for w in report.warnings:
         _warn(w)
     if as_json:
-        doc = report.to_json() if timing else report.to_json(timing=False)
-        _write_out(json.dumps(doc, indent=2) + "\n")  # one write: all of it or an error
+        # one write: all of it or an error; allow_nan=False: never invalid JSON
+        _write_out(json.dumps(doc, indent=2, allow_nan=False) + "\n")
         return
     _print_out(*tables, plain=False)
 

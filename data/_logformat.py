@@ -9,6 +9,7 @@ one line, ``"<file>: <object>: <problem>"``.  :func:`write_log` writes format
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
@@ -877,9 +878,17 @@ def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
                 target, "/trials",
                 f"not written: invalid trial name {name!r} (must be non-empty, without '/', not '.' or '..')",
             )
+    # HDF5 builds the file in memory and plain file I/O writes the bytes: an
+    # HDF5 write that fails on a full disk can crash the process at close
+    # (segfault), while a failed os.write is an ordinary OSError.
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as h5:
+        _write_contents(h5, log)
     with atomic_output(target, suffix=".h5.tmp") as tmp:
-        with h5py.File(tmp, "w") as h5:
-            _write_contents(h5, log)
+        with open(tmp, "wb") as fh:
+            fh.write(buffer.getbuffer())
+            fh.flush()
+            os.fsync(fh.fileno())
         try:
             read_log(tmp)
         except LogFormatError as err:

@@ -37,6 +37,9 @@ class TrialEstimate:
     state_names : names of the ``state`` columns, with units.
     us_used : (K,) bool per ultrasound detection (input order): passed the gate.
     us_nis : (K,) normalised innovation squared of each detection.
+    counts : what the estimator's safeguards did, by outcome (the filter's
+        force/torque samples: used, rejected by its innovation gate,
+        implausible, ...), or None.
     """
 
     tip_m: NDArray
@@ -51,6 +54,7 @@ class TrialEstimate:
     state_names: tuple[str, ...] = ()
     us_used: NDArray | None = None
     us_nis: NDArray | None = None
+    counts: dict[str, int] | None = None
 
     def __len__(self) -> int:
         return int(self.tip_m.shape[0])

@@ -231,7 +231,22 @@ def _ttests(
     return rows
 
 
-_Row = tuple[str, str, str, "TrialErrors | None", float, int, str]
+_Row = tuple[str, str, str, "TrialErrors | None", float, int, str, str]
+
+
+def _safeguard_note(est: TrialEstimate) -> str:
+    """What a filter's safeguards did to this trial's F/T samples ("" if nothing)."""
+    c = est.counts or {}
+    parts = [
+        f"{c[k]} F/T sample{'s' if c[k] != 1 else ''} {what}"
+        for k, what in (
+            ("rejected", "rejected by the innovation gate"),
+            ("implausible", "beyond the plausibility bound (not used)"),
+            ("reset", "where the state stopped being finite (restarted from the prior)"),
+        )
+        if c.get(k)
+    ]
+    return "; ".join(parts)
 
 
 def _skip_reason(trial: Trial) -> str:
@@ -266,7 +281,8 @@ def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool
             seconds = time.perf_counter() - t0
             errs = trial_errors(trial, est)
             reason = "" if errs is not None else _skip_reason(trial)
-            rows.append((trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason))
+            rows.append((trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason,
+                         _safeguard_note(est)))
     return rows, _has_ultrasound(log)
 
 
@@ -401,9 +417,11 @@ def evaluate_logs(
                 f"{name}: no ultrasound detections: {', '.join(us_models)} "
                 "ran on force/torque only (the same as kf)"
             )
-        for tissue, trial_name, model, errs, sec, n, reason in rows:
+        for tissue, trial_name, model, errs, sec, n, reason, note in rows:
             if tissue not in tissues:
                 tissues.append(tissue)
+            if note:
+                report.warnings.append(f"{name}: /trials/{trial_name}: {model}: {note}")
             seconds[model] += sec
             samples[model] += n
             if errs is None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from numpy.typing import NDArray
 
 from needlefuse.data import Trial
-from needlefuse.fusion import VARIANT_CONFIGS, filter_insertion
+from needlefuse.fusion import VARIANT_CONFIGS, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
@@ -79,7 +79,8 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
     def run(needle: Needle, trial: Trial) -> TrialEstimate:
         cfg = VARIANT_CONFIGS[base]
         us = trial.us if cfg.use_ultrasound else None
-        return filter_insertion(needle, trial.ft, us, config=cfg, smooth=smooth)
+        done = run_filter(needle, trial.ft, us, config=cfg, smooth=smooth)
+        return dataclasses.replace(done.estimate, counts=done.ft_summary())
 
     return run
 

@@ -300,3 +300,68 @@ def test_results_file_groups_sort_and_datasets_are_checksummed(runner, short_log
         for ds_name in ("time_s", "tip_m", "tip_sigma_m", "params", "final_shape/deflection_m"):
             ds = f["trials/trial-000"][ds_name]
             assert ds.compression == "gzip" and ds.fletcher32 and ds.chunks is not None, ds_name
+
+
+# issue 9: spikes reach the user as warnings -------------------------------------------------
+
+
+@pytest.fixture
+def spiked(short_log_path, tmp_path) -> Path:
+    """The short log with one 1000 N / -1000 N·m glitch row in trial t1."""
+    p = _copy(short_log_path, tmp_path / "spiked.h5")
+    with h5py.File(p, "r+") as f:
+        w = f["trials/t1/ft/wrench"][...]
+        k = int(np.flatnonzero(np.isfinite(w).all(axis=1))[len(w) // 2])
+        w[k, 1], w[k, 3] = 1000.0, -1000.0
+        f["trials/t1/ft/wrench"][...] = w
+    return p
+
+
+def test_check_warns_about_an_implausible_sample(runner, spiked):
+    res = runner.invoke(app, ["check", str(spiked)])
+    assert res.exit_code == 0, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert lines and all(ln.startswith("warning: ") for ln in lines)
+    assert any("spiked.h5" in ln and "/trials/t1/ft" in ln for ln in lines), res.stderr
+
+
+def test_evaluate_warns_about_a_sample_the_filter_did_not_use(runner, spiked, short_log_path):
+    res = runner.invoke(app, ["evaluate", str(spiked), "--models", "model3,kf,kf-us", "--json"])
+    assert res.exit_code == 0, res.stderr
+    warnings = json.loads(res.stdout)["warnings"]
+    for model in ("kf", "kf-us"):
+        expected = f"{spiked}: /trials/t1: {model}: 1 F/T sample beyond the plausibility bound"
+        assert any(w.startswith(expected) for w in warnings), warnings
+        assert any(ln == f"warning: {w}" for w in warnings for ln in res.stderr.splitlines())
+    # a clean log gives no such warning
+    clean = runner.invoke(app, ["evaluate", str(short_log_path), "--models", "kf,kf-us", "--json"])
+    assert not [w for w in json.loads(clean.stdout)["warnings"] if "F/T sample" in w]
+
+
+def test_json_report_never_holds_nan_or_infinity():
+    """issue 9: an extreme log can make a metric non-finite: JSON gets null and a warning."""
+    from needlefuse.cli._app import _finite_json
+
+    doc, where = _finite_json({"a": [1.0, float("nan")], "b": {"c": float("inf")}, "d": "x"})
+    assert doc == {"a": [1.0, None], "b": {"c": None}, "d": "x"}
+    assert where == ["/a/1", "/b/c"]
+    assert json.loads(json.dumps(doc, allow_nan=False)) == doc
+
+
+def test_evaluate_json_with_a_non_finite_metric_is_valid_json(runner, short_log_path, monkeypatch):
+    import needlefuse.cli.evaluation._evaluation as ev
+
+    real = ev._metrics
+
+    def overflowing(errors):
+        out = real(errors)
+        out["max_abs_mm"] = float("inf")  # as an overflowed 1e300 m estimate would give
+        return out
+
+    monkeypatch.setattr(ev, "_metrics", overflowing)
+    res = runner.invoke(app, ["evaluate", str(short_log_path), "--models", "model3", "--json"])
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads(res.stdout, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert doc["results"][0]["max_abs_mm"] is None
+    assert any("non-finite" in w for w in doc["warnings"])
+    assert "non-finite" in res.stderr

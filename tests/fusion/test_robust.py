@@ -5,7 +5,6 @@ far-future and too-early detections, and wrongly typed online input.
 """
 
 import math
-import time
 
 import numba
 import numpy as np
@@ -267,24 +266,8 @@ def test_far_future_detection_in_a_log_is_ignored_by_the_batch_path():
 
 
 @pytest.mark.skipif(PURE_PYTHON, reason="timing of the compiled kernels")
-def test_add_ft_cost_does_not_grow_with_pending_detections():
-    """Issue 9: 20k pending detections made add_ft cost 0.9 ms (a scan per call; 10k: ~0.45 ms)."""
-    def median_add_ft(n_pending):
-        est = OnlineEstimator(NEEDLE, "kf-us")
-        wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
-        est.add_ft(0.0, 0.05, wrench)
-        for i in range(n_pending):  # within the horizon, after every sample fed below
-            est.add_us(0.9 + i * 1e-7, L, 0.0)
-        times = []
-        for k in range(1, 400):
-            t0 = time.perf_counter()
-            est.add_ft(k * 1e-3, 0.05, wrench)
-            times.append(time.perf_counter() - t0)
-        assert est.ultrasound_summary()["pending"] == n_pending
-        return float(np.median(times))
-
-    base = median_add_ft(0)
-    assert median_add_ft(10000) < 3.0 * base + 20e-6
+# (that add_ft's cost does not grow with pending detections is a speed figure:
+# benchmarks/bench_online.py measures it, docs/performance.md records it)
 
 
 # -- 4. detections before any F/T data ----------------------------------------------------
