@@ -41,8 +41,7 @@ class ErrorModel(NamedTuple):
     length_m: float
     ei_nm2: float
     clamp_m: float
-    cols_f: np.ndarray  # (2, nf) int64: the filter's columns (kind, power)
-    cols_w: np.ndarray  # (2, nw) int64: the world model's columns
+    cols: np.ndarray  # (2, nw + nf) int64: the world's columns, then the filter's (kind, power)
     qdiag_f: np.ndarray  # (2, nf): the filter's process noise per metre, per second
     qdiag_w: np.ndarray  # (2, nw): the world's
     p0_f: np.ndarray  # (nf, nf): the filter's prior covariance (restart)
@@ -52,22 +51,13 @@ class ErrorModel(NamedTuple):
 class ErrorState(NamedTuple):
     p: np.ndarray  # (nf, nf): the filter's own covariance (recomputed: gains need it)
     c: np.ndarray  # (nw + nf, nw + nf): joint covariance of [x_world, x_hat]
-    scratch: np.ndarray  # (7, nw + nf): h_f rows (2), h_w rows (2), ph, cw, tip row
+    scratch: np.ndarray  # (5, nw + nf): Fy row, Mx row, tip row (world then filter), ph, cw
 
 
-# Not inlined on purpose (neither are the row helpers below): this loop runs
-# once per trial, and inlining its four row calls and two updates tripled its
-# cold compile time (~4.7 s -> see docs/performance.md) for ~20 ns a sample.
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _ft_rows(b, length_m, clamp_m, kinds, powers, h_fy, h_mx):
-    K.ft_rows(b, length_m, clamp_m, kinds, powers, h_fy, h_mx)
-
-
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _tip_row(b, length_m, ei_nm2, kinds, powers, out):
-    K.shape_row(length_m, b, length_m, ei_nm2, kinds, powers, out)
-
-
+# One row call per kind over the world's and the filter's columns side by side
+# (rows [h_w, h_f]): each inlined row kernel is compiled once here.  The joint
+# update is not inlined: inlining it and four row calls tripled the cold
+# compile time of this loop (~4.7 s) for ~20 ns a sample.
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _joint_update(p, cm, hf, hw, r, nw, ph, cw):
     """One scalar measurement of noise variance ``r``: filter row ``hf``, world row ``hw``."""
@@ -119,13 +109,16 @@ def error_steps(e, s, st, k0, k1, out_var):
     propagate the joint covariance; ``out_var[k - k0]`` = variance of the tip error (m²)."""
     p, cm = st.p, st.c
     sc = st.scratch
-    hf_fy, hf_mx, hw_fy, hw_mx, ph, cw, g = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6]
     nf = p.shape[0]
-    nw = cm.shape[0] - nf
+    n = cm.shape[0]
+    nw = n - nf
+    h_fy, h_mx, g, ph, cw = sc[0], sc[1], sc[2], sc[3], sc[4]
+    # views: the world's and the filter's parts of each row
+    hw_fy, hf_fy, hw_mx, hf_mx = h_fy[:nw], h_fy[nw:], h_mx[:nw], h_mx[nw:]
+    kinds, powers = e.cols[0], e.cols[1]
     sf, flags = s.f, s.flags
-    kf, pf = e.cols_f[0], e.cols_f[1]
-    kw, pw = e.cols_w[0], e.cols_w[1]
     for k in range(k0, k1):
+        b = sf[k, K.S_DEPTH_M]
         if flags[k, K.F_VALID]:
             dsp = sf[k, K.S_DSPAN_M]
             tsp = sf[k, K.S_TSPAN_S]
@@ -135,9 +128,7 @@ def error_steps(e, s, st, k0, k1, out_var):
                 cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
             # a sample the filter's gate rejected was not used: neither is it here
             if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
-                b = sf[k, K.S_DEPTH_M]
-                _ft_rows(b, e.length_m, e.clamp_m, kf, pf, hf_fy, hf_mx)
-                _ft_rows(b, e.length_m, e.clamp_m, kw, pw, hw_fy, hw_mx)
+                K.ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
                 _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
             if flags[k, K.F_RESET]:
@@ -147,21 +138,18 @@ def error_steps(e, s, st, k0, k1, out_var):
                 for i in range(nf):
                     for j in range(nf):
                         p[i, j] = e.p0_f[i, j]
-                for i in range(nw + nf):
-                    for j in range(nw + nf):
+                for i in range(n):
+                    for j in range(n):
                         cm[i, j] = e.c0[i, j]
         # tip error row c = [g_w; -g_f]
-        b = sf[k, K.S_DEPTH_M]
-        _tip_row(b, e.length_m, e.ei_nm2, kw, pw, g)
-        _tip_row(b, e.length_m, e.ei_nm2, kf, pf, cw)
-        for j in range(nf):
-            g[nw + j] = -cw[j]
+        K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)
         var = 0.0
-        for i in range(nw + nf):
+        for i in range(n):
+            gi = g[i] if i < nw else -g[i]
             acc = 0.0
-            for j in range(nw + nf):
-                acc += cm[i, j] * g[j]
-            var += g[i] * acc
+            for j in range(n):
+                acc += cm[i, j] * (g[j] if j < nw else -g[j])
+            var += gi * acc
         out_var[k - k0] = var
 
 

@@ -165,10 +165,10 @@ def error_model_of(needle: Needle, config: FilterConfig) -> tuple[E.ErrorModel, 
     joint[:nw, :nw] = cw.p0  # the estimate starts at the prior mean: no spread of its own
     em = E.ErrorModel(
         length_m=cf.length_m, ei_nm2=cf.ei_nm2, clamp_m=cf.clamp_m,
-        cols_f=cf.cols, cols_w=cw.cols, qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
+        cols=i64(np.concatenate([cw.cols, cf.cols], axis=1)), qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
         p0_f=cf.p0.copy(), c0=joint.copy(),
     )
-    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((7, nw + nf)))
+    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((5, nw + nf)))
     return em, st
 
 
