@@ -326,7 +326,8 @@ def innovation_nis(x, p, h, z, r):
     return innov * innov / s
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+# out of line: only reached when a sample's NIS nears the gate (rare)
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _gate_open(sf, flags, k, max_run_s, beyond):
     """Whether sample k is used through an open F/T gate (a persistent change).
 
@@ -421,10 +422,15 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                 # the gate: each channel's NIS against the prediction (both before
                 # either update, so that one glitching channel cannot move the
                 # state that judges the other); the larger decides
-                nis = innovation_nis(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY])
-                nis_mx = innovation_nis(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX])
-                if nis_mx > nis:
-                    nis = nis_mx
+                # (one call site per inlined kernel, in a loop over the two
+                # channels: each inlined copy costs cold compile time; the
+                # columns are adjacent: S_MX_NM = S_FY_N + 1, S_R_MX = S_R_FY + 1)
+                nis = 0.0
+                for m in range(2):
+                    h = h_fy if m == 0 else h_mx
+                    nis_m = innovation_nis(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m])
+                    if nis_m > nis or m == 0:
+                        nis = nis_m
                 sf[k, S_FT_NIS] = nis
                 use = True
                 if gate > 0.0 and nis > gate * GATE_CLOSE_FRACTION:
@@ -434,8 +440,9 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     use = opened or not beyond
                     flags[k, F_REJECTED] = not use
                 if use:
-                    scalar_update(x, p, h_fy, sf[k, S_FY_N], sf[k, S_R_FY], 0.0, ph)
-                    scalar_update(x, p, h_mx, sf[k, S_MX_NM], sf[k, S_R_MX], 0.0, ph)
+                    for m in range(2):
+                        h = h_fy if m == 0 else h_mx
+                        scalar_update(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m], 0.0, ph)
                     if cnt[CNT_FIRST_UPDATE] < 0:
                         cnt[CNT_FIRST_UPDATE] = k
                         if cnt[CNT_HELD] > 0:

@@ -102,6 +102,12 @@ def _limit_file_size() -> None:  # in the child: a 64 KiB file-size limit, like 
 def test_estimate_on_a_full_disk_real_process_no_segfault(short_log_path, tmp_path):
     """The reproduction: h5py writing to a full disk segfaulted (exit 139) after two lines."""
     out = tmp_path / "results.h5"
+    # first without the limit: numba's kernel cache (NUMBA_CACHE_DIR in CI, empty
+    # at first) must not be what hits the file-size limit
+    warm = tmp_path / "warm" / "results.h5"
+    warm.parent.mkdir()
+    subprocess.run(_cmd() + ["estimate", str(short_log_path), "-m", "kf", "--out", str(warm)],
+                   capture_output=True, text=True, timeout=300, check=True)
     res = subprocess.run(_cmd() + ["estimate", str(short_log_path), "-m", "kf", "--out", str(out)],
                          preexec_fn=_limit_file_size, capture_output=True, text=True, timeout=300)
     assert res.returncode == 4, (res.returncode, res.stderr[-2000:])
