@@ -447,7 +447,8 @@ def _finite_json(doc: Any, path: str = "") -> tuple[Any, list[str]]:
     if isinstance(doc, float) and not math.isfinite(doc):
         return None, [path or "/"]
     if isinstance(doc, dict):
-        out, where = {}, []
+        out: dict[str, Any] = {}
+        where: list[str] = []
         for k, v in doc.items():
             out[k], w = _finite_json(v, f"{path}/{k}")
             where += w
@@ -460,7 +461,8 @@ def _finite_json(doc: Any, path: str = "") -> tuple[Any, list[str]]:
 
 def _emit(report: Any, as_json: bool, tables: list[Any], *, timing: bool = True) -> None:
     """Warnings on stderr; the JSON report or the rich tables on stdout."""
-    doc, where = None, []
+    doc: Any = None
+    where: list[str] = []
     if as_json:
         doc, where = _finite_json(report.to_json() if timing else report.to_json(timing=False))
         if where:
