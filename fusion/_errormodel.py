@@ -128,7 +128,7 @@ def error_steps(e, s, st, k0, k1, out_var):
                 cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
             # a sample the filter's gate rejected was not used: neither is it here
             if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
-                K.ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
+                K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
                 _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
             if flags[k, K.F_RESET]:
@@ -142,7 +142,7 @@ def error_steps(e, s, st, k0, k1, out_var):
                     for j in range(n):
                         cm[i, j] = e.c0[i, j]
         # tip error row c = [g_w; -g_f]
-        K.shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)
+        K._shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)
         var = 0.0
         for i in range(n):
             gi = g[i] if i < nw else -g[i]

@@ -38,10 +38,16 @@ state ``i`` is (``COL_POLY`` with power ``cols[1, i]``, ``COL_TIP``, ``COL_BIAS_
 kind of state is a new column kind, not a new kernel (docs/fusion.md).
 
 Only the entry points (``run_trial``, ``on_arrival``, ``on_sample``,
-``readout``, ``_rts_backward``) get a CPython wrapper: the others are called
-from compiled code alone (``no_cpython_wrapper``; a wrapper is ~0.4 s of a
-cold start each), and the small per-sample pieces are inlined into the hot
-loop (``inline="always"``) where a call would cost reference counting.
+``readout``, ``_rts_backward``, and ``ft_rows`` / ``shape_row`` for the tests)
+get a CPython wrapper: the others are called from compiled code alone
+(``no_cpython_wrapper``; a wrapper is ~0.4 s of a cold start each).  The
+public ``on_arrival`` / ``on_sample`` / ``ft_rows`` / ``shape_row`` are thin
+wrappers of ``_on_arrival`` / ... so that the batch path compiles no wrapper
+it never calls.  The per-sample pieces (rows, scalar update, tip readout,
+output store) are compiled once each and *called*, not inlined: every
+``inline="always"`` call site compiled its own copy, and calling them cost
+~2 s less of a cold start for a per-sample cost within noise (LLVM still
+inlines them where the linked module allows).
 
 Callers must hand in writable C-contiguous float64 / int64 / bool arrays
 (see :func:`needlefuse.fusion._filter.f64`): numba compiles one
@@ -180,8 +186,8 @@ def bound(kernel, *example_args):
 # -- measurement rows (a kernel copy of model/_loads.py, tested equal) ------------
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
     """Rows with ``Fy = h_fy @ x`` (eq. 7 plus bias) and ``Mx = h_mx @ x``
     (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias).
 
@@ -209,8 +215,8 @@ def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
             h_mx[k] = 1.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
     """Row with ``u(z) = out @ x`` (eq. 11, m); bias entries are zero."""
     b = depth_m
     s = z_m - (length_m - b)
@@ -237,11 +243,23 @@ def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
             out[k] = 0.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, error_model="numpy")
+def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
+    """:func:`_ft_rows` from Python (tests); the kernels call ``_ft_rows``."""
+    _ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx)
+
+
+@njit(cache=True, error_model="numpy")
+def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
+    """:func:`_shape_row` from Python (tests); the kernels call ``_shape_row``."""
+    _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def tip_readout(x, p, g, depth_m, length_m, ei_nm2, kinds, powers):
     """Tip deflection ``g x`` (m) and its variance ``g P gᵀ`` at ``depth_m``
     (``g`` is scratch: it receives the tip row)."""
-    shape_row(length_m, depth_m, length_m, ei_nm2, kinds, powers, g)
+    _shape_row(length_m, depth_m, length_m, ei_nm2, kinds, powers, g)
     n = x.shape[0]
     tip = 0.0
     var = 0.0
@@ -255,7 +273,7 @@ def tip_readout(x, p, g, depth_m, length_m, ei_nm2, kinds, powers):
 # -- the update ---------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def scalar_update(x, p, h, z, r, gate, ph):
     """Kalman update with one scalar measurement ``z = h @ x + v``, ``v ~ N(0, r)``.
 
@@ -294,7 +312,7 @@ def readout(c, w, depth_m):
     return tip_readout(w.x, w.p, w.scratch[3], depth_m, c.length_m, c.ei_nm2, c.cols[0], c.cols[1])
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p):
     """Outputs of sample k: mean, tip and its variance, posterior if ``store_p``."""
     n = x.shape[0]
@@ -418,7 +436,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
             for i in range(n):
                 p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if flags[k, F_UPDATE]:
-                ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
+                _ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
                 # the gate: each channel's NIS against the prediction (both before
                 # either update, so that one glitching channel cannot move the
                 # state that judges the other); the larger decides
@@ -485,7 +503,7 @@ def _apply_slot(c, d, w, slot):
     kinds, powers = c.cols[0], c.cols[1]
     for j in range(d.slots[slot, 0], d.slots[slot, 1]):
         if di[j, I_STATE] == DET_ATTACHED and di[j, I_SLOT] == slot:
-            shape_row(df[j, D_Z_M], df[j, D_DEPTH_M], c.length_m, c.ei_nm2, kinds, powers, row)
+            _shape_row(df[j, D_Z_M], df[j, D_DEPTH_M], c.length_m, c.ei_nm2, kinds, powers, row)
             df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], df[j, D_R_M2], c.gate_chi2, ph)
 
 
@@ -586,8 +604,8 @@ def _recompute(c, s, d, w, o, step, k):
 # -- the late-detection logic (shared by batch and online) ---------------------------------
 
 
-@njit(cache=True, error_model="numpy")
-def on_arrival(c, s, d, w, o, j, k):
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _on_arrival(c, s, d, w, o, j, k):
     """Detection j arrives before sample k is processed (samples 0..k-1 known).
 
     Acquired after the newest sample: pending until the next one.  More than
@@ -624,8 +642,8 @@ def on_arrival(c, s, d, w, o, j, k):
     return DET_ATTACHED
 
 
-@njit(cache=True, error_model="numpy")
-def on_sample(c, s, d, w, o, k):
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _on_sample(c, s, d, w, o, k):
     """Process sample k (its arrays already written) with the pending detections."""
     n_det = d.f.shape[0]
     t_k = s.f[k, S_TIME_S]
@@ -670,6 +688,21 @@ def on_sample(c, s, d, w, o, k):
     _output(c, s, w, o, k)
 
 
+# The entry points of the online estimator: thin wrappers, so that the batch
+# replay (run_trial) compiles the two event kernels without a CPython wrapper
+# each (~0.4 s of a cold start apiece that a batch evaluate never calls).
+@njit(cache=True, error_model="numpy")
+def on_arrival(c, s, d, w, o, j, k):
+    """:func:`_on_arrival` from Python (the online estimator)."""
+    return _on_arrival(c, s, d, w, o, j, k)
+
+
+@njit(cache=True, error_model="numpy")
+def on_sample(c, s, d, w, o, k):
+    """:func:`_on_sample` from Python (the online estimator)."""
+    _on_sample(c, s, d, w, o, k)
+
+
 @njit(cache=True, error_model="numpy")
 def run_trial(c, s, d, w, o):
     """Causal replay of a whole trial, event for event what
@@ -686,7 +719,7 @@ def run_trial(c, s, d, w, o):
     k = np.int64(0)
     while True:
         while a_ptr < n_det and di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP] <= k:
-            on_arrival(c, s, d, w, o, di[a_ptr, I_BY_AVAIL], k)
+            _on_arrival(c, s, d, w, o, di[a_ptr, I_BY_AVAIL], k)
             a_ptr += 1
         if k == n_samples:
             break
@@ -699,7 +732,7 @@ def run_trial(c, s, d, w, o):
             _steps(c, s, d, w, o, k, stop, k)
             k = stop
             continue
-        on_sample(c, s, d, w, o, k)
+        _on_sample(c, s, d, w, o, k)
         k += 1
 
 
