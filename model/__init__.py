@@ -11,6 +11,8 @@ from ._estimators import (
     ClosedFormEstimator,
     base_loads,
     paper_load_model,
+    world_base_loads,
+    world_wrench,
 )
 from ._loads import LoadComponent, LoadModel, PointLoad, PolynomialLoad
 from ._needle import Needle
@@ -34,4 +36,6 @@ __all__ = [
     "UnidentifiableError",
     "base_loads",
     "paper_load_model",
+    "world_base_loads",
+    "world_wrench",
 ]

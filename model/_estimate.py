@@ -40,6 +40,12 @@ class TrialEstimate:
     counts : what the estimator's safeguards did, by outcome (the filter's
         force/torque samples: used, rejected by its innovation gate,
         implausible, ...), or None.
+    tip_x_m : (N,) tip deflection in the world ``x`` plane (m), or None when
+        the estimator gives only the ``y`` plane.  ``tip_m``, ``params``,
+        ``tip_sigma_m`` and ``shape_m`` always mean the ``y`` plane (world frame).
+    tip_x_sigma_m : (N,) 1-sigma of ``tip_x_m``, or None.
+    params_x : (N, k) load magnitudes of ``load_model`` in the ``x`` plane, or None.
+    shape_x_m : (N, Z) ``x`` deflection at requested positions, or None.
     """
 
     tip_m: NDArray
@@ -55,6 +61,10 @@ class TrialEstimate:
     us_used: NDArray | None = None
     us_nis: NDArray | None = None
     counts: dict[str, int] | None = None
+    tip_x_m: NDArray | None = None
+    tip_x_sigma_m: NDArray | None = None
+    params_x: NDArray | None = None
+    shape_x_m: NDArray | None = None
 
     def __len__(self) -> int:
         return int(self.tip_m.shape[0])
@@ -65,9 +75,23 @@ class TrialEstimate:
         idx = np.flatnonzero(np.isfinite(self.tip_m))
         return int(idx[-1]) if idx.size else None
 
-    def shape_at(self, needle: Needle, index: int, z_m: NDArray) -> NDArray:
-        """Estimated deflection (m) at positions ``z_m`` for sample ``index``."""
+    @property
+    def has_x(self) -> bool:
+        """Whether the estimate covers the ``x`` plane too (``tip_x_m`` is set)."""
+        return self.tip_x_m is not None
+
+    def shape_at(self, needle: Needle, index: int, z_m: NDArray, plane: str = "y") -> NDArray:
+        """Estimated deflection (m) at positions ``z_m`` for sample ``index``.
+
+        ``plane="x"`` gives the ``x`` plane from ``params_x`` (ValueError when
+        the estimate has none).
+        """
         if self.depth_m is None:
             raise ValueError("this estimate carries no depths; pass z_m to the estimator instead")
+        if plane not in ("y", "x"):
+            raise ValueError(f"plane must be 'y' or 'x', got {plane!r}")
+        params = self.params if plane == "y" else self.params_x
+        if params is None:
+            raise ValueError("this estimate has no x-plane load parameters (params_x)")
         g = self.load_model.shape_map(needle, self.depth_m[index], z_m)
-        return g @ self.params[index]
+        return g @ params[index]

@@ -8,6 +8,8 @@ vectorised numpy operations.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -22,6 +24,8 @@ __all__ = [
     "ClosedFormEstimator",
     "base_loads",
     "paper_load_model",
+    "world_base_loads",
+    "world_wrench",
 ]
 
 #: Below this inserted length the 2x2 system is too ill-conditioned to use:
@@ -61,11 +65,100 @@ def base_loads(wrench: ArrayLike, clamp_offset_m: float) -> tuple[NDArray, NDArr
     >>> float(fb[0]), round(float(mb[0]), 6)
     (0.5, -0.095)
     """
+    w = _wrench_array(wrench)
+    fy = w[..., 1]
+    return fy, w[..., 3] + clamp_offset_m * fy
+
+
+def _wrench_array(wrench: ArrayLike) -> NDArray:
     w = np.asarray(wrench, dtype=float)
     if w.shape[-1:] != (6,):
         raise ValueError(f"wrench must have 6 columns [Fx, Fy, Fz, Mx, My, Mz], got shape {w.shape}")
+    return w
+
+
+def world_wrench(wrench: ArrayLike, roll_rad: ArrayLike | None) -> NDArray:
+    """The wrench rows de-rotated from the sensor frame to the world frame.
+
+    ``[Fx, Fy]_W = R(θ) [Fx, Fy]_S`` and ``[Mx, My]_W = R(θ) [Mx, My]_S`` with
+    ``R(θ) = [[cos θ, -sin θ], [sin θ, cos θ]]``; ``Fz`` and ``Mz`` are
+    unchanged (log-format-v1.md, format 1.1).  ``roll_rad`` None means roll 0:
+    the rows are returned as they are (a float64 array, not a copy when
+    already one).
+
+    Parameters
+    ----------
+    wrench : array_like, (..., 6)
+        Sensor-frame rows ``[Fx, Fy, Fz, Mx, My, Mz]`` (N, N·m).
+    roll_rad : array_like or None
+        θ per row (broadcast against the rows), radians.
+
+    Returns
+    -------
+    ndarray, (..., 6)
+    """
+    w = _wrench_array(wrench)
+    if roll_rad is None:
+        return w
+    th = np.asarray(roll_rad, dtype=float)
+    cos, sin = np.cos(th), np.sin(th)
+    out = w.copy()
+    out[..., 0] = cos * w[..., 0] - sin * w[..., 1]
+    out[..., 1] = sin * w[..., 0] + cos * w[..., 1]
+    out[..., 3] = cos * w[..., 3] - sin * w[..., 4]
+    out[..., 4] = sin * w[..., 3] + cos * w[..., 4]
+    return out
+
+
+def world_base_loads(
+    wrench: ArrayLike, roll_rad: ArrayLike | None, clamp_offset_m: float
+) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Both planes' base loads in the world frame from sensor-frame wrench rows.
+
+    The wrench is de-rotated by the roll θ (:func:`world_wrench`), then
+
+    * plane y: ``F_b = Fy_W``, ``M_b = Mx_W + c * Fy_W`` (deflection along +y);
+    * plane x: ``F_b = Fx_W``, ``M_b = -My_W + c * Fx_W`` (deflection along +x).
+
+    Every closed-form variant goes through this function, so no estimator can
+    forget the rotation.  With ``roll_rad`` None (roll 0, format 1.0) no
+    rotation is computed and ``(fb_y, mb_y)`` are bit-identical to
+    :func:`base_loads`.
+
+    Parameters
+    ----------
+    wrench : array_like, (..., 6)
+        ``[Fx, Fy, Fz, Mx, My, Mz]`` in the sensor frame (N, N·m); all-NaN
+        rows give NaN loads.
+    roll_rad : array_like or None
+        Roll angle per row, radians (None: 0).
+    clamp_offset_m : float
+        ``c``, sensor centre to clamp tip.
+
+    Returns
+    -------
+    fb_y, mb_y, fb_x, mb_x : ndarray
+        Base force (N) and base moment (N·m) of plane y, then of plane x.
+
+    Examples
+    --------
+    The spec's worked example: a tip force ``P`` along ``+y_W`` with the
+    needle rolled by ``θ = π/2`` reads ``Fx_S = P``, ``My_S = P (L + c)``:
+
+    >>> import numpy as np
+    >>> P, L, c = 0.5, 0.19, 0.05
+    >>> fb_y, mb_y, fb_x, mb_x = world_base_loads(
+    ...     [[P, 0.0, 0.0, 0.0, P * (L + c), 0.0]], [np.pi / 2], c)
+    >>> round(float(fb_y[0]), 12), round(float(mb_y[0]), 12)   # P, -P L
+    (0.5, -0.095)
+    >>> abs(float(fb_x[0])) < 1e-12 and abs(float(mb_x[0])) < 1e-12
+    True
+    """
+    w = world_wrench(wrench, roll_rad)
+    c = clamp_offset_m
     fy = w[..., 1]
-    return fy, w[..., 3] + clamp_offset_m * fy
+    fx = w[..., 0]
+    return fy, w[..., 3] + c * fy, fx, -w[..., 4] + c * fx
 
 
 class ClosedFormEstimator:
@@ -153,8 +246,22 @@ class ClosedFormEstimator:
                              depth_m=b, shape_m=shape)
 
     def estimate_wrench(
-        self, depth_m: ArrayLike, wrench: ArrayLike, z_m: ArrayLike | None = None
+        self,
+        depth_m: ArrayLike,
+        wrench: ArrayLike,
+        z_m: ArrayLike | None = None,
+        roll_rad: ArrayLike | None = None,
     ) -> TrialEstimate:
-        """:meth:`estimate` from raw wrench rows (all-NaN rows give NaN)."""
-        f, m = base_loads(wrench, self.needle.clamp_offset_m)
-        return self.estimate(depth_m, f, m, z_m)
+        """Both planes from raw sensor-frame wrench rows (all-NaN rows give NaN).
+
+        The loads are de-rotated by ``roll_rad`` (None: roll 0) with
+        :func:`world_base_loads`; the closed form is applied to each plane
+        separately.  ``tip_m``/``params``/``shape_m`` are the world ``y``
+        plane (with roll None exactly :meth:`estimate` on
+        :func:`base_loads`), ``tip_x_m``/``params_x``/``shape_x_m`` the ``x``
+        plane.
+        """
+        fb_y, mb_y, fb_x, mb_x = world_base_loads(wrench, roll_rad, self.needle.clamp_offset_m)
+        y = self.estimate(depth_m, fb_y, mb_y, z_m)
+        x = self.estimate(depth_m, fb_x, mb_x, z_m)
+        return dataclasses.replace(y, tip_x_m=x.tip_m, params_x=x.params, shape_x_m=x.shape_m)
