@@ -4,7 +4,8 @@ The format is defined by ``log-format-v1.md`` (described in ``docs/log-format.md
 :func:`read_log` validates a file completely and returns typed, read-only
 arrays; every problem is reported as a :class:`LogFormatError` whose message is
 one line, ``"<file>: <object>: <problem>"``.  :func:`write_log` writes format
-1.0 atomically (temporary file in the same directory, then ``os.replace``).
+1.0, or 1.1 when the log holds any 1.1 object (roll, template, x data),
+atomically (temporary file in the same directory, then ``os.replace``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ __all__ = ["read_log", "write_log"]
 
 FORMAT_NAME = "needlefuse-log"
 FORMAT_VERSION = "1.0"
+#: Written instead of FORMAT_VERSION when a log holds a format-1.1 object.
+FORMAT_VERSION_1_1 = "1.1"
 
 #: Absolute tolerance on ``0 <= depth_m <= L``.
 _DEPTH_TOL_M = 1e-12
@@ -90,10 +93,12 @@ _UNIT_SPELLINGS: dict[str, frozenset[str]] = {
     "Pa": frozenset(
         {"pa", "pascal", "pascals", "n/m2", "n/m^2", "n/m²", "nm-2", "nm^-2", "si"}
     ),
+    "rad": frozenset({"rad", "rads", "radian", "radians", "si"}),
 }
 
 #: Name suffix -> SI unit, longest suffix first.
 _SUFFIX_UNITS = (
+    ("_rad", "rad"),
     ("_nm2", "N·m²"),
     ("_nm", "N·m"),
     ("_pa", "Pa"),
@@ -115,6 +120,8 @@ def _expected_unit(name: str) -> str | None:
     """The SI unit that a dataset's name implies (``None``: no rule)."""
     if name == "wrench":
         return _WRENCH_UNIT
+    if name == "template_force":
+        return "N"
     lower = name.lower()
     for suffix, unit in _SUFFIX_UNITS:
         if lower.endswith(suffix):
@@ -522,25 +529,42 @@ class _Reader:
         if not tissue.strip():
             raise self.fail(path, "attribute 'tissue' is empty")
         description = self.str_attr(g, path, "description", required=False) or ""
-        ft = self.ft(g, path, needle)
+        gap = self.num_attr(g, path, "template_gap_m", required=False)  # finite, if present
+        if gap is not None and gap < 0:
+            raise self.fail(path, f"attribute 'template_gap_m' must be >= 0, got {_fmt(gap)}")
+        ft = self.ft(g, path, needle, has_template=gap is not None)
         us = self.us(g, path)
         reference = self.reference(g, path)
         return Trial(
-            name=name, tissue=tissue, ft=ft, us=us, reference=reference, description=description
+            name=name, tissue=tissue, ft=ft, us=us, reference=reference, description=description,
+            template_gap_m=gap,
         )
 
-    def ft(self, trial: h5py.Group, trial_path: str, needle: Needle) -> ForceTorqueStream:
+    def ft(
+        self, trial: h5py.Group, trial_path: str, needle: Needle, *, has_template: bool = False
+    ) -> ForceTorqueStream:
         g, path = self.group(trial, trial_path, "ft")
         cap = MAX_FT_SAMPLES
         t_item, tpath = self.meta(g, path, "time_s", 1, max_rows=cap)
         d_item, dpath = self.meta(g, path, "depth_m", 1, max_rows=cap)
         w_item, wpath = self.meta(g, path, "wrench", 2, columns=6, max_rows=cap)
+        r_item, rpath = self.meta(g, path, "roll_rad", 1, max_rows=cap, required=False)
+        f_item, fpath = self.meta(
+            g, path, "template_force", 2, columns=2, max_rows=cap, required=False
+        )
         assert t_item is not None and d_item is not None and w_item is not None
+        if f_item is not None and not has_template:
+            raise self.fail(
+                fpath, "present, but the trial has no 'template_gap_m' attribute (no template)"
+            )
         n = t_item.shape[0]
         if n == 0:
             raise self.fail(tpath, "no samples (the ft stream needs at least one)")
         self.same_length(d_item, dpath, n)
         self.same_length(w_item, wpath, n)
+        for item, ipath in ((r_item, rpath), (f_item, fpath)):
+            if item is not None:
+                self.same_length(item, ipath, n)
         t = self.data(t_item, tpath)
         depth = self.data(d_item, dpath)
         wrench = self.data(w_item, wpath)
@@ -563,7 +587,25 @@ class _Reader:
             if np.isfinite(wrench[i]).any():
                 raise self.fail(wpath, f"row {i} is partly non-finite")
             raise self.fail(wpath, f"row {i} is non-finite but not all NaN")
-        return ForceTorqueStream(time_s=_readonly(t), depth_m=_readonly(depth), wrench=_readonly(wrench))
+        roll = None
+        if r_item is not None:
+            roll = self.data(r_item, rpath)
+            self.finite(roll, rpath)
+            roll = _readonly(roll)
+        template = None
+        if f_item is not None:
+            template = self.data(f_item, fpath)
+            ok_rows = np.isfinite(template).all(axis=1) | np.isnan(template).all(axis=1)
+            bad = np.flatnonzero(~ok_rows)
+            if bad.size:
+                raise self.fail(
+                    fpath, f"row {int(bad[0])} is partly non-finite (a dropped sample is all NaN)"
+                )
+            template = _readonly(template)
+        return ForceTorqueStream(
+            time_s=_readonly(t), depth_m=_readonly(depth), wrench=_readonly(wrench),
+            roll_rad=roll, template_force=template,
+        )
 
     def us(self, trial: h5py.Group, trial_path: str) -> UltrasoundStream | None:
         g, path = self.group(trial, trial_path, "us", required=False)
@@ -575,9 +617,12 @@ class _Reader:
         d_item, dpath = self.meta(g, path, "deflection_m", 1, max_rows=cap)
         s_item, spath = self.meta(g, path, "sigma_m", 1, max_rows=cap, required=False)
         a_item, apath = self.meta(g, path, "available_time_s", 1, max_rows=cap, required=False)
+        x_item, xpath = self.meta(g, path, "deflection_x_m", 1, max_rows=cap, required=False)
         assert t_item is not None and z_item is not None and d_item is not None
         k = t_item.shape[0]
-        for item, ipath in ((z_item, zpath), (d_item, dpath), (s_item, spath), (a_item, apath)):
+        for item, ipath in (
+            (z_item, zpath), (d_item, dpath), (s_item, spath), (a_item, apath), (x_item, xpath)
+        ):
             if item is not None:
                 self.same_length(item, ipath, k)
         t = self.time(t_item, tpath)
@@ -603,12 +648,18 @@ class _Reader:
                     f"value {_fmt(avail[i])} at index {i} is before time_s ({_fmt(t[i])})",
                 )
             avail = _readonly(avail)
+        dx = None
+        if x_item is not None:
+            dx = self.data(x_item, xpath)
+            self.finite(dx, xpath, allow_nan=True)  # NaN: only y detected
+            dx = _readonly(dx)
         return UltrasoundStream(
             time_s=_readonly(t),
             z_m=_readonly(z),
             deflection_m=_readonly(d),
             sigma_m=sigma,
             available_time_s=avail,
+            deflection_x_m=dx,
         )
 
     def reference(self, trial: h5py.Group, trial_path: str) -> Reference | None:
@@ -623,12 +674,20 @@ class _Reader:
             cap = MAX_TIP_SAMPLES
             t_item, tpath = self.meta(tg, tip_path, "time_s", 1, max_rows=cap)
             d_item, dpath = self.meta(tg, tip_path, "deflection_m", 1, max_rows=cap)
+            x_item, xpath = self.meta(tg, tip_path, "deflection_x_m", 1, max_rows=cap, required=False)
             assert t_item is not None and d_item is not None
             self.same_length(d_item, dpath, t_item.shape[0])
+            if x_item is not None:
+                self.same_length(x_item, xpath, t_item.shape[0])
             t = self.time(t_item, tpath)
             d = self.data(d_item, dpath)
             self.finite(d, dpath)
-            tip = TipReference(time_s=_readonly(t), deflection_m=_readonly(d))
+            dx = None
+            if x_item is not None:
+                dx = self.data(x_item, xpath)
+                self.finite(dx, xpath)
+                dx = _readonly(dx)
+            tip = TipReference(time_s=_readonly(t), deflection_m=_readonly(d), deflection_x_m=dx)
         shape = None
         sg, shape_path = self.group(g, path, "shape", required=False)
         if sg is not None:
@@ -638,13 +697,18 @@ class _Reader:
             d_item, dpath = self.meta(
                 sg, shape_path, "deflection_m", 2, expected="(S, P)", max_rows=cap
             )
+            x_item, xpath = self.meta(
+                sg, shape_path, "deflection_x_m", 2, expected="(S, P)", max_rows=cap,
+                required=False,
+            )
             assert t_item is not None and z_item is not None and d_item is not None
             self.same_length(z_item, zpath, t_item.shape[0])
-            if d_item.shape != z_item.shape:
-                raise self.fail(
-                    dpath,
-                    f"shape {_shape_str(d_item.shape)} disagrees with z_m {_shape_str(z_item.shape)}",
-                )
+            for item, ipath in ((d_item, dpath), (x_item, xpath)):
+                if item is not None and item.shape != z_item.shape:
+                    raise self.fail(
+                        ipath,
+                        f"shape {_shape_str(item.shape)} disagrees with z_m {_shape_str(z_item.shape)}",
+                    )
             if z_item.size > MAX_SHAPE_ELEMENTS:
                 raise self.fail(
                     zpath,
@@ -655,7 +719,14 @@ class _Reader:
             d = self.data(d_item, dpath)
             self.finite(z, zpath, allow_nan=True)
             self.finite(d, dpath, allow_nan=True)
-            shape = ShapeReference(time_s=_readonly(t), z_m=_readonly(z), deflection_m=_readonly(d))
+            dx = None
+            if x_item is not None:
+                dx = self.data(x_item, xpath)
+                self.finite(dx, xpath, allow_nan=True)
+                dx = _readonly(dx)
+            shape = ShapeReference(
+                time_s=_readonly(t), z_m=_readonly(z), deflection_m=_readonly(d), deflection_x_m=dx
+            )
         return Reference(source=source, tip=tip, shape=shape)
 
 
@@ -791,9 +862,15 @@ def _write_array(group: h5py.Group, name: str, data: Any, unit: str) -> None:
     ds.attrs["unit"] = unit
 
 
+def _is_1_1(log: ExperimentLog) -> bool:
+    """Whether the log holds any object that only format 1.1 has."""
+    return any(t.is_format_1_1 for t in log.trials.values())
+
+
 def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
     h5.attrs["format"] = FORMAT_NAME
-    h5.attrs["format_version"] = FORMAT_VERSION
+    # a log without 1.1 objects is written exactly as before (format 1.0)
+    h5.attrs["format_version"] = FORMAT_VERSION_1_1 if _is_1_1(log) else FORMAT_VERSION
     needle = log.needle
     ng = h5.create_group("needle")
     ng.attrs["length_m"] = float(needle.length_m)
@@ -809,10 +886,16 @@ def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
         g = tg.create_group(name)
         g.attrs["tissue"] = str(trial.tissue)
         g.attrs["description"] = str(trial.description or "")
+        if trial.template_gap_m is not None:
+            g.attrs["template_gap_m"] = float(trial.template_gap_m)
         ft = g.create_group("ft")
         _write_array(ft, "time_s", trial.ft.time_s, "s")
         _write_array(ft, "depth_m", trial.ft.depth_m, "m")
         _write_array(ft, "wrench", trial.ft.wrench, _WRENCH_UNIT)
+        if trial.ft.roll_rad is not None:
+            _write_array(ft, "roll_rad", trial.ft.roll_rad, "rad")
+        if trial.ft.template_force is not None:
+            _write_array(ft, "template_force", trial.ft.template_force, "N")
         if trial.us is not None:
             us = g.create_group("us")
             _write_array(us, "time_s", trial.us.time_s, "s")
@@ -822,6 +905,8 @@ def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
                 _write_array(us, "sigma_m", trial.us.sigma_m, "m")
             if trial.us.available_time_s is not None:
                 _write_array(us, "available_time_s", trial.us.available_time_s, "s")
+            if trial.us.deflection_x_m is not None:
+                _write_array(us, "deflection_x_m", trial.us.deflection_x_m, "m")
         ref = trial.reference
         if ref is not None:
             rg = g.create_group("reference")
@@ -830,15 +915,23 @@ def _write_contents(h5: h5py.File, log: ExperimentLog) -> None:
                 tip = rg.create_group("tip")
                 _write_array(tip, "time_s", ref.tip.time_s, "s")
                 _write_array(tip, "deflection_m", ref.tip.deflection_m, "m")
+                if ref.tip.deflection_x_m is not None:
+                    _write_array(tip, "deflection_x_m", ref.tip.deflection_x_m, "m")
             if ref.shape is not None:
                 sh = rg.create_group("shape")
                 _write_array(sh, "time_s", ref.shape.time_s, "s")
                 _write_array(sh, "z_m", ref.shape.z_m, "m")
                 _write_array(sh, "deflection_m", ref.shape.deflection_m, "m")
+                if ref.shape.deflection_x_m is not None:
+                    _write_array(sh, "deflection_x_m", ref.shape.deflection_x_m, "m")
 
 
 def write_log(log: ExperimentLog, path: str | os.PathLike) -> None:
-    """Write a log in format 1.0, atomically.
+    """Write a log in format 1.0 (1.1 when it holds a 1.1 object), atomically.
+
+    A log with any format-1.1 object (a roll angle, a template gap or force,
+    x detections or x references) is written as ``format_version = "1.1"``;
+    any other log gives exactly the 1.0 file of earlier versions.
 
     The file is written to a temporary file in the target's directory,
     validated with :func:`read_log`, and then moved onto ``path`` with

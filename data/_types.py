@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 from numpy.typing import NDArray
 
 from needlefuse.model import DataError, ForceTorqueStream, Needle, UltrasoundStream
@@ -43,17 +44,23 @@ class LogFormatError(DataError):
 
 @dataclass(frozen=True, eq=False)
 class TipReference:
+    """Measured tip deflection: ``deflection_m`` in world ``y``;
+    ``deflection_x_m`` (format 1.1, optional) in world ``x``."""
+
     time_s: NDArray
     deflection_m: NDArray
+    deflection_x_m: NDArray | None = None
 
 
 @dataclass(frozen=True, eq=False)
 class ShapeReference:
-    """Shape snapshots: ``z_m`` and ``deflection_m`` are ``(S, P)``, NaN-padded."""
+    """Shape snapshots: ``z_m`` and ``deflection_m`` are ``(S, P)``, NaN-padded;
+    ``deflection_x_m`` (format 1.1, optional) the ``x`` deflection, same shape."""
 
     time_s: NDArray
     z_m: NDArray
     deflection_m: NDArray
+    deflection_x_m: NDArray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,7 +74,11 @@ class Reference:
 
 @dataclass(frozen=True, eq=False)
 class Trial:
-    """One insertion."""
+    """One insertion.
+
+    ``template_gap_m`` (format 1.1): the needle passes through a grid
+    template this far in front of the tissue entry point (None: no template).
+    """
 
     name: str
     tissue: str
@@ -75,6 +86,32 @@ class Trial:
     us: UltrasoundStream | None = None
     reference: Reference | None = None
     description: str = ""
+    template_gap_m: float | None = None
+
+    @property
+    def has_roll(self) -> bool:
+        """Whether the force/torque stream carries a roll angle."""
+        return self.ft.roll_rad is not None
+
+    @property
+    def has_x_data(self) -> bool:
+        """Whether any x-plane detection or reference is present."""
+        ref = self.reference
+        return bool(
+            (self.us is not None and self.us.deflection_x_m is not None)
+            or (ref is not None and ref.tip is not None and ref.tip.deflection_x_m is not None)
+            or (ref is not None and ref.shape is not None and ref.shape.deflection_x_m is not None)
+        )
+
+    @property
+    def is_format_1_1(self) -> bool:
+        """Whether the trial uses any object that format 1.0 does not have."""
+        return (
+            self.has_roll
+            or self.has_x_data
+            or self.template_gap_m is not None
+            or self.ft.template_force is not None
+        )
 
     def summary(self) -> str:
         """One line: name, tissue, samples, duration, depth, detections, reference."""
@@ -95,6 +132,15 @@ class Trial:
             tip = len(ref.tip.time_s) if ref.tip is not None else 0
             shapes = len(ref.shape.time_s) if ref.shape is not None else 0
             parts.append(f"reference ({ref.source}): {tip} tip, {shapes} shapes")
+        if self.has_roll:
+            assert ft.roll_rad is not None
+            span_deg = float(np.degrees(np.ptp(ft.roll_rad))) if n else 0.0
+            parts.append(f"roll (range {span_deg:.0f} deg)")
+        if self.has_x_data:
+            parts.append("x data")
+        if self.template_gap_m is not None:
+            sensed = "sensed" if self.ft.template_force is not None else "not sensed"
+            parts.append(f"template at {self.template_gap_m * 1e3:g} mm gap ({sensed})")
         return ", ".join(parts)
 
     def __repr__(self) -> str:
