@@ -404,6 +404,27 @@ def simulate(
     _print_out(*(f"{path}  {name}  {trials} trials" for name, path in zip(names, targets)))
 
 
+def _format_1_1_note(log: Any) -> str:
+    """What a log holds beyond format 1.0 (roll, x data, template), "" for none."""
+    trials = list(log.trials.values())
+
+    def count(pred: Callable[[Any], bool]) -> int:
+        return sum(1 for t in trials if pred(t))
+
+    parts = []
+    for what, n in (
+        ("roll", count(lambda t: t.ft.roll_rad is not None)),
+        ("x data", count(lambda t: t.has_x_data)),
+        ("template", count(lambda t: t.template_gap_m is not None)),
+    ):
+        if n:
+            parts.append(f"{what} in {n} trial{'s' if n != 1 else ''}")
+    sensed = count(lambda t: t.ft.template_force is not None)
+    if sensed:
+        parts.append(f"template force sensed in {sensed}")
+    return ("; " + ", ".join(parts)) if parts else ""
+
+
 @app.command(cls=_Command)
 def check(
     logs: list[Path] = typer.Argument(..., metavar="LOG", help="Log files to validate."),
@@ -428,6 +449,7 @@ def check(
         _print_out(
             f"ok: {path}: format {log.format_version}, {len(log.trials)} trials, "
             f"{n_ft} force/torque samples, tissues: {', '.join(tissues)}"
+            + _format_1_1_note(log)
         )
         for t in log.trials.values():
             if not t.ft.valid.any():

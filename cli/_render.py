@@ -27,10 +27,15 @@ def _fmt(x: float | None, digits: int = 3) -> str:
 def evaluation_tables(report: EvaluationReport) -> list[Table]:
     """Table III (tip-path errors) and Table II (t-tests) in the paper's spirit."""
     has_cov = any("coverage_1sigma" in r for r in report.results)
+    has_x = any("mae_x_mm" in r for r in report.results)
+    has_status = any(r.get("status", "ok") != "ok" for r in report.results)
     t3 = Table(
         title="Table III: tip-path error, estimated vs measured tip, in mm",
         caption="MAE, RMSE and max of |estimated − measured| tip deflection, pooled over trials, in mm"
-        + ("; 1σ coverage: fraction of samples with |error| ≤ the reported σ" if has_cov else ""),
+        + (" (y plane, world frame)" if has_x else "")
+        + ("; 1σ coverage: fraction of samples with |error| ≤ the reported σ" if has_cov else "")
+        + ("; MAE x: the same in the x plane; MAE 3D: mean Euclidean tip error" if has_x else "")
+        + ("; n/a: the variant cannot estimate this data (reason given)" if has_status else ""),
     )
     for col in ("tissue", "model", "trials", "samples"):
         t3.add_column(col, justify="left" if col in ("tissue", "model") else "right", no_wrap=True)
@@ -38,19 +43,31 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
         t3.add_column(col, justify="right")
     if has_cov:
         t3.add_column("1σ coverage", justify="right")
+    if has_x:
+        t3.add_column("MAE x [mm]", justify="right")
+        t3.add_column("MAE 3D [mm]", justify="right")
+    if has_status:
+        t3.add_column("note")
     last = None
     for r in report.results:
+        ok = r.get("status", "ok") == "ok"
+        na = "" if ok else "n/a"
         row: list[Text | str] = [
             _name(r["tissue"] if r["tissue"] != last else ""),
             _name(r["model"]),
             str(r["n_trials"]),
-            str(r["n_samples"]),
-            _fmt(r["mae_mm"]),
-            _fmt(r["rmse_mm"]),
-            _fmt(r["max_abs_mm"]),
+            str(r["n_samples"]) if r["n_samples"] is not None else "–",
+            _fmt(r["mae_mm"]) if ok else na,
+            _fmt(r["rmse_mm"]) if ok else na,
+            _fmt(r["max_abs_mm"]) if ok else na,
         ]
         if has_cov:
-            row.append(_fmt(r.get("coverage_1sigma"), 2))
+            row.append(_fmt(r.get("coverage_1sigma"), 2) if ok else na)
+        if has_x:
+            row.append(_fmt(r.get("mae_x_mm")) if ok else na)
+            row.append(_fmt(r.get("mae_3d_mm")) if ok else na)
+        if has_status:
+            row.append(_name(r.get("reason", "")) if not ok else "")
         if last is not None and r["tissue"] != last:
             t3.add_section()
         last = r["tissue"]

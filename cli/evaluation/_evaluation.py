@@ -1,4 +1,11 @@
-"""Tip-path metrics (Table III) and t-tests (Table II), as evaluation.md defines them."""
+"""Tip-path metrics (Table III) and t-tests (Table II), as evaluation.md defines them.
+
+Format 1.1: the ``y`` figures are those of the world ``y`` plane (every
+variant de-rotates); rows whose trials all have x references gain
+``mae_x_mm`` and ``mae_3d_mm`` (mean Euclidean tip error); every row has a
+``status``: ``"ok"``, or ``"unidentifiable"`` with null metrics and a
+``reason`` when the variant could not estimate a trial of that tissue.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +22,7 @@ from numpy.typing import NDArray
 from scipy import stats
 
 from needlefuse.data import ExperimentLog, Trial, read_log
-from needlefuse.model import ParameterError, TrialEstimate
+from needlefuse.model import ParameterError, TrialEstimate, UnidentifiableError
 
 from ._variants import get_variant
 
@@ -26,6 +33,7 @@ __all__ = [
     "evaluate_logs",
     "first_reach",
     "reference_tip_mask",
+    "result_row",
     "trial_errors",
 ]
 
@@ -47,6 +55,9 @@ class TrialErrors:
         Measured and estimated tip deflection there.
     sigma_m : ndarray or None
         The estimate's 1-sigma (variants that report one).
+    measured_x_m, estimated_x_m : ndarray or None
+        The same in the world ``x`` plane, when the reference has
+        ``deflection_x_m`` and the estimate ``tip_x_m``.
     """
 
     time_s: NDArray
@@ -54,11 +65,25 @@ class TrialErrors:
     measured_m: NDArray
     estimated_m: NDArray
     sigma_m: NDArray | None
+    measured_x_m: NDArray | None = None
+    estimated_x_m: NDArray | None = None
 
     @property
     def error_m(self) -> NDArray:
         """Estimated minus measured tip deflection."""
         return self.estimated_m - self.measured_m
+
+    @property
+    def has_x(self) -> bool:
+        """Whether x-plane errors are available."""
+        return self.measured_x_m is not None and self.estimated_x_m is not None
+
+    @property
+    def error_x_m(self) -> NDArray | None:
+        """Estimated minus measured x tip deflection (None without x)."""
+        if self.measured_x_m is None or self.estimated_x_m is None:
+            return None
+        return self.estimated_x_m - self.measured_x_m
 
 
 def first_reach(depth: NDArray) -> NDArray:
@@ -111,12 +136,18 @@ def trial_errors(trial: Trial, estimate: TrialEstimate) -> TrialErrors | None:
     sigma = None
     if estimate.tip_sigma_m is not None:
         sigma = _interp_valid(t, ft_t, estimate.tip_sigma_m)
+    meas_x = est_x = None
+    if ref.deflection_x_m is not None and estimate.tip_x_m is not None:
+        meas_x = ref.deflection_x_m[keep]
+        est_x = _interp_valid(t, ft_t, estimate.tip_x_m)
     return TrialErrors(
         time_s=t,
         depth_m=np.interp(t, ft_t, trial.ft.depth_m),
         measured_m=ref.deflection_m[keep],
         estimated_m=_interp_valid(t, ft_t, estimate.tip_m),
         sigma_m=sigma,
+        measured_x_m=meas_x,
+        estimated_x_m=est_x,
     )
 
 
@@ -201,7 +232,45 @@ def _metrics(errors: Sequence[TrialErrors]) -> dict[str, Any]:
     if errors and errors[0].sigma_m is not None:
         s = np.concatenate([x.sigma_m for x in errors if x.sigma_m is not None]) * 1e3
         out["coverage_1sigma"] = float(np.mean(np.abs(e) <= s))
+    if errors and all(x.has_x for x in errors):
+        ex = np.concatenate([x.error_x_m for x in errors]) * 1e3  # type: ignore[misc]
+        out["mae_x_mm"] = float(np.mean(np.abs(ex)))
+        out["mae_3d_mm"] = float(np.mean(np.hypot(ex, e)))
     return out
+
+
+#: The metric keys of an ``ok`` row that an ``unidentifiable`` row carries as null.
+_METRIC_KEYS = ("n_samples", "mae_mm", "rmse_mm", "max_abs_mm")
+
+
+def result_row(
+    tissue: str,
+    model: str,
+    errors: Sequence[TrialErrors] = (),
+    *,
+    unidentifiable: str = "",
+    n_trials: int | None = None,
+    reports_uncertainty: bool = False,
+    has_x: bool = False,
+) -> dict[str, Any]:
+    """One Table III row: the pooled metrics and ``status: "ok"``, or, when
+    ``unidentifiable`` gives a reason, ``status: "unidentifiable"``, null
+    metrics and that one-line ``reason``."""
+    row: dict[str, Any] = {"tissue": tissue, "model": model}
+    if unidentifiable:
+        row["n_trials"] = n_trials if n_trials is not None else len(errors)
+        row.update({k: None for k in _METRIC_KEYS})
+        if reports_uncertainty:
+            row["coverage_1sigma"] = None
+        if has_x:
+            row["mae_x_mm"] = None
+            row["mae_3d_mm"] = None
+        row["status"] = "unidentifiable"
+        row["reason"] = " ".join(unidentifiable.split())
+        return row
+    row.update(_metrics(errors))
+    row["status"] = "ok"
+    return row
 
 
 def _ttests(
@@ -231,7 +300,20 @@ def _ttests(
     return rows
 
 
-_Row = tuple[str, str, str, "TrialErrors | None", float, int, str, str]
+@dataclass(frozen=True)
+class _Row:
+    """One trial x variant as a worker returns it (picklable)."""
+
+    tissue: str
+    trial: str
+    model: str
+    errors: TrialErrors | None
+    seconds: float
+    n_samples: int
+    reason: str  # why there are no errors ("" when there are)
+    note: str  # what the safeguards did
+    unidentifiable: str = ""  # the variant's reason, when it could not estimate the trial
+    x_missing: bool = False  # the trial has x references but the variant gave no x estimate
 
 
 def _safeguard_note(est: TrialEstimate) -> str:
@@ -275,14 +357,22 @@ def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool
     variants = [get_variant(m) for m in models]
     rows = []
     for trial in log.trials.values():
+        ref_tip = trial.reference.tip if trial.reference is not None else None
+        has_x_ref = ref_tip is not None and ref_tip.deflection_x_m is not None
         for v in variants:
             t0 = time.perf_counter()
-            est = v.run(log.needle, trial)
+            try:
+                est = v.run(log.needle, trial)
+            except UnidentifiableError as err:
+                rows.append(_Row(trial.tissue, trial.name, v.name, None,
+                                 time.perf_counter() - t0, len(trial.ft), "unidentifiable", "",
+                                 unidentifiable=str(err) or "not identifiable from this trial's data"))
+                continue
             seconds = time.perf_counter() - t0
             errs = trial_errors(trial, est)
             reason = "" if errs is not None else _skip_reason(trial)
-            rows.append((trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason,
-                         _safeguard_note(est)))
+            rows.append(_Row(trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason,
+                             _safeguard_note(est), x_missing=has_x_ref and est.tip_x_m is None))
     return rows, _has_ultrasound(log)
 
 
@@ -407,6 +497,9 @@ def evaluate_logs(
                 if progress is not None:
                     progress(done, len(sources))
     per: dict[tuple[str, str], list[TrialErrors]] = {}
+    unident: dict[tuple[str, str], str] = {}
+    n_trials: dict[str, set[tuple[str, str]]] = {}
+    x_missing: dict[str, list[str]] = {}
     tissues: list[str] = []
     seconds = {m: 0.0 for m in models}
     samples = {m: 0 for m in models}
@@ -417,9 +510,23 @@ def evaluate_logs(
                 f"{name}: no ultrasound detections: {', '.join(us_models)} "
                 "ran on force/torque only (the same as kf)"
             )
-        for tissue, trial_name, model, errs, sec, n, reason, note in rows:
+        for row in rows:
+            tissue, trial_name, model, errs = row.tissue, row.trial, row.model, row.errors
+            sec, n, reason, note = row.seconds, row.n_samples, row.reason, row.note
             if tissue not in tissues:
                 tissues.append(tissue)
+            n_trials.setdefault(tissue, set()).add((name, trial_name))
+            if row.unidentifiable:
+                unident.setdefault((tissue, model), row.unidentifiable)
+                report.warnings.append(
+                    f"{name}: /trials/{trial_name}: {model}: unidentifiable: "
+                    + " ".join(row.unidentifiable.split())
+                )
+                seconds[model] += sec
+                samples[model] += n
+                continue
+            if row.x_missing and model not in x_missing.setdefault(name, []):
+                x_missing[name].append(model)
             if note:
                 report.warnings.append(f"{name}: /trials/{trial_name}: {model}: {note}")
             seconds[model] += sec
@@ -432,12 +539,27 @@ def evaluate_logs(
                     report.warnings.append(f"{name}: /trials/{trial_name}: {reason}; skipped")
             else:
                 per.setdefault((tissue, model), []).append(errs)
+    for name, missing in x_missing.items():
+        report.warnings.append(
+            f"{name}: has x references (reference/tip/deflection_x_m), but "
+            f"{', '.join(missing)} gave no x-plane estimate: no mae_x_mm/mae_3d_mm for "
+            f"{'it' if len(missing) == 1 else 'them'}"
+        )
     for tissue in tissues:
         for m in models:
             errors = per.get((tissue, m))
+            if (tissue, m) in unident:
+                v = get_variant(m)
+                report.results.append(result_row(
+                    tissue, m, unidentifiable=unident[(tissue, m)],
+                    n_trials=len(n_trials.get(tissue, ())),
+                    reports_uncertainty=v.reports_uncertainty,
+                    has_x=bool(errors) and all(e.measured_x_m is not None for e in errors),
+                ))
+                continue
             if not errors:
                 continue
-            report.results.append({"tissue": tissue, "model": m, **_metrics(errors)})
+            report.results.append(result_row(tissue, m, errors))
             report.ttests.extend(_ttests(tissue, m, errors, depths_mm))
     _depth_warnings(report, per, depths_mm)
     for m in models:

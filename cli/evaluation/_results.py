@@ -13,9 +13,15 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
         tip_m       (N,)   estimated tip deflection (NaN: no estimate)
         tip_sigma_m (N,)   its 1-sigma (only for variants that report one)
         params      (N, k) load magnitudes, columns as parameter_names
+        tip_x_m     (N,)   estimated tip deflection in the world x plane (for a
+                           trial with format-1.1 content, by variants that estimate
+                           it: the closed forms always; tip_m is then world y)
+        tip_x_sigma_m (N,) its 1-sigma (only when the variant reports one)
+        params_x    (N, k) x-plane load magnitudes (when the variant gives them)
         final_shape/       attrs: time_s, depth_m (the last sample with an estimate)
             z_m          (P,)  positions along the needle, 0..L
-            deflection_m (P,)  estimated shape
+            deflection_m (P,)  estimated shape (world y)
+            deflection_x_m (P,) estimated x shape (when params_x is given)
 
 Every dataset is chunked and compressed (gzip) with a Fletcher-32 checksum,
 so h5py reports a corrupted chunk instead of returning wrong numbers.
@@ -116,16 +122,28 @@ def _results_image(
             if est.tip_sigma_m is not None:
                 _dataset(g, "tip_sigma_m", est.tip_sigma_m, "m")
             _dataset(g, "params", est.params, ", ".join(est.load_model.parameter_units))
+            # the x plane only for format-1.1 content (a 1.0 log: today's file)
+            with_x = trial.is_format_1_1
+            if with_x and est.tip_x_m is not None:
+                _dataset(g, "tip_x_m", est.tip_x_m, "m")
+            if with_x and est.tip_x_sigma_m is not None:
+                _dataset(g, "tip_x_sigma_m", est.tip_x_sigma_m, "m")
+            if with_x and est.params_x is not None:
+                _dataset(g, "params_x", est.params_x, ", ".join(est.load_model.parameter_units))
             last = est.last_valid
             shape = g.create_group("final_shape")
             z = np.linspace(0.0, log.needle.length_m, SHAPE_POINTS)
             _dataset(shape, "z_m", z, "m")
             if last is None:
                 _dataset(shape, "deflection_m", np.full(z.shape, np.nan), "m")
+                if with_x and est.params_x is not None:
+                    _dataset(shape, "deflection_x_m", np.full(z.shape, np.nan), "m")
                 shape.attrs["time_s"] = np.nan
                 shape.attrs["depth_m"] = np.nan
             else:
                 _dataset(shape, "deflection_m", est.shape_at(log.needle, last, z), "m")
+                if with_x and est.params_x is not None:
+                    _dataset(shape, "deflection_x_m", est.shape_at(log.needle, last, z, plane="x"), "m")
                 shape.attrs["time_s"] = float(time_s[last])
                 shape.attrs["depth_m"] = float(depth_m[last])
     return buffer.getvalue()

@@ -2,7 +2,11 @@
 
 Every variant takes a needle and a trial and returns a :class:`TrialEstimate`
 with one row per force/torque sample (NaN where the variant gives no
-estimate: dropped samples, depths below the model's minimum).  The shared
+estimate: dropped samples, depths below the model's minimum).  Every variant
+works on world-frame loads (format 1.1: the wrench de-rotated by
+``ft/roll_rad``); the closed forms estimate both planes (``tip_x_m``).  A
+variant that cannot estimate a trial raises
+:class:`~needlefuse.model.UnidentifiableError` (a status row in ``evaluate``).  The shared
 contract test (``tests/cli/test_variants_contract.py``) runs over every entry
 of :data:`VARIANTS`.
 """
@@ -15,7 +19,7 @@ from dataclasses import dataclass
 
 from numpy.typing import NDArray
 
-from needlefuse.data import Trial
+from needlefuse.data import ForceTorqueStream, Trial
 from needlefuse.fusion import VARIANT_CONFIGS, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
@@ -23,7 +27,7 @@ from needlefuse.model import (
     Needle,
     ParameterError,
     TrialEstimate,
-    base_loads,
+    world_wrench,
 )
 
 __all__ = ["VARIANTS", "Variant", "get_variant", "variant_names"]
@@ -51,8 +55,9 @@ def _closed_form(name: str) -> Callable[[Needle, Trial], TrialEstimate]:
 
     def run(needle: Needle, trial: Trial) -> TrialEstimate:
         est = ClosedFormEstimator(needle, model)
-        f_b, m_b = base_loads(trial.ft.wrench, needle.clamp_offset_m)
-        e = est.estimate(trial.ft.depth_m, f_b, m_b)
+        # both planes from world-frame loads (world_base_loads inside); with no
+        # roll the y plane is bit-identical to base_loads + estimate
+        e = est.estimate_wrench(trial.ft.depth_m, trial.ft.wrench, roll_rad=trial.ft.roll_rad)
         return dataclasses.replace(e, time_s=trial.ft.time_s, depth_m=trial.ft.depth_m)
 
     return run
@@ -73,13 +78,27 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
+def world_frame_stream(ft: ForceTorqueStream) -> ForceTorqueStream:
+    """The stream with its wrench de-rotated to the world frame (roll then None).
+
+    Without a roll the stream itself is returned (1.0 logs: bit-identical).
+    The world-frame wrench still holds both planes (``Fx``/``My`` for x), so
+    a planar filter fed with it filters the world ``y`` plane.
+    """
+    if ft.roll_rad is None:
+        return ft
+    return dataclasses.replace(ft, wrench=world_wrench(ft.wrench, ft.roll_rad), roll_rad=None)
+
+
 def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
     def run(needle: Needle, trial: Trial) -> TrialEstimate:
         cfg = VARIANT_CONFIGS[base]
         us = trial.us if cfg.use_ultrasound else None
-        done = run_filter(needle, trial.ft, us, config=cfg, smooth=smooth)
+        # today's filter reads the sensor-frame Fy/Mx as the y plane: give it the
+        # world-frame wrench.  (Once the filter takes roll_rad itself, pass trial.ft.)
+        done = run_filter(needle, world_frame_stream(trial.ft), us, config=cfg, smooth=smooth)
         return dataclasses.replace(done.estimate, counts=done.ft_summary())
 
     return run
