@@ -314,6 +314,7 @@ class _Row:
     note: str  # what the safeguards did
     unidentifiable: str = ""  # the variant's reason, when it could not estimate the trial
     x_missing: bool = False  # the trial has x references but the variant gave no x estimate
+    has_x_ref: bool = False  # the trial has reference/tip/deflection_x_m
 
 
 def _safeguard_note(est: TrialEstimate) -> str:
@@ -366,13 +367,15 @@ def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool
             except UnidentifiableError as err:
                 rows.append(_Row(trial.tissue, trial.name, v.name, None,
                                  time.perf_counter() - t0, len(trial.ft), "unidentifiable", "",
-                                 unidentifiable=str(err) or "not identifiable from this trial's data"))
+                                 unidentifiable=str(err) or "not identifiable from this trial's data",
+                                 has_x_ref=has_x_ref))
                 continue
             seconds = time.perf_counter() - t0
             errs = trial_errors(trial, est)
             reason = "" if errs is not None else _skip_reason(trial)
             rows.append(_Row(trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason,
-                             _safeguard_note(est), x_missing=has_x_ref and est.tip_x_m is None))
+                             _safeguard_note(est), x_missing=has_x_ref and est.tip_x_m is None,
+                             has_x_ref=has_x_ref))
     return rows, _has_ultrasound(log)
 
 
@@ -500,6 +503,7 @@ def evaluate_logs(
     unident: dict[tuple[str, str], str] = {}
     n_trials: dict[str, set[tuple[str, str]]] = {}
     x_missing: dict[str, list[str]] = {}
+    x_ref: dict[str, bool] = {}  # per tissue: every trial has x references
     tissues: list[str] = []
     seconds = {m: 0.0 for m in models}
     samples = {m: 0 for m in models}
@@ -516,6 +520,7 @@ def evaluate_logs(
             if tissue not in tissues:
                 tissues.append(tissue)
             n_trials.setdefault(tissue, set()).add((name, trial_name))
+            x_ref[tissue] = x_ref.get(tissue, True) and row.has_x_ref
             if row.unidentifiable:
                 unident.setdefault((tissue, model), row.unidentifiable)
                 report.warnings.append(
@@ -554,7 +559,7 @@ def evaluate_logs(
                     tissue, m, unidentifiable=unident[(tissue, m)],
                     n_trials=len(n_trials.get(tissue, ())),
                     reports_uncertainty=v.reports_uncertainty,
-                    has_x=bool(errors) and all(e.measured_x_m is not None for e in errors),
+                    has_x=x_ref.get(tissue, False),
                 ))
                 continue
             if not errors:
