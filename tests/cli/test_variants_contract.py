@@ -59,3 +59,56 @@ def test_variant_contract(name):
     no_us = v.run(NEEDLE, dataclasses.replace(TRIAL, us=None))
     same = np.array_equal(no_us.tip_m, est.tip_m, equal_nan=True)
     assert same != v.uses_ultrasound
+
+
+@pytest.fixture(scope="module")
+def rolled_trial(tmp_path_factory):
+    """A hand-written format-1.1 trial: roll with a 180-degree flip, x references, x detections."""
+    from _rotation import hand_trial, write_hand_log
+
+    from needlefuse.data import read_log
+
+    path = write_hand_log(tmp_path_factory.mktemp("roll") / "r.h5",
+                          [hand_trial("t1", "gel", seed=7, flips_m=(0.05,), n=400)])
+    log = read_log(path)
+    return log.needle, log.trials["t1"]
+
+
+def _extra_roll(trial: Trial, phi: float) -> Trial:
+    """The same insertion seen by a sensor turned by a further phi: the wrench
+    rotated by -phi into the new sensor frame, the roll increased by phi."""
+    w = np.array(trial.ft.wrench)
+    c, s = np.cos(phi), np.sin(phi)
+    out = w.copy()
+    out[:, 0], out[:, 1] = c * w[:, 0] + s * w[:, 1], -s * w[:, 0] + c * w[:, 1]
+    out[:, 3], out[:, 4] = c * w[:, 3] + s * w[:, 4], -s * w[:, 3] + c * w[:, 4]
+    ft = dataclasses.replace(trial.ft, wrench=out, roll_rad=trial.ft.roll_rad + phi)
+    return dataclasses.replace(trial, ft=ft)
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variant_contract_with_roll(name, rolled_trial):
+    """Format 1.1: world-frame estimates, whatever the sensor's roll; both planes
+    from the closed forms."""
+    needle, trial = rolled_trial
+    v = VARIANTS[name]
+    est = v.run(needle, trial)
+    n = len(trial.ft)
+    assert est.tip_m.shape == (n,)
+    valid = trial.ft.valid & (trial.ft.depth_m >= 0.005)
+    assert np.isfinite(est.tip_m[valid]).all() and np.isnan(est.tip_m[~trial.ft.valid]).all()
+    # the y tip follows the world-frame truth (a few mm, one sign) through the flip
+    truth_end = 2.7e-3  # tests/_rotation.py's load gives ~2.7 mm at the end
+    assert est.tip_m[valid][-1] == pytest.approx(truth_end, rel=0.25)
+    if name.startswith("model"):
+        assert est.tip_x_m is not None and est.params_x is not None
+        assert est.tip_x_m.shape == (n,) and np.isfinite(est.tip_x_m[valid]).all()
+    if est.tip_x_m is not None:
+        assert est.tip_x_m.shape == (n,)
+        if est.tip_x_sigma_m is not None:
+            assert (est.tip_x_sigma_m[np.isfinite(est.tip_x_m)] > 0).all()
+    # a further constant roll of the sensor changes nothing in the world frame
+    turned = v.run(needle, _extra_roll(trial, 2.1))
+    np.testing.assert_allclose(turned.tip_m, est.tip_m, rtol=1e-7, atol=1e-12)
+    if est.tip_x_m is not None:
+        np.testing.assert_allclose(turned.tip_x_m, est.tip_x_m, rtol=1e-7, atol=1e-12)
