@@ -55,7 +55,8 @@ def _plane(b, q0, q1, tip):
     q = lambda s, a=a, b=b: q0[:, None] + q1[:, None] * (s - a[:, None]) / b[:, None]  # noqa: E731
     f = _integral(q, a, np.full_like(a, L)) + tip
     m = -(_integral(lambda s: q(s) * s, a, np.full_like(a, L)) + tip * L)
-    u = (_integral(lambda s: q(s) * influence(s), a, np.full_like(a, L)) + tip * influence(np.full_like(a, L))) / EI
+    u = (_integral(lambda s: q(s) * influence(s), a, np.full_like(a, L))
+         + tip * influence(np.full_like(a, L))) / EI
     return f, m, u
 
 
@@ -143,6 +144,12 @@ def mutate(src, dst, fn):
     return dst
 
 
+def _partly_nan_rows():
+    rows = np.zeros((700, 2))
+    rows[3] = [np.nan, 1.0]
+    return rows
+
+
 def _replace(f, path, data, **attrs):
     del f[path]
     f[path] = data
@@ -150,7 +157,8 @@ def _replace(f, path, data, **attrs):
         f[path].attrs[k] = v
 
 
-#: Bad 1.1 files: (id, mutation of a valid hand log with trial t1, object named in the message, words of the problem)
+#: Bad 1.1 files: (id, mutation of a valid hand log with trial t1,
+#: object named in the message, words of the problem)
 BAD_1_1 = [
     ("roll-nan", lambda f: f["trials/t1/ft/roll_rad"].__setitem__(5, np.nan),
      "/trials/t1/ft/roll_rad", "non-finite"),
@@ -171,8 +179,7 @@ BAD_1_1 = [
                                    f.__setitem__("trials/t1/ft/template_force", np.zeros((699, 2)))),
      "/trials/t1/ft/template_force", "disagrees"),
     ("template-partly-nan", lambda f: (f["trials/t1"].attrs.__setitem__("template_gap_m", 0.02),
-                                       f.__setitem__("trials/t1/ft/template_force",
-                                                     np.array([[0.0, 0.0]] * 3 + [[np.nan, 1.0]] + [[0.0, 0.0]] * 696))),
+                                       f.__setitem__("trials/t1/ft/template_force", _partly_nan_rows())),
      "/trials/t1/ft/template_force", "row 3 is partly non-finite"),
     ("template-inf-row", lambda f: (f["trials/t1"].attrs.__setitem__("template_gap_m", 0.02),
                                     f.__setitem__("trials/t1/ft/template_force",

@@ -178,8 +178,9 @@ def test_unidentifiable_row(log11, monkeypatch):
     assert not [t for t in report.ttests if t["model"] == "fake" and t["tissue"] == "porcine"]
     assert any("unidentifiable" in w for w in report.warnings)
     # the human table says n/a with the reason, and the command exits 0
-    from needlefuse.cli._render import evaluation_tables
     from rich.console import Console
+
+    from needlefuse.cli._render import evaluation_tables
 
     con = Console(width=250, record=True)
     for t in evaluation_tables(report):
