@@ -49,6 +49,7 @@ def plausibility_warnings(log: ExperimentLog) -> list[str]:
 
     - ``|F| > 50 N``: force magnitude ``|[Fx, Fy, Fz]|``;
     - ``|M| > 5 N·m``: moment magnitude ``|[Mx, My, Mz]|``;
+    - ``|F| > 50 N`` of a sensed template force ``|[Fx, Fy]|`` (format 1.1);
     - a depth change of more than 5 mm between consecutive samples;
     - a gap of more than 1 s between consecutive samples.
 
@@ -94,6 +95,19 @@ def plausibility_warnings(log: ExperimentLog) -> list[str]:
                 out.append(
                     f"{base}/wrench: {_samples(n)} with {what} > {limit:g} {unit} "
                     f"(first at t = {t[i]:.6g} s, max {float(values.max()):.3g} {unit}); "
+                    f"sensor saturation or interference?"
+                )
+        if ft.template_force is not None:
+            tf = np.asarray(ft.template_force, dtype=np.float64)
+            ok = np.isfinite(tf).all(axis=1)
+            with np.errstate(over="ignore", invalid="ignore"):
+                mag = np.where(ok, np.hypot(tf[:, 0], tf[:, 1]), 0.0)
+            mask = mag > MAX_PLAUSIBLE_FORCE_N
+            if mask.any():
+                i, n = _first_and_count(mask)
+                out.append(
+                    f"{base}/template_force: {_samples(n)} with |F| > {MAX_PLAUSIBLE_FORCE_N:g} N "
+                    f"(first at t = {t[i]:.6g} s, max {float(mag.max()):.3g} N); "
                     f"sensor saturation or interference?"
                 )
         if t.size > 1:

@@ -168,3 +168,20 @@ def test_1_0_fixture_rewritten_as_1_0(tmp_path):
             listing[str(path)] = (f.attrs["format_version"], sorted(names))
     a, b = listing.values()
     assert a == b and b[0] == "1.0"
+
+
+def test_plausibility_of_a_template_force(good, tmp_path):
+    from needlefuse.data import plausibility_warnings
+
+    force = np.zeros((700, 2))
+    force[40:43] = [60.0, 10.0]  # |F| = 60.8 N
+    force[50] = np.nan
+    def add(f):
+        f["trials/t1"].attrs["template_gap_m"] = 0.02
+        f["trials/t1/ft/template_force"] = force
+    p = mutate(good, tmp_path / "tplf.h5", add)
+    warnings = plausibility_warnings(read_log(p))
+    assert len(warnings) == 1
+    assert warnings[0].startswith(f"{p}: /trials/t1/ft/template_force: 3 samples with |F| > 50 N")
+    assert "max 60.8 N" in warnings[0]
+    assert plausibility_warnings(read_log(good)) == []
