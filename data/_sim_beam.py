@@ -276,7 +276,12 @@ class BeamFE:
         kw = np.asarray(fnd.stiffness(s), float) * w
         y = np.asarray(fnd.anchor(s), float)
         ke[e0:] = (kw @ self._nn_std).reshape(-1, 4, 4)
-        fe[e0:] = (kw * y) @ self._n_std
+        planes = y.ndim == kw.ndim + 1  # anchors (..., 2): both lateral planes, [x, y]
+        if planes:
+            fe = np.zeros((n, 4, y.shape[-1]))
+            fe[e0:] = np.einsum("eg,egk,gp->epk", kw, y, self._n_std)
+        else:
+            fe[e0:] = (kw * y) @ self._n_std
         if partial:
             lo, hi = a, self._z0[e0] + (jf + 1) * hs
             zp = lo + (_GAUSS_X + 1.0) * (hi - lo) / 2.0
@@ -285,7 +290,10 @@ class BeamFE:
             sp = zp - a
             kwp = np.asarray(fnd.stiffness(sp), float) * wp
             ke[e0] += np.einsum("g,gp,gq->pq", kwp, npt, npt)
-            fe[e0] += (kwp * np.asarray(fnd.anchor(sp), float)) @ npt
+            if planes:
+                fe[e0] += np.einsum("g,gk,gp->pk", kwp, np.asarray(fnd.anchor(sp), float), npt)
+            else:
+                fe[e0] += (kwp * np.asarray(fnd.anchor(sp), float)) @ npt
         return ke, fe
 
     def _load_terms(self, q: Callable[[NDArray], NDArray] | float) -> NDArray:
@@ -316,6 +324,45 @@ class BeamFE:
         r = k0[0:2, 2:4] @ d[2:4] - fe[0, 0:2]
         # R_u + total load = 0 -> V(0) = -R_u;  R_theta = -sum F z = M(0)
         return BeamSolution(self.nodes_m, d.reshape(-1, 2), float(-r[0]), float(r[1]))
+
+    def solve_planes(
+        self, ke: NDArray | None, fe: NDArray, tip_force_n: ArrayLike
+    ) -> tuple[BeamSolution, BeamSolution]:
+        """Both lateral planes at once: ``(x, y)`` solutions.
+
+        The needle is a round tube (the same ``EI`` about every axis) and the
+        springs are isotropic, so the planes decouple and share one system
+        matrix; only the loads differ.  ``ke`` as in :meth:`solve_assembled`,
+        ``fe`` ``(n_el, 4, 2)`` (last axis ``[x, y]``, from
+        :meth:`foundation_terms` with anchors ``(..., 2)``), ``tip_force_n``
+        ``[F_x, F_y]`` (N).
+
+        Examples
+        --------
+        >>> fe = BeamFE(paper_needle())
+        >>> sx, sy = fe.solve_planes(None, np.zeros((fe.n_elements, 4, 2)), [0.0, 0.01])
+        >>> sx.tip_deflection_m, round(sy.tip_deflection_m / fe.solve(tip_force_n=0.01).tip_deflection_m, 12)
+        (0.0, 1.0)
+        """
+        n = self.n_elements
+        if fe.ndim == 2:  # no plane axis (e.g. nothing inserted yet): the same loads in both
+            fe = np.repeat(fe[..., None], 2, axis=-1)
+        ab = self._ab_beam.copy()
+        if ke is not None:
+            for p, q in _UPPER:
+                ab[3 + p - q, q : q + 2 * n : 2] += ke[:, p, q]
+        f = np.zeros((self._ndof, 2))
+        for p in range(4):
+            f[p : p + 2 * n : 2] += fe[:, p]
+        f[-2] += np.asarray(tip_force_n, float)
+        d = np.zeros((self._ndof, 2))
+        d[2:] = solveh_banded(ab[:, 2:], f[2:], check_finite=False)
+        k0 = self._kb if ke is None else self._kb + ke[0]
+        r = k0[0:2, 2:4] @ d[2:4] - fe[0, 0:2]  # (2 dofs, 2 planes)
+        return tuple(  # type: ignore[return-value]
+            BeamSolution(self.nodes_m, d[:, j].reshape(-1, 2).copy(), float(-r[0, j]), float(r[1, j]))
+            for j in range(2)
+        )
 
     def solve(
         self,

@@ -32,22 +32,28 @@ from needlefuse.model import Needle, ParameterError
 
 from ._params import check_range
 from ._sim_beam import PAPER_NEEDLE_GEOMETRY, BeamFE, Foundation, eval_field, paper_needle
-from ._sim_sensors import (
-    SensedTruth,
-    SensorModel,
-    camera_reference,
-    force_torque_stream,
-    ultrasound_stream,
-)
+from ._sim_sensors import SensedTruth, SensorModel, camera_arrays, ft_arrays, us_arrays
 from ._sim_tissue import TISSUES, TissuePreset, TissueRealization, resolve_tissue
-from ._types import ExperimentLog, Trial
+from ._types import (
+    ExperimentLog,
+    ForceTorqueStream,
+    Reference,
+    ShapeReference,
+    TipReference,
+    Trial,
+    UltrasoundStream,
+)
 
 __all__ = [
+    "DEFAULT_ROLL_OFFSET_RAD",
+    "ROTATION_BENCHMARK_FLIPS_M",
     "SIMULATOR_VERSION",
     "InsertionProtocol",
+    "RollSchedule",
     "SimulationTruth",
     "simulate_benchmark",
     "simulate_log",
+    "simulate_rotation_benchmark",
     "simulate_trial",
 ]
 
@@ -98,6 +104,93 @@ class InsertionProtocol:
         check_range("element_length_m", self.element_length_m, 0.0, low_open=True, unit="m")
 
 
+#: 3D mode's default roll offset: the bevel is never mounted exactly in the
+#: y plane; 4 degrees puts a few tenths of a millimetre of a ~5 mm deflection
+#: out of the plane (docs/simulator.md).
+DEFAULT_ROLL_OFFSET_RAD = math.radians(4.0)
+#: Flip depths of the small rotation benchmark (``simulate --flip-at 70 --flip-at 105``).
+ROTATION_BENCHMARK_FLIPS_M: tuple[float, ...] = (0.070, 0.105)
+
+
+@dataclass(frozen=True)
+class RollSchedule:
+    """The needle's roll about its axis during an insertion (3D mode).
+
+    The roll ``theta`` turns the bevel, and with it the F/T sensor on the
+    rotation stage, about ``z``; at ``theta = 0`` the bevel cuts towards
+    ``+y`` of the world frame, at ``theta`` towards ``(-sin theta, cos theta)``
+    in ``(x, y)`` (``R(theta)`` of log-format-v1, "Format 1.1").
+
+    Parameters
+    ----------
+    offset_rad : float
+        Roll before the first flip (the bevel's misalignment, or a deliberate
+        offset).  Default :data:`DEFAULT_ROLL_OFFSET_RAD` (4 degrees).
+    flips_m : tuple of float
+        Inserted lengths ``b`` at the *middle* of each 180-degree flip,
+        increasing.  Each flip turns by ``+pi``.
+    flip_duration_s : float
+        How long a flip takes.  The needle keeps advancing during it, so a flip
+        spans ``flip_duration_s * speed`` of depth (1.5 mm at 0.3 s and
+        5 mm/s); the roll follows a cosine ramp (zero rate at both ends).
+
+    Examples
+    --------
+    >>> r = RollSchedule(offset_rad=0.0, flips_m=(0.07,), flip_duration_s=0.2)
+    >>> [round(float(v), 6) for v in r.roll_rad([0.05, 0.07, 0.09], speed_m_per_s=0.005)]
+    [0.0, 1.570796, 3.141593]
+    """
+
+    offset_rad: float = DEFAULT_ROLL_OFFSET_RAD
+    flips_m: tuple[float, ...] = ()
+    flip_duration_s: float = 0.3
+
+    def __post_init__(self) -> None:
+        check_range("offset_rad", self.offset_rad, unit="rad")
+        check_range("flip_duration_s", self.flip_duration_s, 0.0, low_open=True, unit="s")
+        try:
+            flips = tuple(float(f) for f in self.flips_m)
+        except (TypeError, ValueError):
+            raise ParameterError(f"flips_m must be a sequence of depths in m, got {self.flips_m!r}") from None
+        for f in flips:
+            check_range("flips_m", f, 0.0, low_open=True, unit="m")
+        if any(b <= a for a, b in zip(flips, flips[1:])):
+            raise ParameterError(f"flips_m must be strictly increasing, got {list(flips)!r}")
+        object.__setattr__(self, "flips_m", flips)
+
+    def flip_width_m(self, speed_m_per_s: float) -> float:
+        """Depth travelled during one flip."""
+        return self.flip_duration_s * speed_m_per_s
+
+    def roll_rad(self, depth_m: ArrayLike, *, speed_m_per_s: float) -> NDArray:
+        """Roll ``theta`` at inserted length ``depth_m`` (the roll only changes while advancing)."""
+        b = np.asarray(depth_m, float)
+        w = self.flip_width_m(speed_m_per_s)
+        theta = np.full(b.shape, float(self.offset_rad))
+        for f in self.flips_m:
+            x = np.clip((b - f) / w + 0.5, 0.0, 1.0)
+            theta = theta + math.pi * 0.5 * (1.0 - np.cos(math.pi * x))
+        return theta
+
+    def check_protocol(self, pre_m: float, final_m: float, speed_m_per_s: float) -> None:
+        """Every flip must happen while the logged insertion advances, one after the other."""
+        w = self.flip_width_m(speed_m_per_s)
+        for f in self.flips_m:
+            if not (pre_m + w / 2 <= f <= final_m - w / 2):
+                raise ParameterError(
+                    f"flips_m: a flip at {f * 1e3:g} mm must lie within "
+                    f"[{(pre_m + w / 2) * 1e3:g}, {(final_m - w / 2) * 1e3:g}] mm (the logged "
+                    f"insertion from {pre_m * 1e3:g} to {final_m * 1e3:g} mm, less half a flip "
+                    f"of {w * 1e3:g} mm)"
+                )
+        for a, b in zip(self.flips_m, self.flips_m[1:]):
+            if b - a < w:
+                raise ParameterError(
+                    f"flips_m: flips at {a * 1e3:g} and {b * 1e3:g} mm overlap (a flip spans "
+                    f"{w * 1e3:g} mm of depth)"
+                )
+
+
 
 # ---------------------------------------------------------------------------
 # Quasi-static insertion
@@ -116,6 +209,16 @@ class SimulationTruth:
     ``path_depth_m``/``path_m`` is the cut path ``y_path(s)`` (springs' anchors,
     linear between knots); ``final_z_m``/``final_deflection_m`` the true shape
     at the final depth on the FE nodes.
+
+    In 3D mode (a :class:`RollSchedule`) every one of these means the world
+    frame's y plane, except ``wrench``, which is in the sensor frame as
+    logged (``wrench_world`` is the world frame's); the x plane adds
+    ``roll_rad`` (per F/T sample), ``tip_deflection_x_m``,
+    ``base_force_x_n``, ``base_moment_x_nm`` (``V(0)``, ``M(0)`` of plane x),
+    ``grid_roll_rad``, ``grid_dofs_x``, ``grid_base_force_x_n``,
+    ``grid_base_moment_x_nm``, ``grid_bevel_force_x_n`` (the bevel force's
+    world components are ``grid_bevel_force_x_n``, ``grid_bevel_force_n``),
+    ``path_x_m`` and ``final_deflection_x_m``.  In planar mode they are ``None``.
     """
 
     needle: Needle
@@ -137,20 +240,54 @@ class SimulationTruth:
     final_depth_m: float
     final_z_m: NDArray
     final_deflection_m: NDArray
+    roll_rad: NDArray | None = None
+    wrench_world: NDArray | None = None
+    tip_deflection_x_m: NDArray | None = None
+    base_force_x_n: NDArray | None = None
+    base_moment_x_nm: NDArray | None = None
+    grid_roll_rad: NDArray | None = None
+    grid_dofs_x: NDArray | None = None
+    grid_base_force_x_n: NDArray | None = None
+    grid_base_moment_x_nm: NDArray | None = None
+    grid_bevel_force_x_n: NDArray | None = None
+    path_x_m: NDArray | None = None
+    final_deflection_x_m: NDArray | None = None
+
+    @property
+    def three_d(self) -> bool:
+        """Whether this is a 3D (rolled) simulation with an x plane."""
+        return self.grid_dofs_x is not None
 
     def path(self, s_m: ArrayLike) -> NDArray:
         """Spring anchor ``y_path(s)`` at tissue depth ``s``."""
         return np.interp(np.asarray(s_m, float), self.path_depth_m, self.path_m)
 
+    def path_x(self, s_m: ArrayLike) -> NDArray:
+        """3D mode: spring anchor ``x_path(s)``."""
+        self._need_3d("path_x")
+        return np.interp(np.asarray(s_m, float), self.path_depth_m, self.path_x_m)
+
     def deflection(self, depth_m: ArrayLike, z_m: ArrayLike) -> NDArray:
         """True ``u(z)`` at inserted length ``depth_m`` (broadcast together;
         linear in depth between FE solves, Hermite in ``z``)."""
+        return self._field(self.grid_dofs, depth_m, z_m)
+
+    def deflection_x(self, depth_m: ArrayLike, z_m: ArrayLike) -> NDArray:
+        """3D mode: the true x deflection, like :meth:`deflection`."""
+        self._need_3d("deflection_x")
+        return self._field(self.grid_dofs_x, depth_m, z_m)
+
+    def _need_3d(self, what: str) -> None:
+        if not self.three_d:
+            raise ParameterError(f"{what}: a planar simulation has no x plane (give a RollSchedule)")
+
+    def _field(self, dofs: NDArray, depth_m: ArrayLike, z_m: ArrayLike) -> NDArray:
         b, z = np.broadcast_arrays(np.asarray(depth_m, float), np.asarray(z_m, float))
         g = self.grid_depth_m
         i = np.clip(np.searchsorted(g, b, side="right") - 1, 0, g.size - 2)
         w = np.clip((b - g[i]) / (g[i + 1] - g[i]), 0.0, 1.0)
-        u0 = eval_field(self.nodes_m, self.grid_dofs[i], z, slope=False)
-        u1 = eval_field(self.nodes_m, self.grid_dofs[i + 1], z, slope=False)
+        u0 = eval_field(self.nodes_m, dofs[i], z, slope=False)
+        u1 = eval_field(self.nodes_m, dofs[i + 1], z, slope=False)
         return (1 - w) * u0 + w * u1
 
 
@@ -202,6 +339,86 @@ def _insert(fe: BeamFE, tissue: TissueRealization, final_depth: float, step: flo
     return _Insertion(depths, dofs, vb, mb, bevel, ps, py)
 
 
+@dataclass(frozen=True, eq=False)
+class _Insertion3D:
+    """Both planes of a rolled insertion; ``x``/``y`` are :class:`_Insertion` of
+    each world plane (``bevel`` the bevel force's world component)."""
+
+    x: _Insertion
+    y: _Insertion
+    roll: NDArray
+
+
+def _bevel_direction(theta: ArrayLike) -> NDArray:
+    """World ``(x, y)`` direction the bevel cuts towards at roll ``theta``:
+    ``R(theta) [0, 1]`` (log-format-v1, "Format 1.1")."""
+    th = np.asarray(theta, float)
+    return np.stack([-np.sin(th), np.cos(th)], axis=-1)
+
+
+def _insert_planes(
+    fe: BeamFE,
+    tissue: TissueRealization,
+    final_depth: float,
+    step: float,
+    roll_at: Callable[[NDArray], NDArray],
+) -> _Insertion3D:
+    """:func:`_insert` in both lateral planes with the bevel rolled by ``roll_at(b)``.
+
+    The round tube and isotropic springs decouple the planes (one system
+    matrix, two load vectors); they couple only through the bevel, whose
+    force acts at the tip towards its current orientation and whose cut
+    direction turns with it: the next stretch of path is cut along the tip's
+    (extrapolated) slope in each plane plus ``phi`` times the bevel direction
+    at the middle of the step.
+    """
+    n_steps = max(1, int(math.ceil(final_depth / step - 1e-9)))
+    depths = np.linspace(0.0, final_depth, n_steps + 1)
+    L = fe.needle.length_m
+    n_nodes = fe.nodes_m.size
+    dofs = np.zeros((2, n_steps + 1, n_nodes, 2))
+    vb = np.zeros((2, n_steps + 1))
+    mb = np.zeros((2, n_steps + 1))
+    roll = np.asarray(roll_at(depths), float)
+    mid = np.concatenate([[roll[0]], np.asarray(roll_at(0.5 * (depths[1:] + depths[:-1])), float)])
+    bevel = tissue.bevel_force_n(depths)[:, None] * _bevel_direction(roll)  # (D, 2) world
+    cut = tissue.bevel_cut_angle_rad * _bevel_direction(mid)
+    ps = depths.copy()
+    pxy = np.zeros((n_steps + 1, 2))
+    th, th_prev = np.zeros(2), np.zeros(2)
+    kfun = tissue.stiffness_n_per_m2
+    for k in range(1, n_steps + 1):
+        b = depths[k]
+        slope = th + 0.5 * (th - th_prev) if k > 1 else th
+        pxy[k] = pxy[k - 1] + (b - depths[k - 1]) * (slope + cut[k])
+        s_knots, p_knots = ps[: k + 1], pxy[: k + 1]
+
+        def anchor(s, sk=s_knots, pk=p_knots):
+            return np.stack([np.interp(s, sk, pk[:, 0]), np.interp(s, sk, pk[:, 1])], axis=-1)
+
+        ke, ff = fe.foundation_terms(Foundation(L - b, kfun, anchor))
+        sx, sy = fe.solve_planes(ke, ff, bevel[k])
+        for j, sol in enumerate((sx, sy)):
+            dofs[j, k] = sol.dofs
+            vb[j, k], mb[j, k] = sol.base_force_n, sol.base_moment_nm
+        th_prev, th = th, np.array([sx.tip_slope_rad, sy.tip_slope_rad])
+    planes = [_Insertion(depths, dofs[j], vb[j], mb[j], bevel[:, j].copy(), ps, pxy[:, j].copy())
+              for j in range(2)]
+    return _Insertion3D(planes[0], planes[1], roll)
+
+
+def _world_to_sensor(wrench_world: NDArray, roll: NDArray) -> NDArray:
+    """The sensor-frame wrench: ``[Fx, Fy]_S = R(-theta) [Fx, Fy]_W``, same for
+    ``[Mx, My]``; ``Fz``, ``Mz`` are along the roll axis."""
+    c, s = np.cos(roll), np.sin(roll)
+    w = wrench_world.copy()
+    for i in (0, 3):
+        xw, yw = wrench_world[:, i], wrench_world[:, i + 1]
+        w[:, i] = c * xw + s * yw
+        w[:, i + 1] = -s * xw + c * yw
+    return w
+
+
 def _timeline(protocol: InsertionProtocol, pre: float, t: NDArray) -> tuple[NDArray, NDArray]:
     """Depth ``b(t)`` and speed fraction (1 while moving) at times ``t``."""
     t1 = protocol.rest_before_s
@@ -220,6 +437,30 @@ def _check_n_trials(n_trials: int) -> None:
         raise ParameterError(f"n_trials must be an integer >= 1, got {n_trials!r}")
 
 
+@dataclass(frozen=True, eq=False)
+class _Simulated:
+    """One simulated trial as plain arrays: the keyword arguments of the typed
+    streams (``ft``, ``us``, ``ref``; in 3D mode with the format-1.1 fields
+    ``roll_rad`` and ``deflection_x_m``), the truth and the description."""
+
+    tissue: str
+    ft: dict
+    us: dict | None
+    ref: dict | None
+    truth: SimulationTruth
+    description: str
+
+    def trial(self, name: str) -> Trial:
+        """The typed :class:`Trial` (3D mode needs the format-1.1 stream types)."""
+        ref = None
+        if self.ref is not None:
+            ref = Reference(source=self.ref["source"], tip=TipReference(**self.ref["tip"]),
+                            shape=ShapeReference(**self.ref["shape"]))
+        return Trial(name=name, tissue=self.tissue, ft=ForceTorqueStream(**self.ft),
+                     us=None if self.us is None else UltrasoundStream(**self.us),
+                     reference=ref, description=self.description)
+
+
 def simulate_trial(
     tissue: str | TissuePreset,
     *,
@@ -228,6 +469,7 @@ def simulate_trial(
     protocol: InsertionProtocol | None = None,
     sensors: SensorModel | None = None,
     needle: Needle | None = None,
+    roll: RollSchedule | None = None,
     return_truth: bool = False,
 ) -> Trial | tuple[Trial, SimulationTruth]:
     """Simulate one insertion and its sensor streams.
@@ -244,6 +486,11 @@ def simulate_trial(
     sensors : SensorModel, optional
     needle : Needle, optional
         Default :func:`paper_needle`.
+    roll : RollSchedule, optional
+        3D mode: the needle rolls (offset and flips), both lateral planes are
+        simulated, the F/T wrench is in the rolling sensor frame with
+        ``roll_rad``, ultrasound and camera see x too (a format-1.1 trial).
+        ``None`` (default): the planar simulation, unchanged.
     return_truth : bool
         Also return the :class:`SimulationTruth`.
 
@@ -254,14 +501,33 @@ def simulate_trial(
     Raises
     ------
     ParameterError
-        For an unknown tissue name, or a final depth outside [pre-insertion
+        For an unknown tissue name, a final depth outside [pre-insertion
         depth, needle length] (the pre-insertion is the protocol's or the
-        preset's).
+        preset's), or a flip outside the logged insertion.
     """
+    sim = _simulate(tissue, rng=rng, protocol=protocol, sensors=sensors, needle=needle, roll=roll)
+    trial = sim.trial(name)
+    if return_truth:
+        return trial, sim.truth
+    return trial
+
+
+def _simulate(
+    tissue: str | TissuePreset,
+    *,
+    rng: np.random.Generator,
+    protocol: InsertionProtocol | None = None,
+    sensors: SensorModel | None = None,
+    needle: Needle | None = None,
+    roll: RollSchedule | None = None,
+) -> _Simulated:
+    """:func:`simulate_trial` up to the typed objects (see :class:`_Simulated`)."""
     preset = resolve_tissue(tissue)
     protocol = protocol or InsertionProtocol()
     sensors = sensors or SensorModel()
     needle = needle or paper_needle()
+    if roll is not None and not isinstance(roll, RollSchedule):
+        raise ParameterError(f"roll must be a RollSchedule or None, got {roll!r}")
     L, c = needle.length_m, needle.clamp_offset_m
     pre = preset.pre_insertion_m if protocol.pre_insertion_m is None else protocol.pre_insertion_m
     # InsertionProtocol checked its own fields; the reach depends on the needle and preset
@@ -269,11 +535,20 @@ def simulate_trial(
                 why="up to the needle length")
     check_range("final_depth_m", protocol.final_depth_m, pre, L, unit="m",
                 why="from the pre-insertion depth to the needle length")
+    if roll is not None:
+        roll.check_protocol(pre, protocol.final_depth_m, protocol.speed_m_per_s)
     r_tissue, r_ft, r_us, r_cam = rng.spawn(4)
 
     real = preset.realize(r_tissue, max_depth_m=max(L, protocol.final_depth_m) + 0.01)
     fe = BeamFE(needle, protocol.element_length_m, quadrature_step_m=protocol.depth_step_m)
-    ins = _insert(fe, real, protocol.final_depth_m, protocol.depth_step_m)
+    ins3 = None
+    if roll is None:
+        ins = _insert(fe, real, protocol.final_depth_m, protocol.depth_step_m)
+    else:
+        speed = protocol.speed_m_per_s
+        ins3 = _insert_planes(fe, real, protocol.final_depth_m, protocol.depth_step_m,
+                              lambda b: roll.roll_rad(b, speed_m_per_s=speed))
+        ins = ins3.y
 
     # -- time base and noise-free loads ------------------------------------
     duration = (
@@ -300,6 +575,26 @@ def simulate_trial(
     true_w[:, 2] = fz
     true_w[:, 3] = m0 - c * fy
 
+    extra: dict = {}
+    seen_extra: dict = {}
+    if ins3 is not None:
+        # world-frame loads of plane x; the sensor turns with the needle
+        theta = roll.roll_rad(b, speed_m_per_s=protocol.speed_m_per_s)
+        fx = PchipInterpolator(ins.depth, ins3.x.base_force)(b)
+        m0x = PchipInterpolator(ins.depth, ins3.x.base_moment)(b)
+        tipx_i = PchipInterpolator(ins.depth, ins3.x.dofs[:, -1, 0])
+        world = true_w
+        world[:, 0] = fx
+        world[:, 4] = c * fx - m0x  # plane x: M_b = -My_W + c Fx_W
+        true_w = _world_to_sensor(world, theta)
+        extra = dict(
+            roll_rad=theta, wrench_world=world, tip_deflection_x_m=tipx_i(b),
+            base_force_x_n=fx, base_moment_x_nm=m0x, grid_roll_rad=ins3.roll,
+            grid_dofs_x=ins3.x.dofs, grid_base_force_x_n=ins3.x.base_force,
+            grid_base_moment_x_nm=ins3.x.base_moment, grid_bevel_force_x_n=ins3.x.bevel,
+            path_x_m=ins3.x.path_y, final_deflection_x_m=ins3.x.dofs[-1, :, 0].copy(),
+        )
+
     truth = SimulationTruth(
         needle=needle, tissue=real, time_s=t, depth_m=b, tip_deflection_m=tip,
         base_force_n=fy, base_moment_nm=m0, wrench=true_w, nodes_m=fe.nodes_m,
@@ -307,15 +602,18 @@ def simulate_trial(
         grid_base_moment_nm=ins.base_moment, grid_bevel_force_n=ins.bevel,
         path_depth_m=ins.path_s, path_m=ins.path_y,
         final_depth_m=float(ins.depth[-1]), final_z_m=fe.nodes_m.copy(),
-        final_deflection_m=ins.dofs[-1, :, 0].copy(),
+        final_deflection_m=ins.dofs[-1, :, 0].copy(), **extra,
     )
+    if ins3 is not None:
+        seen_extra = dict(roll_rad=truth.roll_rad, tip_x_at_depth=tipx_i,
+                          deflection_x=truth.deflection_x)
 
     # the sensors see the truth through its interpolants, never the FE model
     seen = SensedTruth(time_s=t, depth_m=b, wrench=true_w, duration_s=duration, length_m=L,
-                       tip_at_depth=tip_i, deflection=truth.deflection)
-    ft = force_torque_stream(sensors, r_ft, seen)
-    us = ultrasound_stream(sensors, r_us, seen)
-    ref = camera_reference(sensors, r_cam, seen)
+                       tip_at_depth=tip_i, deflection=truth.deflection, **seen_extra)
+    ft = ft_arrays(sensors, r_ft, seen)
+    us = us_arrays(sensors, r_us, seen)
+    ref = camera_arrays(sensors, r_cam, seen)
 
     desc = (
         f"simulated insertion into {preset.name} ({preset.description}); "
@@ -324,10 +622,13 @@ def simulate_trial(
         + (", ".join(f"{x * 1e3:.1f}" for x in real.boundaries_m) or "none")
         + " mm"
     )
-    trial = Trial(name=name, tissue=preset.name, ft=ft, us=us, reference=ref, description=desc)
-    if return_truth:
-        return trial, truth
-    return trial
+    if roll is not None:
+        desc += (
+            f"; 3D: roll offset {math.degrees(roll.offset_rad):.2f} deg, 180-degree flips at "
+            + (", ".join(f"{f * 1e3:g}" for f in roll.flips_m) or "none")
+            + f" mm ({roll.flip_duration_s:g} s each, advancing)"
+        )
+    return _Simulated(tissue=preset.name, ft=ft, us=us, ref=ref, truth=truth, description=desc)
 
 
 def simulate_log(
@@ -337,12 +638,15 @@ def simulate_log(
     seed: int = 0,
     protocol: InsertionProtocol | None = None,
     sensors: SensorModel | None = None,
+    roll: RollSchedule | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> ExperimentLog:
     """Simulate ``n_trials`` insertions (``"t1"``, ``"t2"``, ...) into one tissue.
 
     ``progress``, if given, is called as ``progress(done, n_trials)`` after
-    every trial.
+    every trial.  ``roll`` (a :class:`RollSchedule`) switches on 3D mode for
+    every trial and makes a format-1.1 log; without it the planar simulation
+    runs unchanged.
 
     Deterministic for a given ``(seed, tissue)``: trial ``i`` draws from the
     ``i``-th child of ``np.random.SeedSequence([seed, tissue_index])``, with
@@ -375,12 +679,17 @@ def simulate_log(
         name = f"t{i + 1}"
         trials[name] = simulate_trial(
             preset, rng=np.random.default_rng(child), name=name,
-            protocol=protocol, sensors=sensors,
+            protocol=protocol, sensors=sensors, roll=roll,
         )
         if progress is not None:
             progress(i + 1, int(n_trials))
+    if roll is None:
+        return ExperimentLog(
+            needle=paper_needle(), trials=trials, needle_geometry=dict(PAPER_NEEDLE_GEOMETRY)
+        )
     return ExperimentLog(
-        needle=paper_needle(), trials=trials, needle_geometry=dict(PAPER_NEEDLE_GEOMETRY)
+        needle=paper_needle(), trials=trials, format_version="1.1",
+        needle_geometry=dict(PAPER_NEEDLE_GEOMETRY),
     )
 
 
@@ -391,6 +700,7 @@ def simulate_benchmark(
     n_trials: int = 6,
     protocol: InsertionProtocol | None = None,
     sensors: SensorModel | None = None,
+    roll: RollSchedule | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, ExperimentLog]:
     """The paper's benchmark: ``n_trials`` insertions into each tissue.
@@ -398,6 +708,8 @@ def simulate_benchmark(
     Returns ``{tissue name: ExperimentLog}``, each log identical to
     ``simulate_log(name, n_trials=n_trials, seed=seed, ...)``.  ``progress``,
     if given, is called as ``progress(done, total)`` after every trial.
+    ``roll`` as in :func:`simulate_log` (3D mode, format-1.1 logs);
+    :func:`simulate_rotation_benchmark` is the small rotation benchmark.
     """
     names = list(TISSUES) if tissues is None else [resolve_tissue(t).name for t in tissues]
     for nm in names:
@@ -412,6 +724,31 @@ def simulate_benchmark(
             def step(done: int, _n: int, _base: int = k * int(n_trials)) -> None:
                 progress(_base + done, total)
         out[nm] = simulate_log(
-            nm, n_trials=n_trials, seed=seed, protocol=protocol, sensors=sensors, progress=step
+            nm, n_trials=n_trials, seed=seed, protocol=protocol, sensors=sensors, roll=roll,
+            progress=step,
         )
     return out
+
+
+def simulate_rotation_benchmark(
+    *,
+    seed: int = 0,
+    tissues: list[str] | tuple[str, ...] | None = None,
+    n_trials: int = 6,
+    flips_m: tuple[float, ...] = ROTATION_BENCHMARK_FLIPS_M,
+    roll_offset_rad: float = DEFAULT_ROLL_OFFSET_RAD,
+    flip_duration_s: float = 0.3,
+    protocol: InsertionProtocol | None = None,
+    sensors: SensorModel | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, ExperimentLog]:
+    """A 3D benchmark with needle rotation: format-1.1 logs, ``{tissue: log}``.
+
+    :func:`simulate_benchmark` with ``roll=RollSchedule(roll_offset_rad,
+    flips_m, flip_duration_s)``: by default two 180-degree flips at 70 and
+    105 mm and the 4-degree bevel misalignment, in every tissue.
+    """
+    roll = RollSchedule(offset_rad=roll_offset_rad, flips_m=tuple(flips_m),
+                        flip_duration_s=flip_duration_s)
+    return simulate_benchmark(seed=seed, tissues=tissues, n_trials=n_trials, protocol=protocol,
+                              sensors=sensors, roll=roll, progress=progress)

@@ -21,7 +21,16 @@ from scipy.signal import lfilter
 from ._params import check_range
 from ._types import ForceTorqueStream, Reference, ShapeReference, TipReference, UltrasoundStream
 
-__all__ = ["SensedTruth", "SensorModel", "camera_reference", "force_torque_stream", "ultrasound_stream"]
+__all__ = [
+    "SensedTruth",
+    "SensorModel",
+    "camera_arrays",
+    "camera_reference",
+    "force_torque_stream",
+    "ft_arrays",
+    "ultrasound_stream",
+    "us_arrays",
+]
 
 #: ``u(depth, z)``: the true deflection at inserted length ``depth`` (broadcast together).
 DeflectionField = Callable[[ArrayLike, ArrayLike], NDArray]
@@ -143,6 +152,12 @@ class SensedTruth:
         True tip deflection as a function of inserted length.
     deflection : callable
         True ``u(depth, z)``.
+    roll_rad : ndarray, shape (n,), optional
+        3D mode: the needle's roll on the F/T time base; ``wrench`` is then in
+        the sensor frame, which turns with the needle.
+    tip_x_at_depth, deflection_x : callable, optional
+        3D mode: the same as ``tip_at_depth`` and ``deflection`` for the x
+        plane (world frame).
     """
 
     time_s: NDArray
@@ -152,6 +167,13 @@ class SensedTruth:
     length_m: float
     tip_at_depth: Callable[[NDArray], NDArray]
     deflection: DeflectionField
+    roll_rad: NDArray | None = None
+    tip_x_at_depth: Callable[[NDArray], NDArray] | None = None
+    deflection_x: DeflectionField | None = None
+
+    @property
+    def three_d(self) -> bool:
+        return self.deflection_x is not None
 
 
 def force_torque_stream(
@@ -159,8 +181,15 @@ def force_torque_stream(
 ) -> ForceTorqueStream:
     """The F/T stream: the true wrench plus white noise, bias drift and dropped rows.
 
-    ``rng`` is the F/T sensor's own generator; the depth is logged exactly.
+    ``rng`` is the F/T sensor's own generator; the depth (and in 3D mode the
+    roll, from the rotation stage's encoder) is logged exactly.  In 3D mode
+    the stream carries ``roll_rad`` (format 1.1).
     """
+    return ForceTorqueStream(**ft_arrays(sensors, rng, seen))
+
+
+def ft_arrays(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> dict:
+    """:func:`force_torque_stream` as the keyword arguments of ``ForceTorqueStream``."""
     s = sensors
     t = seen.time_s
     n_ft = seen.wrench.shape[0]
@@ -176,7 +205,11 @@ def force_torque_stream(
     n_drop = int(rng.binomial(max(n_ft - 2, 0), s.ft_drop_fraction)) if s.ft_drop_fraction > 0 else 0
     if n_drop:
         w[1 + rng.choice(n_ft - 2, size=n_drop, replace=False)] = np.nan
-    return ForceTorqueStream(time_s=t, depth_m=seen.depth_m.copy(), wrench=w)
+    out = dict(time_s=t, depth_m=seen.depth_m.copy(), wrench=w)
+    if seen.roll_rad is not None:
+        # sensor noise, drift and drops are in the sensor frame (added above)
+        out["roll_rad"] = np.array(seen.roll_rad, float)
+    return out
 
 
 def ultrasound_stream(
@@ -184,8 +217,15 @@ def ultrasound_stream(
 ) -> UltrasoundStream | None:
     """Ultrasound tip-tracking detections, or ``None`` if ultrasound is off.
 
-    ``rng`` is the ultrasound's own generator.
+    ``rng`` is the ultrasound's own generator.  In 3D mode the transverse
+    image sees the needle's x too (``deflection_x_m``, format 1.1).
     """
+    d = us_arrays(sensors, rng, seen)
+    return None if d is None else UltrasoundStream(**d)
+
+
+def us_arrays(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> dict | None:
+    """:func:`ultrasound_stream` as the keyword arguments of ``UltrasoundStream``."""
     s = sensors
     t, b, L, duration = seen.time_s, seen.depth_m, seen.length_m, seen.duration_s
     if not (s.include_us and s.us_rate_hz > 0):
@@ -208,23 +248,44 @@ def ultrasound_stream(
     det = u_us + rng.standard_normal(t_us.size) * s.us_sigma_m
     if s.us_pixel_m > 0:
         det = np.round(det / s.us_pixel_m) * s.us_pixel_m
-    out = rng.random(t_us.size) < s.us_outlier_fraction
+    out_rows = rng.random(t_us.size) < s.us_outlier_fraction
     lo_o, hi_o = s.us_outlier_range_m
-    det = np.where(out, det + rng.choice([-1.0, 1.0], t_us.size)
+    det = np.where(out_rows, det + rng.choice([-1.0, 1.0], t_us.size)
                    * rng.uniform(lo_o, hi_o, t_us.size), det)
     lat = s.us_latency_s + rng.standard_normal(t_us.size) * s.us_latency_jitter_s
     lat = np.clip(lat, max(0.0, s.us_latency_s - 2 * s.us_latency_jitter_s),
                   s.us_latency_s + 2 * s.us_latency_jitter_s)
-    return UltrasoundStream(time_s=t_us, z_m=z_us, deflection_m=det,
-                            sigma_m=np.full(t_us.size, s.us_sigma_m),
-                            available_time_s=t_us + lat)
+    out = dict(time_s=t_us, z_m=z_us, deflection_m=det,
+               sigma_m=np.full(t_us.size, s.us_sigma_m), available_time_s=t_us + lat)
+    if seen.deflection_x is not None:
+        # drawn after every y draw, so the y detections do not depend on the mode;
+        # x has the same noise and pixel, and an outlier (a wrong blob in the
+        # transverse image) is off in x too, by an independent amount
+        n = t_us.size
+        det_x = seen.deflection_x(b_us, z_us) + rng.standard_normal(n) * s.us_sigma_m
+        if s.us_pixel_m > 0:
+            det_x = np.round(det_x / s.us_pixel_m) * s.us_pixel_m
+        det_x = np.where(out_rows, det_x + rng.choice([-1.0, 1.0], n)
+                         * rng.uniform(lo_o, hi_o, n), det_x)
+        out["deflection_x_m"] = det_x
+    return out
 
 
 def camera_reference(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> Reference | None:
     """The camera reference (tip track and shape snapshots), or ``None`` if off.
 
-    ``rng`` is the camera's own generator.
+    ``rng`` is the camera's own generator.  In 3D mode (a stereo camera) the
+    tip and shapes carry x too (``deflection_x_m``, format 1.1).
     """
+    d = camera_arrays(sensors, rng, seen)
+    if d is None:
+        return None
+    return Reference(source=d["source"], tip=TipReference(**d["tip"]),
+                     shape=ShapeReference(**d["shape"]))
+
+
+def camera_arrays(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth) -> dict | None:
+    """:func:`camera_reference` as ``{"source", "tip": kwargs, "shape": kwargs}``."""
     s = sensors
     t, b, L, duration = seen.time_s, seen.depth_m, seen.length_m, seen.duration_s
     if not s.include_reference:
@@ -250,8 +311,15 @@ def camera_reference(sensors: SensorModel, rng: np.random.Generator, seen: Sense
     for i, (zr, ur) in enumerate(zip(rows_z, rows_u)):
         zpad[i, : zr.size] = zr
         upad[i, : ur.size] = ur
-    return Reference(
-        source="simulated-camera",
-        tip=TipReference(time_s=t_cam, deflection_m=tip_cam),
-        shape=ShapeReference(time_s=t_sh, z_m=zpad, deflection_m=upad),
-    )
+    tip = dict(time_s=t_cam, deflection_m=tip_cam)
+    shape = dict(time_s=t_sh, z_m=zpad, deflection_m=upad)
+    if seen.deflection_x is not None:
+        # x drawn after every y draw (the y data do not depend on the mode)
+        tip["deflection_x_m"] = (seen.tip_x_at_depth(np.interp(t_cam, t, b))
+                                 + rng.standard_normal(t_cam.size) * s.camera_sigma_m)
+        xpad = np.full((t_sh.size, width), np.nan)
+        for i, (ts, zr) in enumerate(zip(t_sh, rows_z)):
+            bs = float(np.interp(ts, t, b))
+            xpad[i, : zr.size] = seen.deflection_x(bs, zr) + rng.standard_normal(zr.size) * s.camera_sigma_m
+        shape["deflection_x_m"] = xpad
+    return {"source": "simulated-camera", "tip": tip, "shape": shape}
