@@ -359,8 +359,28 @@ def simulate(
         140.0, "--final-depth-mm", min=1.0, help="Final insertion depth, mm (less than the needle's 190 mm)."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
+    three_d: bool = typer.Option(
+        False, "--3d", help="3D with needle roll (format 1.1 logs); implied by the two options below."
+    ),
+    flip_at_mm: list[float] | None = typer.Option(
+        None, "--flip-at", metavar="MM",
+        help="Turn the needle by 180 degrees at this depth, mm (repeatable; implies --3d).",
+    ),
+    roll_offset_deg: float | None = typer.Option(
+        None, "--roll-offset-deg",
+        help="Roll before the first flip, degrees (implies --3d; default 4: the bevel's misalignment).",
+    ),
+    flip_duration_s: float = typer.Option(
+        0.3, "--flip-duration-s",
+        help="How long a flip takes, s (the needle keeps advancing).",
+    ),
 ) -> None:
-    """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5."""
+    """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5.
+
+    With --3d, --flip-at or --roll-offset-deg the needle rolls about its axis
+    and both lateral planes are simulated (format 1.1 logs, docs/simulator.md)."""
+    import math
+
     from needlefuse.data import (
         TISSUES,
         InsertionProtocol,
@@ -369,6 +389,8 @@ def simulate(
         simulate_log,
         write_log,
     )
+    from needlefuse.data._sim_insertion import DEFAULT_ROLL_OFFSET_RAD, RollSchedule
+    from needlefuse.model import ParameterError
 
     free_mm = paper_needle().length_m * 1e3
     if final_depth_mm >= free_mm:
@@ -381,6 +403,29 @@ def simulate(
     unknown = [n for n in names if n not in TISSUES]
     if unknown:
         raise _fail(f"unknown tissue {unknown[0]!r}; known: {', '.join(TISSUES)}", EXIT_USAGE)
+    roll = None
+    if three_d or flip_at_mm or roll_offset_deg is not None:
+        flips_mm = sorted(flip_at_mm or ())
+        twice = [a for a, b in zip(flips_mm, flips_mm[1:]) if a == b]
+        if twice:
+            raise _fail(f"--flip-at: {twice[0]:g} mm given twice", EXIT_USAGE)
+        try:
+            roll = RollSchedule(
+                offset_rad=(DEFAULT_ROLL_OFFSET_RAD if roll_offset_deg is None
+                            else math.radians(roll_offset_deg)),
+                flips_m=tuple(f / 1e3 for f in flips_mm),
+                flip_duration_s=flip_duration_s,
+            )
+            speed = InsertionProtocol().speed_m_per_s
+            for n in names:  # every flip while the logged insertion advances
+                roll.check_protocol(TISSUES[n].pre_insertion_m, final_depth_mm / 1e3, speed)
+        except ParameterError as err:
+            msg = str(err)
+            for key, opt in (("flips_m", "--flip-at"), ("offset_rad", "--roll-offset-deg"),
+                             ("flip_duration_s", "--flip-duration-s")):
+                if msg.startswith(key):
+                    msg = opt + msg[len(key):]
+            raise _fail(msg, EXIT_USAGE) from None
     _require_folder(out_dir)
     targets = [out_dir / f"{n}.h5" for n in names]
     existing = [p for p in targets if p.exists()]
@@ -396,7 +441,8 @@ def simulate(
         for k, (name, path) in enumerate(zip(names, targets)):
             step = None if progress is None else (lambda done, _n, k=k: progress(k * trials + done, _n))
             log = simulate_log(
-                name, n_trials=trials, seed=seed, sensors=sensors, protocol=protocol, progress=step
+                name, n_trials=trials, seed=seed, sensors=sensors, protocol=protocol, roll=roll,
+                progress=step,
             )
             ensure_room_for_log(log, path)  # HDF5 can crash on a full disk: check first
             write_log(log, path)

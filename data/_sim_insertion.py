@@ -147,6 +147,8 @@ class RollSchedule:
 
     def __post_init__(self) -> None:
         check_range("offset_rad", self.offset_rad, unit="rad")
+        if not math.isfinite(float(self.offset_rad)):
+            raise ParameterError(f"offset_rad must be finite, got {self.offset_rad!r}")
         check_range("flip_duration_s", self.flip_duration_s, 0.0, low_open=True, unit="s")
         try:
             flips = tuple(float(f) for f in self.flips_m)
@@ -356,14 +358,37 @@ def _bevel_direction(theta: ArrayLike) -> NDArray:
     return np.stack([-np.sin(th), np.cos(th)], axis=-1)
 
 
+#: Depth steps are this many times finer during a flip (the bevel turns by up
+#: to ~45 degrees per regular 0.25 mm step otherwise).
+_FLIP_REFINEMENT = 8
+
+
+def _depth_grid(final_depth: float, step: float, fine: tuple[tuple[float, float], ...] = ()) -> NDArray:
+    """The FE depth grid: uniform ``step`` (exactly :func:`_insert`'s), plus
+    ``step / _FLIP_REFINEMENT`` within each ``(lo, hi)`` of ``fine``."""
+    n_steps = max(1, int(math.ceil(final_depth / step - 1e-9)))
+    depths = np.linspace(0.0, final_depth, n_steps + 1)
+    if not fine:
+        return depths
+    h = step / _FLIP_REFINEMENT
+    # fine points on one lattice (multiples of h), so overlapping windows coincide
+    extra = np.unique(np.concatenate(
+        [h * np.arange(math.ceil(lo / h), math.floor(hi / h) + 1) for lo, hi in fine]))
+    extra = extra[(extra > 0.0) & (extra < final_depth)]
+    # drop those on (or within 1 % of a fine step of) a regular grid point
+    du = depths[1] - depths[0]
+    off = np.abs(extra - np.round(extra / du) * du)
+    return np.union1d(depths, extra[off > 0.01 * h])
+
+
 def _insert_planes(
     fe: BeamFE,
     tissue: TissueRealization,
-    final_depth: float,
-    step: float,
+    depths: NDArray,
     roll_at: Callable[[NDArray], NDArray],
 ) -> _Insertion3D:
-    """:func:`_insert` in both lateral planes with the bevel rolled by ``roll_at(b)``.
+    """:func:`_insert` in both lateral planes with the bevel rolled by ``roll_at(b)``,
+    on the depth grid ``depths`` (from 0, increasing; see :func:`_depth_grid`).
 
     The round tube and isotropic springs decouple the planes (one system
     matrix, two load vectors); they couple only through the bevel, whose
@@ -372,8 +397,7 @@ def _insert_planes(
     (extrapolated) slope in each plane plus ``phi`` times the bevel direction
     at the middle of the step.
     """
-    n_steps = max(1, int(math.ceil(final_depth / step - 1e-9)))
-    depths = np.linspace(0.0, final_depth, n_steps + 1)
+    n_steps = depths.size - 1
     L = fe.needle.length_m
     n_nodes = fe.nodes_m.size
     dofs = np.zeros((2, n_steps + 1, n_nodes, 2))
@@ -389,7 +413,9 @@ def _insert_planes(
     kfun = tissue.stiffness_n_per_m2
     for k in range(1, n_steps + 1):
         b = depths[k]
-        slope = th + 0.5 * (th - th_prev) if k > 1 else th
+        # slope extrapolated to the middle of this step (steps may differ in length)
+        r = (b - depths[k - 1]) / (depths[k - 1] - depths[k - 2]) if k > 1 else 0.0
+        slope = th + 0.5 * r * (th - th_prev)
         pxy[k] = pxy[k - 1] + (b - depths[k - 1]) * (slope + cut[k])
         s_knots, p_knots = ps[: k + 1], pxy[: k + 1]
 
@@ -546,8 +572,11 @@ def _simulate(
         ins = _insert(fe, real, protocol.final_depth_m, protocol.depth_step_m)
     else:
         speed = protocol.speed_m_per_s
-        ins3 = _insert_planes(fe, real, protocol.final_depth_m, protocol.depth_step_m,
-                              lambda b: roll.roll_rad(b, speed_m_per_s=speed))
+        w = roll.flip_width_m(speed)
+        step = protocol.depth_step_m
+        grid = _depth_grid(protocol.final_depth_m, step,
+                           tuple((f - w / 2 - step, f + w / 2 + step) for f in roll.flips_m))
+        ins3 = _insert_planes(fe, real, grid, lambda b: roll.roll_rad(b, speed_m_per_s=speed))
         ins = ins3.y
 
     # -- time base and noise-free loads ------------------------------------
