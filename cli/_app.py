@@ -360,7 +360,7 @@ def simulate(
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
     three_d: bool = typer.Option(
-        False, "--3d", help="3D with needle roll (format 1.1 logs); implied by the two options below."
+        False, "--3d", help="3D with needle roll (format 1.1 logs); implied by --flip-at and --roll-offset-deg."
     ),
     flip_at_mm: list[float] | None = typer.Option(
         None, "--flip-at", metavar="MM",
@@ -384,12 +384,12 @@ def simulate(
     from needlefuse.data import (
         TISSUES,
         InsertionProtocol,
+        RollSchedule,
         SensorModel,
         paper_needle,
         simulate_log,
         write_log,
     )
-    from needlefuse.data._sim_insertion import DEFAULT_ROLL_OFFSET_RAD, RollSchedule
     from needlefuse.model import ParameterError
 
     free_mm = paper_needle().length_m * 1e3
@@ -410,12 +410,9 @@ def simulate(
         if twice:
             raise _fail(f"--flip-at: {twice[0]:g} mm given twice", EXIT_USAGE)
         try:
-            roll = RollSchedule(
-                offset_rad=(DEFAULT_ROLL_OFFSET_RAD if roll_offset_deg is None
-                            else math.radians(roll_offset_deg)),
-                flips_m=tuple(f / 1e3 for f in flips_mm),
-                flip_duration_s=flip_duration_s,
-            )
+            offset = {} if roll_offset_deg is None else {"offset_rad": math.radians(roll_offset_deg)}
+            roll = RollSchedule(flips_m=tuple(f / 1e3 for f in flips_mm),
+                                flip_duration_s=flip_duration_s, **offset)
             speed = InsertionProtocol().speed_m_per_s
             for n in names:  # every flip while the logged insertion advances
                 roll.check_protocol(TISSUES[n].pre_insertion_m, final_depth_mm / 1e3, speed)

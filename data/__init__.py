@@ -12,9 +12,11 @@ from ._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
 from ._sim_insertion import (
     SIMULATOR_VERSION,
     InsertionProtocol,
+    RollSchedule,
     SimulationTruth,
     simulate_benchmark,
     simulate_log,
+    simulate_rotation_benchmark,
     simulate_trial,
 )
 from ._sim_sensors import SensorModel
@@ -39,6 +41,7 @@ __all__ = [
     "InsertionProtocol",
     "LogFormatError",
     "Reference",
+    "RollSchedule",
     "SensorModel",
     "ShapeReference",
     "SimulationTruth",
@@ -53,6 +56,7 @@ __all__ = [
     "read_log",
     "simulate_benchmark",
     "simulate_log",
+    "simulate_rotation_benchmark",
     "simulate_trial",
     "write_log",
 ]

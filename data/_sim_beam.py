@@ -279,7 +279,7 @@ class BeamFE:
         planes = y.ndim == kw.ndim + 1  # anchors (..., 2): both lateral planes, [x, y]
         if planes:
             fe = np.zeros((n, 4, y.shape[-1]))
-            fe[e0:] = np.einsum("eg,egk,gp->epk", kw, y, self._n_std)
+            fe[e0:] = np.swapaxes(np.swapaxes(kw[..., None] * y, -1, -2) @ self._n_std, -1, -2)
         else:
             fe[e0:] = (kw * y) @ self._n_std
         if partial:
