@@ -360,7 +360,8 @@ def simulate(
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite existing logs."),
     three_d: bool = typer.Option(
-        False, "--3d", help="3D with needle roll (format 1.1 logs); implied by --flip-at and --roll-offset-deg."
+        False, "--3d",
+        help="3D with needle roll (format 1.1 logs); implied by --flip-at and --roll-offset-deg.",
     ),
     flip_at_mm: list[float] | None = typer.Option(
         None, "--flip-at", metavar="MM",

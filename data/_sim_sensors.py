@@ -38,7 +38,7 @@ DeflectionField = Callable[[ArrayLike, ArrayLike], NDArray]
 # Fields of SensorModel that must be > 0 (rates, lengths); fractions must be in
 # [0, 1]; every other float field is an error size and must be >= 0.
 _POSITIVE = ("ft_rate_hz", "ft_drift_horizon_s", "camera_rate_hz", "shape_spacing_m")
-_FRACTIONS = ("ft_drop_fraction", "us_outlier_fraction")
+_FRACTIONS = ("ft_drop_fraction", "us_outlier_fraction", "us_x_missing_fraction")
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,9 @@ class SensorModel:
     ``us_tracking_time_constant_s``; detection noise ``us_sigma_m`` quantised to
     ``us_pixel_m``; a fraction ``us_outlier_fraction`` of outliers with errors
     uniform in ``us_outlier_range_m`` (random sign); available after
-    ``us_latency_s`` +- ``us_latency_jitter_s`` (clipped at 2 sigma).
+    ``us_latency_s`` +- ``us_latency_jitter_s`` (clipped at 2 sigma).  In 3D
+    mode a fraction ``us_x_missing_fraction`` of the detections find only
+    ``y`` (``deflection_x_m`` NaN).
 
     Camera reference: tip at ``camera_rate_hz`` with noise ``camera_sigma_m``;
     shape snapshots every ``shape_interval_s`` (``None``: only the final one)
@@ -82,6 +84,7 @@ class SensorModel:
     us_latency_jitter_s: float = 0.015
     us_probe_offset_m: float = 0.003
     us_tracking_time_constant_s: float = 0.5
+    us_x_missing_fraction: float = 0.0
     camera_rate_hz: float = 15.0
     camera_sigma_m: float = 0.1e-3
     camera_pixel_m: float = 0.192e-3
@@ -267,6 +270,8 @@ def us_arrays(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth)
             det_x = np.round(det_x / s.us_pixel_m) * s.us_pixel_m
         det_x = np.where(out_rows, det_x + rng.choice([-1.0, 1.0], n)
                          * rng.uniform(lo_o, hi_o, n), det_x)
+        if s.us_x_missing_fraction > 0:  # drawn last: the other x values stay the same
+            det_x = np.where(rng.random(n) < s.us_x_missing_fraction, np.nan, det_x)
         out["deflection_x_m"] = det_x
     return out
 

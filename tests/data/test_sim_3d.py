@@ -306,6 +306,19 @@ def test_x_measurements_have_the_documented_errors_and_y_data_do_not_depend_on_t
     np.testing.assert_allclose(flat.truth.tip_deflection_x_m, 0.0, atol=1e-15)
 
 
+def test_a_fraction_of_detections_can_miss_x():
+    roll = RollSchedule()
+    full = _simulate("gelatin-194", rng=_rng(10), protocol=SHORT, roll=roll).us
+    some = _simulate("gelatin-194", rng=_rng(10), protocol=SHORT, roll=roll,
+                     sensors=SensorModel(us_x_missing_fraction=0.25)).us
+    missing = np.isnan(some["deflection_x_m"])
+    assert 0.15 < missing.mean() < 0.35 and not np.isnan(full["deflection_x_m"]).any()
+    np.testing.assert_array_equal(some["deflection_x_m"][~missing], full["deflection_x_m"][~missing])
+    np.testing.assert_array_equal(some["deflection_m"], full["deflection_m"])
+    with pytest.raises(ParameterError, match="us_x_missing_fraction"):
+        SensorModel(us_x_missing_fraction=1.5)
+
+
 def test_a_planar_truth_has_no_x_plane():
     _, truth = simulate_trial("gelatin-160", rng=_rng(9), name="t", protocol=SHORT, return_truth=True)
     assert not truth.three_d and truth.roll_rad is None and truth.grid_dofs_x is None
