@@ -266,8 +266,8 @@ class SimulationTruth:
 
     def path_x(self, s_m: ArrayLike) -> NDArray:
         """3D mode: spring anchor ``x_path(s)``."""
-        self._need_3d("path_x")
-        return np.interp(np.asarray(s_m, float), self.path_depth_m, self.path_x_m)
+        px = self._need_3d("path_x", self.path_x_m)
+        return np.interp(np.asarray(s_m, float), self.path_depth_m, px)
 
     def deflection(self, depth_m: ArrayLike, z_m: ArrayLike) -> NDArray:
         """True ``u(z)`` at inserted length ``depth_m`` (broadcast together;
@@ -276,12 +276,13 @@ class SimulationTruth:
 
     def deflection_x(self, depth_m: ArrayLike, z_m: ArrayLike) -> NDArray:
         """3D mode: the true x deflection, like :meth:`deflection`."""
-        self._need_3d("deflection_x")
-        return self._field(self.grid_dofs_x, depth_m, z_m)
+        return self._field(self._need_3d("deflection_x", self.grid_dofs_x), depth_m, z_m)
 
-    def _need_3d(self, what: str) -> None:
-        if not self.three_d:
+    @staticmethod
+    def _need_3d(what: str, value: NDArray | None) -> NDArray:
+        if value is None:
             raise ParameterError(f"{what}: a planar simulation has no x plane (give a RollSchedule)")
+        return value
 
     def _field(self, dofs: NDArray, depth_m: ArrayLike, z_m: ArrayLike) -> NDArray:
         b, z = np.broadcast_arrays(np.asarray(depth_m, float), np.asarray(z_m, float))
@@ -606,7 +607,7 @@ def _simulate(
 
     extra: dict = {}
     seen_extra: dict = {}
-    if ins3 is not None:
+    if ins3 is not None and roll is not None:
         # world-frame loads of plane x; the sensor turns with the needle
         theta = roll.roll_rad(b, speed_m_per_s=protocol.speed_m_per_s)
         fx = PchipInterpolator(ins.depth, ins3.x.base_force)(b)

@@ -318,7 +318,7 @@ def camera_arrays(sensors: SensorModel, rng: np.random.Generator, seen: SensedTr
         upad[i, : ur.size] = ur
     tip = dict(time_s=t_cam, deflection_m=tip_cam)
     shape = dict(time_s=t_sh, z_m=zpad, deflection_m=upad)
-    if seen.deflection_x is not None:
+    if seen.deflection_x is not None and seen.tip_x_at_depth is not None:
         # x drawn after every y draw (the y data do not depend on the mode)
         tip["deflection_x_m"] = (seen.tip_x_at_depth(np.interp(t_cam, t, b))
                                  + rng.standard_normal(t_cam.size) * s.camera_sigma_m)
