@@ -391,3 +391,19 @@ def test_simulate_command_rejects_bad_roll_options_before_writing(tmp_path, args
     assert res.exit_code == 2
     assert words in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+@needs_11
+def test_the_rotation_benchmark_rolls_the_planar_benchmark_s_tissues():
+    from needlefuse.data import simulate_benchmark, simulate_rotation_benchmark
+
+    kw = dict(seed=4, tissues=["porcine-loin"], n_trials=2, protocol=SHORT)
+    rolled = simulate_rotation_benchmark(flips_m=(0.03,), **kw)["porcine-loin"]
+    planar = simulate_benchmark(**kw)["porcine-loin"]
+    assert rolled.format_version == "1.1" and planar.format_version == "1.0"
+    for name in ("t1", "t2"):
+        r, p = rolled.trials[name], planar.trials[name]
+        # same tissue location (layer depths, bevel) as the planar trial of that seed
+        assert r.description.startswith(p.description + "; 3D: roll offset 4.00 deg")
+        assert r.ft.roll_rad[-1] == pytest.approx(DEFAULT_ROLL_OFFSET_RAD + math.pi)
+        assert r.ft.roll_rad.min() == pytest.approx(DEFAULT_ROLL_OFFSET_RAD)
