@@ -686,6 +686,46 @@ def plot(
     _print_out(*(f"{p}  {tissue}" for p, tissue in written))
 
 
+# -- import and stream (issue 12) ---------------------------------------------------------------
+@app.command("import", cls=_Command)
+def import_(
+    mapping: Path = typer.Argument(..., metavar="MAPPING.toml", help="The mapping file (docs/import.md)."),
+    out: Path = typer.Option(..., "--out", "-o", metavar="LOG.h5", help="The log to write (format 1.x)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
+) -> None:
+    """CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says."""
+    _check_output(out, force)
+    from needlefuse.data import import_to_file
+
+    with _domain_errors():
+        log = import_to_file(mapping, out)
+    n_ft = sum(len(t.ft) for t in log.trials.values())
+    _print_out(f"{out}  {len(log.trials)} trials  {n_ft} force/torque samples")
+
+
+@app.command(cls=_Command)
+def stream(
+    needle: Path = typer.Option(
+        ..., "--needle", metavar="LOG_OR_MAPPING", help="A log (.h5) or mapping (.toml) giving the needle."
+    ),
+    variant: str = typer.Option("kf-us", "--variant", help="The online variant: kf-us or kf."),
+    source: str = typer.Option(
+        "-", "--in", metavar="IN", help="udp://HOST:PORT to listen on, or - (stdin; the default)."
+    ),
+    sink: str = typer.Option("-", "--out", metavar="OUT", help="udp://HOST:PORT to send to, or - (stdout)."),
+) -> None:
+    """Live estimates: newline JSON samples in, one estimate per force/torque sample out (docs/stream.md).
+
+    Ends at EOF (stdin) or on SIGINT/SIGTERM with a one-line summary on stderr."""
+    from ._streaming import open_endpoints, serve, stream_needle
+
+    with _domain_errors():
+        needle_obj = stream_needle(needle)
+        endpoints = open_endpoints(source, sink)
+        summary = serve(needle_obj, variant, *endpoints)
+    _err_line(summary.line())
+
+
 def main() -> None:
     """Console-script entry point: no traceback for unexpected errors unless --debug."""
     _startup.running()  # from here on Ctrl-C unwinds (temporary files removed), then exit 130

@@ -6,6 +6,7 @@ Imports only the ``model`` layer.  Every rejected log raises
 """
 
 from ._atomic import atomic_output
+from ._import_mapping import IMPORT_UNITS, ImportMappingError, import_mapping, import_to_file, read_mapping_needle
 from ._logformat import read_log, write_log
 from ._plausibility import plausibility_warnings
 from ._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
@@ -31,11 +32,13 @@ from ._types import (
 )
 
 __all__ = [
+    "IMPORT_UNITS",
     "PAPER_NEEDLE_GEOMETRY",
     "SIMULATOR_VERSION",
     "TISSUES",
     "ExperimentLog",
     "ForceTorqueStream",
+    "ImportMappingError",
     "InsertionProtocol",
     "LogFormatError",
     "Reference",
@@ -48,9 +51,12 @@ __all__ = [
     "Trial",
     "UltrasoundStream",
     "atomic_output",
+    "import_mapping",
+    "import_to_file",
     "paper_needle",
     "plausibility_warnings",
     "read_log",
+    "read_mapping_needle",
     "simulate_benchmark",
     "simulate_log",
     "simulate_trial",
