@@ -284,33 +284,61 @@ def _numbers(report) -> list[tuple[str, float]]:
     return out
 
 
+def ns_quantized(log):
+    """``log`` as a ROS recorder holds it: every time on the integer-nanosecond grid (t = ns / 1e9)."""
+    from dataclasses import replace
+
+    def q(t):
+        return np.array([round(float(x) * 1e9) for x in t], dtype=np.int64) / 1e9
+
+    trials = {}
+    for name, tr in log.trials.items():
+        ref = tr.reference
+        trials[name] = replace(
+            tr, ft=replace(tr.ft, time_s=q(tr.ft.time_s)),
+            us=replace(tr.us, time_s=q(tr.us.time_s), available_time_s=q(tr.us.available_time_s)),
+            reference=replace(ref, tip=replace(ref.tip, time_s=q(ref.tip.time_s))),
+        )
+    return replace(log, trials=trials)
+
+
 @pytest.fixture(scope="module")
 def original_report(log):
     return _evaluate([log])
 
 
+@pytest.fixture(scope="module")
+def quantized_report(log):
+    return _evaluate([ns_quantized(log)])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("exporter", [export_csv, export_mat5, export_mat73, export_ros2])
-def test_round_trip_evaluates_as_the_original(log, original_report, exporter, tmp_path):
+def test_round_trip_evaluates_as_the_original(log, original_report, quantized_report, exporter, tmp_path):
+    """CSV and MAT files hold the original times; a bag holds them on its nanosecond grid,
+    so the bag's import is compared with the original log with its times on that grid
+    (the shape snapshots come from a CSV there and keep their times)."""
     mapping = exporter(log, tmp_path)
     out = tmp_path / "imported.h5"
     import_to_file(mapping, out)
     back = read_log(out)
+    # bags stamp in integer nanoseconds: times come back rounded to 1 ns
+    t_atol = 0.5e-9 + 1e-15 if exporter is export_ros2 else 1e-12
     assert list(back.trials) == list(log.trials)
     assert back.needle.flexural_rigidity_nm2 == pytest.approx(log.needle.flexural_rigidity_nm2, rel=1e-15)
     for name, tr in log.trials.items():
         b = back.trials[name]
         assert b.tissue == tr.tissue
-        np.testing.assert_allclose(b.ft.time_s, tr.ft.time_s, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.ft.time_s, tr.ft.time_s, rtol=0, atol=t_atol)
         np.testing.assert_allclose(b.ft.depth_m, tr.ft.depth_m, rtol=1e-15, atol=0)
         np.testing.assert_allclose(b.ft.wrench, tr.ft.wrench, rtol=1e-15, atol=0)
         assert np.array_equal(np.isnan(b.ft.wrench), np.isnan(tr.ft.wrench))  # dropped rows stay dropped
-        np.testing.assert_allclose(b.us.available_time_s, tr.us.available_time_s, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.us.available_time_s, tr.us.available_time_s, rtol=0, atol=t_atol)
         np.testing.assert_allclose(b.us.sigma_m, tr.us.sigma_m, rtol=1e-15)
         np.testing.assert_allclose(b.reference.shape.z_m, tr.reference.shape.z_m, rtol=1e-15)
         assert np.array_equal(np.isnan(b.reference.shape.z_m), np.isnan(tr.reference.shape.z_m))
     got = dict(_numbers(_evaluate([back])))
-    want = dict(_numbers(original_report))
+    want = dict(_numbers(quantized_report if exporter is export_ros2 else original_report))
     assert got.keys() == want.keys() and len(want) > 10
     for key, v in want.items():
         if key.endswith("_mm"):
