@@ -721,8 +721,15 @@ def stream(
 
     with _domain_errors():
         needle_obj = stream_needle(needle)
-        endpoints = open_endpoints(source, sink)
-        summary = serve(needle_obj, variant, *endpoints)
+        try:
+            endpoints = open_endpoints(source, sink)
+        except OSError as err:  # e.g. the port is taken
+            raise _fail(f"{source} -> {sink}: {err.strerror or err}", EXIT_USAGE) from None
+        try:
+            summary = serve(needle_obj, variant, *endpoints,
+                            on_ready=lambda: _err_line(f"stream: ready ({variant}), in {source}, out {sink}"))
+        except OSError as err:  # stdout closed or full
+            raise _stdout_failed(err) from None
     _err_line(summary.line())
 
 

@@ -288,6 +288,7 @@ def serve(
     handle_signals: bool = True,
     clock: Callable[[], int] = time.perf_counter_ns,
     estimator: Any = None,
+    on_ready: Callable[[], None] | None = None,
 ) -> StreamSummary:
     """Run the bridge until the input ends (EOF) or SIGINT/SIGTERM; returns the summary.
 
@@ -303,6 +304,8 @@ def serve(
         Install SIGINT/SIGTERM handlers that end the stream (main thread only).
     estimator : OnlineEstimator, optional
         Use this estimator instead of a new one for ``needle`` and ``variant``.
+    on_ready : callable, optional
+        Called once the estimator is built and warm, before the first read.
     """
     from needlefuse.fusion import OnlineEstimator
 
@@ -326,6 +329,8 @@ def serve(
     gc.collect()
     gc.disable()
     try:
+        if on_ready is not None:
+            on_ready()
         it = source.messages()
         send = sink.send
         handle = bridge.handle
