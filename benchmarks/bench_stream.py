@@ -1,0 +1,159 @@
+"""``needlefuse stream`` over UDP loopback: a client sends a simulated insertion's F/T samples
+at a steady 1 kHz (detections when they become available) and receives the estimates.
+
+Target (issue 12): latency from receiving an ft datagram to sending its estimate (measured by
+the server, its summary line) p99 <= 1 ms over 60 s, no message lost.  The client also
+reports its own round trip (send to receive) and how late its sends were.
+
+Run: ``python benchmarks/bench_stream.py [--duration 60]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from needlefuse.data import ExperimentLog, InsertionProtocol, simulate_trial, write_log
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _messages(trial) -> list[tuple[bool, bytes]]:
+    """(is_ft, datagram) in live order: ft at its time, a detection when it is available."""
+    ft, us = trial.ft, trial.us
+    ev = [(float(t), 0, k) for k, t in enumerate(ft.time_s)]
+    ev += [(float(a), 1, j) for j, a in enumerate(us.available_s)]
+    ev.sort()
+    out = []
+    for _, kind, i in ev:
+        if kind == 0:
+            w = [None if math.isnan(v) else float(v) for v in ft.wrench[i]]
+            m = {"type": "ft", "time_s": float(ft.time_s[i]), "depth_m": float(ft.depth_m[i]), "wrench": w}
+        else:
+            m = {"type": "us", "time_s": float(us.time_s[i]), "z_m": float(us.z_m[i]),
+                 "deflection_m": float(us.deflection_m[i]), "sigma_m": float(us.sigma_m[i])}
+        out.append((kind == 0, json.dumps(m).encode()))
+    return out
+
+
+def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-us") -> dict:
+    # the simulator starts ~10 mm deep and rests 1 s in all: ~duration_s of samples
+    protocol = InsertionProtocol(final_depth_m=0.14, speed_m_per_s=0.13 / max(duration_s - 1.0, 1.0))
+    trial = simulate_trial("gelatin-160", rng=np.random.default_rng(12), name="t1", protocol=protocol)
+    from needlefuse.data import paper_needle
+
+    needle = paper_needle()
+    msgs = _messages(trial)
+    n_ft = sum(1 for is_ft, _ in msgs if is_ft)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-stream-"))
+    log_path = tmp / "needle.h5"
+    write_log(ExperimentLog(needle=needle, trials={"t1": trial}), log_path)
+
+    port_in, port_out = _free_port(), _free_port()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    rx.bind(("127.0.0.1", port_out))
+    rx.setblocking(False)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "needlefuse.cli", "stream", "--needle", str(log_path), "--variant", variant,
+         "--in", f"udp://127.0.0.1:{port_in}", "--out", f"udp://127.0.0.1:{port_out}"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    while "ready" not in (line := proc.stderr.readline()):
+        if not line:
+            raise SystemExit(f"stream did not start (exit {proc.wait()})")
+
+    sent_ns = np.zeros(n_ft, dtype=np.int64)
+    recv_ns = np.zeros(n_ft, dtype=np.int64)
+    late_ns = np.zeros(n_ft, dtype=np.int64)
+    got = 0
+    errors = 0
+
+    def drain() -> None:
+        nonlocal got, errors
+        while True:
+            try:
+                data = rx.recv(65507)
+            except BlockingIOError:
+                return
+            now = time.perf_counter_ns()
+            if data.startswith(b'{"type": "estimate"'):
+                if got < n_ft:
+                    recv_ns[got] = now
+                got += 1
+            else:
+                errors += 1
+
+    period_ns = round(1e9 / rate_hz)
+    t0 = time.perf_counter_ns() + 10_000_000
+    k = 0
+    for is_ft, data in msgs:
+        if is_ft:
+            target = t0 + k * period_ns
+            drain()
+            if target - time.perf_counter_ns() > 400_000:
+                # sleep most of the gap: on a small machine a spinning client starves the server
+                time.sleep((target - time.perf_counter_ns() - 300_000) / 1e9)
+            while (now := time.perf_counter_ns()) < target:  # steady rate: spin, receiving meanwhile
+                drain()
+            late_ns[k] = now - target
+            sent_ns[k] = time.perf_counter_ns()
+            k += 1
+        tx.sendto(data, ("127.0.0.1", port_in))
+    end = time.perf_counter_ns() + 500_000_000
+    while time.perf_counter_ns() < end and got < n_ft:
+        drain()
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=60)[1]
+    summary = err.strip().splitlines()[-1] if err.strip() else ""
+    m = re.search(r"p50 (\d+) us, p99 (\d+) us", summary)
+    # estimates come back in order (one socket, one loop): the k-th reply answers the k-th ft message
+    n = min(got, n_ft)
+    rtt_us = (recv_ns[:n] - sent_ns[:n]) / 1e3
+    result = {
+        "duration_s": round(n_ft / rate_hz, 3),
+        "rate_hz": rate_hz,
+        "ft_sent": n_ft,
+        "messages_sent": len(msgs),
+        "estimates_received": got,
+        "lost": n_ft - got,
+        "error_replies": errors,
+        "server_p50_us": int(m.group(1)) if m else None,
+        "server_p99_us": int(m.group(2)) if m else None,
+        "client_rtt_p50_us": float(np.percentile(rtt_us, 50)) if n else None,
+        "client_rtt_p99_us": float(np.percentile(rtt_us, 99)) if n else None,
+        "client_send_late_p99_us": float(np.percentile(late_ns / 1e3, 99)),
+        "server_summary": summary,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+    }
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds of 1 kHz F/T (default 60)")
+    ap.add_argument("--variant", default="kf-us")
+    args = ap.parse_args()
+    res = main(args.duration, variant=args.variant)
+    for key, value in res.items():
+        print(f"{key:>26}: {value}")
+    ok = res["lost"] == 0 and res["server_p99_us"] is not None and res["server_p99_us"] <= 1000
+    print("target (p99 <= 1 ms, none lost):", "met" if ok else "NOT met")
