@@ -139,7 +139,8 @@ class _Section:
         allowed = _SECTIONS[section]
         for key in table:
             if key not in allowed and key not in _COMMON:
-                raise ctx.fail(f"{section}.{key}", f"unknown key (expected {', '.join([*_COMMON, *allowed])})")
+                expected = ", ".join([*_COMMON, *allowed])
+                raise ctx.fail(f"{section}.{key}", f"unknown key (expected {expected})")
         for key, (_, required) in allowed.items():
             if required and key not in table:
                 raise ctx.fail(f"{section}.{key}", "missing (required)")
@@ -186,8 +187,10 @@ class _Section:
                 chans = [self.src.channel(n) for n in names]
                 topics = {c.topic for c in chans}
                 if len(topics) > 1:
-                    raise SourceError(f"the components come from several topics ({', '.join(sorted(topics))})")
-                return TopicChannel(chans[0].topic, chans[0].time_ns, np.column_stack([c.values for c in chans]))
+                    several = ", ".join(sorted(topics))
+                    raise SourceError(f"the components come from several topics ({several})")
+                stacked = np.column_stack([c.values for c in chans])
+                return TopicChannel(chans[0].topic, chans[0].time_ns, stacked)
             if isinstance(names, str):
                 if width is not None and width > 1:
                     if isinstance(self.src, MatSource):
@@ -312,7 +315,8 @@ class _Trial:
         extra: dict[str, Any] = {}
         gap = table.get("template_gap_m")
         if gap is not None:
-            if isinstance(gap, bool) or not isinstance(gap, (int, float)) or not math.isfinite(gap) or gap < 0:
+            if (isinstance(gap, bool) or not isinstance(gap, (int, float))
+                    or not math.isfinite(gap) or gap < 0):
                 raise ctx.fail("template_gap_m", f"must be a finite number >= 0, got {gap!r}")
             extra["template_gap_m"] = float(gap)
 
@@ -395,7 +399,9 @@ class _Trial:
             sec = self.section(table["tip"], "reference.tip")
             t, ns = self.times(sec)
             n = t.shape[0]
-            kw: dict[str, Any] = {"time_s": t, "deflection_m": self.values(sec, "deflection", "length", ns, n)}
+            kw: dict[str, Any] = {
+                "time_s": t, "deflection_m": self.values(sec, "deflection", "length", ns, n),
+            }
             if "deflection_x" in sec.table:
                 kw["deflection_x_m"] = self.values(sec, "deflection_x", "length", ns, n)
             tip = _make(TipReference, ctx, "reference.tip", **kw)
@@ -407,7 +413,8 @@ class _Trial:
             t, _ = self.times(sec)
             n = t.shape[0]
             kw = {"time_s": t}
-            for key, name in (("z", "z_m"), ("deflection", "deflection_m"), ("deflection_x", "deflection_x_m")):
+            pairs = (("z", "z_m"), ("deflection", "deflection_m"), ("deflection_x", "deflection_x_m"))
+            for key, name in pairs:
                 if key in sec.table:
                     kw[name] = self.values(sec, key, "length", None, n, matrix=True)
             shapes = {k: v.shape for k, v in kw.items() if k != "time_s"}
@@ -479,9 +486,11 @@ def _needle(doc: dict[str, Any], ctx: _Ctx) -> tuple[Needle, dict[str, float] | 
                 rigidity = from_geometry
             elif abs(from_geometry - rigidity) > 0.01 * rigidity:
                 raise ctx.fail("needle.flexural_rigidity_nm2",
-                               f"{rigidity!r} disagrees with the tube geometry ({from_geometry!r}) by more than 1 %")
+                               f"{rigidity!r} disagrees with the tube geometry ({from_geometry!r}) "
+                               "by more than 1 %")
         if rigidity is None:
-            raise ctx.fail("needle", "missing rigidity: flexural_rigidity_nm2 or all of " + ", ".join(_GEOMETRY))
+            raise ctx.fail("needle",
+                           "missing rigidity: flexural_rigidity_nm2 or all of " + ", ".join(_GEOMETRY))
         needle = Needle(length_m=vals["length_m"], clamp_offset_m=vals["clamp_offset_m"],
                         flexural_rigidity_nm2=rigidity)
     except (ParameterError, DataError) as err:

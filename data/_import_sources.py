@@ -17,7 +17,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["BAG_SUFFIXES", "BagSource", "CsvSource", "MatSource", "SourceError", "TopicChannel", "open_source"]
+__all__ = [
+    "BAG_SUFFIXES", "BagSource", "CsvSource", "MatSource", "SourceError", "TopicChannel", "open_source",
+]
 
 #: File suffixes read as ROS bags (a rosbag2 folder is recognised by its metadata.yaml).
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
@@ -221,7 +223,7 @@ class BagSource:
         self.path = path
         try:
             # messages whose bag embeds no definitions: the standard ROS 2 types
-            self._reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+            self._reader: Any = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             self._reader.open()
         except Exception as err:  # noqa: BLE001 - rosbags raises its own types and OSError
             raise SourceError(f"cannot read the bag {path.name}: {err}") from None
@@ -242,7 +244,8 @@ class BagSource:
         types = {c.msgtype for c in conns}
         if len(types) > 1:
             raise SourceError(f"topic {name!r} has several message types: {', '.join(sorted(types))}")
-        record, msgs = [], []
+        record: list[int] = []
+        msgs: list[Any] = []
         for conn, timestamp, raw in self._reader.messages(connections=conns):
             record.append(timestamp)
             msgs.append(self._reader.deserialize(raw, conn.msgtype))

@@ -42,7 +42,8 @@ def events(trial):
     for _, kind, i in ev:
         if kind == 0:
             w = [None if math.isnan(v) else float(v) for v in ft.wrench[i]]
-            out.append({"type": "ft", "time_s": float(ft.time_s[i]), "depth_m": float(ft.depth_m[i]), "wrench": w})
+            out.append({"type": "ft", "time_s": float(ft.time_s[i]), "depth_m": float(ft.depth_m[i]),
+                        "wrench": w})
         else:
             out.append({"type": "us", "time_s": float(us.time_s[i]), "z_m": float(us.z_m[i]),
                         "deflection_m": float(us.deflection_m[i]), "sigma_m": float(us.sigma_m[i])})
@@ -280,7 +281,8 @@ def test_bad_options(log_path, tmp_path):
 def test_sigterm_on_udp_without_messages(log_path):
     port = _free_port()
     proc = subprocess.Popen(_cli("stream", "--needle", str(log_path), "--in", f"udp://127.0.0.1:{port}"),
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     try:
         _wait_ready(proc)
         proc.send_signal(signal.SIGTERM)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from needlefuse.data import ImportMappingError, import_mapping, import_to_file, read_log, write_log
+from needlefuse.data import ImportMappingError, import_mapping, import_to_file, read_log
 
 NEEDLE_TOML = """
 format = "needlefuse-import"
@@ -57,7 +57,8 @@ def export_csv(log, folder: Path) -> Path:
                     us.available_time_s * 1e3])
         _write_csv(folder / f"{name}_tip.csv", ["t", "y"], [ref.tip.time_s * 1e3, ref.tip.deflection_m * 1e3])
         p = ref.shape.z_m.shape[1]
-        _write_csv(folder / f"{name}_shape.csv", ["t", *(f"z{j}" for j in range(p)), *(f"y{j}" for j in range(p))],
+        head = ["t", *(f"z{j}" for j in range(p)), *(f"y{j}" for j in range(p))]
+        _write_csv(folder / f"{name}_shape.csv", head,
                    [ref.shape.time_s * 1e3, *(ref.shape.z_m[:, j] * 1e3 for j in range(p)),
                     *(ref.shape.deflection_m[:, j] * 1e3 for j in range(p))])
         zs = ", ".join(f'"z{j}"' for j in range(p))
@@ -106,7 +107,8 @@ def _mat_vars(log) -> dict[str, np.ndarray]:
         out[f"{name}_b"] = tr.ft.depth_m[:, None]  # a column vector
         out[f"{name}_W"] = tr.ft.wrench  # N x 6
         us = tr.us
-        out[f"{name}_US"] = np.column_stack([us.time_s, us.z_m, us.deflection_m, us.sigma_m, us.available_time_s])
+        out[f"{name}_US"] = np.column_stack(
+            [us.time_s, us.z_m, us.deflection_m, us.sigma_m, us.available_time_s])
         out[f"{name}_tip"] = np.column_stack([tr.reference.tip.time_s, tr.reference.tip.deflection_m])
         out[f"{name}_shape_t"] = tr.reference.shape.time_s
         out[f"{name}_shape_z"] = tr.reference.shape.z_m
@@ -231,7 +233,8 @@ def export_ros2(log, folder: Path, epoch_ns: int = 0, storage: str = "mcap") -> 
                 wr.write(c_tip, ns + epoch_ns, ts.serialize_cdr(msg, PointStamped.__msgtype__))
         sh = tr.reference.shape
         p = sh.z_m.shape[1]
-        _write_csv(folder / f"{name}_shape.csv", ["t", *(f"z{j}" for j in range(p)), *(f"y{j}" for j in range(p))],
+        head = ["t", *(f"z{j}" for j in range(p)), *(f"y{j}" for j in range(p))]
+        _write_csv(folder / f"{name}_shape.csv", head,
                    [sh.time_s, *(sh.z_m[:, j] for j in range(p)), *(sh.deflection_m[:, j] for j in range(p))])
         zs = ", ".join(f'"z{j}"' for j in range(p))
         ys = ", ".join(f'"y{j}"' for j in range(p))
@@ -361,8 +364,8 @@ def test_ros1_bag_and_epoch_stamps(tmp_path):
         c_ft = wr.add_connection("/ft", "geometry_msgs/msg/WrenchStamped", typestore=ts)
         c_b = wr.add_connection("/depth", "std_msgs/msg/Float64", typestore=ts)
         for k in range(0, 101):  # depth at 100 Hz: 0.0 .. 0.1 m over 1 s (1 mm per 10 ms)
-            wr.write(c_b, epoch + k * 10_000_000 - 1, ts.serialize_ros1(T["std_msgs/msg/Float64"](data=k * 1e-3),
-                                                                       "std_msgs/msg/Float64"))
+            raw = ts.serialize_ros1(T["std_msgs/msg/Float64"](data=k * 1e-3), "std_msgs/msg/Float64")
+            wr.write(c_b, epoch + k * 10_000_000 - 1, raw)
         for k in range(1000):
             ns = epoch + k * 1_000_000
             msg = T["geometry_msgs/msg/WrenchStamped"](
@@ -461,8 +464,9 @@ def test_good_small_mapping_imports(small):
 
 
 @pytest.mark.parametrize("edit, needles", [
-    (lambda s: s.replace('depth = "b"', 'depth = "nope"'), ["trial 'a'", "ft.depth", "'nope'", "not in a.csv"]),
-    (lambda s: s.replace('units', 'units') + '  units = { time = "min" }\n',
+    (lambda s: s.replace('depth = "b"', 'depth = "nope"'),
+     ["trial 'a'", "ft.depth", "'nope'", "not in a.csv"]),
+    (lambda s: s + '  units = { time = "min" }\n',
      ["trial 'a'", "ft.units.time", "unknown unit 'min'"]),
     (lambda s: s + '  units = { speed = "m" }\n', ["ft.units.speed", "unknown unit key"]),
     (lambda s: s.replace('  depth = "b"\n', ''), ["trial 'a'", "ft.depth", "missing"]),
@@ -481,7 +485,8 @@ def test_mapping_errors(small, edit, needles):
 def test_file_level_errors(small):
     _fails(small, NEEDLE_TOML.replace('"needlefuse-import"', '"other"') + GOOD_FT, "format")
     _fails(small, NEEDLE_TOML.replace("length_m = 0.19\n", "") + GOOD_FT, "needle.length_m", "missing")
-    _fails(small, NEEDLE_TOML.replace("youngs_modulus_pa = 200e9\n", "") + GOOD_FT, "needle.youngs_modulus_pa")
+    _fails(small, NEEDLE_TOML.replace("youngs_modulus_pa = 200e9\n", "") + GOOD_FT,
+           "needle.youngs_modulus_pa")
     _fails(small, NEEDLE_TOML + GOOD_FT + "[[trial\n", "not valid TOML")
     _fails(small, NEEDLE_TOML, "trial", "missing")
 
@@ -527,8 +532,8 @@ def test_mat_errors(small):
     scipy.io.savemat(small / "r.mat", {"t": np.arange(5) * 1e-3, "b": np.zeros(5), "W": np.zeros((5, 6)),
                                        "name": "text"})
     m = GOOD_FT.replace('"a.csv"', '"r.mat"')
-    _fails(small, NEEDLE_TOML + m.replace('wrench = ["fx", "fy", "fz", "mx", "my", "mz"]', 'wrench = "W[:, 9]"'),
-           "ft.wrench")
+    six = 'wrench = ["fx", "fy", "fz", "mx", "my", "mz"]'
+    _fails(small, NEEDLE_TOML + m.replace(six, 'wrench = "W[:, 9]"'), "ft.wrench")
     _fails(small, NEEDLE_TOML + m.replace('depth = "b"', 'depth = "W"').replace(
         'wrench = ["fx", "fy", "fz", "mx", "my", "mz"]', 'wrench = "W"'), "ft.depth", "matrix", "W[:, 0]")
     _fails(small, NEEDLE_TOML + m.replace('depth = "b"', 'depth = "name"'), "ft.depth", "not a numeric")
