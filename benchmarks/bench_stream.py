@@ -3,7 +3,8 @@ at a steady 1 kHz (detections when they become available) and receives the estim
 
 Target (issue 12): latency from receiving an ft datagram to sending its estimate (measured by
 the server, its summary line) p99 <= 1 ms over 60 s, no message lost.  The client also
-reports its own round trip (send to receive) and how late its sends were.
+reports its own round trip (send to the kernel's receive stamp of the reply) and how late
+its sends were, and checks every estimate against ``OnlineEstimator`` fed the same samples.
 
 Run: ``python benchmarks/bench_stream.py [--duration 60]``
 """
@@ -17,6 +18,7 @@ import platform
 import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -26,6 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from needlefuse.data import ExperimentLog, InsertionProtocol, simulate_trial, write_log
+
+#: Linux's SO_TIMESTAMPNS (socket module may not export it).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 def _free_port() -> int:
@@ -69,6 +74,7 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     rx.bind(("127.0.0.1", port_out))
+    rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
     rx.setblocking(False)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     proc = subprocess.Popen(
@@ -85,18 +91,25 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
     late_ns = np.zeros(n_ft, dtype=np.int64)
     got = 0
     errors = 0
+    replies: list[bytes] = []
 
     def drain() -> None:
         nonlocal got, errors
         while True:
             try:
-                data = rx.recv(65507)
+                data, anc, _, _ = rx.recvmsg(65507, socket.CMSG_SPACE(16))
             except BlockingIOError:
                 return
-            now = time.perf_counter_ns()
+            # the kernel's receive time: not when this (sleeping) client got round to reading it
+            now = time.time_ns()
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
+                    sec, nsec = struct.unpack("qq", payload[:16])
+                    now = sec * 1_000_000_000 + nsec
             if data.startswith(b'{"type": "estimate"'):
                 if got < n_ft:
                     recv_ns[got] = now
+                    replies.append(data)
                 got += 1
             else:
                 errors += 1
@@ -114,7 +127,7 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
             while (now := time.perf_counter_ns()) < target:  # steady rate: spin, receiving meanwhile
                 drain()
             late_ns[k] = now - target
-            sent_ns[k] = time.perf_counter_ns()
+            sent_ns[k] = time.time_ns()
             k += 1
         tx.sendto(data, ("127.0.0.1", port_in))
     end = time.perf_counter_ns() + 500_000_000
@@ -127,6 +140,25 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
     # estimates come back in order (one socket, one loop): the k-th reply answers the k-th ft message
     n = min(got, n_ft)
     rtt_us = (recv_ns[:n] - sent_ns[:n]) / 1e3
+    # every estimate against OnlineEstimator fed the same samples in the same order, in process
+    from needlefuse.fusion import OnlineEstimator
+
+    est = OnlineEstimator(needle, variant)
+    mismatched = 0
+    j = 0
+    for is_ft, data in msgs:
+        m_in = json.loads(data)
+        if not is_ft:
+            est.add_us(m_in["time_s"], m_in["z_m"], m_in["deflection_m"], m_in["sigma_m"])
+            continue
+        w = [math.nan if v is None else v for v in m_in["wrench"]]
+        e = est.add_ft(m_in["time_s"], m_in["depth_m"], w)
+        if j < len(replies):
+            r = json.loads(replies[j])
+            if (r["time_s"] != e.time_s or abs(r["tip_m"] - e.tip_m) > 1e-12
+                    or abs(r["tip_sigma_m"] - e.tip_sigma_m) > 1e-12):
+                mismatched += 1
+        j += 1
     result = {
         "duration_s": round(n_ft / rate_hz, 3),
         "rate_hz": rate_hz,
@@ -135,6 +167,7 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
         "estimates_received": got,
         "lost": n_ft - got,
         "error_replies": errors,
+        "estimates_off_by_more_than_1e-12_m": mismatched,
         "server_p50_us": int(m.group(1)) if m else None,
         "server_p99_us": int(m.group(2)) if m else None,
         "client_rtt_p50_us": float(np.percentile(rtt_us, 50)) if n else None,
@@ -155,5 +188,7 @@ if __name__ == "__main__":
     res = main(args.duration, variant=args.variant)
     for key, value in res.items():
         print(f"{key:>26}: {value}")
-    ok = res["lost"] == 0 and res["server_p99_us"] is not None and res["server_p99_us"] <= 1000
-    print("target (p99 <= 1 ms, none lost):", "met" if ok else "NOT met")
+    p99 = res["server_p99_us"]
+    equal = res["estimates_off_by_more_than_1e-12_m"] == 0
+    ok = res["lost"] == 0 and equal and p99 is not None and p99 <= 1000
+    print("target (p99 <= 1 ms, none lost, all equal to OnlineEstimator):", "met" if ok else "NOT met")

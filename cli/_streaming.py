@@ -121,7 +121,8 @@ class StreamBridge:
                 self._us(msg)
                 return None
             raise _Bad(f"unknown message type {kind!r} (expected 'ft' or 'us')")
-        except (_Bad, NeedlefuseError) as err:
+        except (_Bad, NeedlefuseError, TypeError, OverflowError, ValueError) as err:
+            # a bad message never ends the stream (e.g. an integer too large for a float)
             self.summary.bad += 1
             return (json.dumps({"type": "error", "message": str(err)}) + "\n").encode()
 

@@ -183,6 +183,9 @@ class _Section:
         try:
             if isinstance(self.src, BagSource):
                 if isinstance(names, str):
+                    if width is not None and width != 6:
+                        raise SourceError(f"needs {width} fields of one topic, e.g. "
+                                          f"[\"{names}:x\", \"{names}:y\"], got {names!r}")
                     return self.src.channel(names, wrench=width == 6)
                 chans = [self.src.channel(n) for n in names]
                 topics = {c.topic for c in chans}
@@ -322,18 +325,20 @@ class _Trial:
 
         ft = self.section(table["ft"], "ft")
         origin = table.get("time_origin", "ft" if ft.is_bag else "none")
-        # the trial-wide origin, from the first force/torque stamp (or given)
-        if ft.is_bag:
-            _, ns = self.times(ft)
-            assert ns is not None
-            if origin == "ft":
-                self.origin_ns = int(ns[0])
+        # the trial-wide origin, subtracted from every stream alike: in integer nanoseconds
+        # from bags (epoch stamps), in seconds from CSV and MAT files
         if origin == "ft":
-            if not ft.is_bag:
-                self.origin_s = float(_to_si(ft.read("time")[:1], "time", ft.units, ctx, "ft")[0])
-            else:
-                assert self.origin_ns is not None
+            if ft.is_bag:
+                _, ns = self.times(ft)
+                assert ns is not None
+                self.origin_ns = int(ns[0])
                 self.origin_s = self.origin_ns / 1e9
+            else:
+                first = ft.read("time")[:1]
+                if first.size == 0:
+                    raise ctx.fail("ft.time", "no samples")
+                self.origin_s = float(_to_si(first, "time", ft.units, ctx, "ft")[0])
+                self.origin_ns = round(Fraction(self.origin_s) * 10**9)
         elif origin != "none":
             self.origin_s = _require_finite_origin(origin, ctx)
             self.origin_ns = round(Fraction(self.origin_s) * 10**9)

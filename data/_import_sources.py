@@ -135,7 +135,10 @@ class MatSource:
                 if not hasattr(node, "keys") or p not in node:
                     raise SourceError(f"variable {name!r} not in {self.path.name}")
                 node = node[p]
-            if not hasattr(node, "dtype") or node.dtype.kind not in "fiub":
+            mclass = node.attrs.get("MATLAB_class", b"") if hasattr(node, "attrs") else b""
+            mclass = mclass.decode() if isinstance(mclass, bytes) else str(mclass)
+            # a char array is stored as uint16: numeric to HDF5, text to MATLAB
+            if not hasattr(node, "dtype") or node.dtype.kind not in "fiub" or mclass in ("char", "cell"):
                 raise SourceError(f"variable {name!r} in {self.path.name} is not a numeric array")
             # MATLAB writes column-major: HDF5 shape (k, N) is MATLAB's N x k
             return np.asarray(node[()], dtype=np.float64).T
