@@ -201,6 +201,9 @@ def test_udp_loopback_small_trial_at_1khz(needle, tmp_path):
 
     write_log(ExperimentLog(needle=needle, trials={"t1": tr}), log_path)
     msgs = events(tr)
+    # detections after the last ft sample would race the SIGTERM below (they need no reply)
+    last_ft = max(i for i, m in enumerate(msgs) if m["type"] == "ft")
+    msgs = msgs[: last_ft + 1]
     port_in, port_out = _free_port(), _free_port()
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", port_out))
