@@ -14,6 +14,7 @@ import math
 import os
 import signal
 import socket
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -195,7 +196,18 @@ def parse_udp(spec: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+#: Linux's SO_TIMESTAMPNS: the kernel stamps each datagram as it arrives.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+
+
 class _UdpIn:
+    """Datagrams from a bound UDP socket.
+
+    Where the kernel stamps arrivals (Linux), :attr:`last_ns` is the arrival
+    of the newest datagram (``time.time_ns`` clock), so the latency includes
+    any wait in the socket's queue; elsewhere it is the moment it was read.
+    """
+
     def __init__(self, host: str, port: int) -> None:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
@@ -203,13 +215,29 @@ class _UdpIn:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         except OSError:
             pass
+        self.stamped = False
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self.stamped = True
+            except OSError:
+                pass
         self.sock.bind((host, port))
         self.address = self.sock.getsockname()
+        self.last_ns = 0
 
     def messages(self) -> Iterator[bytes]:
-        recv = self.sock.recv
+        recvmsg = self.sock.recvmsg
+        space = socket.CMSG_SPACE(16)
+        stamp = _SO_TIMESTAMPNS
         while True:
-            data = recv(_MAX_DATAGRAM)
+            data, anc, _, _ = recvmsg(_MAX_DATAGRAM, space)
+            now = time.time_ns()
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == stamp and len(payload) >= 16:
+                    sec, nsec = struct.unpack("qq", payload[:16])
+                    now = sec * 1_000_000_000 + nsec
+            self.last_ns = now
             for line in data.splitlines():
                 if line.strip():
                     yield line
@@ -335,6 +363,9 @@ def serve(
         it = source.messages()
         send = sink.send
         handle = bridge.handle
+        # UDP with kernel arrival stamps: latency from the datagram's arrival (wall clock)
+        stamped = getattr(source, "stamped", False) and clock is time.perf_counter_ns
+        end_clock = time.time_ns if stamped else clock
         while not state["stop"]:
             state["waiting"] = True
             try:
@@ -343,12 +374,12 @@ def serve(
                 break
             finally:
                 state["waiting"] = False
-            t0 = clock()
+            t0 = source.last_ns if stamped else clock()
             reply = handle(raw)
             if reply is not None:
                 send(reply)
                 if reply.startswith(b'{"type": "estimate"'):
-                    lat.append(clock() - t0)
+                    lat.append(end_clock() - t0)
     except _Stop:
         pass
     finally:

@@ -584,3 +584,37 @@ def test_cli_import(small):
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "m.toml: trial 'a': ft.depth" in lines[0]
     assert not (small / "new.h5").exists()
+
+
+def test_roll_and_x_deflection_are_format_1_1(small):
+    """roll in degrees (x pi/180) and deflection_x: imported when the 1.1 types have them,
+    else one error naming the key (never silently dropped)."""
+    import dataclasses
+
+    from needlefuse.data import ForceTorqueStream, UltrasoundStream
+
+    _write_csv(small / "r.csv", ["t", "b", "fx", "fy", "fz", "mx", "my", "mz", "theta"],
+               [np.arange(3) * 1e-3, np.full(3, 0.02), *(np.zeros(3),) * 6, np.array([0.0, 90.0, 180.0])])
+    _write_csv(small / "u.csv", ["t", "z", "y", "x"], [np.array([0.0, 1e-3]), np.full(2, 0.185),
+                                                        np.zeros(2), np.array([1.0, -2.0])])
+    text = NEEDLE_TOML + GOOD_FT.replace('"a.csv"', '"r.csv"') + """  roll = "theta"
+  units = { roll = "deg" }
+  [trial.us]
+  source = "u.csv"
+  time = "t"
+  z = "z"
+  deflection = "y"
+  deflection_x = "x"
+  units = { length = "mm" }
+"""
+    has_roll = "roll_rad" in {f.name for f in dataclasses.fields(ForceTorqueStream)}
+    has_x = "deflection_x_m" in {f.name for f in dataclasses.fields(UltrasoundStream)}
+    if not has_roll:
+        _fails(small, text, "trial 'a'", "ft", "roll_rad", "format 1.1")
+        return
+    (small / "m.toml").write_text(text)
+    lg = import_mapping(small / "m.toml")
+    assert lg.format_version == "1.1"
+    np.testing.assert_allclose(lg.trials["a"].ft.roll_rad, [0.0, math.pi / 2, math.pi], rtol=2e-16, atol=0)
+    if has_x:
+        assert lg.trials["a"].us.deflection_x_m.tolist() == [1e-3, -2e-3]
