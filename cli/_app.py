@@ -689,7 +689,7 @@ def plot(
 # -- import and stream (issue 12) ---------------------------------------------------------------
 @app.command("import", cls=_Command)
 def import_(
-    mapping: Path = typer.Argument(..., metavar="MAPPING.toml", help="The mapping file (docs/import.md)."),
+    mapping: Path = typer.Argument(..., metavar="MAPPING", help="The TOML mapping file (docs/import.md)."),
     out: Path = typer.Option(..., "--out", "-o", metavar="LOG.h5", help="The log to write (format 1.x)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
 ) -> None:
@@ -708,7 +708,9 @@ def stream(
     needle: Path = typer.Option(
         ..., "--needle", metavar="LOG_OR_MAPPING", help="A log (.h5) or mapping (.toml) giving the needle."
     ),
-    variant: str = typer.Option("kf-us", "--variant", help="The online variant: kf-us or kf."),
+    variant: str = typer.Option(
+        "kf-us", "--variant", metavar="VARIANT", help="The online variant: kf-us or kf."
+    ),
     source: str = typer.Option(
         "-", "--in", metavar="IN", help="udp://HOST:PORT to listen on, or - (stdin; the default)."
     ),
