@@ -6,7 +6,13 @@ Imports only the ``model`` layer.  Every rejected log raises
 """
 
 from ._atomic import atomic_output
-from ._import_mapping import IMPORT_UNITS, ImportMappingError, import_mapping, import_to_file, read_mapping_needle
+from ._import_mapping import (
+    IMPORT_UNITS,
+    ImportMappingError,
+    import_mapping,
+    import_to_file,
+    read_mapping_needle,
+)
 from ._logformat import read_log, write_log
 from ._plausibility import plausibility_warnings
 from ._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
