@@ -10,8 +10,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tomllib
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -37,16 +35,24 @@ __all__ = ["IMPORT_UNITS", "ImportMappingError", "import_mapping", "import_to_fi
 MAPPING_FORMAT = "needlefuse-import"
 MAPPING_VERSION = 1
 
-#: Unit names per unit key and their exact factor to SI (a ratio of integers;
-#: degrees are pi/180, the one inexact factor).
-IMPORT_UNITS: dict[str, dict[str, Fraction | str]] = {
-    "time": {"s": Fraction(1), "ms": Fraction(1, 10**3), "us": Fraction(1, 10**6)},
-    "depth": {"m": Fraction(1), "mm": Fraction(1, 10**3)},
-    "length": {"m": Fraction(1), "mm": Fraction(1, 10**3)},
-    "force": {"N": Fraction(1), "mN": Fraction(1, 10**3)},
-    "moment": {"N.m": Fraction(1), "N.mm": Fraction(1, 10**3), "mN.m": Fraction(1, 10**3)},
-    "roll": {"rad": Fraction(1), "deg": "deg"},
+#: Unit names per unit key and the divisor that takes them to SI (exact: a division by a
+#: power of ten is correctly rounded, a multiplication by 1e-3 is not); degrees are
+#: converted with numpy's deg2rad.
+IMPORT_UNITS: dict[str, dict[str, int | str]] = {
+    "time": {"s": 1, "ms": 10**3, "us": 10**6},
+    "depth": {"m": 1, "mm": 10**3},
+    "length": {"m": 1, "mm": 10**3},
+    "force": {"N": 1, "mN": 10**3},
+    "moment": {"N.m": 1, "N.mm": 10**3, "mN.m": 10**3},
+    "roll": {"rad": 1, "deg": "deg"},
 }
+
+
+def _seconds_to_ns(t_s: float) -> int:
+    """The integer nanoseconds nearest to ``t_s`` (exact arithmetic, no float rounding)."""
+    from fractions import Fraction
+
+    return round(Fraction(t_s) * 10**9)
 
 _NEEDLE_KEYS = (
     "length_m", "clamp_offset_m", "flexural_rigidity_nm2", "youngs_modulus_pa",
@@ -103,14 +109,12 @@ def _to_si(values: NDArray, unit_key: str, units: dict[str, str], ctx: _Ctx, sec
     name = units.get(unit_key)
     if name is None:
         return values
-    factor = IMPORT_UNITS[unit_key][name]
-    if factor == "deg":
+    divisor = IMPORT_UNITS[unit_key][name]
+    if divisor == "deg":
         return np.deg2rad(values)
-    assert isinstance(factor, Fraction)
+    assert isinstance(divisor, int)
     # exact decimal scaling: x / 1000 is the correctly rounded x * 10^-3 (1e-3 is not exact)
-    if factor.numerator != 1:
-        values = values * float(factor.numerator)
-    return values / float(factor.denominator) if factor.denominator != 1 else values
+    return values / float(divisor) if divisor != 1 else values
 
 
 def _check_units(units: Any, ctx: _Ctx, section: str) -> dict[str, str]:
@@ -338,10 +342,10 @@ class _Trial:
                 if first.size == 0:
                     raise ctx.fail("ft.time", "no samples")
                 self.origin_s = float(_to_si(first, "time", ft.units, ctx, "ft")[0])
-                self.origin_ns = round(Fraction(self.origin_s) * 10**9)
+                self.origin_ns = _seconds_to_ns(self.origin_s)
         elif origin != "none":
             self.origin_s = _require_finite_origin(origin, ctx)
-            self.origin_ns = round(Fraction(self.origin_s) * 10**9)
+            self.origin_ns = _seconds_to_ns(self.origin_s)
         t, ns = self.times(ft)
         n = t.shape[0]
         depth = self.values(ft, "depth", "depth", ns, n)
@@ -440,6 +444,8 @@ def _make(cls: type, ctx: _Ctx, key: str, **kw: Any) -> Any:
 
 
 def _load_toml(path: Path) -> dict[str, Any]:
+    import tomllib
+
     try:
         with open(path, "rb") as fh:
             doc = tomllib.load(fh)
