@@ -618,3 +618,7 @@ def test_roll_and_x_deflection_are_format_1_1(small):
     np.testing.assert_allclose(lg.trials["a"].ft.roll_rad, [0.0, math.pi / 2, math.pi], rtol=2e-16, atol=0)
     if has_x:
         assert lg.trials["a"].us.deflection_x_m.tolist() == [1e-3, -2e-3]
+    import_to_file(small / "m.toml", small / "out.h5")
+    back = read_log(small / "out.h5")
+    assert back.format_version == "1.1"
+    assert back.trials["a"].ft.roll_rad.tolist() == lg.trials["a"].ft.roll_rad.tolist()
