@@ -622,3 +622,25 @@ def test_roll_and_x_deflection_are_format_1_1(small):
     back = read_log(small / "out.h5")
     assert back.format_version == "1.1"
     assert back.trials["a"].ft.roll_rad.tolist() == lg.trials["a"].ft.roll_rad.tolist()
+
+
+def test_time_origin_applies_to_every_stream_alike(small):
+    _write_csv(small / "a.csv", ["t", "b", "fx", "fy", "fz", "mx", "my", "mz"],
+               [np.array([10.5, 10.75, 11.0]), np.full(3, 0.02), *(np.zeros(3),) * 6])
+    _write_csv(small / "u.csv", ["t", "z", "y"], [np.array([10.625]), np.array([0.185]), np.array([0.0])])
+    us = """
+  [trial.us]
+  source = "u.csv"
+  time = "t"
+  z = "z"
+  deflection = "y"
+"""
+    for origin, want_ft, want_us in [("", [10.5, 10.75, 11.0], [10.625]),
+                                     ('time_origin = "ft"\n', [0.0, 0.25, 0.5], [0.125]),
+                                     ("time_origin = 10.0\n", [0.5, 0.75, 1.0], [0.625])]:
+        text = NEEDLE_TOML + GOOD_FT.replace('tissue = "x"\n', 'tissue = "x"\n' + origin) + us
+        (small / "m.toml").write_text(text)
+        tr = import_mapping(small / "m.toml").trials["a"]
+        assert tr.ft.time_s.tolist() == want_ft and tr.us.time_s.tolist() == want_us, origin
+    _fails(small, NEEDLE_TOML + GOOD_FT.replace('tissue = "x"\n', 'tissue = "x"\ntime_origin = "first"\n'),
+           "trial 'a'", "time_origin")
