@@ -112,6 +112,18 @@ class FilterConfig:
     min_depth_m : float
         Below this depth force/torque samples do not update the loads (the
         base map is near singular); the state holds its prior.
+    rw_tip_n_per_sqrt_rad : float
+        Two planes only: extra random walk of the tip load per radian the
+        needle rolls (variance ``rw**2 * |dtheta|``).  The needle-frame tip
+        load turns with the bevel exactly; what a flip changes besides its
+        direction (the cut's size in the newly faced tissue) is this.  A 180°
+        flip adds ``0.3 * sqrt(pi) = 0.53 N`` 1-sigma: a tip load of the
+        paper's size may change sign and size there.
+    tip_in_needle_frame : bool
+        Two planes only: the tip load is the bevel's cutting load, fixed to the
+        needle, and turns with the roll (``True``); ``False`` keeps it a
+        world-frame load of each plane that must relearn its direction after a
+        flip (with ``rw_tip_n_per_sqrt_rad``), kept for comparison.
     sigma_includes_tip_load, sigma_includes_bias : bool
         For a filter without the tip load or the bias states (``kf``): the
         reported sigma is that of its actual error in a world that has them
@@ -151,6 +163,8 @@ class FilterConfig:
     min_depth_m: float = MIN_DEPTH_M
     sigma_includes_tip_load: bool = False
     sigma_includes_bias: bool = False
+    rw_tip_n_per_sqrt_rad: float = 0.3
+    tip_in_needle_frame: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 0:
@@ -171,7 +185,7 @@ class FilterConfig:
             "rw_q_n_per_m_per_sqrt_m", "rw_tip_n_per_sqrt_m", "rw_time_fraction",
             "rw_bias_fy_n_per_sqrt_s", "rw_bias_mx_nm_per_sqrt_s", "us_model_sigma_m",
             "gate_chi2", "history_s", "min_depth_m", "ft_gate_chi2", "ft_gate_max_run_s",
-            "us_future_horizon_s",
+            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -218,32 +232,53 @@ class FilterConfig:
     def n_states(self) -> int:
         return self.n_loads + 2 * int(self.bias_states)
 
-    def state_names(self) -> tuple[str, ...]:
-        names = [f"q{i}_n_per_m" for i in range(self.order + 1)]
+    def n_states_of(self, planes: int = 1) -> int:
+        """State size of the planar (1) or the two-plane (2) layout."""
+        return self.n_states if planes == 1 else 2 * self.n_states
+
+    def state_names(self, planes: int = 1) -> tuple[str, ...]:
+        """Names of the state columns; with two planes the loads of y (``*_y``),
+        of x (``*_x``), then the sensor-frame biases of Fy, Mx, Fx, My."""
+        loads = [f"q{i}_n_per_m" for i in range(self.order + 1)]
         if self.tip_load:
-            names.append("tip_n")
+            loads.append("tip_n")
+        if planes == 1:
+            names = loads + (["bias_fy_n", "bias_mx_nm"] if self.bias_states else [])
+            return tuple(names)
+        names = [f"{v}_y" for v in loads] + [f"{v}_x" for v in loads]
         if self.bias_states:
-            names += ["bias_fy_n", "bias_mx_nm"]
+            names += ["bias_fy_n", "bias_mx_nm", "bias_fx_n", "bias_my_nm"]
         return tuple(names)
 
-    def prior(self) -> tuple[np.ndarray, np.ndarray]:
+    def prior(self, planes: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Prior mean and covariance (the same for both planes; biases by
+        channel: the x pair of a sensor as its y pair)."""
         sig = [self.prior_sigma_q_n_per_m] * (self.order + 1)
         if self.tip_load:
             sig.append(self.prior_sigma_tip_n)
-        if self.bias_states:
-            sig += [self.prior_sigma_bias_fy_n, self.prior_sigma_bias_mx_nm]
+        bias = [self.prior_sigma_bias_fy_n, self.prior_sigma_bias_mx_nm] if self.bias_states else []
+        sig = sig + bias if planes == 1 else sig + sig + bias + bias
         return np.zeros(len(sig)), np.diag(np.square(sig))
 
-    def process_noise(self) -> np.ndarray:
-        """``(2, n)``: variance per metre of insertion, and per second."""
+    def process_noise(self, planes: int = 1) -> np.ndarray:
+        """``(2, n)``: variance per metre of insertion, and per second; with two
+        planes ``(3, n)``, the third row per radian of roll (the tip loads)."""
         per_m = [self.rw_q_n_per_m_per_sqrt_m**2] * (self.order + 1)
         if self.tip_load:
             per_m.append(self.rw_tip_n_per_sqrt_m**2)
         per_s = [v * self.rw_time_fraction for v in per_m]
+        per_rad = [0.0] * (self.order + 1) + ([self.rw_tip_n_per_sqrt_rad**2] if self.tip_load else [])
+        bias_m, bias_s = [], []
         if self.bias_states:
-            per_m += [0.0, 0.0]
-            per_s += [self.rw_bias_fy_n_per_sqrt_s**2, self.rw_bias_mx_nm_per_sqrt_s**2]
-        return np.array([per_m, per_s], dtype=float)
+            bias_m = [0.0, 0.0]
+            bias_s = [self.rw_bias_fy_n_per_sqrt_s**2, self.rw_bias_mx_nm_per_sqrt_s**2]
+        if planes == 1:
+            return np.array([per_m + bias_m, per_s + bias_s], dtype=float)
+        return np.array([
+            per_m + per_m + bias_m + bias_m,
+            per_s + per_s + bias_s + bias_s,
+            per_rad + per_rad + [0.0] * (2 * len(bias_m)),
+        ], dtype=float)
 
 
 #: The variants' configurations.  ``kf-us`` carries the tip load and the sensor

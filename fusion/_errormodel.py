@@ -46,12 +46,13 @@ class ErrorModel(NamedTuple):
     qdiag_w: np.ndarray  # (2, nw): the world's
     p0_f: np.ndarray  # (nf, nf): the filter's prior covariance (restart)
     c0: np.ndarray  # (nw + nf, nw + nf): the joint covariance at the start (restart)
+    planes: int  # 1 planar (y); 2 both planes: four sensor channels, roll, x tip error
 
 
 class ErrorState(NamedTuple):
     p: np.ndarray  # (nf, nf): the filter's own covariance (recomputed: gains need it)
     c: np.ndarray  # (nw + nf, nw + nf): joint covariance of [x_world, x_hat]
-    scratch: np.ndarray  # (5, nw + nf): Fy row, Mx row, tip row (world then filter), ph, cw
+    scratch: np.ndarray  # (8, nw + nf): Fy, Mx, tip row (world then filter), ph, Fx, My, cw
 
 
 # One row call per kind over the world's and the filter's columns side by side
@@ -103,16 +104,34 @@ def _joint_update(p, cm, hf, hw, r, nw, ph, cw):
             p[i, j] -= (phi * ph[j]) * inv_s
 
 
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _tip_error_var(cm, g, nw):
+    """``c C cᵀ`` with ``c = [g_w; -g_f]`` (``g`` holds the world's row, then the filter's)."""
+    n = cm.shape[0]
+    var = 0.0
+    for i in range(n):
+        gi = g[i] if i < nw else -g[i]
+        acc = 0.0
+        for j in range(n):
+            acc += cm[i, j] * (g[j] if j < nw else -g[j])
+        var += gi * acc
+    return var
+
+
 @njit(cache=True, error_model="numpy")
-def error_steps(e, s, st, k0, k1, out_var):
+def error_steps(e, s, st, k0, k1, out_var, out_var_x):
     """Samples ``k0..k1-1`` of :class:`~needlefuse.fusion._kernels.Samples` ``s``:
-    propagate the joint covariance; ``out_var[k - k0]`` = variance of the tip error (m²)."""
+    propagate the joint covariance; ``out_var[k - k0]`` = variance of the tip error (m²),
+    with two planes ``out_var_x[k - k0]`` that of the x tip."""
     p, cm = st.p, st.c
     sc = st.scratch
     nf = p.shape[0]
     n = cm.shape[0]
     nw = n - nf
-    h_fy, h_mx, g, ph, cw = sc[0], sc[1], sc[2], sc[3], sc[4]
+    h_fy, h_mx, g, ph, cw = sc[0], sc[1], sc[2], sc[3], sc[6]
+    h_fx, h_my = sc[4], sc[5]
+    hw_fx, hf_fx, hw_my, hf_my = h_fx[:nw], h_fx[nw:], h_my[:nw], h_my[nw:]
+    two = e.planes == 2
     # views: the world's and the filter's parts of each row
     hw_fy, hf_fy, hw_mx, hf_mx = h_fy[:nw], h_fy[nw:], h_mx[:nw], h_mx[nw:]
     kinds, powers = e.cols[0], e.cols[1]
@@ -126,11 +145,25 @@ def error_steps(e, s, st, k0, k1, out_var):
                 p[i, i] += e.qdiag_f[0, i] * dsp + e.qdiag_f[1, i] * tsp
             for i in range(nw):
                 cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
+            if two:
+                rsp = sf[k, K.S_RSPAN_RAD]
+                for i in range(nf):
+                    p[i, i] += e.qdiag_f[2, i] * rsp
+                for i in range(nw):
+                    cm[i, i] += e.qdiag_w[2, i] * rsp
             # a sample the filter's gate rejected was not used: neither is it here
             if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
-                K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
+                if two:
+                    th = sf[k, K.S_ROLL_RAD]
+                    K._ft_rows2(b, np.cos(th), np.sin(th), e.length_m, e.clamp_m, kinds, powers,
+                                e.cols[2], sc)
+                else:
+                    K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
                 _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
+                if two:
+                    _joint_update(p, cm, hf_fx, hw_fx, sf[k, K.S_R_FX], nw, ph, cw)
+                    _joint_update(p, cm, hf_my, hw_my, sf[k, K.S_R_MY], nw, ph, cw)
             if flags[k, K.F_RESET]:
                 # the filter restarted from its prior: so does its error, as at the
                 # start of an insertion (a world that broke the filter's numbers,
@@ -142,15 +175,16 @@ def error_steps(e, s, st, k0, k1, out_var):
                     for j in range(n):
                         cm[i, j] = e.c0[i, j]
         # tip error row c = [g_w; -g_f]
-        K._shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)
-        var = 0.0
-        for i in range(n):
-            gi = g[i] if i < nw else -g[i]
-            acc = 0.0
-            for j in range(n):
-                acc += cm[i, j] * (g[j] if j < nw else -g[j])
-            var += gi * acc
-        out_var[k - k0] = var
+        if two:
+            th = sf[k, K.S_ROLL_RAD]
+            cs, sn = np.cos(th), np.sin(th)
+            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_Y, g)
+            out_var[k - k0] = _tip_error_var(cm, g, nw)
+            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_X, g)
+            out_var_x[k - k0] = _tip_error_var(cm, g, nw)
+        else:
+            K._shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)
+            out_var[k - k0] = _tip_error_var(cm, g, nw)
 
 
 def shape_error_variance(

@@ -128,47 +128,76 @@ def load_model_of(config: FilterConfig) -> LoadModel:
     return LoadModel.polynomial(config.order, tip_load=config.tip_load)
 
 
-def consts_of(needle: Needle, config: FilterConfig) -> K.Consts:
-    """The kernels' constants: needle, state layout (columns), tuning, prior, noise."""
+def columns_of(config: FilterConfig, planes: int = 1) -> NDArray:
+    """The state layout ``(3, n)``: kind (``K.COL_*``), power, plane.
+
+    Two planes: the loads of y, the loads of x (same kinds; the tip load in
+    the needle frame when ``config.tip_in_needle_frame``), then the
+    sensor-frame biases of Fy, Mx, Fx, My.
+    """
     kinds = [K.COL_POLY] * (config.order + 1)
     powers = list(range(config.order + 1))
     if config.tip_load:
-        kinds.append(K.COL_TIP)
+        kinds.append(K.COL_TIP_NEEDLE if planes == 2 and config.tip_in_needle_frame else K.COL_TIP)
         powers.append(0)
+    nl = len(kinds)
+    plane = [K.PLANE_Y] * nl
+    if planes == 2:
+        kinds, powers, plane = kinds * 2, powers * 2, plane + [K.PLANE_X] * nl
     if config.bias_states:
         kinds += [K.COL_BIAS_FY, K.COL_BIAS_MX]
         powers += [0, 0]
-    x0, p0 = config.prior()
+        plane += [K.PLANE_Y, K.PLANE_Y]
+        if planes == 2:
+            kinds += [K.COL_BIAS_FX, K.COL_BIAS_MY]
+            powers += [0, 0]
+            plane += [K.PLANE_X, K.PLANE_X]
+    return i64([kinds, powers, plane])
+
+
+def consts_of(needle: Needle, config: FilterConfig, planes: int = 1) -> K.Consts:
+    """The kernels' constants: needle, state layout (columns), tuning, prior, noise.
+
+    ``planes = 1`` is today's planar filter (y, exactly); ``2`` both planes
+    with the sensor-frame channels and the roll.
+    """
+    x0, p0 = config.prior(planes)
+    qd = config.process_noise(planes)
+    if planes == 1:
+        qd = np.vstack([qd, np.zeros((1, qd.shape[1]))])  # no roll: unused row
     return K.Consts(
         length_m=float(needle.length_m),
         ei_nm2=float(needle.flexural_rigidity_nm2),
         clamp_m=float(needle.clamp_offset_m),
-        cols=i64([kinds, powers]),
-        qdiag=f64(config.process_noise()),
+        cols=columns_of(config, planes),
+        qdiag=f64(qd),
         x0=f64(x0),
         p0=f64(p0),
         gate_chi2=float(config.gate_chi2),
         history_s=float(config.history_s),
         ft_gate_chi2=float(config.ft_gate_chi2),
         ft_gate_max_run_s=float(config.ft_gate_max_run_s),
+        planes=int(planes),
     )
 
 
-def error_model_of(needle: Needle, config: FilterConfig) -> tuple[E.ErrorModel, E.ErrorState] | None:
+def error_model_of(
+    needle: Needle, config: FilterConfig, planes: int = 1
+) -> tuple[E.ErrorModel, E.ErrorState] | None:
     """The world-model error propagation of a reduced filter (``kf``), or None."""
     if not config.has_error_model:
         return None
-    cf = consts_of(needle, config)
-    cw = consts_of(needle, config.world())
+    cf = consts_of(needle, config, planes)
+    cw = consts_of(needle, config.world(), planes)
     nf, nw = cf.x0.size, cw.x0.size
     joint = np.zeros((nw + nf, nw + nf))
     joint[:nw, :nw] = cw.p0  # the estimate starts at the prior mean: no spread of its own
     em = E.ErrorModel(
         length_m=cf.length_m, ei_nm2=cf.ei_nm2, clamp_m=cf.clamp_m,
         cols=i64(np.concatenate([cw.cols, cf.cols], axis=1)), qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
-        p0_f=cf.p0.copy(), c0=joint.copy(),
+        p0_f=cf.p0.copy(), c0=joint.copy(), planes=int(planes),
     )
-    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((5, nw + nf)))
+    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((8, nw + nf)))
     return em, st
 
 
@@ -178,7 +207,7 @@ def work_of(consts: K.Consts, n_samples: int) -> K.Work:
     return K.Work(
         x=consts.x0.copy(), p=consts.p0.copy(),
         pre_x=np.zeros((n_samples, n)), pre_p=np.zeros((n_samples, n, n)),
-        scratch=np.zeros((4, n)),
+        scratch=np.zeros((6, n)),
     )
 
 
@@ -201,8 +230,13 @@ def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[fl
     return out[0], out[1]
 
 
-def _ft_samples(t: NDArray, b: NDArray, w: NDArray, config: FilterConfig) -> K.Samples:
+def _ft_samples(
+    t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, roll: NDArray | None = None
+) -> K.Samples:
+    """The kernels' sample arrays; ``roll`` (rad) given: the two-plane filter."""
     valid = np.isfinite(w).all(axis=1)
+    if roll is not None:
+        valid &= np.isfinite(roll)
     sf = np.zeros((t.size, K.N_S_FIELDS))
     sf[:, K.S_TIME_S] = t
     sf[:, K.S_DEPTH_M] = b
@@ -219,9 +253,24 @@ def _ft_samples(t: NDArray, b: NDArray, w: NDArray, config: FilterConfig) -> K.S
         rf, rm = measure_ft_noise(fy[first], mx[first], config)
         sf[vi[w_n:], K.S_R_FY] = rf
         sf[vi[w_n:], K.S_R_MX] = rm
+    plausible = (np.abs(fy) <= config.ft_max_fy_n) & (np.abs(mx) <= config.ft_max_mx_nm)
+    if roll is not None:
+        sf[:, K.S_FX_N] = fx = w[:, 0]
+        sf[:, K.S_MY_NM] = my = w[:, 4]
+        sf[:, K.S_ROLL_RAD] = np.where(valid, roll, 0.0)
+        sf[vi[1:], K.S_RSPAN_RAD] = np.abs(roll[vi[1:]] - roll[vi[:-1]])
+        sf[:, K.S_R_FX] = config.ft_sigma_fy_n**2
+        sf[:, K.S_R_MY] = config.ft_sigma_mx_nm**2
+        if w_n and vi.size > w_n:
+            first = vi[:w_n]
+            rf, rm = measure_ft_noise(fx[first], my[first], config)
+            sf[vi[w_n:], K.S_R_FX] = rf
+            sf[vi[w_n:], K.S_R_MY] = rm
+        # the bound applies to each sensor channel, the x pair as the y pair
+        plausible &= (np.abs(fx) <= config.ft_max_fy_n) & (np.abs(my) <= config.ft_max_mx_nm)
     flags = np.zeros((t.size, K.N_F_FIELDS), dtype=np.bool_)
     deep = valid & (b >= config.min_depth_m)
-    implausible = deep & ~((np.abs(fy) <= config.ft_max_fy_n) & (np.abs(mx) <= config.ft_max_mx_nm))
+    implausible = deep & ~plausible
     flags[:, K.F_VALID] = valid
     flags[:, K.F_UPDATE] = deep & ~implausible
     flags[:, K.F_IMPLAUSIBLE] = implausible
@@ -253,13 +302,82 @@ def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray,
     return f64(t), f64(b), w
 
 
+def _check_roll(ft: ForceTorqueStream) -> NDArray | None:
+    """The roll (rad) as a float64 copy, None when the stream has none."""
+    roll = getattr(ft, "roll_rad", None)
+    if roll is None:
+        return None
+    r = np.asarray(roll, dtype=float)
+    if r.shape != (len(ft),):
+        raise DataError(f"ft.roll_rad must be 1-D of length N = {len(ft)} (wrench rows), got shape {r.shape}")
+    return f64(r)
+
+
+def planes_of(ft: ForceTorqueStream, us: UltrasoundStream | None) -> int:
+    """2 when the data need both planes (a roll that is not all zero, or a
+    finite x detection), else 1: a format 1.0 log keeps today's planar filter."""
+    roll = getattr(ft, "roll_rad", None)
+    if roll is not None and np.any(np.asarray(roll, dtype=float) != 0.0):
+        return 2
+    ux = getattr(us, "deflection_x_m", None) if us is not None else None
+    if ux is not None and np.isfinite(np.asarray(ux, dtype=float)).any():
+        return 2
+    return 1
+
+
+def _rows2(config: FilterConfig, planar: NDArray, roll_rad: NDArray) -> tuple[NDArray, NDArray]:
+    """Both planes: rows ``(..., n)`` of y and of x from a plane's rows ``(..., nl)``."""
+    cols = columns_of(config, 2)
+    n = cols.shape[1]
+    nl = planar.shape[-1]
+    gy = np.zeros(planar.shape[:-1] + (n,))
+    gx = np.zeros_like(gy)
+    gy[..., :nl] = planar
+    gx[..., nl : 2 * nl] = planar
+    cs, sn = np.cos(roll_rad), np.sin(roll_rad)
+    for k in range(2 * nl):
+        if cols[0, k] == K.COL_TIP_NEEDLE:
+            g = planar[..., nl - 1]
+            if cols[2, k] == K.PLANE_Y:
+                gy[..., k], gx[..., k] = cs * g, -(sn * g)
+            else:
+                gy[..., k], gx[..., k] = sn * g, cs * g
+    return gy, gx
+
+
+def tip_rows2(needle: Needle, config: FilterConfig, depth_m: NDArray, roll_rad: NDArray) -> tuple[NDArray, NDArray]:
+    """Both planes: the tip rows ``(N, n)`` of y and of x (numpy twin of ``K._shape_row2``)."""
+    return _rows2(config, load_model_of(config).tip_map(needle, depth_m), roll_rad)
+
+
+def shape_rows2(
+    needle: Needle, config: FilterConfig, depth_m: float, roll_rad: float, z_m: NDArray
+) -> tuple[NDArray, NDArray]:
+    """Both planes: the shape rows ``(..., n)`` of y and of x at positions ``z_m``."""
+    return _rows2(config, load_model_of(config).shape_map(needle, depth_m, z_m), roll_rad)
+
+
+def world_params(config: FilterConfig, x: NDArray, roll_rad: NDArray) -> tuple[NDArray, NDArray]:
+    """Both planes: the load magnitudes of y and of x in the world frame, ``(N, nl)`` each
+    (a needle-frame tip load turned by the roll), for ``LoadModel`` shapes."""
+    nl = config.n_loads
+    py = x[..., :nl].copy()
+    px = x[..., nl : 2 * nl].copy()
+    if config.tip_load and config.tip_in_needle_frame:
+        cs, sn = np.cos(roll_rad), np.sin(roll_rad)
+        ty, tx = x[..., nl - 1], x[..., 2 * nl - 1]
+        py[..., nl - 1] = cs * ty + sn * tx
+        px[..., nl - 1] = cs * tx - sn * ty
+    return py, px
+
+
 def _check_us(us: UltrasoundStream) -> tuple[NDArray, ...]:
     """The detection arrays (sigma and availability may be None), or a DataError."""
     ut = np.asarray(us.time_s, dtype=float) if us.time_s is not None else None
     if ut is None or ut.ndim != 1:
         raise DataError(f"us.time_s must be a 1-D array, got {None if ut is None else ut.shape}")
     out = [ut]
-    for name in ("z_m", "deflection_m", "sigma_m", "available_time_s"):
+    for name in ("z_m", "deflection_m", "sigma_m", "available_time_s", "deflection_x_m"):
         v = getattr(us, name)
         if v is None:
             if name in ("z_m", "deflection_m"):
@@ -280,6 +398,7 @@ def filter_insertion(
     *,
     config: FilterConfig | None = None,
     smooth: bool = False,
+    planes: int | None = None,
 ) -> TrialEstimate:
     """Run the filter over a whole insertion.
 
@@ -306,11 +425,18 @@ def filter_insertion(
     config : FilterConfig, optional
     smooth : bool
         Offline Rauch-Tung-Striebel smoothing instead of the causal replay.
+    planes : {None, 1, 2}
+        1: the planar filter of the y plane (a format 1.0 log); 2: both planes
+        with the roll (``ft.roll_rad``, sensor-frame wrench) and x detections
+        (``us.deflection_x_m``); None (default): 2 when the data have a
+        non-zero roll or a finite x detection, else 1.
 
     Returns
     -------
     TrialEstimate
         Per sample: tip (m), its 1-sigma, the state; per detection: used, NIS.
+        With two planes also ``tip_x_m``, ``tip_x_sigma_m``, ``params_x``
+        (``tip_m`` and ``params`` stay the y plane's).
 
     Raises
     ------
@@ -333,7 +459,7 @@ def filter_insertion(
     >>> res.tip_m.shape, bool(res.tip_sigma_m[-1] < res.tip_sigma_m[0])
     ((1000,), True)
     """
-    return run_filter(needle, ft, us, config=config, smooth=smooth).estimate
+    return run_filter(needle, ft, us, config=config, smooth=smooth, planes=planes).estimate
 
 
 def run_filter(
@@ -343,6 +469,7 @@ def run_filter(
     *,
     config: FilterConfig | None = None,
     smooth: bool = False,
+    planes: int | None = None,
 ) -> FilterRun:
     """:func:`filter_insertion` with what the protections did per sample.
 
@@ -354,7 +481,7 @@ def run_filter(
 
     Parameters
     ----------
-    needle, ft, us, config, smooth
+    needle, ft, us, config, smooth, planes
         As for :func:`filter_insertion`.
 
     Returns
@@ -373,13 +500,22 @@ def run_filter(
             "the world-model error is propagated causally only"
         )
     t, b, w = _check_ft(ft, needle.length_m)
-    samples = _ft_samples(t, b, w, cfg)
+    roll = _check_roll(ft)
+    if planes is None:
+        planes = planes_of(ft, us)
+    if planes not in (1, 2):
+        raise ParameterError(f"planes must be 1 or 2, got {planes!r}")
+    two = planes == 2
+    if two and roll is None:
+        roll = np.zeros(t.size)
+    samples = _ft_samples(t, b, w, cfg, roll if two else None)
     n_samples = t.size
-    consts = consts_of(needle, cfg)
+    consts = consts_of(needle, cfg, planes)
     n = consts.x0.size
 
+    ux = None
     if cfg.use_ultrasound and us is not None and len(us):
-        ut, uz, uy, us_sig, ua = _check_us(us)
+        ut, uz, uy, us_sig, ua, ux = _check_us(us)
         if us_sig is None:
             us_sig = np.full(ut.shape, cfg.us_sigma_m)
         if ua is None or smooth:
@@ -409,6 +545,8 @@ def run_filter(
     df[:, K.D_Y_M] = uy[order]
     df[:, K.D_R_M2] = us_sig[order] ** 2 + cfg.us_model_sigma_m**2
     df[:, K.D_NIS] = np.nan
+    # x: NaN means y only (a planar filter never reads it)
+    df[:, K.D_X_M] = np.nan if ux is None or not two else ux[order]
     di = np.zeros((m, K.N_I_FIELDS), dtype=np.int64)
     di[:, K.I_SLOT] = det_slot
     di[:, K.I_STATE] = K.DET_NOT_ARRIVED
@@ -421,36 +559,47 @@ def run_filter(
     work = work_of(consts, n_samples)
     out = K.Out(
         x=np.empty((n_samples, n)),
-        tip=np.empty((n_samples, 2)),
+        tip=np.empty((n_samples, 4)),
         p=np.empty((n_samples if smooth else 1, n, n)),
         store_p=bool(smooth),
     )
     K.run_trial(consts, samples, dets, work, out)
     out_x, out_tip, out_var = out.x, out.tip[:, 0], out.tip[:, 1]
+    out_tip_x, out_var_x = out.tip[:, 2], out.tip[:, 3]
     flags = samples.flags
     reset = flags[:, K.F_RESET]
     if smooth:
         qd = consts.qdiag
         dspan, tspan = samples.f[:, K.S_DSPAN_M], samples.f[:, K.S_TSPAN_S]
         qs = qd[0][None, :] * dspan[:, None] + qd[1][None, :] * tspan[:, None]
+        if two:
+            qs = qs + qd[2][None, :] * samples.f[:, K.S_RSPAN_RAD][:, None]
         # a restart from the prior cuts the chain: each stretch is smoothed alone
         cuts = [0, *np.flatnonzero(reset).tolist(), n_samples]
         for a, z in zip(cuts[:-1], cuts[1:]):
             if z > a:
                 out_x[a:z], out.p[a:z] = K.rts_identity(out_x[a:z], out.p[a:z], qs[a:z])
         out_p = out.p
-        g = load_model_of(cfg).tip_map(needle, b)
-        nl = g.shape[1]
-        out_tip = np.einsum("nk,nk->n", g, out_x[:, :nl])
-        out_var = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
+        if two:
+            gy, gx = tip_rows2(needle, cfg, b, samples.f[:, K.S_ROLL_RAD])
+            out_tip = np.einsum("nk,nk->n", gy, out_x)
+            out_var = np.einsum("nk,nkl,nl->n", gy, out_p, gy)
+            out_tip_x = np.einsum("nk,nk->n", gx, out_x)
+            out_var_x = np.einsum("nk,nkl,nl->n", gx, out_p, gx)
+        else:
+            g = load_model_of(cfg).tip_map(needle, b)
+            nl = g.shape[1]
+            out_tip = np.einsum("nk,nk->n", g, out_x[:, :nl])
+            out_var = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
         final_cov = out_p[-1].copy()
     else:
         final_cov = work.p.copy()
-    err = error_model_of(needle, cfg)
+    err = error_model_of(needle, cfg, planes)
     if err is not None:
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)
-        E.error_steps(err[0], samples, err[1], 0, n_samples, out_var)
+        out_var_x = np.empty(n_samples if two else 1)
+        E.error_steps(err[0], samples, err[1], 0, n_samples, out_var, out_var_x)
     # a sample whose state was restarted has no estimate (like a dropped row)
     valid = flags[:, K.F_VALID] & ~reset
     tip = np.where(valid, out_tip, np.nan)
@@ -463,18 +612,28 @@ def run_filter(
     used[order] = ok
     nis[order] = det_nis
     model = load_model_of(cfg)
+    x_fields = {}
+    params = out_x[:, : model.n_params]
+    if two:
+        params, params_x = world_params(cfg, out_x, samples.f[:, K.S_ROLL_RAD])
+        x_fields = dict(
+            tip_x_m=np.where(valid, out_tip_x, np.nan),
+            tip_x_sigma_m=np.where(valid, np.sqrt(np.maximum(out_var_x, 0.0)), np.nan),
+            params_x=params_x,
+        )
     estimate = TrialEstimate(
         tip_m=tip,
-        params=out_x[:, : model.n_params],
+        params=params,
         load_model=model,
         time_s=np.asarray(ft.time_s),
         depth_m=np.asarray(ft.depth_m),
         tip_sigma_m=sigma,
         final_cov=final_cov,
         state=out_x,
-        state_names=cfg.state_names(),
+        state_names=cfg.state_names(planes),
         us_used=used,
         us_nis=nis,
+        **x_fields,
     )
     held = np.zeros(ut.size, dtype=bool)
     held[order] = di[:, K.I_STATE] == K.DET_HELD

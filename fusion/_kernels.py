@@ -87,6 +87,16 @@ COL_POLY = 0  #: distributed load of power ``col_power`` (N/m), eq. 3
 COL_TIP = 1  #: tip load (N)
 COL_BIAS_FY = 2  #: Fy sensor bias (N)
 COL_BIAS_MX = 3  #: Mx sensor bias (N·m)
+# Two bending planes (format 1.1): ``Consts.cols[2]`` is each column's plane
+# (PLANE_Y, PLANE_X).  Loads of kind COL_POLY / COL_TIP are world-frame loads
+# of their plane; the sensor biases live in the sensor frame, which turns with
+# the needle; COL_TIP_NEEDLE is a tip load fixed to the needle (the bevel's
+# cutting load), component ``plane`` of the needle frame: it turns with the roll.
+COL_BIAS_FX = 4  #: Fx sensor bias (N), sensor frame
+COL_BIAS_MY = 5  #: My sensor bias (N·m), sensor frame
+COL_TIP_NEEDLE = 6  #: tip load in the needle (sensor) frame (N)
+PLANE_Y = 0
+PLANE_X = 1
 
 #: ``Dets.count`` entries.
 CNT_PENDING = 0  #: detections in state DET_PENDING
@@ -106,7 +116,10 @@ STEP_HELD = -2
 # with one array per field a kernel that does nothing took 1.1 s to compile
 # (0.07 s with one array) and 10 µs to call from Python.
 S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX, S_FT_NIS = range(9)
-N_S_FIELDS = 9
+# two planes only (Consts.planes == 2): the sensor's x pair, its noise, the roll
+# (rad) and the roll travelled since the previous valid sample (rad)
+S_FX_N, S_MY_NM, S_R_FX, S_R_MY, S_ROLL_RAD, S_RSPAN_RAD = range(9, 15)
+N_S_FIELDS = 15
 # Samples.flags.  Inputs (set at the boundary): F_VALID finite wrench;
 # F_UPDATE valid, deep enough and physically plausible; F_IMPLAUSIBLE valid and
 # deep enough but beyond FilterConfig.ft_max_*.  Written by _steps (outputs,
@@ -116,7 +129,9 @@ N_S_FIELDS = 9
 F_VALID, F_UPDATE, F_IMPLAUSIBLE, F_REJECTED, F_GATE_OPEN, F_RESET = range(6)
 N_F_FIELDS = 6
 D_TIME_S, D_Z_M, D_Y_M, D_R_M2, D_NIS, D_DEPTH_M = range(6)
-N_D_FIELDS = 6
+# two planes: the x deflection (NaN: y only) and the roll at acquisition
+D_X_M, D_ROLL_RAD = 6, 7
+N_D_FIELDS = 8
 I_SLOT, I_STATE, I_AVAIL_STEP, I_BY_AVAIL = range(4)
 N_I_FIELDS = 4
 
@@ -125,14 +140,15 @@ class Consts(NamedTuple):
     length_m: float
     ei_nm2: float
     clamp_m: float
-    cols: np.ndarray  # (2, n) int64: kind (COL_*), power of a COL_POLY column
-    qdiag: np.ndarray  # (2, n): variance per metre of insertion, per second
+    cols: np.ndarray  # (3, n) int64: kind (COL_*), power of a COL_POLY column, plane
+    qdiag: np.ndarray  # (3, n): variance per metre of insertion, per second, per radian of roll
     x0: np.ndarray  # (n,) prior mean
     p0: np.ndarray  # (n, n) prior covariance
     gate_chi2: float
     history_s: float
     ft_gate_chi2: float  # F/T innovation gate (NIS per channel); 0 disables
     ft_gate_max_run_s: float  # a rejected run longer than this opens the gate
+    planes: int  # 1: today's planar filter (y); 2: both planes, sensor-frame channels, roll
 
 
 class Samples(NamedTuple):
@@ -154,12 +170,12 @@ class Work(NamedTuple):
     p: np.ndarray  # (n, n) current covariance
     pre_x: np.ndarray  # (N, n) state after step k's F/T update, before its detections
     pre_p: np.ndarray  # (N, n, n)
-    scratch: np.ndarray  # (4, n): rows h_fy, h_mx, ph, row
+    scratch: np.ndarray  # (6, n): rows h_fy, h_mx, ph, row, h_fx, h_my
 
 
 class Out(NamedTuple):
     x: np.ndarray  # (N, n) posterior mean per sample
-    tip: np.ndarray  # (N, 2): tip deflection (m) and its variance (m²)
+    tip: np.ndarray  # (N, 4): tip deflection (m) and its variance (m²), y then x (planes 2)
     p: np.ndarray  # (N, n, n) posteriors when store_p, else (1, n, n)
     store_p: bool
 
@@ -216,6 +232,87 @@ def _ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc):
+    """Both planes: rows of the four sensor channels ``Fy, Mx, Fx, My`` (sensor
+    frame, turned by the roll ``theta`` with ``cs, sn = cos, sin theta``) in
+    ``sc[0], sc[1], sc[4], sc[5]``.
+
+    World-frame loads ``p_y, p_x`` give ``Fy_W = h_f p_y``, ``Mx_W = h_m p_y``,
+    ``Fx_W = h_f p_x``, ``My_W = -h_m p_x`` (``h_f, h_m`` the planar rows of
+    :func:`_ft_rows`); the sensor reads them turned back,
+    ``[Fx, Fy]_S = R(theta)^T [Fx, Fy]_W`` (and the moments alike), plus its
+    own biases.  A needle-frame tip load enters its sensor pair unturned.
+    """
+    b = depth_m
+    tip_m = -length_m - clamp_m
+    for k in range(kinds.shape[0]):
+        kind = kinds[k]
+        hf = 0.0
+        hm = 0.0
+        if kind == COL_POLY:
+            i = powers[k]
+            d1 = b / (i + 1)
+            d2 = b * b / ((i + 1) * (i + 2))
+            hf = d1
+            hm = (d2 - d1 * length_m) - clamp_m * d1
+        elif kind == COL_TIP:
+            hf = 1.0
+            hm = tip_m
+        sc[0, k] = 0.0
+        sc[1, k] = 0.0
+        sc[4, k] = 0.0
+        sc[5, k] = 0.0
+        if kind == COL_POLY or kind == COL_TIP:
+            if planes[k] == PLANE_Y:
+                sc[0, k] = cs * hf
+                sc[1, k] = cs * hm
+                sc[4, k] = sn * hf
+                sc[5, k] = -(sn * hm)
+            else:
+                sc[0, k] = -(sn * hf)
+                sc[1, k] = -(sn * hm)
+                sc[4, k] = cs * hf
+                sc[5, k] = -(cs * hm)
+        elif kind == COL_TIP_NEEDLE:
+            if planes[k] == PLANE_Y:
+                sc[0, k] = 1.0
+                sc[1, k] = tip_m
+            else:
+                sc[4, k] = 1.0
+                sc[5, k] = -tip_m
+        elif kind == COL_BIAS_FY:
+            sc[0, k] = 1.0
+        elif kind == COL_BIAS_MX:
+            sc[1, k] = 1.0
+        elif kind == COL_BIAS_FX:
+            sc[4, k] = 1.0
+        else:  # COL_BIAS_MY
+            sc[5, k] = 1.0
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _shape_row2(z_m, depth_m, cs, sn, length_m, ei_nm2, cols, want, out):
+    """Both planes: row with ``u_want(z) = out @ x`` (world plane ``want``).
+
+    World-frame loads of the other plane are zero; a needle-frame tip load
+    turned into the world by the roll (``F_W = R(theta) F_S``).
+    """
+    kinds = cols[0]
+    _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, cols[1], out)
+    planes = cols[2]
+    g_tip = z_m * z_m * (3.0 * length_m - z_m) / 6.0 / ei_nm2
+    for k in range(kinds.shape[0]):
+        kind = kinds[k]
+        if kind == COL_TIP_NEEDLE:
+            if want == PLANE_Y:
+                out[k] = (cs if planes[k] == PLANE_Y else sn) * g_tip
+            else:
+                out[k] = (cs * g_tip) if planes[k] == PLANE_X else -(sn * g_tip)
+        elif planes[k] != want:
+            out[k] = 0.0
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
     """Row with ``u(z) = out @ x`` (eq. 11, m); bias entries are zero."""
     b = depth_m
@@ -253,6 +350,38 @@ def ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
 def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
     """:func:`_shape_row` from Python (tests); the kernels call ``_shape_row``."""
     _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out)
+
+
+@njit(cache=True, error_model="numpy")
+def ft_rows2(depth_m, roll_rad, length_m, clamp_m, cols, sc):
+    """:func:`_ft_rows2` from Python (tests)."""
+    _ft_rows2(depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, clamp_m, cols[0], cols[1], cols[2], sc)
+
+
+@njit(cache=True, error_model="numpy")
+def shape_row2(z_m, depth_m, roll_rad, length_m, ei_nm2, cols, want, out):
+    """:func:`_shape_row2` from Python (tests, the online shape)."""
+    _shape_row2(z_m, depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, ei_nm2, cols, want, out)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _quad(x, p, g):
+    """``g x`` and ``g P gᵀ``."""
+    n = x.shape[0]
+    tip = 0.0
+    var = 0.0
+    for i in range(n):
+        tip += g[i] * x[i]
+        for j in range(n):
+            var += g[i] * p[i, j] * g[j]
+    return tip, var
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def tip_readout2(x, p, g, depth_m, roll_rad, length_m, ei_nm2, cols, want):
+    """Both planes: tip deflection of plane ``want`` and its variance."""
+    _shape_row2(length_m, depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, ei_nm2, cols, want, g)
+    return _quad(x, p, g)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -310,6 +439,14 @@ def scalar_update(x, p, h, z, r, gate, ph):
 def readout(c, w, depth_m):
     """Tip deflection (m) and its variance of the current state at ``depth_m``."""
     return tip_readout(w.x, w.p, w.scratch[3], depth_m, c.length_m, c.ei_nm2, c.cols[0], c.cols[1])
+
+
+@njit(cache=True, error_model="numpy")
+def readout2(c, w, depth_m, roll_rad):
+    """Both planes: ``(tip_y, var_y, tip_x, var_x)`` of the current state."""
+    ty, vy = tip_readout2(w.x, w.p, w.scratch[3], depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_Y)
+    tx, vx = tip_readout2(w.x, w.p, w.scratch[3], depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_X)
+    return ty, vy, tx, vx
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -424,6 +561,10 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
     slots, cnt = d.slots, d.count
     gate, max_run, x0, p0 = c.ft_gate_chi2, c.ft_gate_max_run_s, c.x0, c.p0
     n = x.shape[0]
+    two = c.planes == 2
+    # channels Fy, Mx (and Fx, My with two planes): scratch rows and sample columns
+    n_ch = 4 if two else 2
+    sc = w.scratch
     for k in range(k0, k1):
         # this step's verdicts: outputs, rewritten when a replay redoes the step
         flags[k, F_REJECTED] = False
@@ -433,20 +574,34 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
         if flags[k, F_VALID]:
             dsp = sf[k, S_DSPAN_M]
             tsp = sf[k, S_TSPAN_S]
-            for i in range(n):
-                p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
+            if two:
+                rsp = sf[k, S_RSPAN_RAD]
+                for i in range(n):
+                    p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp + qd[2, i] * rsp
+            else:
+                for i in range(n):
+                    p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if flags[k, F_UPDATE]:
-                _ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
+                if two:
+                    th = sf[k, S_ROLL_RAD]
+                    _ft_rows2(sf[k, S_DEPTH_M], np.cos(th), np.sin(th), length, clamp, kinds, powers,
+                              c.cols[2], sc)
+                else:
+                    _ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
                 # the gate: each channel's NIS against the prediction (both before
                 # either update, so that one glitching channel cannot move the
                 # state that judges the other); the larger decides
                 # (one call site per inlined kernel, in a loop over the two
                 # channels: each inlined copy costs cold compile time; the
                 # columns are adjacent: S_MX_NM = S_FY_N + 1, S_R_MX = S_R_FY + 1)
+                # (with two planes channels 2, 3 are Fx, My: scratch rows 4, 5,
+                # sample columns S_FX_N, S_MY_NM = S_FX_N + 1 and their noise)
                 nis = 0.0
-                for m in range(2):
-                    h = h_fy if m == 0 else h_mx
-                    nis_m = innovation_nis(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m])
+                for m in range(n_ch):
+                    h = sc[m] if m < 2 else sc[m + 2]
+                    zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
+                    rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
+                    nis_m = innovation_nis(x, p, h, sf[k, zc], sf[k, rc])
                     if nis_m > nis or m == 0:
                         nis = nis_m
                 sf[k, S_FT_NIS] = nis
@@ -458,9 +613,11 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     use = opened or not beyond
                     flags[k, F_REJECTED] = not use
                 if use:
-                    for m in range(2):
-                        h = h_fy if m == 0 else h_mx
-                        scalar_update(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m], 0.0, ph)
+                    for m in range(n_ch):
+                        h = sc[m] if m < 2 else sc[m + 2]
+                        zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
+                        rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
+                        scalar_update(x, p, h, sf[k, zc], sf[k, rc], 0.0, ph)
                     if cnt[CNT_FIRST_UPDATE] < 0:
                         cnt[CNT_FIRST_UPDATE] = k
                         if cnt[CNT_HELD] > 0:
@@ -476,8 +633,11 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
         if slots[k + 1, 1] > slots[k + 1, 0]:  # most steps have no detection: skip the call
             _apply_slot(c, d, w, k + 1)
         if k >= out_from:
-            tip, var = tip_readout(x, p, row, sf[k, S_DEPTH_M], length, ei, kinds, powers)
-            _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p)
+            if two:
+                _store2(c, k, x, p, row, sf[k, S_DEPTH_M], sf[k, S_ROLL_RAD], o)
+            else:
+                tip, var = tip_readout(x, p, row, sf[k, S_DEPTH_M], length, ei, kinds, powers)
+                _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p)
         elif store_p:
             # a replayed step of the smoother: its posterior now has the late detections
             for i in range(n):
@@ -486,10 +646,23 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     out_p[k, i, j] = p[i, j]
 
 
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _store2(c, k, x, p, g, depth_m, roll_rad, o):
+    """Both planes: outputs of sample k (tips and variances of y and x)."""
+    ty, vy = tip_readout2(x, p, g, depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_Y)
+    _store(k, x, p, ty, vy, o.x, o.tip, o.p, o.store_p)
+    tx, vx = tip_readout2(x, p, g, depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_X)
+    o.tip[k, 2] = tx
+    o.tip[k, 3] = vx
+
+
 @njit(cache=True, inline="always", error_model="numpy")
 def _output(c, s, w, o, k):
     """Outputs of sample k from the current state (after its detections)."""
     x, p = w.x, w.p
+    if c.planes == 2:
+        _store2(c, k, x, p, w.scratch[3], s.f[k, S_DEPTH_M], s.f[k, S_ROLL_RAD], o)
+        return
     tip, var = tip_readout(x, p, w.scratch[3], s.f[k, S_DEPTH_M], c.length_m, c.ei_nm2,
                            c.cols[0], c.cols[1])
     _store(k, x, p, tip, var, o.x, o.tip, o.p, o.store_p)
@@ -503,8 +676,38 @@ def _apply_slot(c, d, w, slot):
     kinds, powers = c.cols[0], c.cols[1]
     for j in range(d.slots[slot, 0], d.slots[slot, 1]):
         if di[j, I_STATE] == DET_ATTACHED and di[j, I_SLOT] == slot:
+            if c.planes == 2:
+                _apply_det2(c, df, j, w)
+                continue
             _shape_row(df[j, D_Z_M], df[j, D_DEPTH_M], c.length_m, c.ei_nm2, kinds, powers, row)
             df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], df[j, D_R_M2], c.gate_chi2, ph)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _apply_det2(c, df, j, w):
+    """Both planes: detection j updates y and, with a finite x, x too.
+
+    One detection, one verdict: both NIS against the prediction (before
+    either update); the larger is the detection's NIS and decides the gate.
+    The two coordinates' errors are taken as independent, same variance.
+    """
+    x, p, sc = w.x, w.p, w.scratch
+    row, ph, row_x = sc[3], sc[2], sc[4]
+    th = df[j, D_ROLL_RAD]
+    cs, sn = np.cos(th), np.sin(th)
+    z, b, r = df[j, D_Z_M], df[j, D_DEPTH_M], df[j, D_R_M2]
+    _shape_row2(z, b, cs, sn, c.length_m, c.ei_nm2, c.cols, PLANE_Y, row)
+    ux = df[j, D_X_M]
+    if not np.isfinite(ux):
+        df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], r, c.gate_chi2, ph)
+        return
+    _shape_row2(z, b, cs, sn, c.length_m, c.ei_nm2, c.cols, PLANE_X, row_x)
+    nis = max(innovation_nis(x, p, row, df[j, D_Y_M], r), innovation_nis(x, p, row_x, ux, r))
+    df[j, D_NIS] = nis
+    if c.gate_chi2 > 0.0 and nis > c.gate_chi2:
+        return
+    scalar_update(x, p, row, df[j, D_Y_M], r, 0.0, ph)
+    scalar_update(x, p, row_x, ux, r, 0.0, ph)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -519,16 +722,23 @@ def _attach(s, d, j, step, n_known):
     """
     t_acq = d.f[j, D_TIME_S]
     sf = s.f
+    # the roll at acquisition (two planes; 0 in a planar filter) is
+    # interpolated like the depth
     if step < 0:
         depth = sf[0, S_DEPTH_M]
+        roll = sf[0, S_ROLL_RAD]
     elif step + 1 < n_known and t_acq > sf[step, S_TIME_S]:
         t0 = sf[step, S_TIME_S]
         b0 = sf[step, S_DEPTH_M]
         wgt = (t_acq - t0) / (sf[step + 1, S_TIME_S] - t0)
         depth = b0 + (sf[step + 1, S_DEPTH_M] - b0) * wgt
+        r0 = sf[step, S_ROLL_RAD]
+        roll = r0 + (sf[step + 1, S_ROLL_RAD] - r0) * wgt
     else:
         depth = sf[step, S_DEPTH_M]
+        roll = sf[step, S_ROLL_RAD]
     d.f[j, D_DEPTH_M] = depth
+    d.f[j, D_ROLL_RAD] = roll
     first = d.count[CNT_FIRST_UPDATE]
     if first < 0:
         # no F/T data yet: held until the first accepted F/T update

@@ -23,6 +23,7 @@ from ._filter import (
     load_model_of,
     measure_ft_noise,
     new_counts,
+    shape_rows2,
     work_of,
 )
 
@@ -76,6 +77,10 @@ class Estimate(NamedTuple):
     (the values are the prior's; counted as ``reset`` in
     :meth:`OnlineEstimator.ft_summary`).  A sample the force/torque gate
     rejected is not skipped: its estimate is the prediction.
+
+    ``tip_m`` / ``tip_sigma_m`` are the y plane's; ``tip_x_m`` /
+    ``tip_x_sigma_m`` the x plane's (an estimator built with ``planes=2``;
+    NaN otherwise).
     """
 
     time_s: float
@@ -83,6 +88,8 @@ class Estimate(NamedTuple):
     tip_m: float
     tip_sigma_m: float
     skipped: bool
+    tip_x_m: float = math.nan
+    tip_x_sigma_m: float = math.nan
 
 
 class OnlineEstimator:
@@ -106,6 +113,11 @@ class OnlineEstimator:
     warm_up : bool
         Run :meth:`warm_up` now (default), so that the first :meth:`add_ft`
         of a control loop is as fast as the rest.
+    planes : {1, 2}
+        1 (default): today's planar filter of the y plane (format 1.0: no
+        roll, no x detections; a non-zero roll or a finite x detection is
+        refused).  2: both planes, the wrench in the sensor frame turned by
+        the roll given to :meth:`add_ft`, detections with x.
 
     Examples
     --------
@@ -133,7 +145,11 @@ class OnlineEstimator:
         *,
         config: FilterConfig | None = None,
         warm_up: bool = True,
+        planes: int = 1,
     ) -> None:
+        if planes not in (1, 2) or isinstance(planes, bool):
+            raise ParameterError(f"planes must be 1 or 2, got {planes!r}")
+        self.planes = int(planes)
         if variant not in VARIANT_CONFIGS:
             raise ParameterError(
                 f"unknown online variant {variant!r}; expected one of {', '.join(VARIANT_CONFIGS)}"
@@ -146,7 +162,7 @@ class OnlineEstimator:
         self.load_model = load_model_of(cfg)
         # the same grouped structures as the batch path (fusion/_kernels.py),
         # as buffers: sample arrays and stored states of the recent history
-        self._c = consts_of(needle, cfg)
+        self._c = consts_of(needle, cfg, self.planes)
         self._n_state = self._c.x0.size
         self._w: K.Work = work_of(self._c, 0)
         self._len = 0  # samples in the buffer
@@ -164,6 +180,9 @@ class OnlineEstimator:
         self._noise_fy: list[float] = []
         self._noise_mx: list[float] = []
         self._r = (cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2)
+        self._r_x = self._r
+        self._noise_fx: list[float] = []
+        self._noise_my: list[float] = []
         self.n_us_dropped = 0
         self._forgotten_used = 0
         self._forgotten_rejected = 0
@@ -178,11 +197,13 @@ class OnlineEstimator:
         self._on_sample = K.bound(K.on_sample, *args, 0)
         self._on_arrival = K.bound(K.on_arrival, *args, 0, 0)
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
+        self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
         # kf: the reported sigma is that of the error in the fuller world model
-        self._err = error_model_of(needle, cfg)
+        self._err = error_model_of(needle, cfg, self.planes)
         self._evar = np.zeros(1)
+        self._evar_x = np.zeros(1)
         if self._err is not None:
-            self._error_steps = K.bound(E.error_steps, *self._err, self._s, 0, 0, self._evar)
+            self._error_steps = K.bound(E.error_steps, *self._err, self._s, 0, 0, self._evar, self._evar_x)
         if warm_up:
             self.warm_up()
 
@@ -196,18 +217,22 @@ class OnlineEstimator:
         a 1 kHz control loop must not see that stall.  This estimator's
         state is untouched.
         """
-        dummy = OnlineEstimator(self.needle, self.variant, config=self.config, warm_up=False)
+        dummy = OnlineEstimator(
+            self.needle, self.variant, config=self.config, warm_up=False, planes=self.planes
+        )
         b = 0.5 * self.needle.length_m
         wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
         n = max(self.config.noise_window, 16) + 8
+        roll = 0.1 if self.planes == 2 else 0.0
         for k in range(n):
-            dummy.add_ft(k * 1e-3, b, wrench)
-        dummy.add_us((n - 5) * 1e-3, self.needle.length_m, 0.0)  # late: a replay
+            dummy.add_ft(k * 1e-3, b, wrench, roll)
+        x = 0.0 if self.planes == 2 else None
+        dummy.add_us((n - 5) * 1e-3, self.needle.length_m, 0.0, deflection_x_m=x)  # late: a replay
         dummy.add_us(n * 1e-3, self.needle.length_m, 0.0)  # ahead: pending
         dummy.add_ft(n * 1e-3 + 1e-3, b, wrench)
         dummy.add_ft(n * 1e-3 + 2e-3, b, [math.nan] * 6)
         dummy.add_ft(n * 1e-3 + 3e-3, b, [0.0, 1.0, 0.0, -1.0, 0.0, 0.0])  # a glitch: gated
-        dummy.deflection([0.0, self.needle.length_m])
+        dummy.deflection([0.0, self.needle.length_m], planes="both" if self.planes == 2 else "y")
         dummy.ultrasound_summary()
         dummy.ft_summary()
 
@@ -297,9 +322,9 @@ class OnlineEstimator:
 
     @property
     def state_names(self) -> tuple[str, ...]:
-        return self.config.state_names()
+        return self.config.state_names(self.planes)
 
-    def add_ft(self, time_s: float, depth_m: float, wrench: ArrayLike) -> Estimate:
+    def add_ft(self, time_s: float, depth_m: float, wrench: ArrayLike, roll_rad: float = 0.0) -> Estimate:
         """Process one force/torque sample; returns the estimate after it.
 
         Parameters
@@ -309,8 +334,12 @@ class OnlineEstimator:
         depth_m : float
             Inserted length, within ``[0, L]``.
         wrench : sequence of 6 floats
-            ``[Fx, Fy, Fz, Mx, My, Mz]`` as in the log format.  A non-finite
-            wrench is skipped: the state is untouched and the estimate flagged.
+            ``[Fx, Fy, Fz, Mx, My, Mz]`` as in the log format (the sensor
+            frame, which turns with the needle).  A non-finite wrench is
+            skipped: the state is untouched and the estimate flagged.
+        roll_rad : float
+            The needle's roll (rad, format 1.1 ``ft/roll_rad``); non-zero only
+            with ``planes=2``.
         """
         t = _real("time_s", time_s)
         b = _real("depth_m", depth_m)
@@ -325,37 +354,60 @@ class OnlineEstimator:
         w = _wrench(wrench)
         fy = w[1]
         mx = w[3]
+        roll = roll_rad if type(roll_rad) is float else _real("roll_rad", roll_rad)
+        two = self.planes == 2
+        if roll != 0.0 and not two:
+            raise ParameterError(
+                "a non-zero roll_rad needs both planes: construct the estimator with planes=2"
+            )
         # a finite sum means every component is finite (a NaN or an infinity makes
         # it non-finite); only a non-finite sum, possibly an overflow, needs the loop
         valid = math.isfinite(sum(w)) or all(math.isfinite(v) for v in w)
+        if two and not math.isfinite(roll):
+            valid = False
         if self._len == self._cap:
             self._make_room()
         pos = self._len
         smp = self._s
-        dspan = tspan = r_fy = r_mx = 0.0  # (unused for a skipped sample)
+        dspan = tspan = r_fy = r_mx = rspan = r_fx = r_my = 0.0  # (unused for a skipped sample)
+        fx = my = 0.0
         if valid:
             if self._last_valid is not None:
                 dspan = abs(b - self._last_valid[1])
                 tspan = t - self._last_valid[0]
-            self._last_valid = (t, b)
-            r_fy, r_mx = self._noise(fy, mx)
-        # columns K.S_TIME_S .. K.S_FT_NIS (written by the kernel)
-        smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan)
+                rspan = abs(roll - self._last_valid[2])
+            self._last_valid = (t, b, roll)
+            if two:
+                fx = w[0]
+                my = w[4]
+                r_fy, r_mx, r_fx, r_my = self._noise2(fy, mx, fx, my)
+            else:
+                r_fy, r_mx = self._noise(fy, mx)
+        # columns K.S_TIME_S .. K.S_RSPAN_RAD (S_FT_NIS written by the kernel)
+        smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan,
+                      fx, my, r_fx, r_my, roll if valid else 0.0, rspan)
         # as _filter._ft_samples: deep enough, and within the plausibility bound
         deep = valid and b >= self._min_depth
         implausible = deep and not (abs(fy) <= self._ft_max[0] and abs(mx) <= self._ft_max[1])
+        if two and deep and not implausible:
+            implausible = not (abs(fx) <= self._ft_max[0] and abs(my) <= self._ft_max[1])
         # columns K.F_VALID, F_UPDATE, F_IMPLAUSIBLE; the kernel's verdicts after them
         smp.flags[pos] = (valid, deep and not implausible, implausible, False, False, False)
         self._len += 1
         self._last_t = t
         # pending detections, the step, its detections and the readout: the batch kernel
         self._on_sample(self._c, smp, self._d, self._w, self._o, pos)
-        tip, var = self._o.tip[pos].tolist()
+        tip, var, tip_x, var_x = self._o.tip[pos].tolist()
         if self._err is not None:
-            self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar)
+            self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar, self._evar_x)
             var = float(self._evar[0])
+            var_x = float(self._evar_x[0])
         # a restarted state is no estimate of this sample (flagged, counted)
-        est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), not valid or smp.flags.item(pos, K.F_RESET))
+        skipped = not valid or smp.flags.item(pos, K.F_RESET)
+        if two:
+            est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), skipped, tip_x, math.sqrt(max(var_x, 0.0)))
+        else:
+            est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), skipped)
         self._last_estimate = est
         return est
 
@@ -365,13 +417,16 @@ class OnlineEstimator:
         z_m: float,
         deflection_m: float,
         sigma_m: float | None = None,
+        deflection_x_m: float | None = None,
     ) -> None:
         """Fuse one ultrasound detection, stamped with its acquisition time.
 
         Call it when the detection arrives.  ``z_m`` is the position along the
         needle of the imaged cross-section, ``deflection_m`` the detected
         lateral position there, ``sigma_m`` its 1-sigma (default
-        ``config.us_sigma_m``).  Ignored by the ``kf`` variant.
+        ``config.us_sigma_m``).  ``deflection_x_m`` (``planes=2`` only): the
+        x-plane position of the same detection, which then updates both
+        planes (None or NaN: y only).  Ignored by the ``kf`` variant.
         """
         t = _real("time_s", time_s)
         z = _real("z_m", z_m)
@@ -380,6 +435,11 @@ class OnlineEstimator:
             raise DataError(f"detection time and deflection must be finite, got {time_s!r}, {deflection_m!r}")
         if not (0.0 <= z <= self.needle.length_m):
             raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
+        ux = math.nan if deflection_x_m is None else _real("deflection_x_m", deflection_x_m)
+        if math.isinf(ux):
+            raise DataError(f"deflection_x_m must be finite or NaN, got {deflection_x_m!r}")
+        if math.isfinite(ux) and self.planes != 2:
+            raise ParameterError("an x detection needs both planes: construct the estimator with planes=2")
         sig = self.config.us_sigma_m if sigma_m is None else _real("sigma_m", sigma_m)
         if not (math.isfinite(sig) and sig > 0):
             raise DataError(f"sigma_m must be finite and > 0, got {sigma_m!r}")
@@ -406,7 +466,7 @@ class OnlineEstimator:
         # numpy copies overlapping slices correctly
         self._df[j + 1 : m + 1] = self._df[j:m]
         self._di[j + 1 : m + 1] = self._di[j:m]
-        self._df[j] = (t, z, y, r, math.nan, 0.0)  # columns K.D_*
+        self._df[j] = (t, z, y, r, math.nan, 0.0, ux, 0.0)  # columns K.D_*
         self._di[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
         self._m = m + 1
         self._reslot()
@@ -418,13 +478,32 @@ class OnlineEstimator:
             self._m = m
             self._reslot()
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
-            tip, var = self._readout(self._c, self._w, float(self._s.f[self._len - 1, K.S_DEPTH_M]))
-            self._last_estimate = self._last_estimate._replace(
-                tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0))
-            )
+            depth = float(self._s.f[self._len - 1, K.S_DEPTH_M])
+            if self.planes == 2:
+                tip, var, tip_x, var_x = self._readout2(
+                    self._c, self._w, depth, float(self._s.f[self._len - 1, K.S_ROLL_RAD])
+                )
+                self._last_estimate = self._last_estimate._replace(
+                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0)),
+                    tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0)),
+                )
+            else:
+                tip, var = self._readout(self._c, self._w, depth)
+                self._last_estimate = self._last_estimate._replace(
+                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0))
+                )
 
-    def deflection(self, z_m: ArrayLike) -> tuple[NDArray, NDArray]:
-        """Current needle shape and its 1-sigma at positions ``z_m`` (m)."""
+    def deflection(self, z_m: ArrayLike, planes: str = "y") -> tuple[NDArray, ...]:
+        """Current needle shape and its 1-sigma at positions ``z_m`` (m).
+
+        ``planes="y"`` (default): ``(u_y, sigma_y)``, the y plane (as for a
+        planar estimator).  ``planes="both"`` (an estimator with ``planes=2``):
+        ``(u_y, sigma_y, u_x, sigma_x)``.
+        """
+        if planes not in ("y", "both"):
+            raise ParameterError(f"planes must be 'y' or 'both', got {planes!r}")
+        if planes == "both" and self.planes != 2:
+            raise ParameterError("planes='both' needs an estimator built with planes=2")
         if self.n_samples == 0:
             raise DataError("no force/torque sample yet: the depth is unknown")
         z = np.asarray(z_m)
@@ -434,14 +513,28 @@ class OnlineEstimator:
         if not ((z >= 0.0) & (z <= self.needle.length_m)).all():
             # as add_us: the shape is defined on the needle only
             raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
-        g = self.load_model.shape_map(self.needle, self._s.f[self._len - 1, K.S_DEPTH_M], z)
+        depth = self._s.f[self._len - 1, K.S_DEPTH_M]
+        if self.planes == 2:
+            roll = self._s.f[self._len - 1, K.S_ROLL_RAD]
+            gy, gx = shape_rows2(self.needle, self.config, depth, roll, z)
+            out: list[NDArray] = []
+            for g, plane in ((gy, 0), (gx, 1)):
+                mean = g @ self._w.x
+                if self._err is None:
+                    var = np.einsum("...k,kl,...l->...", g, self._w.p, g)
+                else:
+                    gw = shape_rows2(self.needle, self.config.world(), depth, roll, z)[plane]
+                    var = E.shape_error_variance(self._err[1].c, gw, g)
+                out += [mean, np.sqrt(np.maximum(var, 0.0))]
+            return tuple(out) if planes == "both" else tuple(out[:2])
+        g = self.load_model.shape_map(self.needle, depth, z)
         nl = self.load_model.n_params
         mean = g @ self._w.x[:nl]
         if self._err is None:
             var = np.einsum("...k,kl,...l->...", g, self._w.p[:nl, :nl], g)
         else:
             world = self.config.world()
-            gw = load_model_of(world).shape_map(self.needle, self._s.f[self._len - 1, K.S_DEPTH_M], z)
+            gw = load_model_of(world).shape_map(self.needle, depth, z)
             pad = world.n_states - gw.shape[-1]  # bias columns: no deflection of their own
             gw = np.concatenate([gw, np.zeros(gw.shape[:-1] + (pad,))], axis=-1)
             gf = np.concatenate([g, np.zeros(g.shape[:-1] + (self._n_state - nl,))], axis=-1)
@@ -489,6 +582,20 @@ class OnlineEstimator:
         return int(attached.sum()) - rejected, rejected
 
     # -- internals ----------------------------------------------------------------
+    def _noise2(self, fy: float, mx: float, fx: float, my: float) -> tuple[float, float, float, float]:
+        """Both planes: the noise of the y pair (as :meth:`_noise`) and of the x pair."""
+        w = self.config.noise_window
+        v = self._n_valid
+        r_y = self._noise(fy, mx)
+        if w and v < w:
+            self._noise_fx.append(fx)
+            self._noise_my.append(my)
+            if v + 1 == w:
+                self._r_x = measure_ft_noise(np.array(self._noise_fx), np.array(self._noise_my), self.config)
+                self._noise_fx, self._noise_my = [], []
+            return (*r_y, *r_y)  # the defaults (both pairs alike) until measured
+        return (*r_y, *self._r_x)
+
     def _noise(self, fy: float, mx: float) -> tuple[float, float]:
         w = self.config.noise_window
         v = self._n_valid

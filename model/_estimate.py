@@ -40,6 +40,8 @@ class TrialEstimate:
     counts : what the estimator's safeguards did, by outcome (the filter's
         force/torque samples: used, rejected by its innovation gate,
         implausible, ...), or None.
+    tip_x_m, tip_x_sigma_m, params_x : (N,), (N,), (N, k) the x plane's tip
+        deflection, its 1-sigma and load magnitudes (format 1.1), or None.
     """
 
     tip_m: NDArray
@@ -55,6 +57,9 @@ class TrialEstimate:
     us_used: NDArray | None = None
     us_nis: NDArray | None = None
     counts: dict[str, int] | None = None
+    tip_x_m: NDArray | None = None
+    tip_x_sigma_m: NDArray | None = None
+    params_x: NDArray | None = None
 
     def __len__(self) -> int:
         return int(self.tip_m.shape[0])

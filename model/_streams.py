@@ -20,12 +20,15 @@ class ForceTorqueStream:
 
     ``wrench`` rows are ``[Fx, Fy, Fz, Mx, My, Mz]`` (N, N·m) as the needle
     exerts them on the sensor, moments about the sensor centre; an all-NaN row
-    is a dropped sample.
+    is a dropped sample.  ``roll_rad`` (format 1.1, optional): the needle's
+    roll about its axis per sample; the sensor turns with it, so the wrench
+    is in the rotated sensor frame (None: roll 0, format 1.0).
     """
 
     time_s: NDArray
     depth_m: NDArray
     wrench: NDArray
+    roll_rad: NDArray | None = None
 
     def __len__(self) -> int:
         return int(self.time_s.shape[0])
@@ -39,13 +42,16 @@ class ForceTorqueStream:
 @dataclass(frozen=True, eq=False)
 class UltrasoundStream:
     """Needle detections: deflection ``deflection_m`` at position ``z_m`` along
-    the needle, acquired at ``time_s``, usable online from ``available_time_s``."""
+    the needle, acquired at ``time_s``, usable online from ``available_time_s``;
+    ``deflection_x_m`` (format 1.1, optional) the x-plane deflection, NaN where
+    only y was detected."""
 
     time_s: NDArray
     z_m: NDArray
     deflection_m: NDArray
     sigma_m: NDArray | None = None
     available_time_s: NDArray | None = None
+    deflection_x_m: NDArray | None = None
 
     def __len__(self) -> int:
         return int(self.time_s.shape[0])
