@@ -116,7 +116,68 @@ def pending_cost(n_pending: int = 10000, n: int = 400) -> dict:
             "pending_ratio": loaded / base}
 
 
+def two_planes(n: int = 20000, repeat: int = 5) -> dict:
+    """Cost of both planes with roll (issue 10: at most 2x the planar filter per F/T
+    sample): online ``add_ft`` median and batch µs per sample, planar vs two planes.
+
+    The two-plane input is the same trial with its wrench turned into a sensor
+    frame rolled by a slow sweep (0 -> 2 pi over the trial) and the detections
+    given an x coordinate, so that every sample takes the rotated path.
+    """
+    from needlefuse.fusion import VARIANT_CONFIGS, run_filter
+    from needlefuse.model import ForceTorqueStream, UltrasoundStream
+
+    log = simulate_log("gelatin-160", n_trials=1, seed=7)
+    trial = log.trials["t1"]
+    ft, us = trial.ft, trial.us
+    roll = np.linspace(0.0, 2 * np.pi, len(ft))
+    c, s = np.cos(roll), np.sin(roll)
+    w = np.array(ft.wrench, dtype=float)
+    w2 = w.copy()  # sensor frame: R(roll)^T of each world pair
+    w2[:, 0], w2[:, 1] = c * w[:, 0] + s * w[:, 1], -s * w[:, 0] + c * w[:, 1]
+    w2[:, 3], w2[:, 4] = c * w[:, 3] + s * w[:, 4], -s * w[:, 3] + c * w[:, 4]
+    ft2 = ForceTorqueStream(ft.time_s, ft.depth_m, w2, roll_rad=roll)
+    us2 = UltrasoundStream(us.time_s, us.z_m, us.deflection_m, us.sigma_m, us.available_time_s,
+                           deflection_x_m=np.zeros(len(us)))
+    out: dict = {}
+    for variant in ("kf", "kf-us"):
+        cfg = VARIANT_CONFIGS[variant]
+        for planes, f, u in ((1, ft, us), (2, ft2, us2)):
+            run_filter(log.needle, f, u, config=cfg, planes=planes)  # compile / load
+            best = np.inf
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                run_filter(log.needle, f, u, config=cfg, planes=planes)
+                best = min(best, time.perf_counter() - t0)
+            out[f"batch_{variant}_planes{planes}_us_per_sample"] = best / len(ft) * 1e6
+        out[f"batch_{variant}_ratio"] = (out[f"batch_{variant}_planes2_us_per_sample"]
+                                         / out[f"batch_{variant}_planes1_us_per_sample"])
+        m = min(n, len(ft))
+        for planes, f, u in ((1, ft, us), (2, ft2, us2)):
+            est = OnlineEstimator(log.needle, variant, planes=planes)
+            order = np.argsort(u.available_s, kind="stable")
+            j = 0
+            times = np.empty(m)
+            rr = f.roll_rad if planes == 2 else np.zeros(m)
+            for i in range(m):
+                while j < len(order) and u.available_s[order[j]] <= f.time_s[i]:
+                    d = order[j]
+                    x = None if planes == 1 else float(u.deflection_x_m[d])
+                    est.add_us(u.time_s[d], u.z_m[d], u.deflection_m[d], deflection_x_m=x)
+                    j += 1
+                t0 = time.perf_counter_ns()
+                e = est.add_ft(f.time_s[i], f.depth_m[i], f.wrench[i], float(rr[i]))
+                _ = (e.tip_m, e.tip_sigma_m, e.tip_x_m)
+                times[i] = time.perf_counter_ns() - t0
+            out[f"online_{variant}_planes{planes}_add_ft_median_us"] = float(np.median(times) / 1e3)
+        out[f"online_{variant}_ratio"] = (out[f"online_{variant}_planes2_add_ft_median_us"]
+                                          / out[f"online_{variant}_planes1_add_ft_median_us"])
+    return out
+
+
 if __name__ == "__main__":
+    for k, v in two_planes().items():
+        print(f"{k}: {v:.3f}")
     for k, v in pending_cost().items():
         print(f"{k}: {v:.3f}")
     r = main()

@@ -117,8 +117,9 @@ class FilterConfig:
         needle rolls (variance ``rw**2 * |dtheta|``).  The needle-frame tip
         load turns with the bevel exactly; what a flip changes besides its
         direction (the cut's size in the newly faced tissue) is this.  A 180°
-        flip adds ``0.3 * sqrt(pi) = 0.53 N`` 1-sigma: a tip load of the
-        paper's size may change sign and size there.
+        flip adds ``0.1 * sqrt(pi) = 0.18 N`` 1-sigma, ~1/3 of the paper's
+        largest tip loads: its direction is known, its size may change
+        somewhat (docs/fusion.md: the sweep on simulated flips).
     tip_in_needle_frame : bool
         Two planes only: the tip load is the bevel's cutting load, fixed to the
         needle, and turns with the roll (``True``); ``False`` keeps it a
@@ -163,7 +164,7 @@ class FilterConfig:
     min_depth_m: float = MIN_DEPTH_M
     sigma_includes_tip_load: bool = False
     sigma_includes_bias: bool = False
-    rw_tip_n_per_sqrt_rad: float = 0.3
+    rw_tip_n_per_sqrt_rad: float = 0.1
     tip_in_needle_frame: bool = True
 
     def __post_init__(self) -> None:

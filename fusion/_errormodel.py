@@ -154,8 +154,7 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
             # a sample the filter's gate rejected was not used: neither is it here
             if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
                 if two:
-                    th = sf[k, K.S_ROLL_RAD]
-                    K._ft_rows2(b, np.cos(th), np.sin(th), e.length_m, e.clamp_m, kinds, powers,
+                    K._ft_rows2(b, sf[k, K.S_COS], sf[k, K.S_SIN], e.length_m, e.clamp_m, kinds, powers,
                                 e.cols[2], sc)
                 else:
                     K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
@@ -176,8 +175,7 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
                         cm[i, j] = e.c0[i, j]
         # tip error row c = [g_w; -g_f]
         if two:
-            th = sf[k, K.S_ROLL_RAD]
-            cs, sn = np.cos(th), np.sin(th)
+            cs, sn = sf[k, K.S_COS], sf[k, K.S_SIN]
             K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_Y, g)
             out_var[k - k0] = _tip_error_var(cm, g, nw)
             K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_X, g)

@@ -207,7 +207,7 @@ def work_of(consts: K.Consts, n_samples: int) -> K.Work:
     return K.Work(
         x=consts.x0.copy(), p=consts.p0.copy(),
         pre_x=np.zeros((n_samples, n)), pre_p=np.zeros((n_samples, n, n)),
-        scratch=np.zeros((6, n)),
+        scratch=np.zeros((6, n)) if consts.planes == 1 else np.zeros((12, max(n, 4))),
     )
 
 
@@ -258,6 +258,7 @@ def _ft_samples(
         sf[:, K.S_FX_N] = fx = w[:, 0]
         sf[:, K.S_MY_NM] = my = w[:, 4]
         sf[:, K.S_ROLL_RAD] = np.where(valid, roll, 0.0)
+        K.fill_trig(sf)
         sf[vi[1:], K.S_RSPAN_RAD] = np.abs(roll[vi[1:]] - roll[vi[:-1]])
         sf[:, K.S_R_FX] = config.ft_sigma_fy_n**2
         sf[:, K.S_R_MY] = config.ft_sigma_mx_nm**2

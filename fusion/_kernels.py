@@ -118,8 +118,8 @@ STEP_HELD = -2
 S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX, S_FT_NIS = range(9)
 # two planes only (Consts.planes == 2): the sensor's x pair, its noise, the roll
 # (rad) and the roll travelled since the previous valid sample (rad)
-S_FX_N, S_MY_NM, S_R_FX, S_R_MY, S_ROLL_RAD, S_RSPAN_RAD = range(9, 15)
-N_S_FIELDS = 15
+S_FX_N, S_MY_NM, S_R_FX, S_R_MY, S_ROLL_RAD, S_RSPAN_RAD, S_COS, S_SIN = range(9, 17)
+N_S_FIELDS = 17  # S_COS, S_SIN: cos and sin of the roll (computed once, at the boundary)
 # Samples.flags.  Inputs (set at the boundary): F_VALID finite wrench;
 # F_UPDATE valid, deep enough and physically plausible; F_IMPLAUSIBLE valid and
 # deep enough but beyond FilterConfig.ft_max_*.  Written by _steps (outputs,
@@ -170,7 +170,8 @@ class Work(NamedTuple):
     p: np.ndarray  # (n, n) current covariance
     pre_x: np.ndarray  # (N, n) state after step k's F/T update, before its detections
     pre_p: np.ndarray  # (N, n, n)
-    scratch: np.ndarray  # (6, n): rows h_fy, h_mx, ph, row, h_fx, h_my
+    scratch: np.ndarray  # (6, n): rows h_fy, h_mx, ph, row, h_fx, h_my; two planes
+    #                      (12, max(n, 4)): also P h per channel (6-9), innovation variances (10)
 
 
 class Out(NamedTuple):
@@ -353,6 +354,16 @@ def shape_row(z_m, depth_m, length_m, ei_nm2, kinds, powers, out):
 
 
 @njit(cache=True, error_model="numpy")
+def fill_trig(sf):
+    """``S_COS``, ``S_SIN`` from ``S_ROLL_RAD`` for every sample (libm's, as
+    ``math.cos`` / ``math.sin`` online, so that both paths agree bit for bit)."""
+    for k in range(sf.shape[0]):
+        th = sf[k, S_ROLL_RAD]
+        sf[k, S_COS] = np.cos(th)
+        sf[k, S_SIN] = np.sin(th)
+
+
+@njit(cache=True, error_model="numpy")
 def ft_rows2(depth_m, roll_rad, length_m, clamp_m, cols, sc):
     """:func:`_ft_rows2` from Python (tests)."""
     _ft_rows2(depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, clamp_m, cols[0], cols[1], cols[2], sc)
@@ -377,11 +388,143 @@ def _quad(x, p, g):
     return tip, var
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def tip_readout2(x, p, g, depth_m, roll_rad, length_m, ei_nm2, cols, want):
-    """Both planes: tip deflection of plane ``want`` and its variance."""
-    _shape_row2(length_m, depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, ei_nm2, cols, want, g)
-    return _quad(x, p, g)
+#: Two-plane kernels may reassociate sums (so that LLVM vectorises the
+#: four-channel loops; NaN and infinity semantics are kept).  They never run
+#: on a planar filter, whose arithmetic stays exactly today's.
+_FAST = {"reassoc", "contract"}
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, fastmath=_FAST)
+def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols):
+    """Both planes: ``(tip_y, var_y, tip_x, var_x)`` (``cs, sn``: cos, sin of the roll).
+
+    The rows are scratch ``sc[3]``, ``sc[4]`` (equal to :func:`_shape_row2`
+    at ``z = L``); both quadratic forms in one pass over ``P``.  (Skipping
+    the rows' zeros through an index list was slower at n = 10.)
+    """
+    kinds, planes = cols[0], cols[2]
+    g, gx = sc[3], sc[4]
+    _shape_row(length_m, depth_m, length_m, ei_nm2, kinds, cols[1], g)
+    g_tip = length_m * length_m * (3.0 * length_m - length_m) / 6.0 / ei_nm2
+    n = x.shape[0]
+    for k in range(n):
+        if kinds[k] == COL_TIP_NEEDLE:
+            if planes[k] == PLANE_Y:
+                g[k] = cs * g_tip
+                gx[k] = -(sn * g_tip)
+            else:
+                g[k] = sn * g_tip
+                gx[k] = cs * g_tip
+        elif planes[k] == PLANE_Y:
+            gx[k] = 0.0
+        else:
+            gx[k] = g[k]
+            g[k] = 0.0
+    ty = 0.0
+    tx = 0.0
+    vy = 0.0
+    vx = 0.0
+    for i in range(n):
+        ty += g[i] * x[i]
+        tx += gx[i] * x[i]
+        ay = 0.0
+        ax = 0.0
+        for j in range(n):
+            pij = p[i, j]
+            ay += pij * g[j]
+            ax += pij * gx[j]
+        vy += g[i] * ay
+        vx += gx[i] * ax
+    return ty, vy, tx, vx
+
+
+#: Both planes: the channel rows (Fy, Mx, Fx, My) are scratch rows 0, 1, 4, 5,
+#: ``P h`` per channel rows 6-9 (Work.scratch has 12 rows, at least 4 columns).
+_PH_ROW0 = 6
+_S_ROW = 10  # columns 0..3: the innovation variances of the sequential updates
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, fastmath=_FAST)
+def _ft_nis2(x, p, sc, sf, k):
+    """Both planes: the four channels' NIS against the prediction (the gate);
+    leaves ``P h_m`` in ``sc[6 + m]`` for :func:`_ft_update2`.  One pass over ``P``."""
+    n = x.shape[0]
+    for i in range(n):
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        a3 = 0.0
+        for j in range(n):
+            pij = p[i, j]
+            a0 += pij * sc[0, j]
+            a1 += pij * sc[1, j]
+            a2 += pij * sc[4, j]
+            a3 += pij * sc[5, j]
+        sc[6, i] = a0
+        sc[7, i] = a1
+        sc[8, i] = a2
+        sc[9, i] = a3
+    nis = 0.0
+    for m in range(4):
+        r = m if m < 2 else m + 2
+        zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
+        rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
+        innov = sf[k, zc]
+        s = sf[k, rc]
+        for i in range(n):
+            innov -= sc[r, i] * x[i]
+            s += sc[r, i] * sc[_PH_ROW0 + m, i]
+        nis_m = innov * innov / s
+        if nis_m > nis or m == 0:
+            nis = nis_m
+    return nis
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, fastmath=_FAST)
+def _ft_update2(x, p, sc, sf, k):
+    """Both planes: the four scalar updates Fy, Mx, Fx, My in sequence (the exact
+    joint update of independent channels), from the ``P h_m`` of :func:`_ft_nis2`.
+
+    With ``P_{m+1} = P_m - a_m a_mᵀ / s_m``, ``a_m = P_m h_m`` is ``P h_m``
+    corrected by the earlier updates (``O(n)`` each), and ``P`` is updated
+    once at the end: two passes over ``P`` per sample instead of twelve.
+    """
+    n = x.shape[0]
+    for m in range(4):
+        r = m if m < 2 else m + 2
+        am = _PH_ROW0 + m
+        for q in range(m):
+            aq = _PH_ROW0 + q
+            dot = 0.0
+            for i in range(n):
+                dot += sc[aq, i] * sc[r, i]
+            f = dot / sc[_S_ROW, q]
+            for i in range(n):
+                sc[am, i] -= sc[aq, i] * f
+        zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
+        rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
+        innov = sf[k, zc]
+        s = sf[k, rc]
+        for i in range(n):
+            innov -= sc[r, i] * x[i]
+            s += sc[r, i] * sc[am, i]
+        sc[_S_ROW, m] = s
+        gain = innov / s
+        for i in range(n):
+            x[i] += sc[am, i] * gain
+    i0 = 1.0 / sc[_S_ROW, 0]
+    i1 = 1.0 / sc[_S_ROW, 1]
+    i2 = 1.0 / sc[_S_ROW, 2]
+    i3 = 1.0 / sc[_S_ROW, 3]
+    for i in range(n):
+        b0 = sc[6, i] * i0
+        b1 = sc[7, i] * i1
+        b2 = sc[8, i] * i2
+        b3 = sc[9, i] * i3
+        # the upper triangle, mirrored: P stays exactly symmetric
+        for j in range(i, n):
+            v = p[i, j] - (((b0 * sc[6, j] + b1 * sc[7, j]) + b2 * sc[8, j]) + b3 * sc[9, j])
+            p[i, j] = v
+            p[j, i] = v
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -444,9 +587,8 @@ def readout(c, w, depth_m):
 @njit(cache=True, error_model="numpy")
 def readout2(c, w, depth_m, roll_rad):
     """Both planes: ``(tip_y, var_y, tip_x, var_x)`` of the current state."""
-    ty, vy = tip_readout2(w.x, w.p, w.scratch[3], depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_Y)
-    tx, vx = tip_readout2(w.x, w.p, w.scratch[3], depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_X)
-    return ty, vy, tx, vx
+    return _tips2(w.x, w.p, w.scratch, depth_m, np.cos(roll_rad), np.sin(roll_rad), c.length_m, c.ei_nm2,
+                  c.cols)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -562,8 +704,6 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
     gate, max_run, x0, p0 = c.ft_gate_chi2, c.ft_gate_max_run_s, c.x0, c.p0
     n = x.shape[0]
     two = c.planes == 2
-    # channels Fy, Mx (and Fx, My with two planes): scratch rows and sample columns
-    n_ch = 4 if two else 2
     sc = w.scratch
     for k in range(k0, k1):
         # this step's verdicts: outputs, rewritten when a replay redoes the step
@@ -583,8 +723,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if flags[k, F_UPDATE]:
                 if two:
-                    th = sf[k, S_ROLL_RAD]
-                    _ft_rows2(sf[k, S_DEPTH_M], np.cos(th), np.sin(th), length, clamp, kinds, powers,
+                    _ft_rows2(sf[k, S_DEPTH_M], sf[k, S_COS], sf[k, S_SIN], length, clamp, kinds, powers,
                               c.cols[2], sc)
                 else:
                     _ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
@@ -594,16 +733,16 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                 # (one call site per inlined kernel, in a loop over the two
                 # channels: each inlined copy costs cold compile time; the
                 # columns are adjacent: S_MX_NM = S_FY_N + 1, S_R_MX = S_R_FY + 1)
-                # (with two planes channels 2, 3 are Fx, My: scratch rows 4, 5,
-                # sample columns S_FX_N, S_MY_NM = S_FX_N + 1 and their noise)
-                nis = 0.0
-                for m in range(n_ch):
-                    h = sc[m] if m < 2 else sc[m + 2]
-                    zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
-                    rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
-                    nis_m = innovation_nis(x, p, h, sf[k, zc], sf[k, rc])
-                    if nis_m > nis or m == 0:
-                        nis = nis_m
+                # (two planes: the four sensor channels, _ft_nis2 / _ft_update2)
+                if two:
+                    nis = _ft_nis2(x, p, sc, sf, k)
+                else:
+                    nis = 0.0
+                    for m in range(2):
+                        h = h_fy if m == 0 else h_mx
+                        nis_m = innovation_nis(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m])
+                        if nis_m > nis or m == 0:
+                            nis = nis_m
                 sf[k, S_FT_NIS] = nis
                 use = True
                 if gate > 0.0 and nis > gate * GATE_CLOSE_FRACTION:
@@ -613,11 +752,12 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     use = opened or not beyond
                     flags[k, F_REJECTED] = not use
                 if use:
-                    for m in range(n_ch):
-                        h = sc[m] if m < 2 else sc[m + 2]
-                        zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
-                        rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
-                        scalar_update(x, p, h, sf[k, zc], sf[k, rc], 0.0, ph)
+                    if two:
+                        _ft_update2(x, p, sc, sf, k)
+                    else:
+                        for m in range(2):
+                            h = h_fy if m == 0 else h_mx
+                            scalar_update(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m], 0.0, ph)
                     if cnt[CNT_FIRST_UPDATE] < 0:
                         cnt[CNT_FIRST_UPDATE] = k
                         if cnt[CNT_HELD] > 0:
@@ -634,7 +774,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
             _apply_slot(c, d, w, k + 1)
         if k >= out_from:
             if two:
-                _store2(c, k, x, p, row, sf[k, S_DEPTH_M], sf[k, S_ROLL_RAD], o)
+                _store2(c, k, x, p, sc, sf[k], o)
             else:
                 tip, var = tip_readout(x, p, row, sf[k, S_DEPTH_M], length, ei, kinds, powers)
                 _store(k, x, p, tip, var, out_x, out_tip, out_p, store_p)
@@ -647,11 +787,10 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _store2(c, k, x, p, g, depth_m, roll_rad, o):
-    """Both planes: outputs of sample k (tips and variances of y and x)."""
-    ty, vy = tip_readout2(x, p, g, depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_Y)
+def _store2(c, k, x, p, sc, sfk, o):
+    """Both planes: outputs of sample k (tips and variances of y and x); ``sfk`` its sample row."""
+    ty, vy, tx, vx = _tips2(x, p, sc, sfk[S_DEPTH_M], sfk[S_COS], sfk[S_SIN], c.length_m, c.ei_nm2, c.cols)
     _store(k, x, p, ty, vy, o.x, o.tip, o.p, o.store_p)
-    tx, vx = tip_readout2(x, p, g, depth_m, roll_rad, c.length_m, c.ei_nm2, c.cols, PLANE_X)
     o.tip[k, 2] = tx
     o.tip[k, 3] = vx
 
@@ -661,7 +800,7 @@ def _output(c, s, w, o, k):
     """Outputs of sample k from the current state (after its detections)."""
     x, p = w.x, w.p
     if c.planes == 2:
-        _store2(c, k, x, p, w.scratch[3], s.f[k, S_DEPTH_M], s.f[k, S_ROLL_RAD], o)
+        _store2(c, k, x, p, w.scratch, s.f[k], o)
         return
     tip, var = tip_readout(x, p, w.scratch[3], s.f[k, S_DEPTH_M], c.length_m, c.ei_nm2,
                            c.cols[0], c.cols[1])

@@ -255,7 +255,7 @@ class OnlineEstimator:
         w = self._w
         self._w = w._replace(pre_x=grown(w.pre_x, (cap, n)), pre_p=grown(w.pre_p, (cap, n, n)))
         # outputs of the newest sample are read from its slot; no posteriors stored
-        self._o = K.Out(np.zeros((cap, n)), np.zeros((cap, 2)), np.zeros((1, n, n)), False)
+        self._o = K.Out(np.zeros((cap, n)), np.zeros((cap, 4)), np.zeros((1, n, n)), False)
         self._cap = cap
         self._reslot()
 
@@ -383,9 +383,10 @@ class OnlineEstimator:
                 r_fy, r_mx, r_fx, r_my = self._noise2(fy, mx, fx, my)
             else:
                 r_fy, r_mx = self._noise(fy, mx)
-        # columns K.S_TIME_S .. K.S_RSPAN_RAD (S_FT_NIS written by the kernel)
+        # columns K.S_TIME_S .. K.S_SIN (S_FT_NIS written by the kernel)
+        th = roll if valid else 0.0
         smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan,
-                      fx, my, r_fx, r_my, roll if valid else 0.0, rspan)
+                      fx, my, r_fx, r_my, th, rspan, math.cos(th), math.sin(th))
         # as _filter._ft_samples: deep enough, and within the plausibility bound
         deep = valid and b >= self._min_depth
         implausible = deep and not (abs(fy) <= self._ft_max[0] and abs(mx) <= self._ft_max[1])
