@@ -114,12 +114,15 @@ class FilterConfig:
         base map is near singular); the state holds its prior.
     rw_tip_n_per_sqrt_rad : float
         Two planes only: extra random walk of the tip load per radian the
-        needle rolls (variance ``rw**2 * |dtheta|``).  The needle-frame tip
-        load turns with the bevel exactly; what a flip changes besides its
-        direction (the cut's size in the newly faced tissue) is this.  A 180°
-        flip adds ``0.1 * sqrt(pi) = 0.18 N`` 1-sigma, ~1/3 of the paper's
-        largest tip loads: its direction is known, its size may change
-        somewhat (docs/fusion.md: the sweep on simulated flips).
+        needle rolls (variance ``rw**2 * |dtheta|``): the process noise that
+        grows with the roll rate.  The needle-frame tip load turns with the
+        bevel exactly; what a flip changes besides its direction (the cut's
+        size in the newly faced tissue) is this.  A 180°
+        flip adds ``0.03 * sqrt(pi) = 0.053 N`` 1-sigma, ~1/5 of a typical
+        tip load (0.25 N): its direction is modelled (it turns with the
+        needle), only its size may change in the newly faced tissue.  On
+        simulated flips 0 / 0.03 / 0.05 / 0.1 gave 0.35 / 0.37 / 0.39 / 0.42 mm
+        3D error 0.05-0.2 s after the flip (docs/fusion.md).
     tip_in_needle_frame : bool
         Two planes only: the tip load is the bevel's cutting load, fixed to the
         needle, and turns with the roll (``True``); ``False`` keeps it a
@@ -164,7 +167,7 @@ class FilterConfig:
     min_depth_m: float = MIN_DEPTH_M
     sigma_includes_tip_load: bool = False
     sigma_includes_bias: bool = False
-    rw_tip_n_per_sqrt_rad: float = 0.1
+    rw_tip_n_per_sqrt_rad: float = 0.03
     tip_in_needle_frame: bool = True
 
     def __post_init__(self) -> None:

@@ -1,0 +1,366 @@
+"""Both bending planes and a needle that rolls (format 1.1): the filter against
+independent truth (the spec's worked example, filterpy, rotation invariance,
+the simulated flips' known loads) and its online/batch contract."""
+
+import numba
+import numpy as np
+import pytest
+from _synthetic import EI, MODEL, NEEDLE, C, L, rot, run3d, sensor_wrench, synthetic3d
+from filterpy.kalman import KalmanFilter
+
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, run_filter
+from needlefuse.fusion import _kernels as K
+from needlefuse.fusion._filter import columns_of
+from needlefuse.model import ForceTorqueStream, ParameterError, UltrasoundStream
+
+PURE_PYTHON = bool(numba.config.DISABLE_JIT)
+SMALL = 500 if PURE_PYTHON else 1500
+CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0, ft_gate_chi2=0.0)
+
+
+def _world_of(x, roll, nl=3):
+    """World-frame loads per plane of a two-plane kf-us state (needle-frame tip turned)."""
+    py, px = np.array(x[:nl], float), np.array(x[nl : 2 * nl], float)
+    t_n = np.array([x[2 * nl - 1], x[nl - 1]])  # needle frame (x, y)
+    t_w = rot(np.array([roll]))[0] @ t_n
+    px[-1], py[-1] = t_w
+    return py, px
+
+
+def _sensor_of(x, depth, roll):
+    """Sensor reading [Fy, Mx, Fx, My] of state x, from the spec's definitions
+    (tests/_synthetic.sensor_wrench, model-layer base maps), biases added."""
+    py, px = _world_of(x, roll)
+    w = sensor_wrench(np.array([depth]), np.array([roll]), py[None], px[None])[0]
+    return np.array([w[1], w[3], w[0], w[4]]) + np.asarray(x[6:10])
+
+
+def _rows_ref(depth, roll, n=10):
+    """Measurement rows of the four channels by linearity (unit states)."""
+    return np.stack([_sensor_of(np.eye(n)[i], depth, roll) for i in range(n)], axis=1)
+
+
+def _det_rows_ref(depth, roll, z, n=10):
+    """Detection rows (world y, world x) by linearity."""
+    out = np.zeros((2, n))
+    for i in range(n):
+        py, px = _world_of(np.eye(n)[i], roll)
+        g = MODEL.shape_map(NEEDLE, depth, np.array([z]))[0]
+        out[0, i], out[1, i] = g @ py, g @ px
+    return out
+
+
+def test_derotation_rows_give_the_specs_worked_example():
+    # a tip force P along +y_W with the needle rolled by pi/2 reads
+    # Fx_S = P, Fy_S = 0, Mx_S = 0, My_S = P (L + c) (log-format-v1.md, format 1.1)
+    P = 0.05
+    for needle_frame in (True, False):
+        cfg = VARIANT_CONFIGS["kf-us"].with_(tip_in_needle_frame=needle_frame)
+        cols = columns_of(cfg, 2)
+        sc = np.zeros((12, cols.shape[1]))
+        K.ft_rows2(0.08, np.pi / 2, L, C, cols, sc)
+        x = np.zeros(cols.shape[1])
+        # the needle-frame tip of a world +y force at roll pi/2 is along +x_S
+        if needle_frame:
+            x[5] = P
+        else:
+            x[2] = P
+        fy, mx, fx, my = sc[0] @ x, sc[1] @ x, sc[4] @ x, sc[5] @ x
+        assert fx == pytest.approx(P, rel=1e-12)
+        assert my == pytest.approx(P * (L + C), rel=1e-12)
+        assert abs(fy) < 1e-15 and abs(mx) < 1e-15
+
+
+@pytest.mark.parametrize("roll", [0.0, 0.4, -2.2, np.pi])
+def test_kernel_rows_equal_the_spec_rotation_of_the_model_layer_maps(roll):
+    cfg = VARIANT_CONFIGS["kf-us"]
+    cols = columns_of(cfg, 2)
+    sc = np.zeros((12, 10))
+    for depth in (0.01, 0.07, 0.15):
+        K.ft_rows2(depth, roll, L, C, cols, sc)
+        ref = _rows_ref(depth, roll)
+        np.testing.assert_allclose(np.stack([sc[0], sc[1], sc[4], sc[5]]), ref, rtol=1e-12, atol=1e-14)
+        for z in (0.05, L):
+            gy, gx = np.zeros(10), np.zeros(10)
+            K.shape_row2(z, depth, roll, L, EI, cols, K.PLANE_Y, gy)
+            K.shape_row2(z, depth, roll, L, EI, cols, K.PLANE_X, gx)
+            np.testing.assert_allclose(np.stack([gy, gx]), _det_rows_ref(depth, roll, z), rtol=1e-12,
+                                       atol=1e-15)
+
+
+def filterpy_reference_3d(d, cfg):
+    """The two-plane filter with filterpy: z as (4, 1) with a per-call H (rows by
+    linearity from the spec's definitions) and full R; detections (y, x) as one
+    (2, 1) measurement, or (1, 1) where x is NaN; on time."""
+    t, depth, roll, w, us = d["t"], d["depth"], d["roll"], d["w"], d["us"]
+    x0, p0 = cfg.prior(2)
+    q = cfg.process_noise(2)
+    n = x0.size
+    kf = KalmanFilter(dim_x=n, dim_z=4)
+    kf.x = x0.reshape(n, 1).copy()
+    kf.P = p0.copy()
+    kf.F = np.eye(n)
+    ut, uz, uy, ux = us["us_time_s"], us["us_z_m"], us["us_deflection_m"], us["us_deflection_x_m"]
+    ur = us["us_sigma_m"] ** 2 + cfg.us_model_sigma_m**2
+    slot = np.searchsorted(t, ut, side="right") - 1
+    r_ft = np.diag([cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2] * 2)
+    last = None
+    xs = []
+    for k in range(t.size):
+        if np.isfinite(w[k]).all():
+            dspan = 0.0 if last is None else abs(depth[k] - depth[last])
+            tspan = 0.0 if last is None else t[k] - t[last]
+            rspan = 0.0 if last is None else abs(roll[k] - roll[last])
+            kf.Q = np.diag(q[0] * dspan + q[1] * tspan + q[2] * rspan)
+            kf.predict()
+            if depth[k] >= cfg.min_depth_m:
+                z = np.array([[w[k, 1]], [w[k, 3]], [w[k, 0]], [w[k, 4]]])
+                kf.update(z, R=r_ft, H=_rows_ref(depth[k], roll[k]))
+            last = k
+        for j in np.flatnonzero(slot == k):
+            if ut[j] > t[k] and len(xs) == k:
+                xs.append(kf.x[:, 0].copy())
+            tk1 = min(k + 1, t.size - 1)
+            f = (ut[j] - t[k]) / (t[tk1] - t[k]) if tk1 > k and ut[j] > t[k] else 0.0
+            b = depth[k] + (depth[tk1] - depth[k]) * f
+            th = roll[k] + (roll[tk1] - roll[k]) * f
+            h = _det_rows_ref(b, th, uz[j])
+            if np.isfinite(ux[j]):
+                kf.update(np.array([[uy[j]], [ux[j]]]), R=np.eye(2) * ur[j], H=h)
+            else:
+                kf.update(np.array([[uy[j]]]), R=np.array([[ur[j]]]), H=h[:1])
+        if len(xs) == k:
+            xs.append(kf.x[:, 0].copy())
+    return np.array(xs), kf.P.copy()
+
+
+def test_equal_to_filterpy_kalman_filter_in_both_planes_with_a_flip():
+    d = synthetic3d(n=SMALL, roll0=0.3, flips_at_m=(0.027,), flip_s=0.2, latency=0.0)
+    ux = d["us"]["us_deflection_x_m"].copy()
+    ux[::3] = np.nan  # some detections see y only
+    d["us"] = dict(d["us"], us_deflection_x_m=ux, us_available_time_s=d["us"]["us_time_s"])
+    ref_x, ref_p = filterpy_reference_3d(d, CFG_PLAIN)
+    res = run_filter(NEEDLE, ForceTorqueStream(d["t"], d["depth"], d["w"], roll_rad=d["roll"]),
+                     UltrasoundStream(d["us"]["us_time_s"], d["us"]["us_z_m"], d["us"]["us_deflection_m"],
+                                      d["us"]["us_sigma_m"], deflection_x_m=ux),
+                     config=CFG_PLAIN).estimate
+    assert res.state.shape == ref_x.shape == (SMALL, 10)
+    scale = np.abs(ref_x).max(axis=0) + 1e-12
+    assert np.max(np.abs(res.state - ref_x) / scale) < 1e-9
+    assert np.allclose(res.final_cov, ref_p, rtol=1e-8, atol=1e-18)
+    # tips from the reference state, world frame, each plane
+    ok = np.isfinite(res.tip_m)
+    g = MODEL.tip_map(NEEDLE, d["depth"])
+    ty = np.array([g[k] @ _world_of(ref_x[k], d["roll"][k])[0] for k in range(SMALL)])
+    tx = np.array([g[k] @ _world_of(ref_x[k], d["roll"][k])[1] for k in range(SMALL)])
+    np.testing.assert_allclose(res.tip_m[ok], ty[ok], rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(res.tip_x_m[ok], tx[ok], rtol=1e-8, atol=1e-12)
+
+
+def _rotate_sensor(w, theta):
+    """The same world loads read by a sensor rolled by a further ``theta``: R(theta)^T per pair."""
+    out = w.copy()
+    rt = rot(np.array([theta]))[0].T
+    out[:, [0, 1]] = w[:, [0, 1]] @ rt.T
+    out[:, [3, 4]] = w[:, [3, 4]] @ rt.T
+    return out
+
+
+@pytest.mark.parametrize("variant", ["kf-us", "kf"])
+def test_a_constant_roll_gives_the_same_world_frame_estimates_as_the_unrolled_log(variant):
+    d = synthetic3d(n=2500, roll0=0.0)
+    cfg = VARIANT_CONFIGS[variant].with_(noise_window=0)  # isotropic noise: a rotation changes nothing
+    theta = 0.7
+    flat = run3d(d["t"], d["depth"], d["w"], np.zeros(d["t"].size), config=cfg, planes=2, **d["us"])
+    rolled = run3d(d["t"], d["depth"], _rotate_sensor(d["w"], theta), np.full(d["t"].size, theta),
+                   config=cfg, **d["us"])
+    ok = np.isfinite(flat.tip_m)
+    assert ok.sum() > 2000
+    for a, b in ((flat.tip_m, rolled.tip_m), (flat.tip_x_m, rolled.tip_x_m),
+                 (flat.tip_sigma_m, rolled.tip_sigma_m), (flat.tip_x_sigma_m, rolled.tip_x_sigma_m)):
+        np.testing.assert_allclose(b[ok], a[ok], rtol=1e-8, atol=1e-13)
+    np.testing.assert_allclose(rolled.params_x[ok], flat.params_x[ok], rtol=1e-7, atol=1e-9)
+
+
+def test_the_planar_path_is_kept_without_roll_or_x_data():
+    d = synthetic3d(n=800, roll0=0.0)
+    us = dict(d["us"])
+    us.pop("us_deflection_x_m")
+    a = run3d(d["t"], d["depth"], d["w"], None, **us)
+    b = run3d(d["t"], d["depth"], d["w"], np.zeros(d["t"].size), **us,
+              us_deflection_x_m=np.full(us["us_time_s"].size, np.nan))
+    assert a.tip_x_m is None and b.tip_x_m is None
+    np.testing.assert_array_equal(a.tip_m, b.tip_m)
+    np.testing.assert_array_equal(a.tip_sigma_m, b.tip_sigma_m)
+    assert a.state.shape[1] == 5
+
+
+def _per_plane_planar(d, cfg=None):
+    """Today's planar filter run per plane on the by-hand de-rotated log."""
+    w = d["w"]
+    R = rot(d["roll"])
+    fw = np.einsum("nij,nj->ni", R, w[:, [0, 1]])
+    mw = np.einsum("nij,nj->ni", R, w[:, [3, 4]])
+    wy = np.zeros_like(w)
+    wy[:, 1], wy[:, 3] = fw[:, 1], mw[:, 0]
+    wx = np.zeros_like(w)
+    wx[:, 1], wx[:, 3] = fw[:, 0], -mw[:, 1]  # plane x: F_b = Fx_W, M_b - c F_b = -My_W
+    us = dict(d["us"])
+    ux = us.pop("us_deflection_x_m")
+    ry = run3d(d["t"], d["depth"], wy, config=cfg, planes=1, **us)
+    rx = run3d(d["t"], d["depth"], wx, config=cfg, planes=1, **dict(us, us_deflection_m=ux))
+    return ry.tip_m, rx.tip_m
+
+
+def _err3d(ty, tx, d):
+    return np.hypot(ty - d["tip_y"], tx - d["tip_x"])
+
+
+def test_flips_are_followed_and_3d_kf_us_beats_the_per_plane_filter():
+    d = synthetic3d(n=9000, seed=2, roll0=0.3, flips_at_m=(0.045, 0.075), flip_s=0.2)
+    t = d["t"]
+    res = run3d(t, d["depth"], d["w"], d["roll"], **d["us"])
+    e3 = _err3d(res.tip_m, res.tip_x_m, d)
+    e_pp = _err3d(*_per_plane_planar(d), d)
+    ok = np.isfinite(e3) & np.isfinite(e_pp)
+    assert e3[ok].mean() < 0.95 * e_pp[ok].mean()
+    for b_f in (0.045, 0.075):
+        tf = np.interp(b_f, d["depth"], t)
+        before = np.nanmean(e3[(t > tf - 0.5) & (t < tf)])
+        after = (t > tf) & (t < tf + 0.4)
+        # the needle-frame tip load turns with the bevel: the error right after
+        # the flip stays near what it was, and well below the per-plane filter's
+        assert np.nanmean(e3[after]) < 1.8 * before
+        assert np.nanmean(e3[after]) < 0.8 * np.nanmean(e_pp[after])
+        late = (t > tf + 0.5) & (t < tf + 1.0)
+        assert np.nanmean(e3[late]) < 1.3 * before
+    cov = np.mean((np.abs(res.tip_m - d["tip_y"]) < res.tip_sigma_m)[ok])
+    cov_x = np.mean((np.abs(res.tip_x_m - d["tip_x"]) < res.tip_x_sigma_m)[ok])
+    assert 0.55 < cov < 0.9 and 0.55 < cov_x < 0.9
+
+
+def test_kf_per_plane_sigma_reduces_to_the_planar_one_without_roll():
+    # no roll: the planes decouple, and the two-plane kf's y sigma (its error in the
+    # fuller world, fusion/_errormodel.py) is the planar kf's
+    d = synthetic3d(n=1500, roll0=0.0)
+    cfg = VARIANT_CONFIGS["kf"]
+    two = run3d(d["t"], d["depth"], d["w"], np.zeros(d["t"].size), config=cfg, planes=2)
+    one = run3d(d["t"], d["depth"], d["w"], None, config=cfg, planes=1)
+    ok = np.isfinite(one.tip_m)
+    np.testing.assert_allclose(two.tip_m[ok], one.tip_m[ok], rtol=1e-9, atol=1e-13)
+    np.testing.assert_allclose(two.tip_sigma_m[ok], one.tip_sigma_m[ok], rtol=1e-9)
+    # the x plane: the planar kf on the x pair read as a plane (Fy := Fx, Mx := -My)
+    wx = np.zeros_like(d["w"])
+    wx[:, 1], wx[:, 3] = d["w"][:, 0], -d["w"][:, 4]
+    onex = run3d(d["t"], d["depth"], wx, None, config=cfg.with_(noise_window=0), planes=1)
+    twox = run3d(d["t"], d["depth"], d["w"], np.zeros(d["t"].size), config=cfg.with_(noise_window=0),
+                 planes=2)
+    np.testing.assert_allclose(twox.tip_x_m[ok], onex.tip_m[ok], rtol=1e-9, atol=1e-13)
+    np.testing.assert_allclose(twox.tip_x_sigma_m[ok], onex.tip_sigma_m[ok], rtol=1e-9)
+
+
+@pytest.mark.parametrize("variant", ["kf-us", "kf"])
+def test_online_estimator_replays_the_batch_path_in_both_planes(variant):
+    d = synthetic3d(n=2500, roll0=0.2, flips_at_m=(0.032,), flip_s=0.2)
+    us = d["us"]
+    ux = us["us_deflection_x_m"].copy()
+    ux[1::4] = np.nan
+    us = dict(us, us_deflection_x_m=ux)
+    w = d["w"].copy()
+    w[700, 0] += 5.0  # an Fx glitch: gated
+    w[900, 4] = 1e300  # an implausible My
+    cfg = VARIANT_CONFIGS[variant]
+    run = run_filter(NEEDLE, ForceTorqueStream(d["t"], d["depth"], w, roll_rad=d["roll"]),
+                     UltrasoundStream(us["us_time_s"], us["us_z_m"], us["us_deflection_m"], us["us_sigma_m"],
+                                      us["us_available_time_s"], deflection_x_m=ux), config=cfg)
+    res = run.estimate
+    est = OnlineEstimator(NEEDLE, variant, planes=2)
+    ua = us["us_available_time_s"]
+    order = np.lexsort((us["us_time_s"], ua))
+    j = 0
+    got = []
+    for k in range(d["t"].size):
+        while j < order.size and ua[order[j]] <= d["t"][k]:
+            i = order[j]
+            est.add_us(us["us_time_s"][i], us["us_z_m"][i], us["us_deflection_m"][i], us["us_sigma_m"][i],
+                       deflection_x_m=ux[i])
+            j += 1
+        e = est.add_ft(d["t"][k], d["depth"][k], w[k], d["roll"][k])
+        got.append((e.tip_m, e.tip_sigma_m, e.tip_x_m, e.tip_x_sigma_m, e.skipped))
+    got = np.array(got)
+    skipped = got[:, 4].astype(bool)
+    np.testing.assert_array_equal(skipped, ~np.isfinite(w).all(axis=1))
+    for col, ref in enumerate((res.tip_m, res.tip_sigma_m, res.tip_x_m, res.tip_x_sigma_m)):
+        np.testing.assert_array_equal(got[~skipped, col], ref[~skipped])
+    assert est.ft_summary() == run.ft_summary()
+    assert run.ft_summary()["implausible"] == 1
+    if variant == "kf-us":
+        assert run.ft_summary()["rejected"] >= 1 and bool(run.ft_rejected[700])
+        assert est.ultrasound_summary()["used"] == int(res.us_used.sum())
+    # the shape of both planes; the tip row is the shape row at L
+    uy, sy, ux_, sx = est.deflection([0.1, L], planes="both")
+    assert uy[-1] == pytest.approx(got[-1, 0], rel=1e-9, abs=1e-12)
+    assert ux_[-1] == pytest.approx(got[-1, 2], rel=1e-9, abs=1e-12)
+    assert sy[-1] == pytest.approx(got[-1, 1], rel=1e-9) and sx[-1] == pytest.approx(got[-1, 3], rel=1e-9)
+    np.testing.assert_array_equal(est.deflection([0.1, L])[0], uy)
+
+
+def test_a_planar_estimator_refuses_a_roll_and_an_x_detection():
+    est = OnlineEstimator(NEEDLE, "kf-us", warm_up=False)
+    wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
+    est.add_ft(0.0, 0.05, wrench, 0.0)
+    with pytest.raises(ParameterError, match="planes=2"):
+        est.add_ft(0.001, 0.05, wrench, 0.3)
+    with pytest.raises(ParameterError, match="planes=2"):
+        est.add_us(0.0, L, 0.0, deflection_x_m=1e-4)
+    est.add_us(0.0, L, 0.0, deflection_x_m=np.nan)  # NaN x: y only, fine
+    with pytest.raises(ParameterError):
+        est.deflection([L], planes="both")
+
+
+def test_warm_up_leaves_a_two_plane_estimator_as_new():
+    a = OnlineEstimator(NEEDLE, "kf-us", planes=2)
+    b = OnlineEstimator(NEEDLE, "kf-us", planes=2, warm_up=False)
+    d = synthetic3d(n=400, roll0=0.5)
+    for k in range(400):
+        ea = a.add_ft(d["t"][k], d["depth"][k], d["w"][k], d["roll"][k])
+        eb = b.add_ft(d["t"][k], d["depth"][k], d["w"][k], d["roll"][k])
+        assert ea == eb or (ea.skipped and eb.skipped)
+    assert a.ft_summary() == b.ft_summary()
+
+
+def flip_recovery(seeds=range(6), bins=(-0.5, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 1.5)):
+    """The figure of docs/fusion.md: mean 3D tip error (mm) against time since a
+    flip starts (180° in 0.2 s, two flips per insertion), per filter."""
+    variants = {
+        "kf-us (needle-frame tip, default)": dict(config=None),
+        "  same, no roll noise": dict(config=FilterConfig(rw_tip_n_per_sqrt_rad=0.0)),
+        "  world-frame tip + roll noise": dict(config=FilterConfig(tip_in_needle_frame=False)),
+        "  world-frame tip, no roll noise": dict(
+            config=FilterConfig(tip_in_needle_frame=False, rw_tip_n_per_sqrt_rad=0.0)),
+        "planar kf-us per plane, de-rotated": "per-plane",
+        "kf (both planes)": dict(config=VARIANT_CONFIGS["kf"], us=False),
+    }
+    rows = {k: [] for k in variants}
+    for seed in seeds:
+        d = synthetic3d(n=9000, seed=seed, roll0=0.3 + seed, flips_at_m=(0.045, 0.075), flip_s=0.2)
+        t = d["t"]
+        for name, v in variants.items():
+            if v == "per-plane":
+                e = _err3d(*_per_plane_planar(d), d)
+            else:
+                us = d["us"] if v.get("us", True) else {}
+                r = run3d(t, d["depth"], d["w"], d["roll"], config=v["config"], **us)
+                e = _err3d(r.tip_m, r.tip_x_m, d)
+            for b_f in (0.045, 0.075):
+                tf = np.interp(b_f, d["depth"], t)
+                rows[name].append([np.nanmean(e[(t >= tf + a) & (t < tf + b)]) for a, b in zip(bins[:-1], bins[1:])])
+    head = " | ".join(f"{a:+.2f}..{b:.2f}" for a, b in zip(bins[:-1], bins[1:]))
+    print(f"| filter | {head} |")
+    print("|---|" + "---|" * (len(bins) - 1))
+    for name, r in rows.items():
+        print(f"| {name} | " + " | ".join(f"{v * 1e3:.2f}" for v in np.mean(r, axis=0)) + " |")
+
+
+if __name__ == "__main__":
+    flip_recovery()
