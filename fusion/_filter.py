@@ -346,7 +346,9 @@ def _rows2(config: FilterConfig, planar: NDArray, roll_rad: NDArray) -> tuple[ND
     return gy, gx
 
 
-def tip_rows2(needle: Needle, config: FilterConfig, depth_m: NDArray, roll_rad: NDArray) -> tuple[NDArray, NDArray]:
+def tip_rows2(
+    needle: Needle, config: FilterConfig, depth_m: NDArray, roll_rad: NDArray
+) -> tuple[NDArray, NDArray]:
     """Both planes: the tip rows ``(N, n)`` of y and of x (numpy twin of ``K._shape_row2``)."""
     return _rows2(config, load_model_of(config).tip_map(needle, depth_m), roll_rad)
 

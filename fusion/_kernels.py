@@ -388,12 +388,8 @@ def _quad(x, p, g):
     return tip, var
 
 
-#: Two-plane kernels may reassociate sums (so that LLVM vectorises the
-#: four-channel loops; NaN and infinity semantics are kept).  They never run
-#: on a planar filter, whose arithmetic stays exactly today's.
-_FAST = {"reassoc", "contract"}
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, fastmath=_FAST)
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols):
     """Both planes: ``(tip_y, var_y, tip_x, var_x)`` (``cs, sn``: cos, sin of the roll).
 
@@ -443,7 +439,7 @@ _PH_ROW0 = 6
 _S_ROW = 10  # columns 0..3: the innovation variances of the sequential updates
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, fastmath=_FAST)
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _ft_nis2(x, p, sc, sf, k):
     """Both planes: the four channels' NIS against the prediction (the gate);
     leaves ``P h_m`` in ``sc[6 + m]`` for :func:`_ft_update2`.  One pass over ``P``."""
@@ -479,7 +475,7 @@ def _ft_nis2(x, p, sc, sf, k):
     return nis
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, fastmath=_FAST)
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _ft_update2(x, p, sc, sf, k):
     """Both planes: the four scalar updates Fy, Mx, Fx, My in sequence (the exact
     joint update of independent channels), from the ``P h_m`` of :func:`_ft_nis2`.

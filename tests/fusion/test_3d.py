@@ -354,7 +354,8 @@ def flip_recovery(seeds=range(6), bins=(-0.5, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0
                 e = _err3d(r.tip_m, r.tip_x_m, d)
             for b_f in (0.045, 0.075):
                 tf = np.interp(b_f, d["depth"], t)
-                rows[name].append([np.nanmean(e[(t >= tf + a) & (t < tf + b)]) for a, b in zip(bins[:-1], bins[1:])])
+                rows[name].append([np.nanmean(e[(t >= tf + a) & (t < tf + b)])
+                                   for a, b in zip(bins[:-1], bins[1:])])
     head = " | ".join(f"{a:+.2f}..{b:.2f}" for a, b in zip(bins[:-1], bins[1:]))
     print(f"| filter | {head} |")
     print("|---|" + "---|" * (len(bins) - 1))
