@@ -239,6 +239,29 @@ def test_flips_are_followed_and_3d_kf_us_beats_the_per_plane_filter():
     assert 0.55 < cov < 0.9 and 0.55 < cov_x < 0.9
 
 
+def test_kf_us_beats_model3_per_plane_in_3d_and_kf_is_no_worse():
+    # the Done-when's comparison on simulated flips: model3 (the closed form,
+    # model/, on the by-hand de-rotated wrench of each plane) against the truth
+    from needlefuse.model import ClosedFormEstimator
+
+    d = synthetic3d(n=9000, seed=1, roll0=1.3, flips_at_m=(0.045, 0.075))
+    w = d["w"]
+    R = rot(d["roll"])
+    fw = np.einsum("nij,nj->ni", R, w[:, [0, 1]])
+    mw = np.einsum("nij,nj->ni", R, w[:, [3, 4]])
+    m3 = ClosedFormEstimator(NEEDLE, "model3")
+    ty = m3.estimate(d["depth"], fw[:, 1], mw[:, 0] + C * fw[:, 1]).tip_m
+    tx = m3.estimate(d["depth"], fw[:, 0], -mw[:, 1] + C * fw[:, 0]).tip_m
+    e_m3 = _err3d(ty, tx, d)
+    kf = run3d(d["t"], d["depth"], w, d["roll"], config=VARIANT_CONFIGS["kf"])
+    kfus = run3d(d["t"], d["depth"], w, d["roll"], **d["us"])
+    ok = np.isfinite(e_m3) & np.isfinite(kf.tip_m)
+    mae = {k: e[ok].mean() for k, e in (("model3", e_m3), ("kf", _err3d(kf.tip_m, kf.tip_x_m, d)),
+                                          ("kf-us", _err3d(kfus.tip_m, kfus.tip_x_m, d)))}
+    assert mae["kf-us"] <= 0.45 * mae["model3"]
+    assert mae["kf"] <= mae["model3"]
+
+
 def test_kf_per_plane_sigma_reduces_to_the_planar_one_without_roll():
     # no roll: the planes decouple, and the two-plane kf's y sigma (its error in the
     # fuller world, fusion/_errormodel.py) is the planar kf's
@@ -329,9 +352,10 @@ def test_warm_up_leaves_a_two_plane_estimator_as_new():
     assert a.ft_summary() == b.ft_summary()
 
 
-def flip_recovery(seeds=range(6), bins=(-0.5, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 1.5)):
+def flip_recovery(seeds=range(6), bins=(-0.5, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 1.5), png=None):
     """The figure of docs/fusion.md: mean 3D tip error (mm) against time since a
-    flip starts (180° in 0.2 s, two flips per insertion), per filter."""
+    flip starts (180° in 0.2 s, two flips per insertion), per filter; with
+    ``png`` also the curves at 20 ms resolution, drawn into that file."""
     variants = {
         "kf-us (needle-frame tip, default)": dict(config=None),
         "  same, no roll noise": dict(config=FilterConfig(rw_tip_n_per_sqrt_rad=0.0)),
@@ -342,6 +366,9 @@ def flip_recovery(seeds=range(6), bins=(-0.5, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0
         "kf (both planes)": dict(config=VARIANT_CONFIGS["kf"], us=False),
     }
     rows = {k: [] for k in variants}
+    fine_edges = np.arange(-0.3, 1.5001, 0.02)
+    fine = {k: [] for k in variants}
+    coverage = []
     for seed in seeds:
         d = synthetic3d(n=9000, seed=seed, roll0=0.3 + seed, flips_at_m=(0.045, 0.075), flip_s=0.2)
         t = d["t"]
@@ -352,16 +379,40 @@ def flip_recovery(seeds=range(6), bins=(-0.5, 0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0
                 us = d["us"] if v.get("us", True) else {}
                 r = run3d(t, d["depth"], d["w"], d["roll"], config=v["config"], **us)
                 e = _err3d(r.tip_m, r.tip_x_m, d)
+                if v["config"] is None:
+                    ok = np.isfinite(r.tip_m)
+                    coverage.append([np.mean((np.abs(r.tip_m - d["tip_y"]) < r.tip_sigma_m)[ok]),
+                                     np.mean((np.abs(r.tip_x_m - d["tip_x"]) < r.tip_x_sigma_m)[ok])])
             for b_f in (0.045, 0.075):
                 tf = np.interp(b_f, d["depth"], t)
                 rows[name].append([np.nanmean(e[(t >= tf + a) & (t < tf + b)])
                                    for a, b in zip(bins[:-1], bins[1:])])
+                fine[name].append([np.nanmean(e[(t >= tf + a) & (t < tf + b)])
+                                   for a, b in zip(fine_edges[:-1], fine_edges[1:])])
     head = " | ".join(f"{a:+.2f}..{b:.2f}" for a, b in zip(bins[:-1], bins[1:]))
     print(f"| filter | {head} |")
     print("|---|" + "---|" * (len(bins) - 1))
     for name, r in rows.items():
         print(f"| {name} | " + " | ".join(f"{v * 1e3:.2f}" for v in np.mean(r, axis=0)) + " |")
+    cov = np.array(coverage)
+    print(f"kf-us 1-sigma coverage per trial: y {cov[:, 0].min():.2f}-{cov[:, 0].max():.2f}, "
+          f"x {cov[:, 1].min():.2f}-{cov[:, 1].max():.2f}")
+    if png:
+        import matplotlib.pyplot as plt
+
+        mid = 0.5 * (fine_edges[:-1] + fine_edges[1:])
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        for name, r in fine.items():
+            ax.plot(mid, np.mean(r, axis=0) * 1e3, label=name.strip())
+        ax.axvspan(0.0, 0.2, color="0.9", zorder=0)
+        ax.set_xlabel("time since the flip started (s); the flip takes 0.2 s (shaded)")
+        ax.set_ylabel("mean 3D tip error (mm)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(png, dpi=110)
 
 
 if __name__ == "__main__":
-    flip_recovery()
+    import sys
+
+    flip_recovery(png=sys.argv[1] if len(sys.argv) > 1 else None)
