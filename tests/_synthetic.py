@@ -90,7 +90,8 @@ def world_loads(t, depth, roll, flips_at_m=(), relax_m=0.01):
     scale = depth / depth[-1]
     sign = np.ones(t.size)
     for b_f in flips_at_m:
-        sign = sign - 1.6 * np.clip((depth - b_f) / relax_m, 0.0, 1.0) * sign[np.searchsorted(depth, b_f)]
+        at = min(int(np.searchsorted(depth, b_f)), t.size - 1)
+        sign = sign - 1.6 * np.clip((depth - b_f) / relax_m, 0.0, 1.0) * sign[at]
     py = np.zeros((t.size, 3))
     px = np.zeros((t.size, 3))
     py[:, :2] = TRUE_P[None, :2] * (scale * sign)[:, None]

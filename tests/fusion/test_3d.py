@@ -6,7 +6,7 @@ import numba
 import numpy as np
 import pytest
 from _synthetic import EI, MODEL, NEEDLE, C, L, rot, run3d, sensor_wrench, synthetic3d
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import KalmanFilter, rts_smoother
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, run_filter
 from needlefuse.fusion import _kernels as K
@@ -105,13 +105,14 @@ def filterpy_reference_3d(d, cfg):
     slot = np.searchsorted(t, ut, side="right") - 1
     r_ft = np.diag([cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2] * 2)
     last = None
-    xs = []
+    xs, post_x, post_p, qs = [], [], [], []
     for k in range(t.size):
+        qs.append(np.zeros((n, n)))
         if np.isfinite(w[k]).all():
             dspan = 0.0 if last is None else abs(depth[k] - depth[last])
             tspan = 0.0 if last is None else t[k] - t[last]
             rspan = 0.0 if last is None else abs(roll[k] - roll[last])
-            kf.Q = np.diag(q[0] * dspan + q[1] * tspan + q[2] * rspan)
+            kf.Q = qs[-1] = np.diag(q[0] * dspan + q[1] * tspan + q[2] * rspan)
             kf.predict()
             if depth[k] >= cfg.min_depth_m:
                 z = np.array([[w[k, 1]], [w[k, 3]], [w[k, 0]], [w[k, 4]]])
@@ -131,15 +132,18 @@ def filterpy_reference_3d(d, cfg):
                 kf.update(np.array([[uy[j]]]), R=np.array([[ur[j]]]), H=h[:1])
         if len(xs) == k:
             xs.append(kf.x[:, 0].copy())
-    return np.array(xs), kf.P.copy()
+        post_x.append(kf.x[:, 0].copy())
+        post_p.append(kf.P.copy())
+    return np.array(xs), kf.P.copy(), (np.array(post_x), np.array(post_p), np.array(qs))
 
 
 def test_equal_to_filterpy_kalman_filter_in_both_planes_with_a_flip():
-    d = synthetic3d(n=SMALL, roll0=0.3, flips_at_m=(0.027,), flip_s=0.2, latency=0.0)
+    mid = 0.02 + 0.01 * (SMALL * 1e-3) * 0.4  # 10 mm/s: a flip 40 % into the insertion
+    d = synthetic3d(n=SMALL, roll0=0.3, flips_at_m=(mid,), flip_s=0.2, latency=0.0)
     ux = d["us"]["us_deflection_x_m"].copy()
     ux[::3] = np.nan  # some detections see y only
     d["us"] = dict(d["us"], us_deflection_x_m=ux, us_available_time_s=d["us"]["us_time_s"])
-    ref_x, ref_p = filterpy_reference_3d(d, CFG_PLAIN)
+    ref_x, ref_p, _ = filterpy_reference_3d(d, CFG_PLAIN)
     res = run_filter(NEEDLE, ForceTorqueStream(d["t"], d["depth"], d["w"], roll_rad=d["roll"]),
                      UltrasoundStream(d["us"]["us_time_s"], d["us"]["us_z_m"], d["us"]["us_deflection_m"],
                                       d["us"]["us_sigma_m"], deflection_x_m=ux),
@@ -155,6 +159,27 @@ def test_equal_to_filterpy_kalman_filter_in_both_planes_with_a_flip():
     tx = np.array([g[k] @ _world_of(ref_x[k], d["roll"][k])[1] for k in range(SMALL)])
     np.testing.assert_allclose(res.tip_m[ok], ty[ok], rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(res.tip_x_m[ok], tx[ok], rtol=1e-8, atol=1e-12)
+
+
+def test_rts_smoother_equal_to_filterpy_in_both_planes():
+    d = synthetic3d(n=SMALL // 2, roll0=-0.4, flips_at_m=(0.02 + 0.01 * (SMALL // 2 * 1e-3) * 0.3,),
+                    flip_s=0.15)
+    d["us"] = dict(d["us"], us_available_time_s=d["us"]["us_time_s"])
+    _, _, (post_x, post_p, qs) = filterpy_reference_3d(d, CFG_PLAIN)
+    n = post_x.shape[1]
+    # filterpy's module-level smoother takes Qs[k] as the noise from k to k + 1
+    sx, sp, _, _ = rts_smoother(post_x[:, :, None], post_p, Fs=[np.eye(n)] * post_x.shape[0],
+                                Qs=list(qs[1:]) + [qs[0]])
+    res = run3d(d["t"], d["depth"], d["w"], d["roll"], config=CFG_PLAIN, smooth=True, **d["us"])
+    g = MODEL.tip_map(NEEDLE, d["depth"])
+    ty = np.array([g[k] @ _world_of(sx[k, :, 0], d["roll"][k])[0] for k in range(sx.shape[0])])
+    tx = np.array([g[k] @ _world_of(sx[k, :, 0], d["roll"][k])[1] for k in range(sx.shape[0])])
+    ok = np.isfinite(res.tip_m)
+    np.testing.assert_allclose(res.tip_m[ok], ty[ok], rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(res.tip_x_m[ok], tx[ok], rtol=1e-7, atol=1e-12)
+    # entry by entry, relative to the states' spreads (cross terms near zero are round-off)
+    dd = np.sqrt(np.outer(np.diag(sp[-1]), np.diag(sp[-1])))
+    np.testing.assert_allclose(res.final_cov / dd, sp[-1] / dd, rtol=1e-7, atol=1e-9)
 
 
 def _rotate_sensor(w, theta):
