@@ -435,15 +435,19 @@ def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols):
 
 #: Both planes: the channel rows (Fy, Mx, Fx, My) are scratch rows 0, 1, 4, 5,
 #: ``P h`` per channel rows 6-9 (Work.scratch has 12 rows, at least 4 columns).
-_PH_ROW0 = 6
-_S_ROW = 10  # columns 0..3: the innovation variances of the sequential updates
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _ft_nis2(x, p, sc, sf, k):
     """Both planes: the four channels' NIS against the prediction (the gate);
-    leaves ``P h_m`` in ``sc[6 + m]`` for :func:`_ft_update2`.  One pass over ``P``."""
+    leaves ``P h_m`` in ``sc[6 + m]`` for :func:`_ft_update2`.  One pass over ``P``.
+
+    Written out for the four channels on 1-D row views: indexing the scratch
+    rows by a computed row number cost ~2x in the inner loops.
+    """
     n = x.shape[0]
+    h0, h1, h2, h3 = sc[0], sc[1], sc[4], sc[5]
+    u0, u1, u2, u3 = sc[6], sc[7], sc[8], sc[9]
     for i in range(n):
         a0 = 0.0
         a1 = 0.0
@@ -451,26 +455,36 @@ def _ft_nis2(x, p, sc, sf, k):
         a3 = 0.0
         for j in range(n):
             pij = p[i, j]
-            a0 += pij * sc[0, j]
-            a1 += pij * sc[1, j]
-            a2 += pij * sc[4, j]
-            a3 += pij * sc[5, j]
-        sc[6, i] = a0
-        sc[7, i] = a1
-        sc[8, i] = a2
-        sc[9, i] = a3
-    nis = 0.0
-    for m in range(4):
-        r = m if m < 2 else m + 2
-        zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
-        rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
-        innov = sf[k, zc]
-        s = sf[k, rc]
-        for i in range(n):
-            innov -= sc[r, i] * x[i]
-            s += sc[r, i] * sc[_PH_ROW0 + m, i]
-        nis_m = innov * innov / s
-        if nis_m > nis or m == 0:
+            a0 += pij * h0[j]
+            a1 += pij * h1[j]
+            a2 += pij * h2[j]
+            a3 += pij * h3[j]
+        u0[i] = a0
+        u1[i] = a1
+        u2[i] = a2
+        u3[i] = a3
+    e0 = sf[k, S_FY_N]
+    e1 = sf[k, S_MX_NM]
+    e2 = sf[k, S_FX_N]
+    e3 = sf[k, S_MY_NM]
+    s0 = sf[k, S_R_FY]
+    s1 = sf[k, S_R_MX]
+    s2 = sf[k, S_R_FX]
+    s3 = sf[k, S_R_MY]
+    for i in range(n):
+        xi = x[i]
+        e0 -= h0[i] * xi
+        e1 -= h1[i] * xi
+        e2 -= h2[i] * xi
+        e3 -= h3[i] * xi
+        s0 += h0[i] * u0[i]
+        s1 += h1[i] * u1[i]
+        s2 += h2[i] * u2[i]
+        s3 += h3[i] * u3[i]
+    # the larger decides (as the planar gate: a NaN first channel stays NaN)
+    nis = e0 * e0 / s0
+    for nis_m in (e1 * e1 / s1, e2 * e2 / s2, e3 * e3 / s3):
+        if nis_m > nis:
             nis = nis_m
     return nis
 
@@ -485,40 +499,79 @@ def _ft_update2(x, p, sc, sf, k):
     once at the end: two passes over ``P`` per sample instead of twelve.
     """
     n = x.shape[0]
-    for m in range(4):
-        r = m if m < 2 else m + 2
-        am = _PH_ROW0 + m
-        for q in range(m):
-            aq = _PH_ROW0 + q
-            dot = 0.0
-            for i in range(n):
-                dot += sc[aq, i] * sc[r, i]
-            f = dot / sc[_S_ROW, q]
-            for i in range(n):
-                sc[am, i] -= sc[aq, i] * f
-        zc = S_FY_N + m if m < 2 else S_FX_N + m - 2
-        rc = S_R_FY + m if m < 2 else S_R_FX + m - 2
-        innov = sf[k, zc]
-        s = sf[k, rc]
-        for i in range(n):
-            innov -= sc[r, i] * x[i]
-            s += sc[r, i] * sc[am, i]
-        sc[_S_ROW, m] = s
-        gain = innov / s
-        for i in range(n):
-            x[i] += sc[am, i] * gain
-    i0 = 1.0 / sc[_S_ROW, 0]
-    i1 = 1.0 / sc[_S_ROW, 1]
-    i2 = 1.0 / sc[_S_ROW, 2]
-    i3 = 1.0 / sc[_S_ROW, 3]
+    h0, h1, h2, h3 = sc[0], sc[1], sc[4], sc[5]
+    a0, a1, a2, a3 = sc[6], sc[7], sc[8], sc[9]
+    # channel 0 (Fy): a0 = P h0 as it is
+    e = sf[k, S_FY_N]
+    s0 = sf[k, S_R_FY]
+    d01 = 0.0
+    d02 = 0.0
+    d03 = 0.0
     for i in range(n):
-        b0 = sc[6, i] * i0
-        b1 = sc[7, i] * i1
-        b2 = sc[8, i] * i2
-        b3 = sc[9, i] * i3
+        e -= h0[i] * x[i]
+        s0 += h0[i] * a0[i]
+        d01 += a0[i] * h1[i]
+        d02 += a0[i] * h2[i]
+        d03 += a0[i] * h3[i]
+    g = e / s0
+    f1 = d01 / s0
+    f2 = d02 / s0
+    f3 = d03 / s0
+    # channel 1 (Mx): a1 -= a0 (a0 . h1) / s0; each x[i] is updated before it is read
+    e = sf[k, S_MX_NM]
+    s1 = sf[k, S_R_MX]
+    for i in range(n):
+        x[i] += a0[i] * g
+        a1[i] -= a0[i] * f1
+        e -= h1[i] * x[i]
+        s1 += h1[i] * a1[i]
+    g = e / s1
+    d12 = 0.0
+    d13 = 0.0
+    for i in range(n):
+        d12 += a1[i] * h2[i]
+        d13 += a1[i] * h3[i]
+    f2b = d12 / s1
+    f3b = d13 / s1
+    # channel 2 (Fx)
+    e = sf[k, S_FX_N]
+    s2 = sf[k, S_R_FX]
+    for i in range(n):
+        x[i] += a1[i] * g
+        a2[i] -= a0[i] * f2
+        a2[i] -= a1[i] * f2b
+        e -= h2[i] * x[i]
+        s2 += h2[i] * a2[i]
+    g = e / s2
+    d23 = 0.0
+    for i in range(n):
+        d23 += a2[i] * h3[i]
+    f3c = d23 / s2
+    # channel 3 (My)
+    e = sf[k, S_MY_NM]
+    s3 = sf[k, S_R_MY]
+    for i in range(n):
+        x[i] += a2[i] * g
+        a3[i] -= a0[i] * f3
+        a3[i] -= a1[i] * f3b
+        a3[i] -= a2[i] * f3c
+        e -= h3[i] * x[i]
+        s3 += h3[i] * a3[i]
+    g = e / s3
+    for i in range(n):
+        x[i] += a3[i] * g
+    i0 = 1.0 / s0
+    i1 = 1.0 / s1
+    i2 = 1.0 / s2
+    i3 = 1.0 / s3
+    for i in range(n):
+        b0 = a0[i] * i0
+        b1 = a1[i] * i1
+        b2 = a2[i] * i2
+        b3 = a3[i] * i3
         # the upper triangle, mirrored: P stays exactly symmetric
         for j in range(i, n):
-            v = p[i, j] - (((b0 * sc[6, j] + b1 * sc[7, j]) + b2 * sc[8, j]) + b3 * sc[9, j])
+            v = p[i, j] - (((b0 * a0[j] + b1 * a1[j]) + b2 * a2[j]) + b3 * a3[j])
             p[i, j] = v
             p[j, i] = v
 
