@@ -781,6 +781,10 @@ def stream(
         "-", "--in", metavar="IN", help="udp://HOST:PORT to listen on, or - (stdin; the default)."
     ),
     sink: str = typer.Option("-", "--out", metavar="OUT", help="udp://HOST:PORT to send to, or - (stdout)."),
+    planes: int = typer.Option(
+        2, "--planes", min=1, max=2, metavar="1|2",
+        help="2: both planes, messages' roll honoured, tip_x_m estimated; 1: the planar filter.",
+    ),
 ) -> None:
     """Live estimates: newline JSON samples in, one estimate per force/torque sample out (docs/stream.md).
 
@@ -794,7 +798,7 @@ def stream(
         except OSError as err:  # e.g. the port is taken
             raise _fail(f"{source} -> {sink}: {err.strerror or err}", EXIT_USAGE) from None
         try:
-            summary = serve(needle_obj, variant, *endpoints,
+            summary = serve(needle_obj, variant, *endpoints, planes=planes,
                             on_ready=lambda: _err_line(f"stream: ready ({variant}), in {source}, out {sink}"))
         except OSError as err:  # stdout closed or full
             raise _stdout_failed(err) from None

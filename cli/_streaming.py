@@ -318,6 +318,8 @@ def serve(
     clock: Callable[[], int] = time.perf_counter_ns,
     estimator: Any = None,
     on_ready: Callable[[], None] | None = None,
+    planes: int = 2,
+    config: Any = None,
 ) -> StreamSummary:
     """Run the bridge until the input ends (EOF) or SIGINT/SIGTERM; returns the summary.
 
@@ -333,12 +335,18 @@ def serve(
         Install SIGINT/SIGTERM handlers that end the stream (main thread only).
     estimator : OnlineEstimator, optional
         Use this estimator instead of a new one for ``needle`` and ``variant``.
+    planes : {1, 2}
+        2 (default): both planes, the roll of each message honoured, ``tip_x_m``
+        estimated; 1: the planar filter (a message with a non-zero roll or an x
+        detection is then a bad message).
+    config : FilterConfig, optional
+        The variant's configuration (``stream --config``); default its defaults.
     on_ready : callable, optional
         Called once the estimator is built and warm, before the first read.
     """
     from needlefuse.fusion import OnlineEstimator
 
-    est = estimator if estimator is not None else OnlineEstimator(needle, variant)
+    est = estimator if estimator is not None else OnlineEstimator(needle, variant, config=config, planes=planes)
     bridge = StreamBridge(est)
     summary = bridge.summary
     lat = summary.latency_ns

@@ -230,6 +230,49 @@ def measure_ft_noise(fy: NDArray, mx: NDArray, config: FilterConfig) -> tuple[fl
     return out[0], out[1]
 
 
+#: Median of the Rayleigh distribution over its scale: the median length of a
+#: 2-D vector of two independent N(0, s^2) components is s * sqrt(2 ln 2).
+_RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
+
+
+def measure_ft_noise_pairs(
+    fx: NDArray, fy: NDArray, mx: NDArray, my: NDArray, config: FilterConfig
+) -> tuple[float, float]:
+    """Two planes: one force and one moment noise variance for both lateral channels.
+
+    The sensor's lateral channels are alike (a round needle, the same gauge
+    bridges), so the noise is taken as isotropic in the (Fx, Fy) and the
+    (Mx, My) planes and measured from the length of each first-difference
+    vector: its median is ``sigma * sqrt(2) * sqrt(2 ln 2)`` (Rayleigh).  A
+    length does not change when the sensor is turned, so a log rolled by a
+    constant angle gets exactly the same noise and the same world-frame
+    estimates as the unrolled log (per-channel spreads would differ by their
+    sampling error).  Floors as :func:`measure_ft_noise`.
+    """
+    out = []
+    for (a, c), floor in (((fx, fy), 1e-4), ((mx, my), 1e-6)):
+        da = np.diff(np.asarray(a, dtype=float))
+        dc = np.diff(np.asarray(c, dtype=float))
+        sigma = max(float(np.median(np.hypot(da, dc))) / (_RAYLEIGH_MEDIAN * np.sqrt(2.0)), floor)
+        out.append(sigma * sigma * config.ft_noise_inflation)
+    return out[0], out[1]
+
+
+def _carry_finite(a: NDArray) -> NDArray:
+    """``a`` with each non-finite entry replaced by the last finite one before it
+    (0 before the first finite one: causal, as :class:`OnlineEstimator`)."""
+    ok = np.isfinite(a)
+    if ok.all():
+        return a.astype(float, copy=True)
+    if not ok.any():
+        return np.zeros(a.shape)
+    idx = np.where(ok, np.arange(a.size), 0)
+    np.maximum.accumulate(idx, out=idx)
+    out = a[idx].astype(float)
+    out[: int(np.argmax(ok))] = 0.0
+    return out
+
+
 def _ft_samples(
     t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, roll: NDArray | None = None
 ) -> K.Samples:
@@ -257,16 +300,21 @@ def _ft_samples(
     if roll is not None:
         sf[:, K.S_FX_N] = fx = w[:, 0]
         sf[:, K.S_MY_NM] = my = w[:, 4]
-        sf[:, K.S_ROLL_RAD] = np.where(valid, roll, 0.0)
+        # a dropped sample (NaN wrench) still has the needle's roll: detections
+        # interpolate the roll at their acquisition time between neighbouring
+        # samples, so it must be the real angle, not a placeholder 0 (which
+        # would make the result depend on the absolute roll); a non-finite
+        # roll is carried from the last finite one
+        sf[:, K.S_ROLL_RAD] = _carry_finite(roll)
         K.fill_trig(sf)
         sf[vi[1:], K.S_RSPAN_RAD] = np.abs(roll[vi[1:]] - roll[vi[:-1]])
         sf[:, K.S_R_FX] = config.ft_sigma_fy_n**2
         sf[:, K.S_R_MY] = config.ft_sigma_mx_nm**2
         if w_n and vi.size > w_n:
             first = vi[:w_n]
-            rf, rm = measure_ft_noise(fx[first], my[first], config)
-            sf[vi[w_n:], K.S_R_FX] = rf
-            sf[vi[w_n:], K.S_R_MY] = rm
+            rf, rm = measure_ft_noise_pairs(fx[first], fy[first], w[first, 3], my[first], config)
+            for col, r in ((K.S_R_FY, rf), (K.S_R_FX, rf), (K.S_R_MX, rm), (K.S_R_MY, rm)):
+                sf[vi[w_n:], col] = r
         # the bound applies to each sensor channel, the x pair as the y pair
         plausible &= (np.abs(fx) <= config.ft_max_fy_n) & (np.abs(my) <= config.ft_max_mx_nm)
     flags = np.zeros((t.size, K.N_F_FIELDS), dtype=np.bool_)

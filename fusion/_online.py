@@ -22,6 +22,7 @@ from ._filter import (
     ft_counts,
     load_model_of,
     measure_ft_noise,
+    measure_ft_noise_pairs,
     new_counts,
     shape_rows2,
     work_of,
@@ -176,6 +177,7 @@ class OnlineEstimator:
         self._alloc(4096)
         self._last_t = -math.inf
         self._last_valid: tuple[float, float] | None = None
+        self._last_roll = 0.0  # the roll of dropped samples (rad)
         self._n_valid = 0
         self._noise_fy: list[float] = []
         self._noise_mx: list[float] = []
@@ -384,7 +386,11 @@ class OnlineEstimator:
             else:
                 r_fy, r_mx = self._noise(fy, mx)
         # columns K.S_TIME_S .. K.S_SIN (S_FT_NIS written by the kernel)
-        th = roll if valid else 0.0
+        # a dropped sample keeps the needle's roll (detections interpolate it);
+        # a non-finite roll carries the last finite one (as _filter._carry_finite)
+        if math.isfinite(roll):
+            self._last_roll = roll
+        th = self._last_roll
         smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan,
                       fx, my, r_fx, r_my, th, rspan, math.cos(th), math.sin(th))
         # as _filter._ft_samples: deep enough, and within the plausibility bound
@@ -587,14 +593,21 @@ class OnlineEstimator:
         """Both planes: the noise of the y pair (as :meth:`_noise`) and of the x pair."""
         w = self.config.noise_window
         v = self._n_valid
-        r_y = self._noise(fy, mx)
         if w and v < w:
+            # the y pair's buffers fill in _noise; the pooled measurement replaces
+            # its per-channel one (as the batch filter: measure_ft_noise_pairs)
             self._noise_fx.append(fx)
             self._noise_my.append(my)
             if v + 1 == w:
-                self._r_x = measure_ft_noise(np.array(self._noise_fx), np.array(self._noise_my), self.config)
+                fy_buf, mx_buf = np.array([*self._noise_fy, fy]), np.array([*self._noise_mx, mx])
+            r_y = self._noise(fy, mx)
+            if v + 1 == w:
+                rf, rm = measure_ft_noise_pairs(np.array(self._noise_fx), fy_buf, mx_buf,
+                                                np.array(self._noise_my), self.config)
+                self._r = self._r_x = (rf, rm)
                 self._noise_fx, self._noise_my = [], []
             return (*r_y, *r_y)  # the defaults (both pairs alike) until measured
+        r_y = self._noise(fy, mx)
         return (*r_y, *self._r_x)
 
     def _noise(self, fy: float, mx: float) -> tuple[float, float]:

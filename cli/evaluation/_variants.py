@@ -96,9 +96,10 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
     def run(needle: Needle, trial: Trial) -> TrialEstimate:
         cfg = VARIANT_CONFIGS[base]
         us = trial.us if cfg.use_ultrasound else None
-        # today's filter reads the sensor-frame Fy/Mx as the y plane: give it the
-        # world-frame wrench.  (Once the filter takes roll_rad itself, pass trial.ft.)
-        done = run_filter(needle, world_frame_stream(trial.ft), us, config=cfg, smooth=smooth)
+        # the filter de-rotates itself (sensor-frame biases turn with the needle);
+        # both planes whenever the trial has roll or x data (1.0 logs: planar, as before)
+        planes = 2 if (trial.has_roll or trial.has_x_data) else None
+        done = run_filter(needle, trial.ft, us, config=cfg, smooth=smooth, planes=planes)
         return dataclasses.replace(done.estimate, counts=done.ft_summary())
 
     return run

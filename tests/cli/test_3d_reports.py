@@ -129,8 +129,11 @@ def test_1_0_rows_have_status_ok_and_no_x_keys():
 
 
 def test_filters_use_world_frame_loads(log11, tmp_path):
-    """kf on the rolled log equals kf on the same loads already in the world frame
-    (today's planar filter: y plane only, so no x metrics and a warning)."""
+    """The filters de-rotate: kf on the rolled log estimates what it estimates on
+    the same loads already in the world frame, and every filter row has x metrics.
+
+    (kf-us is not compared: its tip load turns with the bevel and its biases with
+    the sensor, so a log whose roll was removed is a different insertion for it.)"""
     def to_world(f):
         for tr in f["trials"].values():
             w = tr["ft/wrench"][...]
@@ -147,14 +150,14 @@ def test_filters_use_world_frame_loads(log11, tmp_path):
     plain, _ = _evaluate_json(world, ("model3", "kf", "kf-us"))
     for a, b in zip(rolled["results"], plain["results"]):
         assert (a["tissue"], a["model"]) == (b["tissue"], b["model"])
-        assert a["mae_mm"] == pytest.approx(b["mae_mm"], rel=1e-6)
-        assert a["coverage_1sigma" if "coverage_1sigma" in a else "mae_mm"] == pytest.approx(
-            b["coverage_1sigma" if "coverage_1sigma" in b else "mae_mm"], rel=1e-6)
-    kf_rows = [r for r in rolled["results"] if r["model"].startswith("kf")]
-    if not any("mae_x_mm" in r for r in kf_rows):  # until the filter estimates x
-        assert any("gave no x-plane estimate" in w and "kf" in w for w in rolled["warnings"])
-    m3 = [r for r in rolled["results"] if r["model"] == "model3"]
-    assert all("mae_x_mm" in r for r in m3)
+        # model3: exact; kf: the F/T noise is measured from sensor-frame samples,
+        # whose first differences change a little where the roll changes (the flip)
+        rel = {"model3": 1e-9, "kf": 1e-4}.get(a["model"])
+        if rel is not None:
+            for key in ("mae_mm", "mae_x_mm", "mae_3d_mm"):
+                assert a[key] == pytest.approx(b[key], rel=rel), (a["model"], key)
+    assert all("mae_x_mm" in r and "mae_3d_mm" in r for r in rolled["results"])
+    assert not any("gave no x-plane estimate" in w for w in rolled["warnings"])
 
 
 def test_unidentifiable_row(log11, monkeypatch):

@@ -52,14 +52,15 @@ def events(trial):
 
 def reference_estimates(needle, msgs, variant="kf-us"):
     """OnlineEstimator fed directly, in the same order (the bad messages left out)."""
-    est = OnlineEstimator(needle, variant)
+    est = OnlineEstimator(needle, variant, planes=2)  # as `stream` (default --planes 2)
     out = []
     for m in msgs:
         if m["type"] == "ft":
             w = [math.nan if v is None else v for v in m["wrench"]]
-            out.append(est.add_ft(m["time_s"], m["depth_m"], w))
+            out.append(est.add_ft(m["time_s"], m["depth_m"], w, m.get("roll_rad", 0.0)))
         else:
-            est.add_us(m["time_s"], m["z_m"], m["deflection_m"], m.get("sigma_m"))
+            est.add_us(m["time_s"], m["z_m"], m["deflection_m"], m.get("sigma_m"),
+                       deflection_x_m=m.get("deflection_x_m"))
     return out, est
 
 
@@ -132,16 +133,18 @@ def test_bad_messages_are_answered_counted_and_skipped(needle, trial):
     _check_equal([json.dumps(r) for r in replies if r["type"] == "estimate"], ref)
 
 
-def test_1_1_fields_only_when_the_estimator_takes_them(needle):
-    bridge = StreamBridge(OnlineEstimator(needle, "kf"))
+def test_roll_needs_the_two_plane_estimator(needle):
     wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
-    r = json.loads(bridge.handle(json.dumps({"type": "ft", "time_s": 0.0, "depth_m": 0.02, "wrench": wrench,
-                                             "roll_rad": 0.0})))
-    assert r["type"] == "estimate"
-    r = json.loads(bridge.handle(json.dumps({"type": "ft", "time_s": 0.001, "depth_m": 0.02, "wrench": wrench,
-                                             "roll_rad": 0.3})))
-    takes_roll = "roll_rad" in __import__("inspect").signature(OnlineEstimator.add_ft).parameters
-    assert r["type"] == ("estimate" if takes_roll else "error")
+    msg0 = {"type": "ft", "time_s": 0.0, "depth_m": 0.02, "wrench": wrench, "roll_rad": 0.0}
+    msg1 = dict(msg0, time_s=0.001, roll_rad=0.3)
+    planar = StreamBridge(OnlineEstimator(needle, "kf"))
+    assert json.loads(planar.handle(json.dumps(msg0)))["type"] == "estimate"
+    r = json.loads(planar.handle(json.dumps(msg1)))
+    assert r["type"] == "error" and "planes=2" in r["message"]
+    both = StreamBridge(OnlineEstimator(needle, "kf", planes=2))
+    assert json.loads(both.handle(json.dumps(msg0)))["type"] == "estimate"
+    r = json.loads(both.handle(json.dumps(msg1)))
+    assert r["type"] == "estimate" and math.isfinite(r["tip_x_m"])
 
 
 # -- subprocesses ---------------------------------------------------------------------------

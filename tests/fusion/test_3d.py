@@ -291,7 +291,9 @@ def test_kf_per_plane_sigma_reduces_to_the_planar_one_without_roll():
     # no roll: the planes decouple, and the two-plane kf's y sigma (its error in the
     # fuller world, fusion/_errormodel.py) is the planar kf's
     d = synthetic3d(n=1500, roll0=0.0)
-    cfg = VARIANT_CONFIGS["kf"]
+    # fixed noise: the two-plane filter measures one isotropic noise for both
+    # lateral pairs (measure_ft_noise_pairs), the planar one per channel
+    cfg = VARIANT_CONFIGS["kf"].with_(noise_window=0)
     two = run3d(d["t"], d["depth"], d["w"], np.zeros(d["t"].size), config=cfg, planes=2)
     one = run3d(d["t"], d["depth"], d["w"], None, config=cfg, planes=1)
     ok = np.isfinite(one.tip_m)
@@ -441,3 +443,21 @@ if __name__ == "__main__":
     import sys
 
     flip_recovery(png=sys.argv[1] if len(sys.argv) > 1 else None)
+
+
+def test_pooled_noise_is_the_isotropic_sigma_and_turns_with_nothing():
+    # Rayleigh: the median length of (N(0, s^2), N(0, s^2)) is s sqrt(2 ln 2); first
+    # differences of white noise of sigma have s = sigma sqrt(2)
+    from needlefuse.fusion._filter import measure_ft_noise_pairs
+
+    rng = np.random.default_rng(3)
+    n = 200_000
+    fx, fy = rng.normal(0, 0.007, n), rng.normal(0, 0.007, n)
+    mx, my = rng.normal(0, 4e-4, n), rng.normal(0, 4e-4, n)
+    cfg = VARIANT_CONFIGS["kf-us"]
+    rf, rm = measure_ft_noise_pairs(fx, fy, mx, my, cfg)
+    assert np.sqrt(rf) == pytest.approx(0.007, rel=0.01)
+    assert np.sqrt(rm) == pytest.approx(4e-4, rel=0.01)
+    c, s = np.cos(0.9), np.sin(0.9)
+    turned = measure_ft_noise_pairs(c * fx - s * fy, s * fx + c * fy, c * mx - s * my, s * mx + c * my, cfg)
+    np.testing.assert_allclose(turned, (rf, rm), rtol=1e-12)
