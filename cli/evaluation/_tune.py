@@ -1,0 +1,258 @@
+"""Tuning the filter's noise parameters from a lab's own logs (``needlefuse tune``).
+
+The default objective needs no reference data: the **predictive likelihood
+of the ultrasound detections**.  Each detection is compared with what the
+filter predicted for it from the data before it (for ``kf-us`` the filter's
+own innovation and its variance ``S = h P h' + R``; for ``kf``, which never
+fuses detections, its estimate at the detection and the variance of its
+error from the error model plus ``R``).  The objective is the mean over
+detections of ``log(2 pi S) + min(nu^2 / S, cap)``: the Gaussian negative
+log-likelihood, with the squared term capped at the filter's own gate so
+that an outlier detection (which the gate would reject) cannot dominate the
+fit.  Its minimum is where the predicted spread matches the observed one:
+the uncertainty the filter reports is then honest on these logs.  The
+force/torque noise itself is not tuned: the filter measures it from each
+log (``noise_window``).
+
+``objective="mae"`` instead minimises the tip MAE against the logs'
+reference: the optimistic choice (the figure it minimises is the one a
+report would quote), useful only with a held-out test.
+
+Parameters are optimised in ``log`` space within bounds around the
+variant's defaults (:data:`TUNABLE`), by L-BFGS-B from the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from needlefuse.data import ExperimentLog, Trial
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig
+from needlefuse.model import Needle, ParameterError
+
+__all__ = ["OBJECTIVES", "TUNABLE", "TuneResult", "TunedParam", "tune_logs", "trial_terms"]
+
+OBJECTIVES = ("innovations", "mae")
+
+
+@dataclass(frozen=True)
+class TunedParam:
+    """A tuned ``FilterConfig`` field and its bounds (absolute, SI)."""
+
+    name: str
+    lower: float
+    upper: float
+
+
+def _around(name: str, default: float, down: float = 30.0, up: float = 30.0) -> TunedParam:
+    return TunedParam(name, default / down, default * up)
+
+
+def _tunable(variant: str) -> tuple[TunedParam, ...]:
+    d = VARIANT_CONFIGS[variant]
+    loads = (
+        _around("rw_q_n_per_m_per_sqrt_m", d.rw_q_n_per_m_per_sqrt_m),
+        _around("rw_tip_n_per_sqrt_m", d.rw_tip_n_per_sqrt_m),
+        _around("rw_bias_fy_n_per_sqrt_s", d.rw_bias_fy_n_per_sqrt_s),
+        _around("rw_bias_mx_nm_per_sqrt_s", d.rw_bias_mx_nm_per_sqrt_s),
+        # >= 1 by FilterConfig's contract: how much less than white each F/T sample counts
+        TunedParam("ft_noise_inflation", 1.0, 100.0),
+    )
+    if variant == "kf":
+        # kf's sigma is its error under the fuller world: the bias prior matters there
+        return loads + (
+            _around("prior_sigma_bias_fy_n", d.prior_sigma_bias_fy_n),
+            _around("prior_sigma_bias_mx_nm", d.prior_sigma_bias_mx_nm),
+        )
+    # the model's own shape error near the tip, added to every detection's sigma
+    return loads + (TunedParam("us_model_sigma_m", 1e-6, 2e-3),)
+
+
+#: Tuned parameters per variant (``us_sigma_m`` is added when a log has
+#: detections without a logged ``sigma_m``).
+TUNABLE: dict[str, tuple[TunedParam, ...]] = {v: _tunable(v) for v in ("kf", "kf-us")}
+
+
+def trial_terms(item: tuple[Needle, Trial], arg: tuple[str, FilterConfig, str]) -> tuple[float, int]:
+    """One trial's contribution to an objective: ``(sum, count)``.
+
+    A pure function of its inputs (it runs on worker processes or a cluster).
+    """
+    from needlefuse.fusion import detection_predictions
+
+    from ._evaluation import trial_errors
+    from ._variants import run_variant
+
+    needle, trial = item
+    variant, config, objective = arg
+    if objective == "mae":
+        est = run_variant(variant, needle, trial, config=config)
+        errs = trial_errors(trial, est)
+        if errs is None:
+            return 0.0, 0
+        e = np.abs(errs.error_m)
+        e = e[np.isfinite(e)]
+        return float(e.sum()), int(e.size)
+    if trial.us is None or not len(trial.us):
+        return 0.0, 0
+    pred = detection_predictions(needle, trial.ft, trial.us, config=config)
+    ok = np.isfinite(pred.residual_m) & np.isfinite(pred.variance_m2) & (pred.variance_m2 > 0)
+    r, s = pred.residual_m[ok], pred.variance_m2[ok]
+    cap = config.gate_chi2 if config.gate_chi2 > 0 else math.inf
+    terms = np.log(2.0 * math.pi * s) + np.minimum(r * r / s, cap)
+    return float(terms.sum()), int(terms.size)
+
+
+@dataclass(frozen=True, eq=False)
+class TuneResult:
+    """What :func:`tune_logs` found.
+
+    Attributes
+    ----------
+    variant, objective : str
+    config, initial : FilterConfig
+        Tuned and starting configurations.
+    value, initial_value : float
+        The objective (mean per detection, or MAE in m) at each.
+    n_terms : int
+        Detections (or reference samples) the objective averages over.
+    params : tuple of TunedParam
+    evaluations : int
+        Objective evaluations (each a filter pass over every trial).
+    converged : bool
+    message : str
+        The optimiser's.
+    """
+
+    variant: str
+    objective: str
+    config: FilterConfig
+    initial: FilterConfig
+    value: float
+    initial_value: float
+    n_terms: int
+    params: tuple[TunedParam, ...]
+    evaluations: int
+    converged: bool
+    message: str
+    history: list[float] = field(default_factory=list)
+
+    def changes(self) -> list[tuple[str, float, float]]:
+        """``(field, before, after)`` of every tuned field."""
+        return [(p.name, getattr(self.initial, p.name), getattr(self.config, p.name)) for p in self.params]
+
+
+def _items(logs: Sequence[ExperimentLog]) -> list[tuple[Needle, Trial]]:
+    return [(log.needle, trial) for log in logs for trial in log.trials.values()]
+
+
+def tune_logs(
+    logs: Sequence[ExperimentLog],
+    variant: str,
+    *,
+    objective: str = "innovations",
+    initial: FilterConfig | None = None,
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    runner: Any = None,
+    max_evaluations: int = 200,
+    progress: Callable[[int, float], None] | None = None,
+) -> TuneResult:
+    """Tune ``variant``'s noise parameters on ``logs``.
+
+    Parameters
+    ----------
+    logs : sequence of ExperimentLog
+    variant : {"kf", "kf-us"}
+    objective : {"innovations", "mae"}
+        See the module text.
+    initial : FilterConfig, optional
+        Start (default: the variant's defaults).
+    jobs, scheduler
+        Where the filter passes run (:func:`make_runner`); the result is the
+        same on any of them.
+    runner
+        A ready :class:`Runner` (then ``jobs``/``scheduler`` are ignored).
+    max_evaluations : int
+        Objective evaluations the optimiser may use.
+    progress : callable, optional
+        ``progress(evaluation, value)`` after each evaluation.
+
+    Raises
+    ------
+    ParameterError
+        Unknown variant or objective.
+    DataError
+        Logs without what the objective needs (detections, or references
+        for ``mae``).
+    """
+    from scipy.optimize import minimize
+
+    from needlefuse.model import DataError
+
+    from ._parallel import make_runner
+
+    if variant not in TUNABLE:
+        raise ParameterError(f"tune: variant must be one of {', '.join(TUNABLE)}, got {variant!r}")
+    if objective not in OBJECTIVES:
+        raise ParameterError(f"tune: objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    if max_evaluations < 1:
+        raise ParameterError(f"max_evaluations must be >= 1, got {max_evaluations!r}")
+    start = initial or VARIANT_CONFIGS[variant]
+    items = _items(logs)
+    params = list(TUNABLE[variant])
+    if any(t.us is not None and len(t.us) and t.us.sigma_m is None for _, t in items):
+        params.append(_around("us_sigma_m", start.us_sigma_m, 30.0, 30.0))
+    params_t = tuple(params)
+    lo = np.log([p.lower for p in params_t])
+    hi = np.log([p.upper for p in params_t])
+
+    def config_at(theta: np.ndarray) -> FilterConfig:
+        vals = np.exp(np.clip(theta, lo, hi))
+        changes = {p.name: float(v) for p, v in zip(params_t, vals)}
+        if "ft_noise_inflation" in changes:
+            changes["ft_noise_inflation"] = max(1.0, changes["ft_noise_inflation"])
+        return dataclasses.replace(start, **changes)
+
+    own = runner is None
+    run = runner if runner is not None else make_runner(items, jobs=jobs, scheduler=scheduler)
+    history: list[float] = []
+    n_terms = [0]
+    try:
+        def value(theta: np.ndarray) -> float:
+            parts = run.map(trial_terms, (variant, config_at(theta), objective))
+            total = math.fsum(p[0] for p in parts)
+            count = sum(p[1] for p in parts)
+            if count == 0:
+                what = "ultrasound detections" if objective == "innovations" else "reference tip samples"
+                raise DataError(f"tune: no {what} in the given logs: the {objective!r} objective needs them")
+            n_terms[0] = count
+            v = total / count
+            history.append(v)
+            if progress is not None:
+                progress(len(history), v)
+            return v
+
+        theta0 = np.clip(np.log([getattr(start, p.name) for p in params_t]), lo, hi)
+        v0 = value(theta0)
+        res = minimize(
+            value, theta0, method="L-BFGS-B", bounds=list(zip(lo, hi)),
+            # steps of 1 % in each log-parameter; stop at 1e-6 relative
+            options={"maxfun": max_evaluations, "eps": 1e-2, "ftol": 1e-6},
+        )
+        cfg = config_at(np.asarray(res.x))
+        v = float(res.fun)
+    finally:
+        if own:
+            run.close()
+    return TuneResult(
+        variant=variant, objective=objective, config=cfg, initial=start, value=v, initial_value=v0,
+        n_terms=n_terms[0], params=params_t, evaluations=len(history), converged=bool(res.success),
+        message=str(res.message), history=history,
+    )
