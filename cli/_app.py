@@ -752,6 +752,105 @@ def plot(
     _print_out(*(f"{p}  {tissue}" for p, tissue in written))
 
 
+def _read_configs(paths: list[Path] | None, allowed: Sequence[str]) -> dict[str, Any]:
+    """``--config`` files by the variant they are for (kf-us's also serves kf-us-smoothed).
+
+    A bad file is a usage error (exit 2) naming the file and the key."""
+    from needlefuse.fusion import read_config
+
+    configs: dict[str, Any] = {}
+    with _domain_errors():
+        for path in paths or []:
+            cfg, variant, _ = read_config(path)
+            if variant in configs:
+                raise _fail(f"{path}: a second --config for {variant!r}", EXIT_USAGE)
+            configs[variant] = cfg
+    bases = {"kf-us" if m.startswith("kf-us") else m for m in allowed}
+    for variant in configs:
+        if variant not in bases:
+            raise _fail(
+                f"--config: the file is for {variant!r}, which is not among the variants run "
+                f"({', '.join(allowed)})", EXIT_USAGE,
+            )
+    return configs
+
+
+_CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, one per kf variant)."
+
+
+@app.command(cls=_Command)
+def tune(
+    logs: list[Path] = typer.Argument(..., metavar="LOG...", help="Logs to tune on."),
+    variant: str = typer.Option(..., "--variant", metavar="kf|kf-us", help="The filter variant to tune."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="TUNED.toml", help="Where to write the tuned configuration."
+    ),
+    objective: str = typer.Option(
+        "innovations", "--objective", metavar="innovations|mae",
+        help="innovations: likelihood of the ultrasound detections' prediction errors (no reference "
+        "needed); mae: tip MAE against the logs' reference (optimistic).",
+    ),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1, metavar="N", help="Worker processes (default: one per CPU)."
+    ),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", metavar="ADDRESS",
+        help="Run on a Dask cluster (tcp://host:8786); needs needlefuse[dask].",
+    ),
+    max_evaluations: int = typer.Option(
+        200, "--max-evaluations", min=1, metavar="N", help="Objective evaluations the optimiser may use."
+    ),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing TUNED.toml."),
+) -> None:
+    """Tune the filter's noise parameters on a lab's own logs; write them as TOML.
+
+    The tuned fields, the objectives and the file are described in docs/tuning.md.
+    Use the file with --config on evaluate, estimate, plot and stream."""
+    from needlefuse.data._atomic import atomic_output
+    from needlefuse.fusion import VARIANT_CONFIGS, config_to_toml
+
+    from .evaluation import evaluate_logs
+    from .evaluation._tune import OBJECTIVES, TUNABLE, tune_logs
+
+    if variant not in TUNABLE:
+        raise _fail(f"--variant: expected one of {', '.join(TUNABLE)}, got {variant!r}", EXIT_USAGE)
+    if objective not in OBJECTIVES:
+        raise _fail(f"--objective: expected one of {', '.join(OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
+    if out.suffix.lower() != ".toml":
+        raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
+    _check_output(out, force)
+    loaded = _load_logs(list(logs))
+    with _domain_errors(), _progress("tuning", max_evaluations) as progress:
+        cap = max_evaluations
+        step = None if progress is None else (lambda k, _v: progress(min(k, cap), cap))
+        result = tune_logs(loaded, variant, objective=objective, jobs=jobs, scheduler=scheduler,
+                           max_evaluations=max_evaluations, progress=step)
+    with _domain_errors():
+        # before/after on the same logs: what the change does where references exist
+        before = evaluate_logs(loaded, [variant], depths_mm=(), configs={variant: VARIANT_CONFIGS[variant]})
+        after = evaluate_logs(loaded, [variant], depths_mm=(), configs={variant: result.config})
+    from .evaluation._evaluation import _sha256, _version
+
+    tuning = {
+        "objective": objective,
+        "value_before": result.initial_value,
+        "value_after": result.value,
+        "terms": result.n_terms,
+        "evaluations": result.evaluations,
+        "converged": result.converged,
+        "tuned": [p.name for p in result.params],
+        "logs": [{"file": str(p), "sha256": _sha256(str(p)) or ""} for p in logs],
+    }
+    text = config_to_toml(result.config, variant, tuning=tuning, version=_version())
+    with _writing(out), atomic_output(out, suffix=".toml.tmp") as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    from ._render_tune import tuning_table
+
+    _print_out(tuning_table(result, before, after), plain=False)
+    _print_out(f"{out}  {variant}  {result.evaluations} evaluations"
+               + ("" if result.converged else f" (optimiser: {result.message})"))
+
+
 def main() -> None:
     """Console-script entry point: no traceback for unexpected errors unless --debug."""
     _startup.running()  # from here on Ctrl-C unwinds (temporary files removed), then exit 130

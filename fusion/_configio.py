@@ -144,7 +144,9 @@ def config_from_toml(
         raise ParameterError(f"{source}: format: expected {CONFIG_FORMAT!r}, got {fmt!r}")
     ver = doc.get("version")
     if ver != CONFIG_VERSION or isinstance(ver, bool):
-        raise ParameterError(f"{source}: version: expected {CONFIG_VERSION}, got {ver!r} (a newer needlefuse?)")
+        raise ParameterError(
+            f"{source}: version: expected {CONFIG_VERSION}, got {ver!r} (written by a newer needlefuse?)"
+        )
     unknown = sorted(set(doc) - _TOP_KEYS)
     if unknown:
         raise ParameterError(f"{source}: {unknown[0]}: unknown key")

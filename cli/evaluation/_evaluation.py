@@ -13,7 +13,7 @@ import hashlib
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,9 +22,10 @@ from numpy.typing import NDArray
 from scipy import stats
 
 from needlefuse.data import ExperimentLog, Trial, read_log
+from needlefuse.fusion import FilterConfig
 from needlefuse.model import ParameterError, TrialEstimate, UnidentifiableError
 
-from ._variants import get_variant
+from ._variants import Variant, get_variant
 
 __all__ = [
     "DEFAULT_TTEST_DEPTHS_MM",
@@ -58,6 +59,10 @@ class TrialErrors:
     measured_x_m, estimated_x_m : ndarray or None
         The same in the world ``x`` plane, when the reference has
         ``deflection_x_m`` and the estimate ``tip_x_m``.
+    nis : ndarray or None
+        Normalised innovation squared of each ultrasound detection the
+        filter compared with its prediction (``kf*`` variants on trials with
+        detections): about 1 on average when its noises are right.
     """
 
     time_s: NDArray
@@ -67,6 +72,7 @@ class TrialErrors:
     sigma_m: NDArray | None
     measured_x_m: NDArray | None = None
     estimated_x_m: NDArray | None = None
+    nis: NDArray | None = None
 
     @property
     def error_m(self) -> NDArray:
@@ -148,7 +154,17 @@ def trial_errors(trial: Trial, estimate: TrialEstimate) -> TrialErrors | None:
         sigma_m=sigma,
         measured_x_m=meas_x,
         estimated_x_m=est_x,
+        nis=_detection_nis(estimate),
     )
+
+
+def _detection_nis(estimate: TrialEstimate) -> NDArray | None:
+    """The NIS of the detections the filter compared with its prediction (None: none)."""
+    nis = estimate.us_nis
+    if nis is None:
+        return None
+    nis = nis[np.isfinite(nis)]
+    return nis if nis.size else None
 
 
 def _at_depth(errs: TrialErrors, depth_m: float) -> tuple[float, float] | None:
@@ -236,6 +252,12 @@ def _metrics(errors: Sequence[TrialErrors]) -> dict[str, Any]:
         ex = np.concatenate([x.error_x_m for x in errors]) * 1e3  # type: ignore[misc]
         out["mae_x_mm"] = float(np.mean(np.abs(ex)))
         out["mae_3d_mm"] = float(np.mean(np.hypot(ex, e)))
+    nis = [x.nis for x in errors if x.nis is not None]
+    if nis:
+        # the consistency figure: detections pooled like the errors
+        pooled = np.concatenate(nis)
+        out["nis_mean"] = float(np.mean(pooled))
+        out["n_detections"] = int(pooled.size)
     return out
 
 
@@ -348,7 +370,12 @@ def _has_ultrasound(log: ExperimentLog) -> bool:
     return any(t.us is not None and len(t.us) > 0 for t in log.trials.values())
 
 
-def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool]:
+def _run_log(
+    source: LogSource,
+    models: Sequence[str],
+    configs: Mapping[str, FilterConfig] | None = None,
+    trial_configs: Mapping[tuple[str, str], Mapping[str, FilterConfig]] | None = None,
+) -> tuple[list[_Row], bool]:
     """Every variant on every trial of one log.
 
     Returns rows of ``(tissue, trial name, variant, TrialErrors | None,
@@ -361,9 +388,10 @@ def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool
         ref_tip = trial.reference.tip if trial.reference is not None else None
         has_x_ref = ref_tip is not None and ref_tip.deflection_x_m is not None
         for v in variants:
+            cfg = _config_for(v, _name(source), trial.name, configs, trial_configs)
             t0 = time.perf_counter()
             try:
-                est = v.run(log.needle, trial)
+                est = v.run(log.needle, trial, cfg)
             except UnidentifiableError as err:
                 rows.append(_Row(trial.tissue, trial.name, v.name, None,
                                  time.perf_counter() - t0, len(trial.ft), "unidentifiable", "",
@@ -377,6 +405,23 @@ def _run_log(source: LogSource, models: Sequence[str]) -> tuple[list[_Row], bool
                              _safeguard_note(est), x_missing=has_x_ref and est.tip_x_m is None,
                              has_x_ref=has_x_ref))
     return rows, _has_ultrasound(log)
+
+
+def _config_for(
+    v: Variant,
+    file: str,
+    trial: str,
+    configs: Mapping[str, FilterConfig] | None,
+    trial_configs: Mapping[tuple[str, str], Mapping[str, FilterConfig]] | None,
+) -> FilterConfig | None:
+    """The configuration variant ``v`` runs with on this trial (None: its default)."""
+    if v.tuned_as is None:
+        return None
+    if trial_configs is not None:
+        per = trial_configs.get((file, trial))
+        if per is not None and v.tuned_as in per:
+            return per[v.tuned_as]
+    return (configs or {}).get(v.tuned_as)
 
 
 def _name(source: LogSource) -> str:
@@ -432,6 +477,8 @@ def evaluate_logs(
     depths_mm: Sequence[float] = DEFAULT_TTEST_DEPTHS_MM,
     progress: Callable[[int, int], None] | None = None,
     jobs: int = 1,
+    configs: Mapping[str, FilterConfig] | None = None,
+    trial_configs: Mapping[tuple[str, str], Mapping[str, FilterConfig]] | None = None,
 ) -> EvaluationReport:
     """Run every variant on every trial and pool the errors per tissue.
 
@@ -450,6 +497,12 @@ def evaluate_logs(
     jobs : int
         Worker processes (files in parallel); results are identical to
         serial, since pooling happens here in file order.
+    configs : mapping, optional
+        :class:`~needlefuse.fusion.FilterConfig` by ``Variant.tuned_as``
+        (``"kf"``, ``"kf-us"``: ``evaluate --config``); others keep defaults.
+    trial_configs : mapping, optional
+        Per ``(file name, trial name)``: such a mapping for that trial only
+        (cross-validation: each trial with the configuration tuned without it).
 
     Returns
     -------
@@ -485,7 +538,7 @@ def evaluate_logs(
     per_file: list[tuple[list[_Row], bool]] = [([], True) for _ in sources]
     if jobs == 1 or len(sources) == 1:
         for i, src in enumerate(sources):
-            per_file[i] = _run_log(src, models)
+            per_file[i] = _run_log(src, models, configs, trial_configs)
             if progress is not None:
                 progress(i + 1, len(sources))
     else:
@@ -494,7 +547,10 @@ def evaluate_logs(
         with ProcessPoolExecutor(max_workers=min(jobs, len(sources))) as pool:
             # a path travels as a path (the worker reads the file); only an
             # in-memory log without a file has to be pickled
-            futures = {pool.submit(_run_log, src, list(models)): i for i, src in enumerate(sources)}
+            futures = {
+                pool.submit(_run_log, src, list(models), configs, trial_configs): i
+                for i, src in enumerate(sources)
+            }
             for done, fut in enumerate(as_completed(futures), 1):
                 per_file[futures[fut]] = fut.result()
                 if progress is not None:

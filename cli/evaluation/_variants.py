@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from numpy.typing import NDArray
 
 from needlefuse.data import ForceTorqueStream, Trial
-from needlefuse.fusion import VARIANT_CONFIGS, run_filter
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
@@ -30,30 +30,36 @@ from needlefuse.model import (
     world_wrench,
 )
 
-__all__ = ["VARIANTS", "Variant", "get_variant", "variant_names"]
+__all__ = ["VARIANTS", "Variant", "get_variant", "run_variant", "variant_names"]
 
 
 @dataclass(frozen=True)
 class Variant:
     """One estimator variant.
 
-    ``run(needle, trial) -> TrialEstimate``.  ``causal`` means an estimate at
-    time ``t`` uses only data available at ``t``; ``reports_uncertainty`` means
-    ``tip_sigma_m`` is filled.
+    ``run(needle, trial, config=None) -> TrialEstimate``.  ``causal`` means
+    an estimate at time ``t`` uses only data available at ``t``;
+    ``reports_uncertainty`` means ``tip_sigma_m`` is filled.  ``tuned_as``
+    names the :data:`~needlefuse.fusion.VARIANT_CONFIGS` entry whose
+    :class:`~needlefuse.fusion.FilterConfig` the variant runs with (None: it
+    takes no configuration); ``run`` accepts another one as ``config``.
     """
 
     name: str
     description: str
-    run: Callable[[Needle, Trial], TrialEstimate]
+    run: Callable[..., TrialEstimate]
     reports_uncertainty: bool = False
     causal: bool = True
     uses_ultrasound: bool = False
+    tuned_as: str | None = None
 
 
 def _closed_form(name: str) -> Callable[[Needle, Trial], TrialEstimate]:
     model = PAPER_MODELS[name]
 
-    def run(needle: Needle, trial: Trial) -> TrialEstimate:
+    def run(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> TrialEstimate:
+        if config is not None:
+            raise ParameterError(f"{name} takes no filter configuration")
         est = ClosedFormEstimator(needle, model)
         # both planes from world-frame loads (world_base_loads inside); with no
         # roll the y plane is bit-identical to base_loads + estimate
@@ -93,8 +99,13 @@ def world_frame_stream(ft: ForceTorqueStream) -> ForceTorqueStream:
 def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
-    def run(needle: Needle, trial: Trial) -> TrialEstimate:
-        cfg = VARIANT_CONFIGS[base]
+    def run(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> TrialEstimate:
+        cfg = config if config is not None else VARIANT_CONFIGS[base]
+        if cfg.use_ultrasound != VARIANT_CONFIGS[base].use_ultrasound:
+            raise ParameterError(
+                f"{name}: the configuration {'fuses' if cfg.use_ultrasound else 'does not fuse'} "
+                "ultrasound (use_ultrasound); it is not a configuration of this variant"
+            )
         us = trial.us if cfg.use_ultrasound else None
         # today's filter reads the sensor-frame Fy/Mx as the y plane: give it the
         # world-frame wrench.  (Once the filter takes roll_rad itself, pass trial.ft.)
@@ -108,16 +119,16 @@ VARIANTS.update(
     {
         "kf": Variant(
             "kf", "Kalman filter over load parameters, force/torque only (online)",
-            _kalman("kf"), reports_uncertainty=True,
+            _kalman("kf"), reports_uncertainty=True, tuned_as="kf",
         ),
         "kf-us": Variant(
             "kf-us", "the same filter with ultrasound fused in (online, latency-aware replay)",
-            _kalman("kf-us"), reports_uncertainty=True, uses_ultrasound=True,
+            _kalman("kf-us"), reports_uncertainty=True, uses_ultrasound=True, tuned_as="kf-us",
         ),
         "kf-us-smoothed": Variant(
             "kf-us-smoothed", "kf-us followed by a Rauch-Tung-Striebel smoother (offline)",
             _kalman("kf-us-smoothed", smooth=True), reports_uncertainty=True, causal=False,
-            uses_ultrasound=True,
+            uses_ultrasound=True, tuned_as="kf-us",
         ),
     }
 )
@@ -128,6 +139,13 @@ def series(est: TrialEstimate) -> tuple[NDArray, NDArray]:
     if est.time_s is None or est.depth_m is None:
         raise ParameterError("the estimate has no time_s/depth_m series (not a variant's output)")
     return est.time_s, est.depth_m
+
+
+def run_variant(
+    name: str, needle: Needle, trial: Trial, *, config: FilterConfig | None = None
+) -> TrialEstimate:
+    """Run variant ``name`` on ``trial``, with ``config`` for a filter variant (None: its default)."""
+    return get_variant(name).run(needle, trial, config)
 
 
 def variant_names() -> list[str]:
