@@ -6,7 +6,13 @@ import math
 
 import pytest
 
-from needlefuse.cli.evaluation._parallel import DaskRunner, PoolRunner, SchedulerError, SerialRunner, make_runner
+from needlefuse.cli.evaluation._parallel import (
+    DaskRunner,
+    PoolRunner,
+    SchedulerError,
+    SerialRunner,
+    make_runner,
+)
 
 
 def _task(item, arg):

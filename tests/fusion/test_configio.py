@@ -35,13 +35,15 @@ def test_every_field_is_written():
     assert doc["needlefuse_version"] == "9.9"
 
 
+HEAD = 'format = "needlefuse-filter-config"\nversion = 1\nvariant = "kf-us"\n'
+
+
 def test_missing_fields_keep_the_variants_defaults():
-    text = 'format = "needlefuse-filter-config"\nversion = 1\nvariant = "kf"\n[config]\nrw_tip_n_per_sqrt_m = 0.5\n'
+    text = HEAD.replace('"kf-us"', '"kf"') + "[config]\nrw_tip_n_per_sqrt_m = 0.5\n"
     cfg, _, _ = config_from_toml(text)
     assert cfg == dataclasses.replace(VARIANT_CONFIGS["kf"], rw_tip_n_per_sqrt_m=0.5)
 
 
-HEAD = 'format = "needlefuse-filter-config"\nversion = 1\nvariant = "kf-us"\n'
 
 
 @pytest.mark.parametrize(
