@@ -583,6 +583,66 @@ def _default_logs() -> list[Path]:
 _JSON_HELP = f"Print the JSON report only (layout in {_EVALUATION_DOC})."
 
 
+def _read_configs(paths: list[Path] | None, allowed: Sequence[str]) -> dict[str, Any]:
+    """``--config`` files by the variant they are for (kf-us's also serves kf-us-smoothed).
+
+    A bad file is a usage error (exit 2) naming the file and the key."""
+    from needlefuse.fusion import read_config
+
+    configs: dict[str, Any] = {}
+    with _domain_errors():
+        for path in paths or []:
+            cfg, variant, _ = read_config(path)
+            if variant in configs:
+                raise _fail(f"{path}: a second --config for {variant!r}", EXIT_USAGE)
+            configs[variant] = cfg
+    bases = {"kf-us" if m.startswith("kf-us") else m for m in allowed}
+    for variant in configs:
+        if variant not in bases:
+            raise _fail(
+                f"--config: the file is for {variant!r}, which is not among the variants run "
+                f"({', '.join(allowed)})", EXIT_USAGE,
+            )
+    return configs
+
+
+def _run_with(variant: Any, needle: Any, trial: Any, configs: dict[str, Any]) -> Any:
+    """The variant's estimate, with its ``--config`` if one was given."""
+    cfg = configs.get(variant.tuned_as) if variant.tuned_as else None
+    return variant.run(needle, trial, cfg)
+
+
+_CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, one per kf variant)."
+
+
+def _cross_validated(
+    paths: list[Path], names: list[str], depths_mm: Sequence[float], configs: dict[str, Any],
+    jobs: int, scheduler: str | None,
+) -> Any:
+    """``evaluate --cv``: tune per held-out trial, then evaluate each trial with its own configuration."""
+    from .evaluation import evaluate_logs, get_variant
+    from .evaluation._tune import cross_validate
+
+    if configs:
+        raise _fail("--cv tunes its own configurations: it cannot be combined with --config", EXIT_USAGE)
+    tuned = sorted({v.tuned_as for v in map(get_variant, names) if v.tuned_as})
+    if not tuned:
+        raise _fail("--cv: none of the variants is a filter (kf, kf-us, kf-us-smoothed): nothing to tune",
+                    EXIT_USAGE)
+    loaded = _load_logs(paths)
+    file_names = [str(lg.path) for lg in loaded]
+    with _domain_errors(), _progress("cross-validating (tuning per held-out trial)") as progress:
+        cvr = cross_validate(loaded, tuned, names=file_names, jobs=jobs if jobs > 1 else None,
+                             scheduler=scheduler, progress=progress)
+    with _domain_errors():
+        report = evaluate_logs(loaded, names, depths_mm=depths_mm, trial_configs=cvr.trial_configs)
+    report.warnings.extend(cvr.skipped)
+    report.provenance["cross_validation"] = {
+        "scheme": "leave-one-trial-out per tissue", "tuned": tuned, "folds": cvr.folds,
+    }
+    return report
+
+
 @app.command(cls=_Command)
 def evaluate(
     logs: list[Path] | None = typer.Argument(
@@ -603,6 +663,15 @@ def evaluate(
     no_timing: bool = typer.Option(
         False, "--no-timing", help="Leave the timing block out of the JSON report (byte-stable output)."
     ),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
+    cv: bool = typer.Option(
+        False, "--cv",
+        help="Leave-one-trial-out per tissue: tune the kf variants on the other trials, evaluate on "
+        "the held-out one (docs/tuning.md).",
+    ),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse[dask])."
+    ),
 ) -> None:
     """Tip-path errors per estimator variant and tissue (the paper's Tables II-III).
 
@@ -620,11 +689,20 @@ def evaluate(
             depths_mm = tuple(float(x) for x in depths.split(",") if x.strip())
         except ValueError:
             raise _fail(f"--depths: not a comma-separated list of numbers: {depths!r}", EXIT_USAGE) from None
+    configs = _read_configs(config, names)
+    if scheduler and not cv:
+        raise _fail("--scheduler: only used with --cv (the tuning runs there)", EXIT_USAGE)
     paths = list(logs) if logs else _default_logs()
-    with _domain_errors(), _progress("evaluating", len(paths)) as progress:
-        # paths, not loaded logs: each file is read where it is evaluated (a
-        # worker process with --jobs)
-        report = evaluate_logs(paths, names, depths_mm=depths_mm, progress=progress, jobs=jobs)
+    if cv:
+        report = _cross_validated(paths, names, depths_mm, configs, jobs, scheduler)
+    else:
+        with _domain_errors(), _progress("evaluating", len(paths)) as progress:
+            # paths, not loaded logs: each file is read where it is evaluated (a
+            # worker process with --jobs)
+            report = evaluate_logs(paths, names, depths_mm=depths_mm, progress=progress, jobs=jobs,
+                                   configs=configs)
+        if configs:
+            report.provenance["configs"] = {v: str(p) for v, p in zip(configs, config or [])}
     if not logs:
         from .evaluation import benchmark_provenance
 
@@ -683,12 +761,14 @@ def estimate(
         ..., "--out", "-o", metavar="FILE", help="Results file (HDF5, layout in docs/cli.md)."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
     from .evaluation import get_variant, write_results
 
     (name,) = _resolve_models([model], [])
     variant = get_variant(name)
+    configs = _read_configs(config, [name])
     _check_output(out, force)
     loaded = _load_logs(list(logs))
     runs = []
@@ -696,7 +776,7 @@ def estimate(
     with _domain_errors(), _progress("estimating", total) as progress:
         for lg in loaded:
             for trial in lg.trials.values():
-                runs.append((lg, trial, variant.run(lg.needle, trial)))
+                runs.append((lg, trial, _run_with(variant, lg.needle, trial, configs)))
                 if progress:
                     progress(len(runs), total)
     with _writing(out):  # an OutputError (disk full, read-only, ...): one line, exit 4
@@ -718,6 +798,7 @@ def plot(
     ),
     fmt: str = typer.Option("png", "--format", help="File format: png, pdf or svg."),
     dpi: int = typer.Option(150, "--dpi", help="Resolution, dots per inch (50-1200)."),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
@@ -727,6 +808,7 @@ def plot(
     with _domain_errors():  # before any estimate runs: a bad option fails at once
         fmt, dpi = check_plot_options(fmt, dpi)
     names = _resolve_models(models, ["model1", "model2", "model3"])
+    configs = _read_configs(config, names)
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
     with _writing(out):
@@ -737,7 +819,7 @@ def plot(
         done = 0
         for lg in loaded:
             for trial in lg.trials.values():
-                ests = {n: get_variant(n).run(lg.needle, trial) for n in names}
+                ests = {n: _run_with(get_variant(n), lg.needle, trial, configs) for n in names}
                 by_tissue.setdefault(trial.tissue, []).append((lg, trial, ests))
                 done += 1
                 if progress:
@@ -752,30 +834,6 @@ def plot(
     _print_out(*(f"{p}  {tissue}" for p, tissue in written))
 
 
-def _read_configs(paths: list[Path] | None, allowed: Sequence[str]) -> dict[str, Any]:
-    """``--config`` files by the variant they are for (kf-us's also serves kf-us-smoothed).
-
-    A bad file is a usage error (exit 2) naming the file and the key."""
-    from needlefuse.fusion import read_config
-
-    configs: dict[str, Any] = {}
-    with _domain_errors():
-        for path in paths or []:
-            cfg, variant, _ = read_config(path)
-            if variant in configs:
-                raise _fail(f"{path}: a second --config for {variant!r}", EXIT_USAGE)
-            configs[variant] = cfg
-    bases = {"kf-us" if m.startswith("kf-us") else m for m in allowed}
-    for variant in configs:
-        if variant not in bases:
-            raise _fail(
-                f"--config: the file is for {variant!r}, which is not among the variants run "
-                f"({', '.join(allowed)})", EXIT_USAGE,
-            )
-    return configs
-
-
-_CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, one per kf variant)."
 
 
 @app.command(cls=_Command)

@@ -4,6 +4,7 @@ Imports only the ``model`` layer.
 """
 
 from ._config import VARIANT_CONFIGS, FilterConfig
+from ._configio import config_from_toml, config_to_toml, read_config
 from ._filter import FilterRun, filter_insertion, ft_counts, load_model_of, measure_ft_noise, run_filter
 from ._online import Estimate, OnlineEstimator
 
@@ -13,6 +14,9 @@ __all__ = [
     "VARIANT_CONFIGS",
     "FilterConfig",
     "FilterRun",
+    "config_from_toml",
+    "config_to_toml",
+    "read_config",
     "filter_insertion",
     "ft_counts",
     "run_filter",

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -191,6 +193,36 @@ class FilterConfig:
 
     def with_(self, **changes) -> FilterConfig:
         return replace(self, **changes)
+
+    def to_toml(self, variant: str, **kwargs: Any) -> str:
+        """This configuration as the TOML text ``needlefuse tune`` writes (docs/tuning.md).
+
+        ``variant`` is the variant it is for (``"kf"``, ``"kf-us"``); keyword
+        arguments as :func:`~needlefuse.fusion.config_to_toml`.
+        """
+        from ._configio import config_to_toml
+
+        return config_to_toml(self, variant, **kwargs)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike, *, variant: str | None = None) -> FilterConfig:
+        """Read a configuration file (``needlefuse tune``'s output, or written by hand).
+
+        ``variant``, when given, must be the file's.  Raises
+        :class:`~needlefuse.model.ParameterError` naming the file and the key
+        for anything wrong (unknown key, negative noise, other variant).
+
+        Examples
+        --------
+        >>> import pathlib, tempfile
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "tuned.toml"
+        >>> _ = path.write_text(FilterConfig(rw_tip_n_per_sqrt_m=0.5).to_toml("kf-us"))
+        >>> FilterConfig.from_toml(path, variant="kf-us").rw_tip_n_per_sqrt_m
+        0.5
+        """
+        from ._configio import read_config
+
+        return read_config(path, variant=variant)[0]
 
     # -- derived arrays --------------------------------------------------------
     @property

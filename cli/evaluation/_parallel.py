@@ -28,7 +28,7 @@ class SchedulerError(ParameterError):
 
 
 class Runner(Protocol):
-    def map(self, fn: TaskFn, arg: Any) -> list[Any]: ...
+    def map(self, fn: TaskFn, arg: Any, indices: Sequence[int] | None = None) -> list[Any]: ...
 
     def close(self) -> None: ...
 
@@ -39,8 +39,10 @@ class SerialRunner:
     def __init__(self, items: Sequence[Any]) -> None:
         self.items = list(items)
 
-    def map(self, fn: TaskFn, arg: Any) -> list[Any]:
-        return [fn(item, arg) for item in self.items]
+    def map(self, fn: TaskFn, arg: Any, indices: Sequence[int] | None = None) -> list[Any]:
+        """``[fn(items[i], arg) for i in indices]`` (default: every item), in that order."""
+        idx = range(len(self.items)) if indices is None else indices
+        return [fn(self.items[i], arg) for i in idx]
 
     def close(self) -> None:
         pass
@@ -67,8 +69,9 @@ class PoolRunner:
             max_workers=max(1, min(jobs, len(self.items))), initializer=_init_worker, initargs=(self.items,)
         )
 
-    def map(self, fn: TaskFn, arg: Any) -> list[Any]:
-        futures = [self._pool.submit(_pool_task, fn, i, arg) for i in range(len(self.items))]
+    def map(self, fn: TaskFn, arg: Any, indices: Sequence[int] | None = None) -> list[Any]:
+        idx = range(len(self.items)) if indices is None else indices
+        futures = [self._pool.submit(_pool_task, fn, i, arg) for i in idx]
         return [f.result() for f in futures]
 
     def close(self) -> None:
@@ -100,9 +103,10 @@ class DaskRunner:
         # each trial travels to the cluster once; tasks then refer to it
         self._futures = client.scatter(self.items, broadcast=False)
 
-    def map(self, fn: TaskFn, arg: Any) -> list[Any]:
+    def map(self, fn: TaskFn, arg: Any, indices: Sequence[int] | None = None) -> list[Any]:
+        idx = range(len(self.items)) if indices is None else indices
         # pure=False: the same (fn, item, arg) may legitimately be asked twice
-        futures = [self.client.submit(fn, f, arg, pure=False) for f in self._futures]
+        futures = [self.client.submit(fn, self._futures[i], arg, pure=False) for i in idx]
         return self.client.gather(futures)
 
     def close(self) -> None:

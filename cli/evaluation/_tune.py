@@ -36,7 +36,10 @@ from needlefuse.data import ExperimentLog, Trial
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig
 from needlefuse.model import Needle, ParameterError
 
-__all__ = ["OBJECTIVES", "TUNABLE", "TuneResult", "TunedParam", "tune_logs", "trial_terms"]
+__all__ = [
+    "OBJECTIVES", "TUNABLE", "CrossValidation", "TuneResult", "TunedParam", "cross_validate", "trial_terms",
+    "tune_logs",
+]
 
 OBJECTIVES = ("innovations", "mae")
 
@@ -256,3 +259,102 @@ def tune_logs(
         n_terms=n_terms[0], params=params_t, evaluations=len(history), converged=bool(res.success),
         message=str(res.message), history=history,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class CrossValidation:
+    """Leave-one-trial-out tuning per tissue (:func:`cross_validate`).
+
+    ``trial_configs[(file, trial)][variant]`` is the configuration tuned on
+    the *other* trials of that trial's tissue; pass it to
+    :func:`~needlefuse.cli.evaluation.evaluate_logs` (``trial_configs=``) to
+    get the pooled held-out figures.  ``folds`` lists, per held-out trial,
+    the tissue, the variant, the trials tuned on and the tuning result.
+    """
+
+    trial_configs: dict[tuple[str, str], dict[str, FilterConfig]]
+    folds: list[dict[str, Any]]
+    skipped: list[str]
+
+
+def cross_validate(
+    logs: Sequence[ExperimentLog],
+    variants: Sequence[str],
+    *,
+    names: Sequence[str] | None = None,
+    objective: str = "innovations",
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    max_evaluations: int = 200,
+    progress: Callable[[int, int], None] | None = None,
+) -> CrossValidation:
+    """Tune each of ``variants`` (``"kf"``, ``"kf-us"``) once per held-out trial, on the
+    other trials of its tissue (across all ``logs``).
+
+    ``names`` are the logs' file names as the evaluation reports them (default
+    ``log.path``).  A tissue with a single trial has nothing to tune on: its
+    trial keeps the defaults and is listed in ``skipped``.  ``progress(done,
+    total)`` counts folds.
+    """
+    from ._parallel import make_runner
+
+    names = list(names) if names is not None else [str(lg.path) for lg in logs]
+    by_tissue: dict[str, list[tuple[str, ExperimentLog, Trial]]] = {}
+    for name, log in zip(names, logs):
+        for trial in log.trials.values():
+            by_tissue.setdefault(trial.tissue, []).append((name, log, trial))
+    folds_todo = [(tissue, i, v) for tissue, ts in by_tissue.items() if len(ts) > 1
+                  for i in range(len(ts)) for v in variants]
+    skipped = [f"{ts[0][0]}: /trials/{ts[0][2].name}: the only trial of {tissue}: evaluated with the defaults"
+               for tissue, ts in by_tissue.items() if len(ts) == 1]
+    trial_configs: dict[tuple[str, str], dict[str, FilterConfig]] = {}
+    folds: list[dict[str, Any]] = []
+    # one runner for every fold: worker start-up (and the trials' transfer) once
+    all_items = [(log.needle, trial) for ts in by_tissue.values() for (_, log, trial) in ts]
+    index = {id(trial): k for k, (_, trial) in enumerate(all_items)}
+    runner = make_runner(all_items, jobs=jobs, scheduler=scheduler)
+    try:
+        for done, (tissue, held, variant) in enumerate(folds_todo, 1):
+            ts = by_tissue[tissue]
+            train = [t for k, t in enumerate(ts) if k != held]
+            sub = _SubsetRunner(runner, [index[id(t[2])] for t in train])
+            fake_logs = [_OneTrial(log.needle, trial) for (_, log, trial) in train]
+            res = tune_logs(fake_logs, variant, objective=objective, runner=sub,  # type: ignore[arg-type]
+                            max_evaluations=max_evaluations)
+            name, _, trial = ts[held]
+            trial_configs.setdefault((name, trial.name), {})[variant] = res.config
+            folds.append({"tissue": tissue, "file": name, "trial": trial.name, "variant": variant,
+                          "tuned_on": [f"{n}:{t.name}" for (n, _, t) in train],
+                          "objective_before": res.initial_value, "objective_after": res.value,
+                          "evaluations": res.evaluations})
+            if progress is not None:
+                progress(done, len(folds_todo))
+    finally:
+        runner.close()
+    return CrossValidation(trial_configs, folds, skipped)
+
+
+@dataclass(frozen=True)
+class _OneTrial:
+    """A log-like holder of one trial (what :func:`_items` reads)."""
+
+    needle: Needle
+    trial: Trial
+
+    @property
+    def trials(self) -> dict[str, Trial]:
+        return {self.trial.name: self.trial}
+
+
+class _SubsetRunner:
+    """A runner restricted to some of another runner's items (the training trials of a fold)."""
+
+    def __init__(self, runner: Any, keep: Sequence[int]) -> None:
+        self.runner, self.keep = runner, list(keep)
+
+    def map(self, fn: Any, arg: Any, indices: Sequence[int] | None = None) -> list[Any]:
+        keep = self.keep if indices is None else [self.keep[i] for i in indices]
+        return self.runner.map(fn, arg, keep)
+
+    def close(self) -> None:
+        pass
