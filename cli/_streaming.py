@@ -346,7 +346,9 @@ def serve(
     """
     from needlefuse.fusion import OnlineEstimator
 
-    est = estimator if estimator is not None else OnlineEstimator(needle, variant, config=config, planes=planes)
+    est = estimator
+    if est is None:
+        est = OnlineEstimator(needle, variant, config=config, planes=planes)
     bridge = StreamBridge(est)
     summary = bridge.summary
     lat = summary.latency_ns
