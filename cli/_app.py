@@ -617,7 +617,7 @@ _CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, o
 
 def _cross_validated(
     paths: list[Path], names: list[str], depths_mm: Sequence[float], configs: dict[str, Any],
-    jobs: int, scheduler: str | None,
+    jobs: int, scheduler: str | None, max_evaluations: int,
 ) -> Any:
     """``evaluate --cv``: tune per held-out trial, then evaluate each trial with its own configuration."""
     from .evaluation import evaluate_logs, get_variant
@@ -633,7 +633,7 @@ def _cross_validated(
     file_names = [str(lg.path) for lg in loaded]
     with _domain_errors(), _progress("cross-validating (tuning per held-out trial)") as progress:
         cvr = cross_validate(loaded, tuned, names=file_names, jobs=jobs if jobs > 1 else None,
-                             scheduler=scheduler, progress=progress)
+                             scheduler=scheduler, progress=progress, max_evaluations=max_evaluations)
     with _domain_errors():
         report = evaluate_logs(loaded, names, depths_mm=depths_mm, trial_configs=cvr.trial_configs)
     report.warnings.extend(cvr.skipped)
@@ -672,6 +672,9 @@ def evaluate(
     scheduler: str | None = typer.Option(
         None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse[dask])."
     ),
+    cv_evaluations: int = typer.Option(
+        200, "--cv-evaluations", min=1, metavar="N", help="With --cv: objective evaluations per fold's tuning."
+    ),
 ) -> None:
     """Tip-path errors per estimator variant and tissue (the paper's Tables II-III).
 
@@ -694,7 +697,7 @@ def evaluate(
         raise _fail("--scheduler: only used with --cv (the tuning runs there)", EXIT_USAGE)
     paths = list(logs) if logs else _default_logs()
     if cv:
-        report = _cross_validated(paths, names, depths_mm, configs, jobs, scheduler)
+        report = _cross_validated(paths, names, depths_mm, configs, jobs, scheduler, cv_evaluations)
     else:
         with _domain_errors(), _progress("evaluating", len(paths)) as progress:
             # paths, not loaded logs: each file is read where it is evaluated (a

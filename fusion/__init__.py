@@ -6,15 +6,18 @@ Imports only the ``model`` layer.
 from ._config import VARIANT_CONFIGS, FilterConfig
 from ._configio import config_from_toml, config_to_toml, read_config
 from ._filter import FilterRun, filter_insertion, ft_counts, load_model_of, measure_ft_noise, run_filter
+from ._innovations import DetectionPredictions, detection_predictions
 from ._online import Estimate, OnlineEstimator
 
 __all__ = [
+    "DetectionPredictions",
     "Estimate",
     "OnlineEstimator",
     "VARIANT_CONFIGS",
     "FilterConfig",
     "FilterRun",
     "config_from_toml",
+    "detection_predictions",
     "config_to_toml",
     "read_config",
     "filter_insertion",

@@ -521,6 +521,7 @@ def run_filter(
     config: FilterConfig | None = None,
     smooth: bool = False,
     planes: int | None = None,
+    _internals: dict | None = None,
 ) -> FilterRun:
     """:func:`filter_insertion` with what the protections did per sample.
 
@@ -688,6 +689,11 @@ def run_filter(
     )
     held = np.zeros(ut.size, dtype=bool)
     held[order] = di[:, K.I_STATE] == K.DET_HELD
+    if _internals is not None:
+        # for detection_predictions (fusion/_innovations.py): the states the
+        # detections were compared with, and where each detection went
+        _internals.update(samples=samples, work=work, out_x=out_x, df=df, di=di, order=order,
+                          planes=planes, config=cfg)
     return FilterRun(
         estimate=estimate,
         ft_rejected=flags[:, K.F_REJECTED].copy(),

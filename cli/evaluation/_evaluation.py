@@ -9,6 +9,7 @@ variant de-rotates); rows whose trials all have x references gain
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -25,7 +26,7 @@ from needlefuse.data import ExperimentLog, Trial, read_log
 from needlefuse.fusion import FilterConfig
 from needlefuse.model import ParameterError, TrialEstimate, UnidentifiableError
 
-from ._variants import Variant, get_variant
+from ._variants import Variant, get_variant, prediction_nis
 
 __all__ = [
     "DEFAULT_TTEST_DEPTHS_MM",
@@ -399,6 +400,9 @@ def _run_log(
                                  has_x_ref=has_x_ref))
                 continue
             seconds = time.perf_counter() - t0
+            nis = prediction_nis(v.name, log.needle, trial, config=cfg)  # kf: outside the timing
+            if nis is not None:
+                est = dataclasses.replace(est, us_nis=nis)
             errs = trial_errors(trial, est)
             reason = "" if errs is not None else _skip_reason(trial)
             rows.append(_Row(trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason,

@@ -90,7 +90,7 @@ def trial_terms(item: tuple[Needle, Trial], arg: tuple[str, FilterConfig, str]) 
     from needlefuse.fusion import detection_predictions
 
     from ._evaluation import trial_errors
-    from ._variants import run_variant
+    from ._variants import filter_planes, run_variant
 
     needle, trial = item
     variant, config, objective = arg
@@ -104,9 +104,12 @@ def trial_terms(item: tuple[Needle, Trial], arg: tuple[str, FilterConfig, str]) 
         return float(e.sum()), int(e.size)
     if trial.us is None or not len(trial.us):
         return 0.0, 0
-    pred = detection_predictions(needle, trial.ft, trial.us, config=config)
-    ok = np.isfinite(pred.residual_m) & np.isfinite(pred.variance_m2) & (pred.variance_m2 > 0)
-    r, s = pred.residual_m[ok], pred.variance_m2[ok]
+    pred = detection_predictions(needle, trial.ft, trial.us, config=config, planes=filter_planes(trial))
+    # y and (where detected) x: each coordinate one term
+    r_all = np.concatenate([pred.residual_m, pred.residual_x_m])
+    s_all = np.concatenate([pred.variance_m2, pred.variance_x_m2])
+    ok = np.isfinite(r_all) & np.isfinite(s_all) & (s_all > 0)
+    r, s = r_all[ok], s_all[ok]
     cap = config.gate_chi2 if config.gate_chi2 > 0 else math.inf
     terms = np.log(2.0 * math.pi * s) + np.minimum(r * r / s, cap)
     return float(terms.sum()), int(terms.size)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from numpy.typing import NDArray
 
 from needlefuse.data import ForceTorqueStream, Trial
-from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, run_filter
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, detection_predictions, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
@@ -109,8 +109,7 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
         us = trial.us if cfg.use_ultrasound else None
         # the filter de-rotates itself (sensor-frame biases turn with the needle);
         # both planes whenever the trial has roll or x data (1.0 logs: planar, as before)
-        planes = 2 if (trial.has_roll or trial.has_x_data) else None
-        done = run_filter(needle, trial.ft, us, config=cfg, smooth=smooth, planes=planes)
+        done = run_filter(needle, trial.ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial))
         return dataclasses.replace(done.estimate, counts=done.ft_summary())
 
     return run
@@ -140,6 +139,26 @@ def series(est: TrialEstimate) -> tuple[NDArray, NDArray]:
     if est.time_s is None or est.depth_m is None:
         raise ParameterError("the estimate has no time_s/depth_m series (not a variant's output)")
     return est.time_s, est.depth_m
+
+
+def filter_planes(trial: Trial) -> int | None:
+    """The planes a filter variant runs on this trial: 2 with roll or x data, else the
+    filter's own choice (planar for 1.0 data)."""
+    return 2 if (trial.has_roll or trial.has_x_data) else None
+
+
+def prediction_nis(
+    name: str, needle: Needle, trial: Trial, *, config: FilterConfig | None = None
+) -> NDArray | None:
+    """For a filter variant that does not fuse detections (``kf``): the NIS of each
+    detection against its prediction (``needlefuse.fusion.detection_predictions``),
+    its consistency figure; None for other variants or without detections."""
+    v = get_variant(name)
+    if v.tuned_as is None or v.uses_ultrasound or trial.us is None or not len(trial.us):
+        return None
+    cfg = config if config is not None else VARIANT_CONFIGS[v.tuned_as]
+    pred = detection_predictions(needle, trial.ft, trial.us, config=cfg, planes=filter_planes(trial))
+    return pred.nis()
 
 
 def run_variant(

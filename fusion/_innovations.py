@@ -1,0 +1,182 @@
+"""What the filter predicted for each ultrasound detection, and how sure it was.
+
+For tuning (``needlefuse tune``) and for the consistency figure of
+``evaluate`` (mean NIS): each detection ``y`` at ``z`` against the filter's
+prediction ``y_hat`` from the data before it, with the variance ``S`` of
+``y - y_hat`` that the filter implies.
+
+* A filter that fuses detections (``kf-us``): its innovation.  ``y_hat`` and
+  ``S = g P g' + R`` come from the state after the F/T update of the sample
+  the detection was acquired in, before that sample's detections (the
+  kernels' ``pre_x``/``pre_p``; ``R`` includes ``us_model_sigma_m``).  Two
+  detections acquired within the same 1 ms sample are each compared with
+  that state (the kernel applies them in turn); at 1 kHz F/T and tens of Hz
+  ultrasound this does not happen in practice.
+* A filter without detections (``kf``): its estimate at the acquisition
+  sample, ``S`` = the variance of its error there under the fuller world
+  model (``fusion/_errormodel.py``: the same covariance as its reported
+  sigma, at ``z`` instead of the tip) plus ``R``.
+
+Either way ``nu^2 / S`` is about 1 on average when the filter's noises are
+right, and ``log(2 pi S) + nu^2 / S`` is the negative log-likelihood of the
+detection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needlefuse.model import ForceTorqueStream, Needle, UltrasoundStream
+
+from . import _errormodel as E
+from . import _kernels as K
+from ._config import FilterConfig
+from ._filter import error_model_of, load_model_of, run_filter, shape_rows2
+
+__all__ = ["DetectionPredictions", "detection_predictions"]
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionPredictions:
+    """Per detection (input order): residual ``y - y_hat`` (m) and its predicted
+    variance (m²), for y and, where the detection has x, for x; NaN where the
+    detection was not compared (outside the needle, not yet attached, ...)."""
+
+    residual_m: NDArray
+    variance_m2: NDArray
+    residual_x_m: NDArray
+    variance_x_m2: NDArray
+
+    def nis(self) -> NDArray:
+        """Normalised innovation squared per detection (y and x pooled: their sum), NaN if none."""
+        y = self.residual_m**2 / self.variance_m2
+        x = self.residual_x_m**2 / self.variance_x_m2
+        return np.where(np.isfinite(x), y + x, y)
+
+
+def _rows(needle: Needle, cfg: FilterConfig, planes: int, depth: float, roll: float, z: float,
+          n: int) -> tuple[NDArray, NDArray | None]:
+    if planes == 2:
+        gy, gx = shape_rows2(needle, cfg, depth, roll, np.array([z]))
+        return gy[0], gx[0]
+    g = load_model_of(cfg).shape_map(needle, depth, np.array([z]))[0]
+    row = np.zeros(n)
+    row[: g.size] = g
+    return row, None
+
+
+def detection_predictions(
+    needle: Needle,
+    ft: ForceTorqueStream,
+    us: UltrasoundStream,
+    *,
+    config: FilterConfig | None = None,
+    planes: int | None = None,
+) -> DetectionPredictions:
+    """Each detection against the filter's prediction for it (module text).
+
+    Parameters
+    ----------
+    needle, ft, us, config, planes
+        As for :func:`run_filter`; ``config.use_ultrasound`` decides which of
+        the two cases applies.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from needlefuse.data import InsertionProtocol, simulate_log
+    >>> log = simulate_log("gelatin-160", n_trials=1, seed=2,
+    ...                    protocol=InsertionProtocol(final_depth_m=0.04))
+    >>> trial = log.trials["trial-1"]
+    >>> pred = detection_predictions(log.needle, trial.ft, trial.us)
+    >>> bool(0.2 < np.nanmean(pred.nis()) < 5)
+    True
+    """
+    cfg = config or FilterConfig()
+    k_us = len(us)
+    res = np.full(k_us, np.nan)
+    var = np.full(k_us, np.nan)
+    res_x = np.full(k_us, np.nan)
+    var_x = np.full(k_us, np.nan)
+    ux_all = getattr(us, "deflection_x_m", None)
+    if cfg.use_ultrasound:
+        inner: dict = {}
+        run_filter(needle, ft, us, config=cfg, planes=planes, _internals=inner)
+        df, di, order, work = inner["df"], inner["di"], inner["order"], inner["work"]
+        pl, n = inner["planes"], work.x.size
+        for r in range(df.shape[0]):
+            if di[r, K.I_STATE] != K.DET_ATTACHED:
+                continue
+            k = int(di[r, K.I_SLOT]) - 1
+            if k < 0:
+                continue
+            x, p = work.pre_x[k], work.pre_p[k]
+            roll = df[r, K.D_ROLL_RAD] if pl == 2 else 0.0
+            gy, gx = _rows(needle, cfg, pl, df[r, K.D_DEPTH_M], roll, df[r, K.D_Z_M], n)
+            j = order[r]
+            res[j] = df[r, K.D_Y_M] - gy @ x
+            var[j] = gy @ p @ gy + df[r, K.D_R_M2]
+            if gx is not None and np.isfinite(df[r, K.D_X_M]):
+                res_x[j] = df[r, K.D_X_M] - gx @ x
+                var_x[j] = gx @ p @ gx + df[r, K.D_R_M2]
+        return DetectionPredictions(res, var, res_x, var_x)
+
+    # kf: the estimate at the acquisition sample and its world-model error there
+    inner = {}
+    run_filter(needle, ft, None, config=cfg, planes=planes if planes is not None else _planes(ft, us),
+               _internals=inner)
+    samples, out_x, pl = inner["samples"], inner["out_x"], inner["planes"]
+    t = np.asarray(ft.time_s, dtype=float)
+    sf, flags = samples.f, samples.flags
+    ut = np.asarray(us.time_s, dtype=float)
+    uz = np.asarray(us.z_m, dtype=float)
+    uy = np.asarray(us.deflection_m, dtype=float)
+    sig = np.full(k_us, cfg.us_sigma_m) if us.sigma_m is None else np.asarray(us.sigma_m, dtype=float)
+    r_all = sig**2 + cfg.us_model_sigma_m**2
+    ux = np.full(k_us, np.nan) if ux_all is None else np.asarray(ux_all, dtype=float)
+    k_of = np.searchsorted(t, ut, side="right") - 1
+    ok = (k_of >= 0) & np.isfinite(uy) & (uz >= 0) & (uz <= needle.length_m)
+    ok &= np.isfinite(r_all) & (r_all > 0)
+    valid = flags[:, K.F_VALID] & ~flags[:, K.F_RESET]
+    ok &= valid[np.clip(k_of, 0, t.size - 1)]
+    err = error_model_of(needle, cfg, pl)
+    world = cfg.world()
+    nf = out_x.shape[1]
+    nw = err[1].c.shape[0] - nf if err is not None else 0
+    scratch_var = np.empty(t.size)
+    scratch_x = np.empty(t.size if pl == 2 else 1)
+    done = 0
+    for j in np.argsort(np.where(ok, k_of, t.size), kind="stable"):
+        if not ok[j]:
+            break
+        k = int(k_of[j])
+        depth = float(np.interp(ut[j], t, sf[:, K.S_DEPTH_M]))
+        roll = float(np.interp(ut[j], t, sf[:, K.S_ROLL_RAD])) if pl == 2 else 0.0
+        gfy, gfx = _rows(needle, cfg, pl, depth, roll, uz[j], nf)
+        if err is not None:
+            if k + 1 > done:  # the joint covariance after sample k
+                E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
+                              scratch_x[done:k + 1] if pl == 2 else scratch_x)
+                done = k + 1
+            gwy, gwx = _rows(needle, world, pl, depth, roll, uz[j], nw)
+            vy = float(E.shape_error_variance(err[1].c, gwy, gfy))
+            vx = float(E.shape_error_variance(err[1].c, gwx, gfx)) if gfx is not None else np.nan
+        else:
+            p = inner["work"].pre_p[k]  # no detections: the posterior of sample k
+            vy = float(gfy @ p @ gfy)
+            vx = float(gfx @ p @ gfx) if gfx is not None else np.nan
+        res[j] = uy[j] - gfy @ out_x[k]
+        var[j] = vy + r_all[j]
+        if gfx is not None and np.isfinite(ux[j]):
+            res_x[j] = ux[j] - gfx @ out_x[k]
+            var_x[j] = vx + r_all[j]
+    return DetectionPredictions(res, var, res_x, var_x)
+
+
+def _planes(ft: ForceTorqueStream, us: UltrasoundStream) -> int:
+    from ._filter import planes_of
+
+    return planes_of(ft, us)
