@@ -673,7 +673,8 @@ def evaluate(
         None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse[dask])."
     ),
     cv_evaluations: int = typer.Option(
-        200, "--cv-evaluations", min=1, metavar="N", help="With --cv: objective evaluations per fold's tuning."
+        200, "--cv-evaluations", min=1, metavar="N",
+        help="With --cv: objective evaluations per fold's tuning.",
     ),
 ) -> None:
     """Tip-path errors per estimator variant and tissue (the paper's Tables II-III).
