@@ -9,14 +9,16 @@ from ._estimators import (
     MIN_DEPTH_M,
     PAPER_MODELS,
     ClosedFormEstimator,
+    apply_template,
     base_loads,
     paper_load_model,
     world_base_loads,
     world_wrench,
 )
-from ._loads import LoadComponent, LoadModel, PointLoad, PolynomialLoad
+from ._loads import LoadComponent, LoadModel, PointLoad, PolynomialLoad, point_load_response
 from ._needle import Needle
 from ._streams import ForceTorqueStream, UltrasoundStream
+from ._template import TemplateReaction, template_position_m, template_reaction
 
 __all__ = [
     "MIN_DEPTH_M",
@@ -31,11 +33,16 @@ __all__ = [
     "ParameterError",
     "PointLoad",
     "PolynomialLoad",
+    "TemplateReaction",
     "TrialEstimate",
     "UltrasoundStream",
     "UnidentifiableError",
+    "apply_template",
     "base_loads",
     "paper_load_model",
+    "point_load_response",
+    "template_position_m",
+    "template_reaction",
     "world_base_loads",
     "world_wrench",
 ]

@@ -9,6 +9,7 @@ from numpy.typing import NDArray
 
 from ._loads import LoadModel
 from ._needle import Needle
+from ._template import TemplateReaction
 
 __all__ = ["TrialEstimate"]
 
@@ -46,6 +47,9 @@ class TrialEstimate:
     tip_x_sigma_m : (N,) 1-sigma of ``tip_x_m``, or None.
     params_x : (N, k) load magnitudes of ``load_model`` in the ``x`` plane, or None.
     shape_x_m : (N, Z) ``x`` deflection at requested positions, or None.
+    template : the grid template's measured reaction (format 1.1), or None.
+        ``tip_m``, ``tip_x_m`` and the shapes already include its bending;
+        ``params``/``params_x`` are the tissue loads alone.
     """
 
     tip_m: NDArray
@@ -65,6 +69,7 @@ class TrialEstimate:
     tip_x_sigma_m: NDArray | None = None
     params_x: NDArray | None = None
     shape_x_m: NDArray | None = None
+    template: TemplateReaction | None = None
 
     def __len__(self) -> int:
         return int(self.tip_m.shape[0])
@@ -94,4 +99,7 @@ class TrialEstimate:
         if params is None:
             raise ValueError("this estimate has no x-plane load parameters (params_x)")
         g = self.load_model.shape_map(needle, self.depth_m[index], z_m)
-        return g @ params[index]
+        u = g @ params[index]
+        if self.template is not None:  # the template's own bending (tissue loads are in params)
+            u = u + self.template.deflection_m(needle, z_m, plane, index=index)
+        return u

@@ -17,11 +17,14 @@ from ._errors import UnidentifiableError
 from ._estimate import TrialEstimate
 from ._loads import LoadModel, PointLoad
 from ._needle import Needle
+from ._streams import ForceTorqueStream
+from ._template import TemplateReaction, template_reaction
 
 __all__ = [
     "MIN_DEPTH_M",
     "PAPER_MODELS",
     "ClosedFormEstimator",
+    "apply_template",
     "base_loads",
     "paper_load_model",
     "world_base_loads",
@@ -251,6 +254,9 @@ class ClosedFormEstimator:
         wrench: ArrayLike,
         z_m: ArrayLike | None = None,
         roll_rad: ArrayLike | None = None,
+        *,
+        template_gap_m: float | None = None,
+        template_force: ArrayLike | None = None,
     ) -> TrialEstimate:
         """Both planes from raw sensor-frame wrench rows (all-NaN rows give NaN).
 
@@ -260,8 +266,71 @@ class ClosedFormEstimator:
         plane (with roll None exactly :meth:`estimate` on
         :func:`base_loads`), ``tip_x_m``/``params_x``/``shape_x_m`` the ``x``
         plane.
+
+        With ``template_gap_m`` (a grid template, format 1.1) the measured
+        ``template_force`` (world ``[F_x, F_y]``, N) is taken out of the base
+        loads and its own bending added (:func:`apply_template`); a dropped
+        template row where the template acts gives NaN.  Raises
+        :class:`UnidentifiableError` when the template acts but
+        ``template_force`` is None.
         """
-        fb_y, mb_y, fb_x, mb_x = world_base_loads(wrench, roll_rad, self.needle.clamp_offset_m)
+        loads = world_base_loads(wrench, roll_rad, self.needle.clamp_offset_m)
+        template = template_reaction(self.needle, depth_m, template_gap_m, template_force)
+        if template is not None:
+            loads = template.tissue_base_loads(*loads)
+        fb_y, mb_y, fb_x, mb_x = loads
         y = self.estimate(depth_m, fb_y, mb_y, z_m)
         x = self.estimate(depth_m, fb_x, mb_x, z_m)
-        return dataclasses.replace(y, tip_x_m=x.tip_m, params_x=x.params, shape_x_m=x.shape_m)
+        out = dataclasses.replace(y, tip_x_m=x.tip_m, params_x=x.params, shape_x_m=x.shape_m)
+        if template is not None:
+            out = apply_template(out, self.needle, template, z_m)
+        return out
+
+    def estimate_stream(
+        self,
+        ft: ForceTorqueStream,
+        *,
+        template_gap_m: float | None,
+        z_m: ArrayLike | None = None,
+    ) -> TrialEstimate:
+        """Both planes of a whole force/torque stream: roll, template and all.
+
+        The one entry point of the evaluation's closed-form variants:
+        ``template_gap_m`` (the trial's, None for no template) is required so
+        that no caller can forget the template.  ``time_s``/``depth_m`` of the
+        result are the stream's.
+
+        Raises
+        ------
+        UnidentifiableError
+            A template that acts on the needle without ``ft.template_force``.
+        """
+        e = self.estimate_wrench(ft.depth_m, ft.wrench, z_m, ft.roll_rad,
+                                 template_gap_m=template_gap_m,
+                                 template_force=ft.template_force)
+        return dataclasses.replace(e, time_s=ft.time_s, depth_m=ft.depth_m)
+
+
+def apply_template(
+    estimate: TrialEstimate,
+    needle: Needle,
+    template: TemplateReaction,
+    z_m: ArrayLike | None = None,
+) -> TrialEstimate:
+    """Add the template force's own bending to an estimate of the tissue loads.
+
+    ``tip_m`` (and ``tip_x_m``, when set) gain ``R z_g² (3L - z_g) / (6 EI)``
+    of their plane, the shapes (when ``z_m`` is given and the estimate has
+    them) the point-load deflection at ``z_g``; the result carries
+    ``template`` so that :meth:`TrialEstimate.shape_at` adds it too.  The
+    estimate's loads must already be those of the tissue alone
+    (:meth:`TemplateReaction.tissue_base_loads`).
+    """
+    changes: dict = {"template": template, "tip_m": estimate.tip_m + template.tip_m(needle, "y")}
+    if estimate.tip_x_m is not None:
+        changes["tip_x_m"] = estimate.tip_x_m + template.tip_m(needle, "x")
+    if z_m is not None and estimate.shape_m is not None:
+        changes["shape_m"] = estimate.shape_m + template.deflection_m(needle, z_m, "y")
+    if z_m is not None and estimate.shape_x_m is not None:
+        changes["shape_x_m"] = estimate.shape_x_m + template.deflection_m(needle, z_m, "x")
+    return dataclasses.replace(estimate, **changes)

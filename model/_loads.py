@@ -32,10 +32,31 @@ __all__ = [
     "PolynomialLoad",
     "PointLoad",
     "LoadModel",
+    "point_load_response",
 ]
 
 Quantity = Literal["shear", "moment", "slope", "deflection"]
 _QUANTITIES = ("shear", "moment", "slope", "deflection")
+
+
+def point_load_response(quantity: Quantity, position_m: NDArray, z_m: NDArray) -> NDArray:
+    """Response at ``z_m`` to a unit lateral point load at ``position_m`` (eq. 4).
+
+    Shear (N), moment (N·m), slope and deflection times ``E I`` of the
+    cantilever; the beam formulas of every point load in the model (tip,
+    centroid, the grid template).  Broadcasts ``position_m`` against ``z_m``.
+    """
+    p = position_m
+    if quantity == "shear":
+        return np.where(z_m < p, 1.0, 0.0)
+    if quantity == "moment":
+        return -np.maximum(p - z_m, 0.0)
+    zc = np.minimum(z_m, p)
+    if quantity == "slope":
+        return p * zc - zc * zc / 2.0
+    if quantity == "deflection":
+        return zc * zc * (3.0 * p - zc) / 6.0 + p * p / 2.0 * (z_m - zc)
+    raise ValueError(f"unknown quantity {quantity!r}; expected one of {_QUANTITIES}")
 
 
 class LoadComponent:
@@ -164,17 +185,7 @@ class PointLoad(LoadComponent):
         return length_m - depth_m / 2.0
 
     def response(self, quantity, length_m, depth_m, z_m):
-        p = self.position(length_m, depth_m)
-        if quantity == "shear":
-            return np.where(z_m < p, 1.0, 0.0)
-        if quantity == "moment":
-            return -np.maximum(p - z_m, 0.0)
-        zc = np.minimum(z_m, p)
-        if quantity == "slope":
-            return p * zc - zc * zc / 2.0
-        if quantity == "deflection":
-            return zc * zc * (3.0 * p - zc) / 6.0 + p * p / 2.0 * (z_m - zc)
-        raise ValueError(f"unknown quantity {quantity!r}; expected one of {_QUANTITIES}")
+        return point_load_response(quantity, self.position(length_m, depth_m), z_m)
 
     def base(self, length_m, depth_m):
         p = self.position(length_m, depth_m)

@@ -17,16 +17,22 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from numpy.typing import NDArray
 
-from needlefuse.data import ForceTorqueStream, Trial
+from needlefuse.data import ForceTorqueStream, Trial, UltrasoundStream
 from needlefuse.fusion import VARIANT_CONFIGS, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
     Needle,
     ParameterError,
+    TemplateReaction,
     TrialEstimate,
+    UnidentifiableError,
+    apply_template,
+    point_load_response,
+    template_reaction,
     world_wrench,
 )
 
@@ -55,10 +61,11 @@ def _closed_form(name: str) -> Callable[[Needle, Trial], TrialEstimate]:
 
     def run(needle: Needle, trial: Trial) -> TrialEstimate:
         est = ClosedFormEstimator(needle, model)
-        # both planes from world-frame loads (world_base_loads inside); with no
-        # roll the y plane is bit-identical to base_loads + estimate
-        e = est.estimate_wrench(trial.ft.depth_m, trial.ft.wrench, roll_rad=trial.ft.roll_rad)
-        return dataclasses.replace(e, time_s=trial.ft.time_s, depth_m=trial.ft.depth_m)
+        # both planes from world-frame loads (world_base_loads inside), the
+        # template step (template_reaction + apply_template) inside too; with
+        # no roll and no template the y plane is bit-identical to
+        # base_loads + estimate
+        return est.estimate_stream(trial.ft, template_gap_m=trial.template_gap_m)
 
     return run
 
@@ -90,6 +97,40 @@ def world_frame_stream(ft: ForceTorqueStream) -> ForceTorqueStream:
     return dataclasses.replace(ft, wrench=world_wrench(ft.wrench, ft.roll_rad), roll_rad=None)
 
 
+#: Stop-gap reason of the ultrasound filters on a template log without a
+#: sensed force (the template reaction is not yet a filter state).
+FILTER_TEMPLATE_REASON = "template not yet supported by the filter"
+
+
+def _template_us(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, template: TemplateReaction
+) -> UltrasoundStream:
+    """Detections with the template force's own bending taken out.
+
+    The filter models the tissue loads only, so each detection is compared
+    with ``u - u_R``: the deflection at its ``z_m`` by the measured template
+    force at its acquisition time (depth and ``R`` interpolated over the
+    F/T samples; a detection beyond the F/T span takes the nearest end).
+    """
+    t = ft.time_s
+    zg_t = np.interp(us.time_s, t, np.where(template.acting, template.position_m, 0.0))
+    acting = np.interp(us.time_s, t, template.acting.astype(float)) > 0.5
+    out = {}
+    for plane, field in (("y", "deflection_m"), ("x", "deflection_x_m")):
+        vals = getattr(us, field)
+        if vals is None:
+            continue
+        r, _ = template.plane_force(plane)
+        ok = np.isfinite(r)
+        r_t = np.interp(us.time_s, t[ok], r[ok]) if ok.any() else np.zeros_like(us.time_s)
+        zg = np.where(acting, zg_t, 0.0)
+        u_r = np.where(acting, r_t, 0.0) * point_load_response("deflection", zg, us.z_m) / (
+            needle.flexural_rigidity_nm2
+        )
+        out[field] = vals - u_r
+    return dataclasses.replace(us, **out)
+
+
 def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
@@ -98,8 +139,30 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
         us = trial.us if cfg.use_ultrasound else None
         # today's filter reads the sensor-frame Fy/Mx as the y plane: give it the
         # world-frame wrench.  (Once the filter takes roll_rad itself, pass trial.ft.)
-        done = run_filter(needle, world_frame_stream(trial.ft), us, config=cfg, smooth=smooth)
-        return dataclasses.replace(done.estimate, counts=done.ft_summary())
+        ft = world_frame_stream(trial.ft)
+        try:
+            template = template_reaction(needle, ft.depth_m, trial.template_gap_m,
+                                         ft.template_force)
+        except UnidentifiableError:
+            if us is None:
+                raise  # kf: force/torque only, the template reaction cannot be identified
+            # kf-us could resolve it with the hole constraint, once the filter has it
+            raise UnidentifiableError(FILTER_TEMPLATE_REASON) from None
+        if template is not None:
+            # the sensed template force as a known input, outside the filter
+            # (stop-gap until the filter takes it): the filter sees the tissue
+            # loads alone, its tip gets the template's own bending added.
+            # The template force's noise is not in tip_sigma_m.
+            ft = dataclasses.replace(
+                ft, wrench=template.tissue_wrench(ft.wrench, needle.clamp_offset_m)
+            )
+            if us is not None:
+                us = _template_us(needle, ft, us, template)
+        done = run_filter(needle, ft, us, config=cfg, smooth=smooth)
+        est = dataclasses.replace(done.estimate, counts=done.ft_summary())
+        if template is not None:
+            est = apply_template(est, needle, template)
+        return est
 
     return run
 
