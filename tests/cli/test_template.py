@@ -1,0 +1,332 @@
+"""evaluate / estimate on hand-written template logs (format 1.1, grid template).
+
+The logs are built here with plain h5py from independent closed-form
+mechanics: per plane a linear distributed tissue load plus a tip force, the
+template a point load at z_g = L - b - gap whose reaction keeps the needle in
+the hole (u(z_g) = 0, from the beam integrals below), the base wrench from
+statics, the reference tip the exact deflection.  Expected metrics come from
+an independent implementation of the spec: the template force taken out of
+the base loads by hand, the paper's closed forms of tests/_reference.py, the
+template's own bending added (none of this imports needlefuse).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import h5py
+import numpy as np
+import pytest
+from _reference import MIN_DEPTH_M, read_needle, text, tip_models
+from _rotation import C, EI, L, _integral, influence, mutate
+from typer.testing import CliRunner
+
+from needlefuse.cli import app
+from needlefuse.cli.evaluation import VARIANTS, evaluate_logs
+from needlefuse.data import read_log
+
+MODELS = ("model1", "model2", "model3")
+R_NOISE_N = 0.003
+
+
+def _green(z, s):
+    """EI u(z) for a unit force at s (cantilever): z^2 (3s - z) / 6 for z <= s."""
+    return np.where(z <= s, z * z * (3 * s - z) / 6.0, s * s * (3 * z - s) / 6.0)
+
+
+def _plane(b, zg, q0, q1, tip):
+    """(F_b, M_b, tip, R) of one plane: tissue load q(s) = q0 + q1 (s - a)/b on
+    [a, L] plus ``tip`` at L, and the template reaction R at z_g (0 where z_g <= 0)
+    that makes u(z_g) = 0."""
+    a = L - b
+    hi = np.full_like(a, L)
+    q = lambda s, a=a, b=b: q0[:, None] + q1[:, None] * (s - a[:, None]) / b[:, None]  # noqa: E731
+    f = _integral(q, a, hi) + tip
+    m = -(_integral(lambda s: q(s) * s, a, hi) + tip * L)
+    u_tip = _integral(lambda s: q(s) * influence(s), a, hi) + tip * influence(hi)
+    acting = zg > 0
+    zz = np.where(acting, zg, 1.0)
+    u_g = _integral(lambda s: q(s) * _green(zz[:, None], s), a, hi) + tip * _green(zz, hi)
+    r = np.where(acting, -u_g / (zz**3 / 3.0), 0.0)
+    zz = np.where(acting, zz, 0.0)
+    return f + r, m - r * zz, (u_tip + r * influence(zz)) / EI, r
+
+
+@dataclasses.dataclass
+class TemplateTrial:
+    name: str
+    tissue: str
+    gap_m: float
+    time_s: np.ndarray
+    depth_m: np.ndarray
+    roll_rad: np.ndarray
+    wrench: np.ndarray  # sensor frame
+    template_force: np.ndarray  # measured [Rx, Ry] in W
+    ref_time_s: np.ndarray
+    ref_y_m: np.ndarray
+    ref_x_m: np.ndarray
+    us: dict
+
+
+def template_trial(name, tissue, *, seed, gap=0.02, n=600, final_depth=0.12, roll0=0.0,
+                   flip_at=None, dropped=(9,), dropped_template=(50, 400)):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.02
+    b = np.linspace(0.01, final_depth, n)
+    zg = L - b - gap
+    roll = np.full(n, roll0)
+    if flip_at is not None:
+        k = int(np.searchsorted(b, flip_at))
+        roll = roll + np.pi * np.clip((np.arange(n) - k) / 10.0, 0.0, 1.0)
+    s = b / final_depth
+    fy, my, uy, ry = _plane(b, zg, -0.8 * s, 1.8 * s, 0.003 * s)
+    fx, mx_, ux, rx = _plane(b, zg, 0.4 * s, -0.6 * s, -0.002 * s)
+    ww = np.zeros((n, 6))
+    ww[:, 0], ww[:, 1], ww[:, 2] = fx, fy, -0.3 * s
+    ww[:, 3] = my - C * fy  # M_b,y = Mx + c Fy
+    ww[:, 4] = -(mx_ - C * fx)  # M_b,x = -My + c Fx
+    ct, st = np.cos(roll), np.sin(roll)
+    w = ww.copy()  # sensor frame: R(theta)^T world
+    w[:, 0], w[:, 1] = ct * ww[:, 0] + st * ww[:, 1], -st * ww[:, 0] + ct * ww[:, 1]
+    w[:, 3], w[:, 4] = ct * ww[:, 3] + st * ww[:, 4], -st * ww[:, 3] + ct * ww[:, 4]
+    w[:, :3] += rng.normal(0.0, 0.004, (n, 3))
+    w[:, 3:] += rng.normal(0.0, 2e-4, (n, 3))
+    for i in dropped:
+        w[i] = np.nan
+    tf = np.stack([rx, ry], axis=1) + rng.normal(0.0, R_NOISE_N, (n, 2))
+    for i in dropped_template:
+        tf[i] = np.nan
+    tr = np.arange(0.05, t[-1], 0.1)
+    ref_y = np.interp(tr, t, uy) + rng.normal(0, 3e-5, tr.size)
+    ref_x = np.interp(tr, t, ux) + rng.normal(0, 3e-5, tr.size)
+    k = np.arange(0, n, 20)
+    us = {"time_s": t[k], "z_m": np.full(k.size, L - 0.005),
+          "deflection_m": np.interp(t[k], t, uy) + rng.normal(0, 5e-5, k.size),
+          "sigma_m": np.full(k.size, 1e-4)}
+    return TemplateTrial(name, tissue, gap, t, b, roll, w, tf, tr, ref_y, ref_x, us)
+
+
+def write_template_log(path, trials, *, sensed=True, with_us=True):
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = "needlefuse-log"
+        f.attrs["format_version"] = "1.1"
+        g = f.create_group("needle")
+        g.attrs["length_m"] = L
+        g.attrs["clamp_offset_m"] = C
+        g.attrs["flexural_rigidity_nm2"] = EI
+        for tr in trials:
+            g = f.create_group(f"trials/{tr.name}")
+            g.attrs["tissue"] = tr.tissue
+            g.attrs["template_gap_m"] = tr.gap_m
+            g["ft/time_s"] = tr.time_s
+            g["ft/depth_m"] = tr.depth_m
+            g["ft/wrench"] = tr.wrench
+            g["ft/roll_rad"] = tr.roll_rad
+            if sensed:
+                g["ft/template_force"] = tr.template_force
+            if with_us:
+                for k, v in tr.us.items():
+                    g[f"us/{k}"] = v
+            ref = g.create_group("reference")
+            ref.attrs["source"] = "camera"
+            ref["tip/time_s"] = tr.ref_time_s
+            ref["tip/deflection_m"] = tr.ref_y_m
+            ref["tip/deflection_x_m"] = tr.ref_x_m
+    return path
+
+
+@pytest.fixture(scope="module")
+def tlog(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tpl")
+    trials = [
+        template_trial("g1", "gelatin", seed=1),
+        template_trial("g2", "gelatin", seed=2, roll0=0.7, flip_at=0.07),
+        # gap 60 mm to depth 150 mm: z_g reaches 0 at b = 130 mm, the template stops acting
+        template_trial("g3", "gelatin", seed=3, gap=0.06, final_depth=0.15,
+                       dropped_template=(50, 550)),
+    ]
+    return write_template_log(d / "tpl.h5", trials)
+
+
+def _independent(path, *, ignore_template=False):
+    """Per (tissue, model): mae_mm, mae_x_mm, mae_3d_mm, n_samples, and per trial the tips."""
+    pooled: dict = {}
+    tips: dict = {}
+    with h5py.File(path, "r") as f:
+        L_, c, ei = read_needle(f)
+        for name, tr in f["trials"].items():
+            tissue = text(tr.attrs["tissue"])
+            t, b, w = tr["ft/time_s"][...], tr["ft/depth_m"][...], tr["ft/wrench"][...]
+            th = tr["ft/roll_rad"][...]
+            fx = np.cos(th) * w[:, 0] - np.sin(th) * w[:, 1]
+            fy = np.sin(th) * w[:, 0] + np.cos(th) * w[:, 1]
+            mx = np.cos(th) * w[:, 3] - np.sin(th) * w[:, 4]
+            my = np.sin(th) * w[:, 3] + np.cos(th) * w[:, 4]
+            # per plane (F_b, M_b) of the spec
+            loads = {"y": (fy, mx + c * fy), "x": (fx, -my + c * fx)}
+            ok = ~np.isnan(w).all(axis=1) & (b >= MIN_DEPTH_M)
+            tip_r = {"y": 0.0, "x": 0.0}
+            if not ignore_template:
+                zg = L_ - b - float(tr.attrs["template_gap_m"])
+                act = zg > 0
+                tf = tr["ft/template_force"][...]
+                ok &= ~(act & np.isnan(tf).any(axis=1))
+                for plane, col in (("y", 1), ("x", 0)):
+                    r = np.where(act, np.nan_to_num(tf[:, col]), 0.0)
+                    z = np.where(act, zg, 0.0)
+                    fb, mb = loads[plane]
+                    loads[plane] = (fb - r, mb + r * z)  # the tissue's own base loads
+                    tip_r[plane] = r * z * z * (3 * L_ - z) / (6 * ei)
+            est = {}
+            for plane in ("y", "x"):
+                fb, mb = loads[plane]
+                m = tip_models(fb[ok], (mb - c * fb)[ok], b[ok], L_, c, ei)
+                r_tip = tip_r[plane][ok] if np.ndim(tip_r[plane]) else 0.0
+                est[plane] = {k: v + r_tip for k, v in m.items()}
+            tips[name] = (ok, est)
+            tref = tr["reference/tip/time_s"][...]
+            keep = (tref >= t[0]) & (tref <= t[-1])
+            for k in MODELS:
+                ey = np.interp(tref[keep], t[ok], est["y"][k]) - tr["reference/tip/deflection_m"][...][keep]
+                ex = np.interp(tref[keep], t[ok], est["x"][k]) - tr["reference/tip/deflection_x_m"][...][keep]
+                pooled.setdefault((tissue, k), []).append((ey, ex))
+    out = {}
+    for key, parts in pooled.items():
+        ey = np.concatenate([p[0] for p in parts]) * 1e3
+        ex = np.concatenate([p[1] for p in parts]) * 1e3
+        out[key] = {"mae_mm": np.mean(np.abs(ey)), "mae_x_mm": np.mean(np.abs(ex)),
+                    "mae_3d_mm": np.mean(np.hypot(ex, ey)), "n_samples": ey.size}
+    return out, tips
+
+
+def _evaluate(path, models=MODELS):
+    res = CliRunner().invoke(app, ["evaluate", str(path), "--models", ",".join(models), "--json"])
+    assert res.exit_code == 0, res.stderr
+    return {(r["tissue"], r["model"]): r for r in json.loads(res.stdout)["results"]}
+
+
+def test_template_moves_toward_the_clamp_and_stops(tlog):
+    """The fixture really exercises the template: big reactions, and a trial where it stops acting."""
+    with h5py.File(tlog, "r") as f:
+        tf = f["trials/g1/ft/template_force"][...]
+        assert np.nanmax(np.abs(tf)) > 0.1
+        b3 = f["trials/g3/ft/depth_m"][...]
+        assert (L - b3 - 0.06 <= 0).sum() > 50 and (L - b3 - 0.06 > 0).sum() > 50
+
+
+def test_closed_forms_match_an_independent_implementation(tlog):
+    want, _ = _independent(tlog)
+    rows = _evaluate(tlog)
+    for key, ref in want.items():
+        got = rows[key]
+        assert got["status"] == "ok"
+        assert got["n_samples"] == ref["n_samples"]
+        for k in ("mae_mm", "mae_x_mm", "mae_3d_mm"):
+            assert got[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-9), (key, k)
+    # the comparison is not between two wrong numbers: read as a free cantilever
+    # (template ignored) model3 is several times worse
+    free, _ = _independent(tlog, ignore_template=True)
+    m3 = rows[("gelatin", "model3")]
+    assert m3["mae_mm"] < 0.3 and m3["mae_3d_mm"] < 0.45
+    assert free[("gelatin", "model3")]["mae_3d_mm"] > 2 * m3["mae_3d_mm"]
+
+
+def test_per_sample_tips_and_dropped_template_rows(tlog):
+    """Every sample's tip (both planes) as the independent implementation; a
+    dropped template row while z_g > 0 has no estimate."""
+    _, tips = _independent(tlog)
+    log = read_log(tlog)
+    for name, (ok, est) in tips.items():
+        trial = log.trials[name]
+        for k in MODELS:
+            e = VARIANTS[k].run(log.needle, trial)
+            np.testing.assert_allclose(e.tip_m[ok], est["y"][k], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(e.tip_x_m[ok], est["x"][k], rtol=1e-9, atol=1e-12)
+            assert np.isnan(e.tip_m[~ok]).all()
+    g3 = log.trials["g3"]
+    e = VARIANTS["model3"].run(log.needle, g3)
+    act = L - g3.ft.depth_m - 0.06 > 0
+    assert not act[550] and np.isfinite(e.tip_m[550])  # dropped where it no longer acts
+    assert act[50] and np.isnan(e.tip_m[50])
+
+
+def test_without_template_force_rows_are_unidentifiable(tlog, tmp_path):
+    def strip(f):
+        for tr in f["trials"].values():
+            del tr["ft/template_force"]
+    p = mutate(tlog, tmp_path / "unsensed.h5", strip)
+    res = CliRunner().invoke(app, ["evaluate", str(p), "--models", "model1,model2,model3,kf,kf-us",
+                                   "--json"])
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads(res.stdout)
+    rows = {r["model"]: r for r in doc["results"]}
+    for m in ("model1", "model2", "model3", "kf"):
+        r = rows[m]
+        assert r["status"] == "unidentifiable", m
+        assert "template" in r["reason"] and "ultrasound" in r["reason"]
+        for k in ("mae_mm", "rmse_mm", "max_abs_mm", "n_samples", "mae_x_mm", "mae_3d_mm"):
+            assert r[k] is None, (m, k)
+    assert rows["kf"]["coverage_1sigma"] is None
+    # stop-gap until the filter has the template reaction in its state
+    assert rows["kf-us"]["status"] == "unidentifiable"
+    assert rows["kf-us"]["reason"] == "template not yet supported by the filter"
+    # the human table: n/a and the reason, exit 0
+    r = CliRunner().invoke(app, ["evaluate", str(p), "--models", "model3"], env={"COLUMNS": "250"})
+    assert r.exit_code == 0, r.stderr
+    assert "n/a" in r.stdout and "template" in r.stdout
+
+
+def test_a_template_that_never_reaches_the_free_needle_changes_nothing(tmp_path):
+    """gap 0.2 m > L: z_g <= 0 throughout, so no force is needed and the rows are those
+    of the same log without a template."""
+    tr = template_trial("g1", "gelatin", seed=5, gap=0.2, dropped_template=())
+    p = write_template_log(tmp_path / "far.h5", [tr], sensed=False)
+    p0 = mutate(p, tmp_path / "none.h5", lambda f: f["trials/g1"].attrs.__delitem__("template_gap_m"))
+    a = evaluate_logs([str(p)], ["model3", "kf"]).results
+    b = evaluate_logs([str(p0)], ["model3", "kf"]).results
+    for ra, rb in zip(a, b):
+        assert ra["status"] == "ok" and ra["mae_mm"] == rb["mae_mm"]
+
+
+def test_kf_takes_the_sensed_template_as_a_known_load(tlog):
+    """kf on a template log = kf on the tissue-only wrench (template force taken
+    out by hand, in the world frame) plus the template's own tip bending."""
+    log = read_log(tlog)
+    for name in ("g1", "g2"):
+        trial = log.trials[name]
+        ft = trial.ft
+        th = ft.roll_rad
+        w = ft.wrench
+        ww = w.copy()
+        ww[:, 0] = np.cos(th) * w[:, 0] - np.sin(th) * w[:, 1]
+        ww[:, 1] = np.sin(th) * w[:, 0] + np.cos(th) * w[:, 1]
+        ww[:, 3] = np.cos(th) * w[:, 3] - np.sin(th) * w[:, 4]
+        ww[:, 4] = np.sin(th) * w[:, 3] + np.cos(th) * w[:, 4]
+        zg = L - ft.depth_m - trial.template_gap_m
+        act = zg > 0
+        rx = np.where(act, ft.template_force[:, 0], 0.0)
+        ry = np.where(act, ft.template_force[:, 1], 0.0)
+        z = np.where(act, zg, 0.0)
+        # moments of R about the sensor centre (z + c away): M = r x F
+        ww[:, 1] -= ry
+        ww[:, 3] += ry * (z + C)
+        ww[:, 0] -= rx
+        ww[:, 4] -= rx * (z + C)
+        ww[np.isnan(ww[:, :2]).any(axis=1)] = np.nan
+        plain = dataclasses.replace(
+            trial, template_gap_m=None,
+            ft=dataclasses.replace(ft, wrench=ww, roll_rad=None, template_force=None))
+        want = VARIANTS["kf"].run(log.needle, plain)
+        got = VARIANTS["kf"].run(log.needle, trial)
+        r_tip = ry * z * z * (3 * L - z) / (6 * EI)
+        np.testing.assert_allclose(got.tip_m, want.tip_m + r_tip, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got.tip_sigma_m, want.tip_sigma_m, rtol=1e-9)
+
+
+def test_kf_no_worse_than_model3_and_kf_us_runs(tlog):
+    rows = _evaluate(tlog, ("model3", "kf", "kf-us"))
+    m3, kf, kfus = (rows[("gelatin", m)] for m in ("model3", "kf", "kf-us"))
+    assert kf["status"] == "ok" and kfus["status"] == "ok"
+    assert kf["mae_mm"] <= 1.05 * m3["mae_mm"]
+    assert kfus["mae_mm"] < m3["mae_mm"]
