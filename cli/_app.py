@@ -685,6 +685,8 @@ def estimate(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
+    from needlefuse.model import UnidentifiableError
+
     from .evaluation import get_variant, write_results
 
     (name,) = _resolve_models([model], [])
@@ -696,9 +698,16 @@ def estimate(
     with _domain_errors(), _progress("estimating", total) as progress:
         for lg in loaded:
             for trial in lg.trials.values():
-                runs.append((lg, trial, variant.run(lg.needle, trial)))
+                try:
+                    runs.append((lg, trial, variant.run(lg.needle, trial)))
+                except UnidentifiableError as err:  # a status group in the file, not an exit
+                    runs.append((lg, trial, err))
                 if progress:
                     progress(len(runs), total)
+    for lg, trial, est in runs:
+        if isinstance(est, UnidentifiableError):
+            _warn(f"{lg.path}: trial {trial.name!r}: {variant.name} unidentifiable: "
+                  + " ".join(str(est).split()))
     with _writing(out):  # an OutputError (disk full, read-only, ...): one line, exit 4
         write_results(out, variant, runs)
     _print_out(f"{out}  {variant.name}  {len(runs)} trials")

@@ -18,10 +18,24 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
                            it: the closed forms always; tip_m is then world y)
         tip_x_sigma_m (N,) its 1-sigma (only when the variant reports one)
         params_x    (N, k) x-plane load magnitudes (when the variant gives them)
-        final_shape/       attrs: time_s, depth_m (the last sample with an estimate)
+        template_position_m (N,)   (a trial with a grid template, format 1.1) z_g =
+                           L - b - gap of the template hole, NaN where it no longer
+                           acts (z_g <= 0); attrs template_gap_m
+        template_force (N, 2) the template reaction [Fx, Fy] on the needle in the
+                           world frame, N, as used by the estimate; attrs
+                           source = "measured" (ft/template_force)
+        final_shape/       attrs: time_s, depth_m (the last sample with an estimate),
+                           template_position_m (z_g there, NaN: not acting; only
+                           with a template)
             z_m          (P,)  positions along the needle, 0..L
-            deflection_m (P,)  estimated shape (world y)
+            deflection_m (P,)  estimated shape (world y; with the template's bending)
             deflection_x_m (P,) estimated x shape (when params_x is given)
+
+A trial the variant cannot estimate (a template without ``ft/template_force``
+for a force/torque-only variant) has attrs ``status = "unidentifiable"`` and
+``reason``, and only ``time_s`` and ``depth_m``; estimated trials of a log
+with format-1.1 content have ``status = "ok"`` (1.0 logs: no status attribute,
+the file of before).
 
 Every dataset is chunked and compressed (gzip) with a Fletcher-32 checksum,
 so h5py reports a corrupted chunk instead of returning wrong numbers.
@@ -44,7 +58,7 @@ import numpy as np
 
 from needlefuse import __version__
 from needlefuse.data import ExperimentLog, Trial, atomic_output
-from needlefuse.model import TrialEstimate
+from needlefuse.model import TrialEstimate, UnidentifiableError
 
 from ._variants import Variant, series
 
@@ -77,7 +91,7 @@ def _dataset(group: h5py.Group, name: str, data: Any, unit: str) -> h5py.Dataset
 def write_results(
     path: Path,
     variant: Variant,
-    runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate]],
+    runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate | UnidentifiableError]],
 ) -> None:
     """Write the estimates file atomically (:func:`needlefuse.data.atomic_output`).
 
@@ -87,8 +101,9 @@ def write_results(
         The results file (replaced only once complete).
     variant : Variant
         The variant that made the estimates.
-    runs : sequence of (ExperimentLog, Trial, TrialEstimate)
-        One entry per trial, in output order.
+    runs : sequence of (ExperimentLog, Trial, TrialEstimate or UnidentifiableError)
+        One entry per trial, in output order; an UnidentifiableError (what
+        the variant raised) gives an ``unidentifiable`` trial group.
     """
     image = _results_image(variant, runs)
     with atomic_output(Path(path)) as tmp, open(tmp, "wb") as out:
@@ -97,7 +112,7 @@ def write_results(
 
 def _results_image(
     variant: Variant,
-    runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate]],
+    runs: Sequence[tuple[ExperimentLog, Trial, TrialEstimate | UnidentifiableError]],
 ) -> bytes:
     """The bytes of the results file, built in memory (HDF5 never touches the disk)."""
     buffer = io.BytesIO()
@@ -109,11 +124,19 @@ def _results_image(
         f.attrs["needlefuse_version"] = __version__
         trials = f.create_group("trials")
         for k, (log, trial, est) in enumerate(runs):
-            time_s, depth_m = series(est)
             g = trials.create_group(trial_group_name(k))
             g.attrs["file"] = str(log.path)
             g.attrs["trial"] = trial.name
             g.attrs["tissue"] = trial.tissue
+            if isinstance(est, UnidentifiableError):
+                g.attrs["status"] = "unidentifiable"
+                g.attrs["reason"] = " ".join(str(est).split())
+                _dataset(g, "time_s", trial.ft.time_s, "s")
+                _dataset(g, "depth_m", trial.ft.depth_m, "m")
+                continue
+            if trial.is_format_1_1:
+                g.attrs["status"] = "ok"
+            time_s, depth_m = series(est)
             g.attrs["parameter_names"] = list(est.load_model.parameter_names)
             g.attrs["parameter_units"] = list(est.load_model.parameter_units)
             _dataset(g, "time_s", time_s, "s")
@@ -130,6 +153,12 @@ def _results_image(
                 _dataset(g, "tip_x_sigma_m", est.tip_x_sigma_m, "m")
             if with_x and est.params_x is not None:
                 _dataset(g, "params_x", est.params_x, ", ".join(est.load_model.parameter_units))
+            tpl = est.template
+            if tpl is not None:
+                ds = _dataset(g, "template_position_m", tpl.position_m, "m")
+                ds.attrs["template_gap_m"] = tpl.gap_m
+                ds = _dataset(g, "template_force", tpl.force_n, "N")
+                ds.attrs["source"] = "measured"
             last = est.last_valid
             shape = g.create_group("final_shape")
             z = np.linspace(0.0, log.needle.length_m, SHAPE_POINTS)
@@ -146,4 +175,7 @@ def _results_image(
                     _dataset(shape, "deflection_x_m", est.shape_at(log.needle, last, z, plane="x"), "m")
                 shape.attrs["time_s"] = float(time_s[last])
                 shape.attrs["depth_m"] = float(depth_m[last])
+            if tpl is not None:
+                shape.attrs["template_position_m"] = (
+                    np.nan if last is None else float(tpl.position_m[last]))
     return buffer.getvalue()

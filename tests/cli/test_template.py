@@ -330,3 +330,43 @@ def test_kf_no_worse_than_model3_and_kf_us_runs(tlog):
     assert kf["status"] == "ok" and kfus["status"] == "ok"
     assert kf["mae_mm"] <= 1.05 * m3["mae_mm"]
     assert kfus["mae_mm"] < m3["mae_mm"]
+
+
+def test_estimate_records_the_template(tlog, tmp_path):
+    out = tmp_path / "est.h5"
+    r = CliRunner().invoke(app, ["estimate", str(tlog), "-m", "model3", "-o", str(out)])
+    assert r.exit_code == 0, r.stderr
+    with h5py.File(tlog, "r") as f:
+        tf = f["trials/g1/ft/template_force"][...]
+        b = f["trials/g1/ft/depth_m"][...]
+    with h5py.File(out, "r") as f:
+        g = next(g for g in f["trials"].values() if text(g.attrs["trial"]) == "g1")
+        assert text(g.attrs["status"]) == "ok"
+        np.testing.assert_array_equal(g["template_force"][...], tf)
+        assert text(g["template_force"].attrs["source"]) == "measured"
+        zg = g["template_position_m"][...]
+        np.testing.assert_allclose(zg, L - b - 0.02, rtol=1e-12)
+        shape, z = g["final_shape/deflection_m"][...], g["final_shape/z_m"][...]
+        zg_end = g["final_shape"].attrs["template_position_m"]
+        last = int(np.flatnonzero(np.isfinite(g["tip_m"][...]))[-1])
+        assert zg_end == pytest.approx(zg[last])
+        assert shape[-1] == pytest.approx(g["tip_m"][last], rel=1e-9)
+        # the physics of the log: the needle passes through the hole, u(z_g) ~ 0
+        # (up to the estimate's error), while the tip is millimetres off the axis
+        u_g = np.interp(zg_end, z, shape)
+        assert abs(u_g) < 0.1e-3 and abs(shape[-1]) > 1e-3
+
+
+def test_estimate_without_template_force(tlog, tmp_path):
+    def strip(f):
+        for tr in f["trials"].values():
+            del tr["ft/template_force"]
+    p = mutate(tlog, tmp_path / "unsensed.h5", strip)
+    out = tmp_path / "est.h5"
+    r = CliRunner().invoke(app, ["estimate", str(p), "-m", "model3", "-o", str(out)])
+    assert r.exit_code == 0, r.stderr
+    assert "unidentifiable" in r.stderr and r.stderr.count("\n") == 3  # one line per trial
+    with h5py.File(out, "r") as f:
+        for g in f["trials"].values():
+            assert text(g.attrs["status"]) == "unidentifiable" and "template" in text(g.attrs["reason"])
+            assert "tip_m" not in g and g["depth_m"].shape == (600,)
