@@ -730,8 +730,18 @@ def plot(
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
+    from needlefuse.model import UnidentifiableError
+
     from ._plots import check_plot_options, plot_stems, plot_tissue
     from .evaluation import get_variant
+
+    def run_or_none(name: str, lg: Any, trial: Any) -> Any:
+        try:
+            return get_variant(name).run(lg.needle, trial)
+        except UnidentifiableError as err:  # drawn as "(no estimate)"
+            _warn(f"{lg.path}: trial {trial.name!r}: {name} unidentifiable: "
+                  + " ".join(str(err).split()))
+            return None
 
     with _domain_errors():  # before any estimate runs: a bad option fails at once
         fmt, dpi = check_plot_options(fmt, dpi)
@@ -746,7 +756,7 @@ def plot(
         done = 0
         for lg in loaded:
             for trial in lg.trials.values():
-                ests = {n: get_variant(n).run(lg.needle, trial) for n in names}
+                ests = {n: run_or_none(n, lg, trial) for n in names}
                 by_tissue.setdefault(trial.tissue, []).append((lg, trial, ests))
                 done += 1
                 if progress:

@@ -52,7 +52,7 @@ from matplotlib.patches import Patch
 from needlefuse.data import atomic_output
 from needlefuse.model import ParameterError
 
-from .evaluation import PlotRun, final_shape, tip_path, variant_order
+from .evaluation import PlotRun, final_shape, has_x_plane, roll_changes, tip_path, variant_order
 
 __all__ = [
     "DEFAULT_DPI",
@@ -182,6 +182,9 @@ _STYLE: dict[Any, Any] = {  # rcParams keys (matplotlib types them as literals)
 
 #: Band of the Kalman filters' 1-sigma (alpha) and of the measured trial spread.
 _BAND_ALPHA = 0.2
+
+#: The grid template's position in the final-shape figure.
+_TEMPLATE_STYLE: dict[str, Any] = {"color": "#B2182B", "ls": (0, (6.0, 1.5, 1.5, 1.5)), "lw": 1.4}
 
 
 def variant_label(name: str) -> str:
@@ -376,7 +379,12 @@ def tip_path_figure(
     matplotlib.figure.Figure
         With an Agg canvas.  Each variant's curves carry the gid
         ``"tip:<name>"`` and ``"error:<name>"``, its 1-sigma band
-        ``"band:<name>"``; the measured mean ``"tip:reference"``.
+        ``"band:<name>"``; the measured mean ``"tip:reference"``.  With
+        ``x``-plane data (format 1.1, :func:`~needlefuse.cli.evaluation.has_x_plane`)
+        a second column draws the ``x`` plane, gids with the suffix ``":x"``;
+        every roll change (bevel flip, :func:`~needlefuse.cli.evaluation.roll_changes`)
+        of every trial is a vertical line ``"flip:<trial>:<depth mm>"`` in
+        every panel.
 
     Notes
     -----
@@ -397,20 +405,71 @@ def tip_path_figure(
 def _tip_path_figure(tissue: str, runs: Sequence[PlotRun], names: Sequence[str],
                      dpi: int) -> Figure:
     tp = tip_path(runs, names)
+    n = tp.n_trials
+    with_x = has_x_plane(runs)
+    if with_x:  # format 1.1: the y plane (left) and the x plane (right), shared depth axis
+        fig = _figure(dpi, 12.4, 6.8)
+        axes = fig.subplots(2, 2, sharex=True, gridspec_kw={"height_ratios": [2.3, 1.0]})
+        ax, ax_err = axes[0, 0], axes[1, 0]
+    else:
+        fig = _figure(dpi, 7.2, 6.8)
+        ax, ax_err = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2.3, 1.0]})
+    handles = _draw_tip_path(ax, ax_err, tp, names)
+    x = tp.grid_m * 1e3
+    counts = f"mean of {n} trial{'s' if n != 1 else ''}"
+    if tp.measured is not None and tp.n_measured < n:
+        counts += f" ({tp.n_measured} with measured tip)"
+    elif tp.measured is None:
+        counts += ", no measured tip"
+    flips = [(trial.name, c) for _, trial, _ in runs for c in roll_changes(trial)]
+    if with_x:
+        tpx = tip_path(runs, names, plane="x")
+        ax_x, ax_x_err = axes[0, 1], axes[1, 1]
+        _draw_tip_path(ax_x, ax_x_err, tpx, names, gid_suffix=":x")
+        fig.suptitle(f"Tip deflection path, {tissue} ({counts})")
+        ax.set_title("plane y (world frame)")
+        ax_x.set_title("plane x (world frame)")
+        ax_x.set_ylabel("Tip deflection x [mm]")
+        ax_x_err.set_ylabel("Error x [mm]")
+        ax_x_err.set_xlabel("Insertion depth [mm]")
+        ax.set_ylabel("Tip deflection y [mm]")
+        ax_err.set_ylabel("Error y [mm]\n(estimated − measured)")
+        ax_x.margins(y=0.08)
+        fig.align_ylabels([ax_x, ax_x_err])
+    else:
+        ax.set_title(f"Tip deflection path, {tissue} ({counts})")
+        ax.set_ylabel("Tip deflection [mm]")
+        ax_err.set_ylabel("Error [mm]\n(estimated − measured)")
+    if flips:
+        panels = list(axes.flat) if with_x else [ax, ax_err]
+        handles.append((_mark_flips(panels, flips), _flip_label(flips)))
+    if handles:
+        fig.legend([h for h, _ in handles], [lab for _, lab in handles],
+                   loc="outside lower center", ncol=_legend_cols(len(handles)),
+                   handler_map={tuple: HandlerTuple(ndivide=1)}, handlelength=3.2)
+    ax_err.set_xlabel("Insertion depth [mm]")
+    if x.size >= 2:
+        ax.set_xlim(x[0], x[-1])
+    ax.margins(y=0.08)
+    fig.align_ylabels([ax, ax_err])
+    return fig
+
+
+def _draw_tip_path(ax: Axes, ax_err: Axes, tp: Any, names: Sequence[str],
+                   gid_suffix: str = "") -> list[Any]:
+    """One plane's tip path (top) and error (bottom); returns the legend entries."""
     x = tp.grid_m * 1e3
     n = tp.n_trials
-    fig = _figure(dpi, 7.2, 6.8)
-    ax, ax_err = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2.3, 1.0]})
     handles: list[Any] = []
     if tp.measured is not None:
         mean, std = tp.measured
         ref = variant_style("reference")
-        line = ax.plot(x, mean * 1e3, gid="tip:reference", zorder=3,
+        line = ax.plot(x, mean * 1e3, gid=f"tip:reference{gid_suffix}", zorder=3,
                        **ref.line_kwargs(markers=False))[0]
         label = "measured (mean)"
         if np.isfinite(std).any():
             ax.fill_between(x, (mean - std) * 1e3, (mean + std) * 1e3, color="0.55",
-                            alpha=0.28, lw=0, zorder=1, gid="band:reference")
+                            alpha=0.28, lw=0, zorder=1, gid=f"band:reference{gid_suffix}")
             handles.append(((Patch(facecolor="0.55", alpha=0.28, lw=0), line),
                             "measured (mean ± 1 std over trials)"))
         else:
@@ -425,49 +484,52 @@ def _tip_path_figure(tissue: str, runs: Sequence[PlotRun], names: Sequence[str],
         if tp.n_estimated[name] < n:
             label = f"{label} ({tp.n_estimated[name]} of {n} trials)"
         est = tp.estimated[name]
-        line = ax.plot(x, est * 1e3, gid=f"tip:{name}", zorder=4, **st.line_kwargs())[0]
+        line = ax.plot(x, est * 1e3, gid=f"tip:{name}{gid_suffix}", zorder=4,
+                       **st.line_kwargs())[0]
         sig = tp.sigma.get(name)
         if sig is not None and np.isfinite(sig).any():
             ax.fill_between(x, (est - sig) * 1e3, (est + sig) * 1e3, color=st.color,
-                            alpha=_BAND_ALPHA, lw=0, zorder=2, gid=f"band:{name}")
+                            alpha=_BAND_ALPHA, lw=0, zorder=2, gid=f"band:{name}{gid_suffix}")
             handles.append((_band_handle(line, st.color), f"{label} ± 1σ"))
         else:
             handles.append((line, label))
         if name in tp.error:
             err = tp.error[name]
-            ax_err.plot(x, err * 1e3, gid=f"error:{name}", zorder=4,
+            ax_err.plot(x, err * 1e3, gid=f"error:{name}{gid_suffix}", zorder=4,
                         **st.line_kwargs(lw_scale=0.9))
             if sig is not None and np.isfinite(sig).any():
                 ax_err.fill_between(x, (err - sig) * 1e3, (err + sig) * 1e3, color=st.color,
                                     alpha=_BAND_ALPHA * 0.75, lw=0, zorder=2,
-                                    gid=f"error-band:{name}")
+                                    gid=f"error-band:{name}{gid_suffix}")
     ax_err.axhline(0.0, color=_MEASURED, lw=1.0, zorder=1)
-
-    if handles:
-        fig.legend([h for h, _ in handles], [lab for _, lab in handles],
-                   loc="outside lower center", ncol=_legend_cols(len(handles)),
-                   handler_map={tuple: HandlerTuple(ndivide=1)}, handlelength=3.2)
     if tp.measured is None:
         ax_err.text(0.5, 0.5, "no measured tip deflection", transform=ax_err.transAxes,
                     ha="center", va="center", color="0.4")
     elif not tp.error:
         ax_err.text(0.5, 0.5, "no estimate", transform=ax_err.transAxes,
                     ha="center", va="center", color="0.4")
+    return handles
 
-    counts = f"mean of {n} trial{'s' if n != 1 else ''}"
-    if tp.measured is not None and tp.n_measured < n:
-        counts += f" ({tp.n_measured} with measured tip)"
-    elif tp.measured is None:
-        counts += ", no measured tip"
-    ax.set_title(f"Tip deflection path, {tissue} ({counts})")
-    ax.set_ylabel("Tip deflection [mm]")
-    ax_err.set_ylabel("Error [mm]\n(estimated − measured)")
-    ax_err.set_xlabel("Insertion depth [mm]")
-    if x.size >= 2:
-        ax.set_xlim(x[0], x[-1])
-    ax.margins(y=0.08)
-    fig.align_ylabels([ax, ax_err])
-    return fig
+
+#: How roll changes (bevel flips) are marked in the tip-path figure.
+_FLIP_STYLE: dict[str, Any] = {"color": "#6A3D9A", "ls": (0, (2.0, 2.0)), "lw": 1.1, "alpha": 0.8}
+
+
+def _mark_flips(panels: Sequence[Axes], flips: Sequence[tuple[str, Any]]) -> Line2D:
+    """A vertical line at the depth of every roll change of every trial, in every panel."""
+    for a in panels:
+        for trial, c in flips:
+            a.axvline(c.depth_m * 1e3, zorder=1.5, gid=f"flip:{trial}:{c.depth_m * 1e3:.1f}",
+                      **_FLIP_STYLE)
+    return Line2D([], [], **_FLIP_STYLE)
+
+
+def _flip_label(flips: Sequence[tuple[str, Any]]) -> str:
+    trials = {t for t, _ in flips}
+    degs = sorted({round(abs(math.degrees(c.delta_rad))) for _, c in flips})
+    what = ", ".join(f"{d}°" for d in degs)
+    return (f"roll change ({what}; {len(flips)} in {len(trials)} "
+            f"trial{'s' if len(trials) != 1 else ''})")
 
 
 # -- Fig. 8 ------------------------------------------------------------------
@@ -498,7 +560,9 @@ def final_shape_figure(
     matplotlib.figure.Figure
         With an Agg canvas.  Each variant's estimated shape carries the gid
         ``"shape:<name>"``, its distributed load ``"load:<name>"``; the
-        measured shape ``"shape:reference"``.
+        measured shape ``"shape:reference"``.  A grid template (format 1.1)
+        acting at the plotted depth is a vertical line ``"template"`` at
+        ``z_g`` with the hole ``"template:hole"`` on the axis.
     """
     names = list(run[2]) if names is None else list(names)
     with mpl.rc_context(_STYLE):
@@ -581,6 +645,16 @@ def _final_shape_figure(tissue: str, run: PlotRun, names: Sequence[str], dpi: in
     handles, labels = ax.get_legend_handles_labels()
     handles += extra + [entry_handle]
     labels += [str(h.get_label()) for h in extra] + [str(entry_handle.get_label())]
+    if fs.template_m is not None:  # the grid template's hole, on the undeflected axis
+        zg = fs.template_m * 1e3
+        for a in (ax, ax_q):
+            a.axvline(zg, gid="template" if a is ax else "template:loads", **_TEMPLATE_STYLE)
+        ax.plot([zg], [0.0], ls="none", marker="s", ms=8, mfc="white", mec=_TEMPLATE_STYLE["color"],
+                mew=1.6, zorder=6, gid="template:hole")
+        t_handle = Line2D([], [], marker="s", ms=7, mfc="white", mec=_TEMPLATE_STYLE["color"],
+                          mew=1.6, **_TEMPLATE_STYLE)
+        handles.append(t_handle)
+        labels.append(f"grid template z_g = L − b − gap = {zg:.0f} mm")
     ax.legend(handles, labels, loc="best", handlelength=3.2)
 
     where = f"depth {depth * 1e3:.0f} mm"

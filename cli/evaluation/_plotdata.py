@@ -18,19 +18,23 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlefuse.data import ExperimentLog, Trial
-from needlefuse.model import Needle, PointLoad, TrialEstimate
+from needlefuse.model import Needle, PointLoad, TrialEstimate, template_position_m
 
 from ._evaluation import first_reach, reference_tip_mask
 from ._variants import series
 
 __all__ = [
     "DEPTH_STEP_M",
+    "FLIP_MIN_RAD",
     "FinalShape",
     "PlotRun",
+    "RollChange",
     "TipPath",
     "depth_grid",
     "final_shape",
+    "has_x_plane",
     "on_depth_grid",
+    "roll_changes",
     "tip_path",
     "variant_order",
 ]
@@ -38,8 +42,15 @@ __all__ = [
 #: Step of the common depth grid on which trials are averaged (Fig. 7).
 DEPTH_STEP_M = 0.5e-3
 
-#: One trial to plot: ``(log, trial, estimates by variant name)``.
-PlotRun = tuple[ExperimentLog, Trial, dict[str, TrialEstimate]]
+#: One trial to plot: ``(log, trial, estimates by variant name)``; an
+#: estimate may be None (the variant could not estimate that trial).
+PlotRun = tuple[ExperimentLog, Trial, dict[str, "TrialEstimate | None"]]
+
+#: A roll change smaller than this (rad) is not marked as a flip (encoder noise, drift).
+FLIP_MIN_RAD = 0.1
+
+#: Per-sample roll steps below this (rad) count as standing still.
+_ROLL_STILL_RAD = 1e-4
 
 
 def on_depth_grid(grid: NDArray, depth: NDArray, value: NDArray) -> NDArray:
@@ -84,17 +95,102 @@ def on_depth_grid(grid: NDArray, depth: NDArray, value: NDArray) -> NDArray:
     return out
 
 
-def _measured_tip(trial: Trial) -> tuple[NDArray, NDArray] | None:
-    """(depth, tip deflection) of the finite reference tip samples within the ft span."""
+def _measured_tip(trial: Trial, plane: str = "y") -> tuple[NDArray, NDArray] | None:
+    """(depth, tip deflection) of the finite reference tip samples within the ft span
+    (``plane="x"``: ``deflection_x_m``, None when the reference has none)."""
     keep = reference_tip_mask(trial)
     if keep is None or trial.reference is None or trial.reference.tip is None:
         return None
     ref = trial.reference.tip
-    keep = keep & np.isfinite(ref.deflection_m)
+    u = ref.deflection_m if plane == "y" else ref.deflection_x_m
+    if u is None:
+        return None
+    keep = keep & np.isfinite(u)
     if not keep.any():
         return None
     t = ref.time_s[keep]
-    return np.interp(t, trial.ft.time_s, trial.ft.depth_m), ref.deflection_m[keep]
+    return np.interp(t, trial.ft.time_s, trial.ft.depth_m), u[keep]
+
+
+def _plane_tip(est: TrialEstimate, plane: str) -> tuple[NDArray | None, NDArray | None]:
+    """(tip, sigma) of an estimate in ``plane`` (None: not estimated)."""
+    if plane == "y":
+        return est.tip_m, est.tip_sigma_m
+    return est.tip_x_m, est.tip_x_sigma_m
+
+
+def has_x_plane(runs: Sequence[PlotRun]) -> bool:
+    """Whether the figures get an ``x`` plane: some trial has format-1.1 content
+    and an ``x`` reference tip or a variant's ``tip_x_m`` (a 1.0 log: never)."""
+    for _, trial, ests in runs:
+        if not trial.is_format_1_1:
+            continue
+        ref = trial.reference.tip if trial.reference is not None else None
+        if ref is not None and ref.deflection_x_m is not None:
+            return True
+        if any(e is not None and e.tip_x_m is not None for e in ests.values()):
+            return True
+    return False
+
+
+@dataclass(frozen=True)
+class RollChange:
+    """One change of the roll angle during an insertion (a bevel flip when ~π).
+
+    Attributes
+    ----------
+    start_depth_m, end_depth_m : float
+        Inserted length where the roll starts and stops changing.
+    delta_rad : float
+        Net roll change, radians (``+π``: a 180° flip).
+    """
+
+    start_depth_m: float
+    end_depth_m: float
+    delta_rad: float
+
+    @property
+    def depth_m(self) -> float:
+        """Where the change is marked: the middle of its depth span."""
+        return 0.5 * (self.start_depth_m + self.end_depth_m)
+
+
+def roll_changes(trial: Trial, min_change_rad: float = FLIP_MIN_RAD) -> list[RollChange]:
+    """The roll changes (flips) of a trial, from ``ft/roll_rad``.
+
+    A change is a run of consecutive samples whose roll steps exceed
+    ``1e-4`` rad (gaps of up to 2 still samples joined); runs with a net
+    change below ``min_change_rad`` are dropped.  No roll (format 1.0): [].
+
+    Examples
+    --------
+    A flip of π over samples 2-4 at depths 0.02-0.04 m:
+
+    >>> import dataclasses
+    >>> from needlefuse.data import ForceTorqueStream, Trial
+    >>> d = np.linspace(0.0, 0.07, 8)
+    >>> ft = ForceTorqueStream(np.arange(8.0), d, np.zeros((8, 6)),
+    ...                        roll_rad=np.array([0, 0, 0, 1, 2, np.pi, np.pi, np.pi]))
+    >>> [(round(c.start_depth_m, 3), round(c.end_depth_m, 3), round(c.delta_rad, 3))
+    ...  for c in roll_changes(Trial("t", "gel", ft))]
+    [(0.02, 0.05, 3.142)]
+    """
+    roll = trial.ft.roll_rad
+    if roll is None or roll.size < 2:
+        return []
+    depth = np.asarray(trial.ft.depth_m, dtype=float)
+    moving = np.abs(np.diff(roll)) > _ROLL_STILL_RAD  # step k: sample k -> k + 1
+    idx = np.flatnonzero(moving)
+    out: list[RollChange] = []
+    if idx.size == 0:
+        return out
+    groups = np.split(idx, np.flatnonzero(np.diff(idx) > 3) + 1)
+    for g in groups:
+        i0, i1 = int(g[0]), int(g[-1]) + 1  # from the last still sample to the first still one
+        delta = float(roll[i1] - roll[i0])
+        if abs(delta) >= min_change_rad:
+            out.append(RollChange(float(depth[i0]), float(depth[i1]), delta))
+    return out
 
 
 def _has_estimate(est: TrialEstimate | None) -> bool:
@@ -171,6 +267,8 @@ class TipPath:
         mean over trials, which would shrink with the number of trials).
     n_sigma : dict of str to int
         Trials with a 1-sigma, per variant in ``sigma``.
+    plane : str
+        ``"y"`` (the seed paper's plane) or ``"x"`` (format 1.1).
     """
 
     grid_m: NDArray
@@ -182,9 +280,12 @@ class TipPath:
     error: dict[str, NDArray]
     sigma: dict[str, NDArray] = field(default_factory=dict)
     n_sigma: dict[str, int] = field(default_factory=dict)
+    plane: str = "y"
 
 
-def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> TipPath:
+def tip_path(
+    runs: Sequence[PlotRun], names: Sequence[str] | None = None, plane: str = "y"
+) -> TipPath:
     """Mean measured and estimated tip path of the trials in ``runs`` (Fig. 7).
 
     Each trial's curve is put on the :func:`depth_grid` with
@@ -199,12 +300,17 @@ def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> Tip
     runs : sequence of (log, trial, estimates)
     names : sequence of str, optional
         Variants to include (default: :func:`variant_order`).
+    plane : {"y", "x"}
+        ``"x"``: the world ``x`` plane (reference ``deflection_x_m``, the
+        estimates' ``tip_x_m`` and ``tip_x_sigma_m``), format 1.1.
     """
+    if plane not in ("y", "x"):
+        raise ValueError(f"plane must be 'y' or 'x', got {plane!r}")
     names = variant_order(runs) if names is None else list(names)
     grid = depth_grid(runs)
     meas_rows: list[NDArray | None] = []
     for _, trial, _ in runs:
-        m = _measured_tip(trial)
+        m = _measured_tip(trial, plane)
         meas_rows.append(None if m is None else on_depth_grid(grid, *m))
     have = [r for r in meas_rows if r is not None]
     measured = _nanmean_std(have) if have else None
@@ -220,14 +326,17 @@ def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> Tip
             est = ests.get(name)
             if est is None or not _has_estimate(est):
                 continue
+            tip, tip_sigma = _plane_tip(est, plane)
+            if tip is None:
+                continue
             depth = np.asarray(est.depth_m, float)
-            row = on_depth_grid(grid, depth, np.asarray(est.tip_m, float))
+            row = on_depth_grid(grid, depth, np.asarray(tip, float))
             rows.append(row)
             if meas is not None:
                 diffs.append(row - meas)
-            if est.tip_sigma_m is not None:
+            if tip_sigma is not None:
                 # the sigma of the samples the tip was taken from (first reach, finite tip)
-                sig = np.where(np.isfinite(est.tip_m), np.asarray(est.tip_sigma_m, float), np.nan)
+                sig = np.where(np.isfinite(tip), np.asarray(tip_sigma, float), np.nan)
                 sigmas.append(on_depth_grid(grid, depth, sig))
         if not rows:
             continue
@@ -238,7 +347,8 @@ def tip_path(runs: Sequence[PlotRun], names: Sequence[str] | None = None) -> Tip
         if sigmas:
             sigma[name] = _nanmean_std(sigmas)[0]
             n_sigma[name] = len(sigmas)
-    return TipPath(grid, measured, len(have), len(runs), estimated, n_est, error, sigma, n_sigma)
+    return TipPath(grid, measured, len(have), len(runs), estimated, n_est, error, sigma, n_sigma,
+                   plane)
 
 
 def _last_shape(trial: Trial) -> tuple[float, NDArray, NDArray] | None:
@@ -307,6 +417,10 @@ class FinalShape:
     point_loads : list of (str, str, float, float)
         ``(variant, kind, z [m], force [N])`` of every estimated point load
         (kind ``"tip"`` or ``"centroid"``).
+    template_m : float or None
+        Position ``z_g = L - b - gap`` of the grid template's hole at the
+        plotted depth (format 1.1); None without a template or where it no
+        longer acts (``z_g <= 0``).
     """
 
     trial: str
@@ -320,6 +434,7 @@ class FinalShape:
     deflection_m: dict[str, NDArray]
     load_n_per_m: dict[str, NDArray]
     point_loads: list[tuple[str, str, float, float]]
+    template_m: float | None = None
 
 
 def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: int = 600) -> FinalShape:
@@ -383,4 +498,12 @@ def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: i
         deflection_m=shapes,
         load_n_per_m=loads,
         point_loads=points,
+        template_m=_template_at(trial, L, depth),
     )
+
+
+def _template_at(trial: Trial, length_m: float, depth_m: float) -> float | None:
+    if trial.template_gap_m is None:
+        return None
+    zg = float(template_position_m(length_m, depth_m, trial.template_gap_m))
+    return zg if np.isfinite(zg) else None
