@@ -611,6 +611,11 @@ def _final_shape_figure(tissue: str, run: PlotRun, names: Sequence[str], dpi: in
         seen: dict[str, int] = {}
         for name, kind, zp, f in fs.point_loads:
             color = variant_style(name).color
+            if kind == "template":
+                # measured data, the same for every variant: drawn once, in the template's colour
+                if "template" in seen:
+                    continue
+                color = _TEMPLATE_STYLE["color"]
             # coincident stems (several tip loads at z = L) side by side
             k = seen[kind] = seen.get(kind, -1) + 1
             xs = zp * 1e3 - k * 0.02 * L * 1e3
@@ -621,10 +626,11 @@ def _final_shape_figure(tissue: str, run: PlotRun, names: Sequence[str], dpi: in
                       solid_capstyle="butt", zorder=5)
             ax_f.plot([xs], [f], marker=marker, ms=8.5, color=color,
                       mec="white", mew=0.8, ls="none", zorder=6)
-            what = "tip load $F_t$" if kind == "tip" else "centroid load $F_q$"
-            point_handles.append(Line2D(
-                [], [], color=color, marker=marker, ms=7.5, lw=0,
-                label=f"{variant_label(name)} {what} = {f:+.3f} N"))
+            what = {"tip": "tip load $F_t$", "centroid": "centroid load $F_q$"}.get(kind)
+            label = (f"{variant_label(name)} {what} = {f:+.3f} N" if what is not None
+                     else f"template reaction $R$ = {f:+.3f} N (measured)")
+            point_handles.append(Line2D([], [], color=color, marker=marker, ms=7.5, lw=0,
+                                        label=label))
         ax_f.set_ylabel("Point load [N]")
         lo, hi = ax_f.get_ylim()
         pad = 0.15 * f_max

@@ -159,7 +159,7 @@ def roll_changes(trial: Trial, min_change_rad: float = FLIP_MIN_RAD) -> list[Rol
     """The roll changes (flips) of a trial, from ``ft/roll_rad``.
 
     A change is a run of consecutive samples whose roll steps exceed
-    ``1e-4`` rad (gaps of up to 2 still samples joined); runs with a net
+    ``1e-4`` rad (runs with up to 2 still steps between them are one); runs with a net
     change below ``min_change_rad`` are dropped.  No roll (format 1.0): [].
 
     Examples
@@ -385,6 +385,9 @@ def _point_loads(est: TrialEstimate, needle: Needle, i: int) -> list[tuple[str, 
         if isinstance(comp, PointLoad):
             z = float(np.asarray(comp.position(needle.length_m, np.asarray(b))))
             out.append((comp.where, z, float(est.params[i, k])))
+    tpl = est.template
+    if tpl is not None and bool(tpl.acting[i]):  # the measured template reaction (plane y)
+        out.append(("template", float(tpl.position_m[i]), float(tpl.force_n[i, 1])))
     return out
 
 
@@ -416,7 +419,8 @@ class FinalShape:
         Estimated distributed load on ``z_m`` (variants with a distributed part).
     point_loads : list of (str, str, float, float)
         ``(variant, kind, z [m], force [N])`` of every estimated point load
-        (kind ``"tip"`` or ``"centroid"``).
+        (kind ``"tip"`` or ``"centroid"``), and of the measured template
+        reaction used by the estimate (kind ``"template"``, plane y).
     template_m : float or None
         Position ``z_g = L - b - gap`` of the grid template's hole at the
         plotted depth (format 1.1); None without a template or where it no

@@ -449,3 +449,158 @@ def test_plot_cli_bad_format_or_dpi_is_one_line_exit_2(short_log_path, tmp_path,
     assert r.stderr.strip().splitlines() == [r.stderr.strip()]
     assert r.stderr.startswith(match)
     assert not out.exists(), "nothing written for a bad option"
+
+
+# -- format 1.1: x plane, roll changes, template ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rot_runs(tmp_path_factory):
+    from _rotation import hand_trial, write_hand_log
+
+    from needlefuse.data import read_log
+
+    p = write_hand_log(tmp_path_factory.mktemp("rot") / "rot.h5", [
+        hand_trial("g1", "gelatin", seed=1, flips_m=(0.06,), roll0=0.4),
+        hand_trial("g2", "gelatin", seed=2, flips_m=(0.045, 0.09), roll0=-1.0),
+    ])
+    lg = read_log(p)
+    return [(lg, t, {n: get_variant(n).run(lg.needle, t) for n in ("model2", "kf-us")})
+            for t in lg.trials.values()]
+
+
+def test_x_tip_path_is_the_mean_of_hand_binned_trials(rot_runs):
+    """The x plane of Fig. 7: the estimates' tip_x_m and the reference deflection_x_m,
+    binned like the y plane."""
+    runs = rot_runs
+    tp = tip_path(runs, plane="x")
+    assert tp.plane == "x"
+    grid = tp.grid_m
+    ambiguous = np.zeros(grid.size, dtype=bool)
+    def binned(depth, value):  # bins of the depths reached only (NaN beyond: on_depth_grid's doc)
+        out = _hand_binned(grid, depth, value, ambiguous)
+        ok = np.isfinite(depth) & np.isfinite(value)
+        return np.where((grid >= depth[ok].min()) & (grid <= depth[ok].max()), out, np.nan)
+
+    rows = [binned(e["model2"].depth_m, e["model2"].tip_x_m) for _, _, e in runs]
+    same(tp.estimated["model2"], np.mean(rows, axis=0))
+    meas = []
+    for _, trial, _ in runs:
+        ref = trial.reference.tip
+        keep = (ref.time_s >= trial.ft.time_s[0]) & (ref.time_s <= trial.ft.time_s[-1])
+        d = np.interp(ref.time_s[keep], trial.ft.time_s, trial.ft.depth_m)
+        meas.append(binned(d, ref.deflection_x_m[keep]))
+    same(tp.measured[0], np.mean(meas, axis=0))
+    same(tp.error["model2"], np.mean([r - m for r, m in zip(rows, meas)], axis=0), rtol=1e-9)
+    # the y plane is another curve
+    assert not np.allclose(tip_path(runs).estimated["model2"], tp.estimated["model2"])
+    # a variant without an x estimate (today's planar filter) is left out of the x plane
+    if runs[0][2]["kf-us"].tip_x_m is None:
+        assert "kf-us" not in tp.estimated and "kf-us" in tip_path(runs).estimated
+    assert not ambiguous.any()
+    with pytest.raises(ValueError, match="plane"):
+        tip_path(runs, plane="z")
+
+
+def test_roll_changes_by_hand(rot_runs):
+    from needlefuse.cli.evaluation import roll_changes
+
+    (_, t1, _), (_, t2, _) = rot_runs
+    for trial, flips in ((t1, (0.06,)), (t2, (0.045, 0.09))):
+        got = roll_changes(trial)
+        b = trial.ft.depth_m
+        assert len(got) == len(flips)
+        for c, d in zip(got, flips):
+            k = int(np.searchsorted(b, d))  # the hand log ramps pi over samples k .. k + 10
+            assert (c.start_depth_m, c.end_depth_m) == (b[k], b[k + 10])
+            assert c.delta_rad == pytest.approx(np.pi)
+            assert c.depth_m == pytest.approx((b[k] + b[k + 10]) / 2)
+    # constant roll, sub-threshold wobble, no roll at all: nothing to mark
+    n = t1.ft.time_s.size
+    wobble = 0.4 + 1e-5 * np.sin(np.arange(n))
+    small = 0.4 + 0.05 * np.clip((np.arange(n) - 100) / 5.0, 0, 1)
+    for roll in (np.full(n, 0.4), wobble, small):
+        assert roll_changes(replace(t1, ft=replace(t1.ft, roll_rad=roll))) == []
+    assert roll_changes(replace(t1, ft=replace(t1.ft, roll_rad=None))) == []
+    # two steps with 2 still steps between are one change; with 3, two changes
+    roll = np.zeros(n)
+    roll[101:] += 1.0  # step 100 -> 101
+    roll[104:] += 1.0  # step 103 -> 104 (still: 101 -> 102, 102 -> 103)
+    got = roll_changes(replace(t1, ft=replace(t1.ft, roll_rad=roll)))
+    b = t1.ft.depth_m
+    assert [(c.start_depth_m, c.end_depth_m, c.delta_rad) for c in got] == [(b[100], b[104], 2.0)]
+    roll[108:] += 1.0  # step 107 -> 108, 3 still steps after 103 -> 104
+    got = roll_changes(replace(t1, ft=replace(t1.ft, roll_rad=roll)))
+    assert [c.delta_rad for c in got] == [2.0, 1.0]
+
+
+def _gids(fig):
+    out = set()
+    for ax in fig.axes:
+        for a in list(ax.lines) + list(ax.collections):
+            if a.get_gid():
+                out.add(a.get_gid())
+    return out
+
+
+def test_rotation_figure_has_both_planes_and_the_flips(rot_runs, runs):
+    from needlefuse.cli.evaluation import has_x_plane
+
+    assert has_x_plane(rot_runs) and not has_x_plane(runs)
+    fig = tip_path_figure("gelatin", rot_runs)
+    g = _gids(fig)
+    assert {"tip:model2", "tip:model2:x", "error:model2:x", "tip:reference:x"} <= g
+    flips = {x for x in g if x.startswith("flip:")}
+    b1, b2 = rot_runs[0][1].ft.depth_m, rot_runs[1][1].ft.depth_m
+    k = int(np.searchsorted(b1, 0.06))
+    assert f"flip:g1:{(b1[k] + b1[k + 10]) / 2 * 1e3:.1f}" in flips and len(flips) == 3
+    lines = [ln for ln in fig.axes[0].lines if str(ln.get_gid()).startswith("flip:g1")]
+    assert lines[0].get_xdata()[0] == pytest.approx((b1[k] + b1[k + 10]) / 2 * 1e3)
+    assert all(sum(str(ln.get_gid()).startswith("flip:") for ln in ax.lines) == 3 for ax in fig.axes)
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "roll change (180°; 3 in 2 trials)" in texts
+    assert b2.size  # (both trials contribute)
+    # a 1.0 log: one column, no x, no flips (the figure of before)
+    fig0 = tip_path_figure("gelatin", runs)
+    g0 = _gids(fig0)
+    assert len(fig0.axes) == 2 and not [x for x in g0 if x.endswith(":x") or x.startswith("flip:")]
+    plt.close("all")
+
+
+def test_template_on_the_final_shape(tmp_path):
+    from _template_logs import template_trial, write_template_log
+
+    from needlefuse.data import read_log
+
+    p = write_template_log(tmp_path / "t.h5", [template_trial("g1", "gelatin", seed=1)])
+    lg = read_log(p)
+    trial = lg.trials["g1"]
+    ests = {n: get_variant(n).run(lg.needle, trial) for n in ("model3",)}
+    fs = final_shape((lg, trial, ests))
+    assert fs.template_m == pytest.approx(lg.needle.length_m - fs.depth_m - 0.02)
+    i = fs.sample["model3"]
+    tpl = [(z, f) for name, kind, z, f in fs.point_loads if kind == "template"]
+    assert tpl == [(pytest.approx(fs.template_m), trial.ft.template_force[i, 1])]
+    fig = final_shape_figure("gelatin", (lg, trial, ests))
+    line = next(ln for ln in fig.axes[0].lines if ln.get_gid() == "template")
+    assert line.get_xdata()[0] == pytest.approx(fs.template_m * 1e3)
+    assert "template:hole" in _gids(fig)
+    # the template no longer acts at the plotted depth, or there is none: no marker
+    deep = replace(trial, template_gap_m=0.1)
+    assert final_shape((lg, deep, {})).template_m is None
+    assert final_shape((lg, replace(trial, template_gap_m=None), {})).template_m is None
+    plt.close("all")
+
+
+def test_plot_cli_on_an_unsensed_template_log(tmp_path):
+    from _rotation import mutate
+    from _template_logs import template_trial, write_template_log
+
+    p = write_template_log(tmp_path / "t.h5", [template_trial("g1", "gelatin", seed=1)])
+    p = mutate(p, tmp_path / "u.h5", lambda f: f.__delitem__("trials/g1/ft/template_force"))
+    res = CliRunner().invoke(app, ["plot", str(p), "-o", str(tmp_path / "figs"),
+                                   "-m", "model3,kf-us"])
+    assert res.exit_code == 0, res.stderr
+    assert "model3 unidentifiable" in res.stderr and "kf-us unidentifiable" in res.stderr
+    assert sorted(x.name for x in (tmp_path / "figs").iterdir()) == [
+        "gelatin-final-shape.png", "gelatin-tip-path.png"]

@@ -189,7 +189,7 @@ def test_rank_and_null_space_of_tissue_plus_template(name):
         assert np.linalg.matrix_rank(H) == 2 and abs(n[2]) > 1e-6
         n = n * (0.1 / n[2])  # scaled to a 0.1 N change of the template reaction
 
-        def shape(theta, z):
+        def shape(theta, z, b=b, zg=zg):
             g = model.shape_map(NEEDLE, b, z)
             return g @ theta[:2] + theta[2] * point_load_response("deflection", zg, z) / EI
 
