@@ -216,6 +216,20 @@ def test_kf_takes_the_sensed_template_as_a_known_load(tlog):
         r_tip = ry * z * z * (3 * L - z) / (6 * EI)
         np.testing.assert_allclose(got.tip_m, want.tip_m + r_tip, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(got.tip_sigma_m, want.tip_sigma_m, rtol=1e-9)
+        # kf-us: the detections minus the template's bending at their time (depth
+        # and R interpolated over the F/T samples, R over its non-dropped rows)
+        us = trial.us
+        b_t = np.interp(us.time_s, ft.time_s, ft.depth_m)
+        zg_t = L - b_t - trial.template_gap_m
+        fine = np.isfinite(ft.template_force[:, 1])
+        r_t = np.interp(us.time_s, ft.time_s[fine], ft.template_force[fine, 1])
+        zz = us.z_m
+        assert np.all(zz >= zg_t) and np.all(zg_t > 0)
+        u_r = r_t * zg_t**2 * (3 * zz - zg_t) / (6 * EI)
+        plain_us = dataclasses.replace(plain, us=dataclasses.replace(us, deflection_m=us.deflection_m - u_r))
+        want = VARIANTS["kf-us"].run(log.needle, plain_us)
+        got = VARIANTS["kf-us"].run(log.needle, trial)
+        np.testing.assert_allclose(got.tip_m, want.tip_m + r_tip, rtol=1e-9, atol=1e-12)
 
 
 def test_kf_no_worse_than_model3_and_kf_us_runs(tlog):
