@@ -426,6 +426,10 @@ def _tip_path_figure(tissue: str, runs: Sequence[PlotRun], names: Sequence[str],
         tpx = tip_path(runs, names, plane="x")
         ax_x, ax_x_err = axes[0, 1], axes[1, 1]
         _draw_tip_path(ax_x, ax_x_err, tpx, names, gid_suffix=":x")
+        no_x = [variant_label(nm) for nm in names if nm in tp.estimated and nm not in tpx.estimated]
+        if no_x:  # e.g. a planar filter: estimated in y only
+            ax_x.text(0.02, 0.97, "no x estimate: " + ", ".join(no_x), transform=ax_x.transAxes,
+                      ha="left", va="top", fontsize=9, color="0.35", gid="no-x-estimate")
         fig.suptitle(f"Tip deflection path, {tissue} ({counts})")
         ax.set_title("plane y (world frame)")
         ax_x.set_title("plane x (world frame)")

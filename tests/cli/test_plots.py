@@ -560,6 +560,11 @@ def test_rotation_figure_has_both_planes_and_the_flips(rot_runs, runs):
     texts = [t.get_text() for t in fig.legends[0].get_texts()]
     assert "roll change (180°; 3 in 2 trials)" in texts
     assert b2.size  # (both trials contribute)
+    note = [t.get_text() for t in fig.axes[1].texts if t.get_gid() == "no-x-estimate"]
+    if rot_runs[0][2]["kf-us"].tip_x_m is None:  # today's planar filter: y only, said in the x panel
+        assert note == ["no x estimate: KF + US"]
+    else:
+        assert note == []
     # a 1.0 log: one column, no x, no flips (the figure of before)
     fig0 = tip_path_figure("gelatin", runs)
     g0 = _gids(fig0)
