@@ -112,26 +112,38 @@ class TemplateReaction:
         rx, _ = self.plane_force("x")
         return fb_y - ry, mb_y + ry * zg, fb_x - rx, mb_x + rx * zg
 
-    def tissue_wrench(self, wrench_world: ArrayLike, clamp_offset_m: float) -> NDArray:
-        """World-frame wrench rows with the template force taken out.
+    def tissue_wrench(
+        self, wrench: ArrayLike, clamp_offset_m: float, roll_rad: ArrayLike | None = None
+    ) -> NDArray:
+        """Wrench rows with the template force taken out.
 
-        The rows a sensor would read if only the tissue loaded the needle:
-        ``Fy - R_y``, ``Mx + R_y (z_g + c)``, ``Fx - R_x``,
-        ``My - R_x (z_g + c)`` (the moment of ``R`` about the sensor centre,
-        ``z_g + c`` away), so that :func:`~needlefuse.model.world_base_loads`
-        of the result gives :meth:`tissue_base_loads`.  For estimators that
-        read a wrench (the filter); ``Fz``/``Mz`` are unchanged, and a dropped
-        template row where the template acts makes the whole row NaN (a
-        dropped sample).
+        The rows a sensor would read if only the tissue loaded the needle.
+        In the world frame (``roll_rad`` None): ``Fy - R_y``,
+        ``Mx + R_y (z_g + c)``, ``Fx - R_x``, ``My - R_x (z_g + c)`` (the
+        moment of ``R`` about the sensor centre, ``z_g + c`` away), so that
+        :func:`~needlefuse.model.world_base_loads` of the result gives
+        :meth:`tissue_base_loads`.  With ``roll_rad`` the rows are in the
+        sensor frame, rolled by θ: the template's world-frame contribution
+        is turned into it (``R(θ)ᵀ``) before it is taken out.  For
+        estimators that read a wrench (the filter); ``Fz``/``Mz`` are
+        unchanged, and a dropped template row where the template acts makes
+        the whole row NaN (a dropped sample).
         """
-        w = np.array(wrench_world, dtype=float)
+        w = np.array(wrench, dtype=float)
         ry, zg = self.plane_force("y")
         rx, _ = self.plane_force("x")
         arm = zg + clamp_offset_m
-        w[:, 1] -= ry
-        w[:, 3] += ry * arm
-        w[:, 0] -= rx
-        w[:, 4] -= rx * arm
+        # the template's share of [Fx, Fy] and [Mx, My] in the world frame
+        fx, fy, mx, my = rx, ry, -ry * arm, rx * arm
+        if roll_rad is not None:  # into the sensor frame: R(theta)^T
+            th = np.asarray(roll_rad, dtype=float)
+            ct, st = np.cos(th), np.sin(th)
+            fx, fy = ct * fx + st * fy, -st * fx + ct * fy
+            mx, my = ct * mx + st * my, -st * mx + ct * my
+        w[:, 0] -= fx
+        w[:, 1] -= fy
+        w[:, 3] -= mx
+        w[:, 4] -= my
         # a dropped template row where it acts leaves the whole sample unusable
         w[np.isnan(ry) | np.isnan(rx)] = np.nan
         return w

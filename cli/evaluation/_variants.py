@@ -33,7 +33,6 @@ from needlefuse.model import (
     apply_template,
     point_load_response,
     template_reaction,
-    world_wrench,
 )
 
 __all__ = ["VARIANTS", "Variant", "get_variant", "variant_names"]
@@ -85,18 +84,6 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
-def world_frame_stream(ft: ForceTorqueStream) -> ForceTorqueStream:
-    """The stream with its wrench de-rotated to the world frame (roll then None).
-
-    Without a roll the stream itself is returned (1.0 logs: bit-identical).
-    The world-frame wrench still holds both planes (``Fx``/``My`` for x), so
-    a planar filter fed with it filters the world ``y`` plane.
-    """
-    if ft.roll_rad is None:
-        return ft
-    return dataclasses.replace(ft, wrench=world_wrench(ft.wrench, ft.roll_rad), roll_rad=None)
-
-
 #: Stop-gap reason of the ultrasound filters on a template log without a
 #: sensed force (the template reaction is not yet a filter state).
 FILTER_TEMPLATE_REASON = "template not yet supported by the filter"
@@ -137,9 +124,9 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
     def run(needle: Needle, trial: Trial) -> TrialEstimate:
         cfg = VARIANT_CONFIGS[base]
         us = trial.us if cfg.use_ultrasound else None
-        # today's filter reads the sensor-frame Fy/Mx as the y plane: give it the
-        # world-frame wrench.  (Once the filter takes roll_rad itself, pass trial.ft.)
-        ft = world_frame_stream(trial.ft)
+        # the filter takes the sensor-frame wrench and the roll itself (two
+        # planes when the data need them, planar and bit-identical on 1.0 logs)
+        ft = trial.ft
         try:
             template = template_reaction(needle, ft.depth_m, trial.template_gap_m,
                                          ft.template_force)
@@ -154,7 +141,7 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
             # loads alone, its tip gets the template's own bending added.
             # The template force's noise is not in tip_sigma_m.
             ft = dataclasses.replace(
-                ft, wrench=template.tissue_wrench(ft.wrench, needle.clamp_offset_m)
+                ft, wrench=template.tissue_wrench(ft.wrench, needle.clamp_offset_m, ft.roll_rad)
             )
             if us is not None:
                 us = _template_us(needle, ft, us, template)

@@ -128,33 +128,33 @@ def test_1_0_rows_have_status_ok_and_no_x_keys():
         assert r["status"] == "ok" and "mae_x_mm" not in r and "mae_3d_mm" not in r
 
 
-def test_filters_use_world_frame_loads(log11, tmp_path):
-    """kf on the rolled log equals kf on the same loads already in the world frame
-    (today's planar filter: y plane only, so no x metrics and a warning)."""
-    def to_world(f):
-        for tr in f["trials"].values():
-            w = tr["ft/wrench"][...]
-            th = tr["ft/roll_rad"][...]
-            out = w.copy()
-            out[:, 0] = np.cos(th) * w[:, 0] - np.sin(th) * w[:, 1]
-            out[:, 1] = np.sin(th) * w[:, 0] + np.cos(th) * w[:, 1]
-            out[:, 3] = np.cos(th) * w[:, 3] - np.sin(th) * w[:, 4]
-            out[:, 4] = np.sin(th) * w[:, 3] + np.cos(th) * w[:, 4]
-            tr["ft/wrench"][...] = out
-            del tr["ft/roll_rad"]
-    world = mutate(log11, tmp_path / "world.h5", to_world)
-    rolled, err = _evaluate_json(log11, ("model3", "kf", "kf-us"))
-    plain, _ = _evaluate_json(world, ("model3", "kf", "kf-us"))
-    for a, b in zip(rolled["results"], plain["results"]):
-        assert (a["tissue"], a["model"]) == (b["tissue"], b["model"])
-        assert a["mae_mm"] == pytest.approx(b["mae_mm"], rel=1e-6)
-        assert a["coverage_1sigma" if "coverage_1sigma" in a else "mae_mm"] == pytest.approx(
-            b["coverage_1sigma" if "coverage_1sigma" in b else "mae_mm"], rel=1e-6)
-    kf_rows = [r for r in rolled["results"] if r["model"].startswith("kf")]
-    if not any("mae_x_mm" in r for r in kf_rows):  # until the filter estimates x
-        assert any("gave no x-plane estimate" in w and "kf" in w for w in rolled["warnings"])
-    m3 = [r for r in rolled["results"] if r["model"] == "model3"]
-    assert all("mae_x_mm" in r for r in m3)
+def test_filters_take_the_rolled_sensor_frame_data(log11):
+    """The kf variants hand the sensor-frame wrench and the roll to the two-plane
+    filter (which de-rotates itself: biases and noise stay in the sensor frame) and
+    add nothing: the variant is run_filter bit for bit.  Both planes are estimated,
+    so the rows carry x and 3D metrics, and the filters beat the closed form in 3D."""
+    from needlefuse.data import read_log
+    from needlefuse.fusion import VARIANT_CONFIGS, run_filter
+
+    log = read_log(log11)
+    for name, base, smooth in (("kf", "kf", False), ("kf-us", "kf-us", False),
+                               ("kf-us-smoothed", "kf-us", True)):
+        cfg = VARIANT_CONFIGS[base]
+        for trial in log.trials.values():
+            us = trial.us if cfg.use_ultrasound else None
+            want = run_filter(log.needle, trial.ft, us, config=cfg, smooth=smooth).estimate
+            got = VARIANTS[name].run(log.needle, trial)
+            np.testing.assert_array_equal(got.tip_m, want.tip_m)
+            np.testing.assert_array_equal(got.tip_x_m, want.tip_x_m)
+            np.testing.assert_array_equal(got.tip_sigma_m, want.tip_sigma_m)
+    doc, err = _evaluate_json(log11, ("model3", "kf", "kf-us"))
+    rows = {(r["tissue"], r["model"]): r for r in doc["results"]}
+    for tissue in ("gelatin", "porcine"):
+        m3 = rows[(tissue, "model3")]
+        for m in ("kf", "kf-us"):
+            r = rows[(tissue, m)]
+            assert r["status"] == "ok" and r["mae_3d_mm"] < m3["mae_3d_mm"], (tissue, m)
+    assert not any("gave no x-plane estimate" in w for w in doc["warnings"])
 
 
 def test_unidentifiable_row(log11, monkeypatch):

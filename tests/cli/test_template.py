@@ -184,38 +184,38 @@ def test_a_template_that_never_reaches_the_free_needle_changes_nothing(tmp_path)
 
 
 def test_kf_takes_the_sensed_template_as_a_known_load(tlog):
-    """kf on a template log = kf on the tissue-only wrench (template force taken
-    out by hand, in the world frame) plus the template's own tip bending."""
+    """kf on a template log = kf on the tissue-only wrench (the template's share,
+    computed in W by statics and turned into the rolled sensor frame by hand,
+    taken out) plus the template's own tip bending; kf-us likewise with the
+    detections minus the template's bending at their time."""
     log = read_log(tlog)
     for name in ("g1", "g2"):
         trial = log.trials[name]
         ft = trial.ft
-        th = ft.roll_rad
-        w = ft.wrench
-        ww = w.copy()
-        ww[:, 0] = np.cos(th) * w[:, 0] - np.sin(th) * w[:, 1]
-        ww[:, 1] = np.sin(th) * w[:, 0] + np.cos(th) * w[:, 1]
-        ww[:, 3] = np.cos(th) * w[:, 3] - np.sin(th) * w[:, 4]
-        ww[:, 4] = np.sin(th) * w[:, 3] + np.cos(th) * w[:, 4]
         zg = L - ft.depth_m - trial.template_gap_m
         act = zg > 0
         rx = np.where(act, ft.template_force[:, 0], 0.0)
         ry = np.where(act, ft.template_force[:, 1], 0.0)
         z = np.where(act, zg, 0.0)
-        # moments of R about the sensor centre (z + c away): M = r x F
-        ww[:, 1] -= ry
-        ww[:, 3] += ry * (z + C)
-        ww[:, 0] -= rx
-        ww[:, 4] -= rx * (z + C)
-        ww[np.isnan(ww[:, :2]).any(axis=1)] = np.nan
+        # the template's share in W: F = (Rx, Ry), M = r x F with r = (0, 0, z + c)
+        fx, fy, mx, my = rx, ry, -(z + C) * ry, (z + C) * rx
+        ct, st = np.cos(ft.roll_rad), np.sin(ft.roll_rad)  # into S: R(theta)^T
+        ws = ft.wrench.copy()
+        ws[:, 0] -= ct * fx + st * fy
+        ws[:, 1] -= -st * fx + ct * fy
+        ws[:, 3] -= ct * mx + st * my
+        ws[:, 4] -= -st * mx + ct * my
+        ws[np.isnan(ws[:, :2]).any(axis=1)] = np.nan
         plain = dataclasses.replace(
-            trial, template_gap_m=None,
-            ft=dataclasses.replace(ft, wrench=ww, roll_rad=None, template_force=None))
+            trial, template_gap_m=None, ft=dataclasses.replace(ft, wrench=ws, template_force=None))
         want = VARIANTS["kf"].run(log.needle, plain)
         got = VARIANTS["kf"].run(log.needle, trial)
         r_tip = ry * z * z * (3 * L - z) / (6 * EI)
+        rx_tip = rx * z * z * (3 * L - z) / (6 * EI)
         np.testing.assert_allclose(got.tip_m, want.tip_m + r_tip, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(got.tip_sigma_m, want.tip_sigma_m, rtol=1e-9)
+        if want.tip_x_m is not None:
+            np.testing.assert_allclose(got.tip_x_m, want.tip_x_m + rx_tip, rtol=1e-9, atol=1e-12)
         # kf-us: the detections minus the template's bending at their time (depth
         # and R interpolated over the F/T samples, R over its non-dropped rows)
         us = trial.us
