@@ -145,7 +145,10 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
             )
             if us is not None:
                 us = _template_us(needle, ft, us, template)
-        done = run_filter(needle, ft, us, config=cfg, smooth=smooth)
+        # a trial with format-1.1 content gets both planes even without roll or
+        # x detections (its x references want an x estimate); 1.0: planar, as before
+        planes = 2 if trial.is_format_1_1 else None
+        done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=planes)
         est = dataclasses.replace(done.estimate, counts=done.ft_summary())
         if template is not None:
             est = apply_template(est, needle, template)

@@ -142,7 +142,7 @@ def test_filters_take_the_rolled_sensor_frame_data(log11):
         cfg = VARIANT_CONFIGS[base]
         for trial in log.trials.values():
             us = trial.us if cfg.use_ultrasound else None
-            want = run_filter(log.needle, trial.ft, us, config=cfg, smooth=smooth).estimate
+            want = run_filter(log.needle, trial.ft, us, config=cfg, smooth=smooth, planes=2).estimate
             got = VARIANTS[name].run(log.needle, trial)
             np.testing.assert_array_equal(got.tip_m, want.tip_m)
             np.testing.assert_array_equal(got.tip_x_m, want.tip_x_m)

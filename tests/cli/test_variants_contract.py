@@ -109,6 +109,11 @@ def test_variant_contract_with_roll(name, rolled_trial):
             assert (est.tip_x_sigma_m[np.isfinite(est.tip_x_m)] > 0).all()
     # a further constant roll of the sensor changes nothing in the world frame
     turned = v.run(needle, _extra_roll(trial, 2.1))
-    np.testing.assert_allclose(turned.tip_m, est.tip_m, rtol=1e-7, atol=1e-12)
+    # closed forms: exactly; the two-plane filter keeps the sensor's biases and
+    # per-channel noise (measured from each channel's first samples) in the sensor
+    # frame, so a turned sensor changes its noise estimates slightly: a few
+    # hundredths of a mm (docs/fusion.md; exact there with noise_window=0)
+    tol = {"rtol": 1e-7, "atol": 1e-12} if name.startswith("model") else {"rtol": 0, "atol": 6e-5}
+    np.testing.assert_allclose(turned.tip_m, est.tip_m, **tol)
     if est.tip_x_m is not None:
-        np.testing.assert_allclose(turned.tip_x_m, est.tip_x_m, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(turned.tip_x_m, est.tip_x_m, **tol)
