@@ -15,7 +15,8 @@ Layout (all SI, unit in the name and in a ``unit`` attribute)::
         params      (N, k) load magnitudes, columns as parameter_names
         tip_x_m     (N,)   estimated tip deflection in the world x plane (for a
                            trial with format-1.1 content, by variants that estimate
-                           it: the closed forms always; tip_m is then world y)
+                           it: the closed forms and the two-plane kf*; tip_m is
+                           then world y)
         tip_x_sigma_m (N,) its 1-sigma (only when the variant reports one)
         params_x    (N, k) x-plane load magnitudes (when the variant gives them)
         template_position_m (N,)   (a trial with a grid template, format 1.1) z_g =
