@@ -768,6 +768,8 @@ def estimate(
     config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
+    from needlefuse.model import UnidentifiableError
+
     from .evaluation import get_variant, write_results
 
     (name,) = _resolve_models([model], [])
@@ -780,9 +782,16 @@ def estimate(
     with _domain_errors(), _progress("estimating", total) as progress:
         for lg in loaded:
             for trial in lg.trials.values():
-                runs.append((lg, trial, _run_with(variant, lg.needle, trial, configs)))
+                try:
+                    runs.append((lg, trial, _run_with(variant, lg.needle, trial, configs)))
+                except UnidentifiableError as err:  # a status group in the file, not an exit
+                    runs.append((lg, trial, err))
                 if progress:
                     progress(len(runs), total)
+    for lg, trial, est in runs:
+        if isinstance(est, UnidentifiableError):
+            _warn(f"{lg.path}: trial {trial.name!r}: {variant.name} unidentifiable: "
+                  + " ".join(str(est).split()))
     with _writing(out):  # an OutputError (disk full, read-only, ...): one line, exit 4
         write_results(out, variant, runs)
     _print_out(f"{out}  {variant.name}  {len(runs)} trials")
@@ -806,8 +815,18 @@ def plot(
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
+    from needlefuse.model import UnidentifiableError
+
     from ._plots import check_plot_options, plot_stems, plot_tissue
     from .evaluation import get_variant
+
+    def run_or_none(name: str, lg: Any, trial: Any) -> Any:
+        try:
+            return _run_with(get_variant(name), lg.needle, trial, configs)
+        except UnidentifiableError as err:  # drawn as "(no estimate)"
+            _warn(f"{lg.path}: trial {trial.name!r}: {name} unidentifiable: "
+                  + " ".join(str(err).split()))
+            return None
 
     with _domain_errors():  # before any estimate runs: a bad option fails at once
         fmt, dpi = check_plot_options(fmt, dpi)
@@ -823,7 +842,7 @@ def plot(
         done = 0
         for lg in loaded:
             for trial in lg.trials.values():
-                ests = {n: _run_with(get_variant(n), lg.needle, trial, configs) for n in names}
+                ests = {n: run_or_none(n, lg, trial) for n in names}
                 by_tissue.setdefault(trial.tissue, []).append((lg, trial, ests))
                 done += 1
                 if progress:

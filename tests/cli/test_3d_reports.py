@@ -160,9 +160,38 @@ def test_filters_use_world_frame_loads(log11, tmp_path):
     assert not any("gave no x-plane estimate" in w for w in rolled["warnings"])
 
 
+def test_filters_take_the_rolled_sensor_frame_data(log11):
+    """The kf variants hand the sensor-frame wrench and the roll to the two-plane
+    filter (which de-rotates itself: biases and noise stay in the sensor frame) and
+    add nothing: the variant is run_filter bit for bit.  Both planes are estimated,
+    so the rows carry x and 3D metrics, and the filters beat the closed form in 3D."""
+    from needlefuse.data import read_log
+    from needlefuse.fusion import VARIANT_CONFIGS, run_filter
+
+    log = read_log(log11)
+    for name, base, smooth in (("kf", "kf", False), ("kf-us", "kf-us", False),
+                               ("kf-us-smoothed", "kf-us", True)):
+        cfg = VARIANT_CONFIGS[base]
+        for trial in log.trials.values():
+            us = trial.us if cfg.use_ultrasound else None
+            want = run_filter(log.needle, trial.ft, us, config=cfg, smooth=smooth, planes=2).estimate
+            got = VARIANTS[name].run(log.needle, trial)
+            np.testing.assert_array_equal(got.tip_m, want.tip_m)
+            np.testing.assert_array_equal(got.tip_x_m, want.tip_x_m)
+            np.testing.assert_array_equal(got.tip_sigma_m, want.tip_sigma_m)
+    doc, err = _evaluate_json(log11, ("model3", "kf", "kf-us"))
+    rows = {(r["tissue"], r["model"]): r for r in doc["results"]}
+    for tissue in ("gelatin", "porcine"):
+        m3 = rows[(tissue, "model3")]
+        for m in ("kf", "kf-us"):
+            r = rows[(tissue, m)]
+            assert r["status"] == "ok" and r["mae_3d_mm"] < m3["mae_3d_mm"], (tissue, m)
+    assert not any("gave no x-plane estimate" in w for w in doc["warnings"])
+
+
 def test_unidentifiable_row(log11, monkeypatch):
     """A variant that cannot estimate a trial: a status row with null metrics and a reason."""
-    def refuse(needle, trial):
+    def refuse(needle, trial, config=None):
         if trial.tissue == "porcine":
             raise UnidentifiableError("the template sits between clamp and tissue:\nF/T alone cannot tell")
         return VARIANTS["model3"].run(needle, trial)

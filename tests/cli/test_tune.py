@@ -105,7 +105,8 @@ def test_tune_is_the_same_serially_on_a_pool_and_on_dask(log):
 def test_tune_needs_detections(log):
     from needlefuse.model import DataError
 
-    bare = dataclasses.replace(log, trials={k: dataclasses.replace(t, us=None) for k, t in log.trials.items()})
+    trials = {k: dataclasses.replace(t, us=None) for k, t in log.trials.items()}
+    bare = dataclasses.replace(log, trials=trials)
     with pytest.raises(DataError, match="no ultrasound detections"):
         tune_logs([bare], "kf-us", jobs=1, max_evaluations=2)
 
