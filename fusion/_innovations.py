@@ -90,9 +90,9 @@ def detection_predictions(
     >>> from needlefuse.data import InsertionProtocol, simulate_log
     >>> log = simulate_log("gelatin-160", n_trials=1, seed=2,
     ...                    protocol=InsertionProtocol(final_depth_m=0.04))
-    >>> trial = log.trials["trial-1"]
+    >>> trial = log.trials["t1"]
     >>> pred = detection_predictions(log.needle, trial.ft, trial.us)
-    >>> bool(0.2 < np.nanmean(pred.nis()) < 5)
+    >>> bool(0.1 < np.nanmedian(pred.nis()) < 2)    # chi-square(1) median: 0.45
     True
     """
     cfg = config or FilterConfig()
