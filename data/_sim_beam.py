@@ -364,6 +364,45 @@ class BeamFE:
             for j in range(2)
         )
 
+    def point_shape(self, z_m: float) -> tuple[int, NDArray]:
+        """The element holding ``z_m`` and its Hermite shape functions there, ``(e, N)``.
+
+        ``u(z_m) = N . [u_e, theta_e, u_e+1, theta_e+1]``; a point force ``F``
+        at ``z_m`` is the element load ``F N``, a point spring ``k`` the
+        element stiffness ``k N N^T`` (the grid template, ``._sim_template``).
+        """
+        e = min(max(int(math.floor(z_m / self.h)), 0), self.n_elements - 1)
+        xi = (z_m - self._z0[e]) / self.h
+        return e, _hermite(np.asarray(xi, float), self.h)
+
+    def solve_columns(
+        self, ke: NDArray | None, fe: NDArray, tip_force_n: ArrayLike
+    ) -> tuple[NDArray, NDArray, NDArray]:
+        """Solve one system matrix for several load cases at once.
+
+        ``ke`` as in :meth:`solve_assembled` (it may hold point springs too),
+        ``fe`` ``(n_el, 4, m)`` element loads and ``tip_force_n`` ``(m,)`` of
+        ``m`` load cases (one banded factorisation).  Returns the nodal dofs
+        ``(n_nodes, 2, m)`` and the clamp loads ``V(0)``, ``M(0)`` ``(m,)`` of
+        each case, exactly as :meth:`solve_assembled` computes them, so that
+        results superpose linearly across columns.
+        """
+        n = self.n_elements
+        m = fe.shape[-1]
+        ab = self._ab_beam.copy()
+        if ke is not None:
+            for p, q in _UPPER:
+                ab[3 + p - q, q : q + 2 * n : 2] += ke[:, p, q]
+        f = np.zeros((self._ndof, m))
+        for p in range(4):
+            f[p : p + 2 * n : 2] += fe[:, p]
+        f[-2] += np.asarray(tip_force_n, float)
+        d = np.zeros((self._ndof, m))
+        d[2:] = solveh_banded(ab[:, 2:], f[2:], check_finite=False)
+        k0 = self._kb if ke is None else self._kb + ke[0]
+        r = k0[0:2, 2:4] @ d[2:4] - fe[0, 0:2]  # (2 dofs, m)
+        return d.reshape(-1, 2, m), -r[0], r[1]
+
     def solve(
         self,
         *,

@@ -32,7 +32,15 @@ from needlefuse.model import Needle, ParameterError
 
 from ._params import check_range
 from ._sim_beam import PAPER_NEEDLE_GEOMETRY, BeamFE, Foundation, eval_field, paper_needle
-from ._sim_sensors import SensedTruth, SensorModel, camera_arrays, ft_arrays, us_arrays
+from ._sim_sensors import (
+    SensedTruth,
+    SensorModel,
+    camera_arrays,
+    ft_arrays,
+    template_force_array,
+    us_arrays,
+)
+from ._sim_template import DEFAULT_TEMPLATE_GAP_M, GridTemplate, solve_with_template
 from ._sim_tissue import TISSUES, TissuePreset, TissueRealization, resolve_tissue
 from ._types import (
     ExperimentLog,
@@ -54,6 +62,7 @@ __all__ = [
     "simulate_benchmark",
     "simulate_log",
     "simulate_rotation_benchmark",
+    "simulate_template_benchmark",
     "simulate_trial",
 ]
 
@@ -221,6 +230,13 @@ class SimulationTruth:
     ``grid_base_moment_x_nm``, ``grid_bevel_force_x_n`` (the bevel force's
     world components are ``grid_bevel_force_x_n``, ``grid_bevel_force_n``),
     ``path_x_m`` and ``final_deflection_x_m``.  In planar mode they are ``None``.
+
+    With a grid template (:class:`GridTemplate`): ``template_gap_m``,
+    ``template_force_n`` (per F/T sample, ``(N, 2)``: ``[Fx, Fy]`` in the
+    world frame, the force the template exerts on the needle, noise-free),
+    ``grid_template_z_m`` (``z_g`` on the depth grid; it acts while ``> 0``)
+    and ``grid_template_force_n`` (``(D, 2)``); otherwise ``None``.  The
+    base loads (``base_force_n``, ...) include the template's reaction.
     """
 
     needle: Needle
@@ -254,6 +270,10 @@ class SimulationTruth:
     grid_bevel_force_x_n: NDArray | None = None
     path_x_m: NDArray | None = None
     final_deflection_x_m: NDArray | None = None
+    template_gap_m: float | None = None
+    template_force_n: NDArray | None = None
+    grid_template_z_m: NDArray | None = None
+    grid_template_force_n: NDArray | None = None
 
     @property
     def three_d(self) -> bool:
@@ -303,16 +323,24 @@ class _Insertion:
     bevel: NDArray
     path_s: NDArray
     path_y: NDArray
+    template_force: NDArray | None = None  # the template's force on the needle (this plane)
 
 
-def _insert(fe: BeamFE, tissue: TissueRealization, final_depth: float, step: float) -> _Insertion:
+def _insert(
+    fe: BeamFE,
+    tissue: TissueRealization,
+    final_depth: float,
+    step: float,
+    template: GridTemplate | None = None,
+) -> _Insertion:
     """Quasi-static insertion from ``b = 0`` to ``final_depth``.
 
     At each depth step the needle advances by ``db``; the tip cuts the new
     stretch of path along its tangent (slope extrapolated to the middle of the
     step, second order) turned by the bevel cut angle; springs on the whole
     inserted length are anchored on the cut path; the bevel force acts at the
-    tip; the static FE problem is solved.
+    tip; the static FE problem is solved (with the grid template at
+    ``z_g = L - b - gap`` if one is given, :func:`._sim_template.solve_with_template`).
     """
     n_steps = max(1, int(math.ceil(final_depth / step - 1e-9)))
     depths = np.linspace(0.0, final_depth, n_steps + 1)
@@ -327,6 +355,7 @@ def _insert(fe: BeamFE, tissue: TissueRealization, final_depth: float, step: flo
     phi = tissue.bevel_cut_angle_rad
     th, th_prev = 0.0, 0.0
     kfun = tissue.stiffness_n_per_m2
+    tf = None if template is None else np.zeros(n_steps + 1)
     for k in range(1, n_steps + 1):
         b = depths[k]
         ps[k] = b
@@ -335,11 +364,19 @@ def _insert(fe: BeamFE, tissue: TissueRealization, final_depth: float, step: flo
         s_knots, y_knots = ps[: k + 1], py[: k + 1]
         fnd = Foundation(L - b, kfun, lambda s, sk=s_knots, yk=y_knots: np.interp(s, sk, yk))
         ke, ff = fe.foundation_terms(fnd)
-        sol = fe.solve_assembled(ke, ff, float(bevel[k]))
-        dofs[k] = sol.dofs
-        vb[k], mb[k] = sol.base_force_n, sol.base_moment_nm
-        th_prev, th = th, sol.tip_slope_rad
-    return _Insertion(depths, dofs, vb, mb, bevel, ps, py)
+        if template is None:
+            sol = fe.solve_assembled(ke, ff, float(bevel[k]))
+            dofs[k] = sol.dofs
+            vb[k], mb[k] = sol.base_force_n, sol.base_moment_nm
+            th_prev, th = th, sol.tip_slope_rad
+            continue
+        st = solve_with_template(fe, ke, ff[..., None], [float(bevel[k])],
+                                 float(template.position_m(L, b)), template)
+        dofs[k] = st.dofs[..., 0]
+        vb[k], mb[k] = st.base_force_n[0], st.base_moment_nm[0]
+        tf[k] = st.template_force_n[0]
+        th_prev, th = th, float(st.dofs[-1, 1, 0])
+    return _Insertion(depths, dofs, vb, mb, bevel, ps, py, tf)
 
 
 @dataclass(frozen=True, eq=False)
@@ -387,6 +424,7 @@ def _insert_planes(
     tissue: TissueRealization,
     depths: NDArray,
     roll_at: Callable[[NDArray], NDArray],
+    template: GridTemplate | None = None,
 ) -> _Insertion3D:
     """:func:`_insert` in both lateral planes with the bevel rolled by ``roll_at(b)``,
     on the depth grid ``depths`` (from 0, increasing; see :func:`_depth_grid`).
@@ -396,7 +434,8 @@ def _insert_planes(
     force acts at the tip towards its current orientation and whose cut
     direction turns with it: the next stretch of path is cut along the tip's
     (extrapolated) slope in each plane plus ``phi`` times the bevel direction
-    at the middle of the step.
+    at the middle of the step.  The grid template (if any) is a round hole:
+    its clearance couples the planes (radially).
     """
     n_steps = depths.size - 1
     L = fe.needle.length_m
@@ -412,6 +451,7 @@ def _insert_planes(
     pxy = np.zeros((n_steps + 1, 2))
     th, th_prev = np.zeros(2), np.zeros(2)
     kfun = tissue.stiffness_n_per_m2
+    tf = None if template is None else np.zeros((2, n_steps + 1))
     for k in range(1, n_steps + 1):
         b = depths[k]
         # slope extrapolated to the middle of this step (steps may differ in length)
@@ -424,12 +464,23 @@ def _insert_planes(
             return np.stack([np.interp(s, sk, pk[:, 0]), np.interp(s, sk, pk[:, 1])], axis=-1)
 
         ke, ff = fe.foundation_terms(Foundation(L - b, kfun, anchor))
+        if template is not None:
+            if ff.ndim == 2:  # nothing inserted yet: no plane axis
+                ff = np.repeat(ff[..., None], 2, axis=-1)
+            st = solve_with_template(fe, ke, ff, bevel[k], float(template.position_m(L, b)), template)
+            for j in range(2):
+                dofs[j, k] = st.dofs[..., j]
+                vb[j, k], mb[j, k] = st.base_force_n[j], st.base_moment_nm[j]
+                tf[:, k] = st.template_force_n
+            th_prev, th = th, st.dofs[-1, 1, :].copy()
+            continue
         sx, sy = fe.solve_planes(ke, ff, bevel[k])
         for j, sol in enumerate((sx, sy)):
             dofs[j, k] = sol.dofs
             vb[j, k], mb[j, k] = sol.base_force_n, sol.base_moment_nm
         th_prev, th = th, np.array([sx.tip_slope_rad, sy.tip_slope_rad])
-    planes = [_Insertion(depths, dofs[j], vb[j], mb[j], bevel[:, j].copy(), ps, pxy[:, j].copy())
+    planes = [_Insertion(depths, dofs[j], vb[j], mb[j], bevel[:, j].copy(), ps, pxy[:, j].copy(),
+                         None if tf is None else tf[j].copy())
               for j in range(2)]
     return _Insertion3D(planes[0], planes[1], roll)
 
@@ -476,6 +527,7 @@ class _Simulated:
     ref: dict | None
     truth: SimulationTruth
     description: str
+    template_gap_m: float | None = None
 
     def trial(self, name: str) -> Trial:
         """The typed :class:`Trial` (3D mode needs the format-1.1 stream types)."""
@@ -485,7 +537,8 @@ class _Simulated:
                             shape=ShapeReference(**self.ref["shape"]))
         return Trial(name=name, tissue=self.tissue, ft=ForceTorqueStream(**self.ft),
                      us=None if self.us is None else UltrasoundStream(**self.us),
-                     reference=ref, description=self.description)
+                     reference=ref, description=self.description,
+                     template_gap_m=self.template_gap_m)
 
 
 def simulate_trial(
@@ -497,6 +550,7 @@ def simulate_trial(
     sensors: SensorModel | None = None,
     needle: Needle | None = None,
     roll: RollSchedule | None = None,
+    template: GridTemplate | None = None,
     return_truth: bool = False,
 ) -> Trial | tuple[Trial, SimulationTruth]:
     """Simulate one insertion and its sensor streams.
@@ -518,6 +572,10 @@ def simulate_trial(
         simulated, the F/T wrench is in the rolling sensor frame with
         ``roll_rad``, ultrasound and camera see x too (a format-1.1 trial).
         ``None`` (default): the planar simulation, unchanged.
+    template : GridTemplate, optional
+        The needle passes through a grid template (a format-1.1 trial with
+        ``template_gap_m``, and ``ft.template_force`` if it is sensed); planar
+        or 3D.  ``None`` (default): no template, unchanged.
     return_truth : bool
         Also return the :class:`SimulationTruth`.
 
@@ -532,7 +590,8 @@ def simulate_trial(
         depth, needle length] (the pre-insertion is the protocol's or the
         preset's), or a flip outside the logged insertion.
     """
-    sim = _simulate(tissue, rng=rng, protocol=protocol, sensors=sensors, needle=needle, roll=roll)
+    sim = _simulate(tissue, rng=rng, protocol=protocol, sensors=sensors, needle=needle, roll=roll,
+                    template=template)
     trial = sim.trial(name)
     if return_truth:
         return trial, sim.truth
@@ -547,6 +606,7 @@ def _simulate(
     sensors: SensorModel | None = None,
     needle: Needle | None = None,
     roll: RollSchedule | None = None,
+    template: GridTemplate | None = None,
 ) -> _Simulated:
     """:func:`simulate_trial` up to the typed objects (see :class:`_Simulated`)."""
     preset = resolve_tissue(tissue)
@@ -555,6 +615,8 @@ def _simulate(
     needle = needle or paper_needle()
     if roll is not None and not isinstance(roll, RollSchedule):
         raise ParameterError(f"roll must be a RollSchedule or None, got {roll!r}")
+    if template is not None and not isinstance(template, GridTemplate):
+        raise ParameterError(f"template must be a GridTemplate or None, got {template!r}")
     L, c = needle.length_m, needle.clamp_offset_m
     pre = preset.pre_insertion_m if protocol.pre_insertion_m is None else protocol.pre_insertion_m
     # InsertionProtocol checked its own fields; the reach depends on the needle and preset
@@ -570,14 +632,15 @@ def _simulate(
     fe = BeamFE(needle, protocol.element_length_m, quadrature_step_m=protocol.depth_step_m)
     ins3 = None
     if roll is None:
-        ins = _insert(fe, real, protocol.final_depth_m, protocol.depth_step_m)
+        ins = _insert(fe, real, protocol.final_depth_m, protocol.depth_step_m, template)
     else:
         speed = protocol.speed_m_per_s
         w = roll.flip_width_m(speed)
         step = protocol.depth_step_m
         grid = _depth_grid(protocol.final_depth_m, step,
                            tuple((f - w / 2 - step, f + w / 2 + step) for f in roll.flips_m))
-        ins3 = _insert_planes(fe, real, grid, lambda b: roll.roll_rad(b, speed_m_per_s=speed))
+        ins3 = _insert_planes(fe, real, grid, lambda b: roll.roll_rad(b, speed_m_per_s=speed),
+                              template)
         ins = ins3.y
 
     # -- time base and noise-free loads ------------------------------------
@@ -625,6 +688,19 @@ def _simulate(
             path_x_m=ins3.x.path_y, final_deflection_x_m=ins3.x.dofs[-1, :, 0].copy(),
         )
 
+    if template is not None:
+        # the template is fixed in the world: its force is world-frame [Fx, Fy]
+        assert ins.template_force is not None
+        g_tf = np.zeros((ins.depth.size, 2))
+        g_tf[:, 1] = ins.template_force
+        if ins3 is not None:
+            assert ins3.x.template_force is not None
+            g_tf[:, 0] = ins3.x.template_force
+        tf_t = np.stack([PchipInterpolator(ins.depth, g_tf[:, j])(b) for j in range(2)], axis=-1)
+        extra.update(template_gap_m=template.gap_m, template_force_n=tf_t,
+                     grid_template_z_m=template.position_m(L, ins.depth),
+                     grid_template_force_n=g_tf)
+
     truth = SimulationTruth(
         needle=needle, tissue=real, time_s=t, depth_m=b, tip_deflection_m=tip,
         base_force_n=fy, base_moment_nm=m0, wrench=true_w, nodes_m=fe.nodes_m,
@@ -644,6 +720,11 @@ def _simulate(
     ft = ft_arrays(sensors, r_ft, seen)
     us = us_arrays(sensors, r_us, seen)
     ref = camera_arrays(sensors, r_cam, seen)
+    if template is not None and template.sensed:
+        # a fifth generator, spawned after the other four: they stay as without a template
+        assert truth.template_force_n is not None
+        ft["template_force"] = template_force_array(sensors, rng.spawn(1)[0], t,
+                                                    truth.template_force_n)
 
     desc = (
         f"simulated insertion into {preset.name} ({preset.description}); "
@@ -658,7 +739,14 @@ def _simulate(
             + (", ".join(f"{f * 1e3:g}" for f in roll.flips_m) or "none")
             + f" mm ({roll.flip_duration_s:g} s each, advancing)"
         )
-    return _Simulated(tissue=preset.name, ft=ft, us=us, ref=ref, truth=truth, description=desc)
+    if template is not None:
+        desc += (
+            f"; grid template {template.gap_m * 1e3:g} mm in front of the entry "
+            f"({'sensed' if template.sensed else 'not sensed'}; {template.stiffness_n_per_m:g} N/m, "
+            f"clearance {template.clearance_m * 1e6:g} um)"
+        )
+    return _Simulated(tissue=preset.name, ft=ft, us=us, ref=ref, truth=truth, description=desc,
+                      template_gap_m=None if template is None else template.gap_m)
 
 
 def simulate_log(
@@ -669,6 +757,7 @@ def simulate_log(
     protocol: InsertionProtocol | None = None,
     sensors: SensorModel | None = None,
     roll: RollSchedule | None = None,
+    template: GridTemplate | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> ExperimentLog:
     """Simulate ``n_trials`` insertions (``"t1"``, ``"t2"``, ...) into one tissue.
@@ -676,7 +765,8 @@ def simulate_log(
     ``progress``, if given, is called as ``progress(done, n_trials)`` after
     every trial.  ``roll`` (a :class:`RollSchedule`) switches on 3D mode for
     every trial and makes a format-1.1 log; without it the planar simulation
-    runs unchanged.
+    runs unchanged.  ``template`` (a :class:`GridTemplate`) puts a grid
+    template in front of the tissue in every trial (a format-1.1 log).
 
     Deterministic for a given ``(seed, tissue)``: trial ``i`` draws from the
     ``i``-th child of ``np.random.SeedSequence([seed, tissue_index])``, with
@@ -709,11 +799,11 @@ def simulate_log(
         name = f"t{i + 1}"
         trials[name] = simulate_trial(
             preset, rng=np.random.default_rng(child), name=name,
-            protocol=protocol, sensors=sensors, roll=roll,
+            protocol=protocol, sensors=sensors, roll=roll, template=template,
         )
         if progress is not None:
             progress(i + 1, int(n_trials))
-    if roll is None:
+    if roll is None and template is None:
         return ExperimentLog(
             needle=paper_needle(), trials=trials, needle_geometry=dict(PAPER_NEEDLE_GEOMETRY)
         )
@@ -731,6 +821,7 @@ def simulate_benchmark(
     protocol: InsertionProtocol | None = None,
     sensors: SensorModel | None = None,
     roll: RollSchedule | None = None,
+    template: GridTemplate | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, ExperimentLog]:
     """The paper's benchmark: ``n_trials`` insertions into each tissue.
@@ -738,8 +829,10 @@ def simulate_benchmark(
     Returns ``{tissue name: ExperimentLog}``, each log identical to
     ``simulate_log(name, n_trials=n_trials, seed=seed, ...)``.  ``progress``,
     if given, is called as ``progress(done, total)`` after every trial.
-    ``roll`` as in :func:`simulate_log` (3D mode, format-1.1 logs);
-    :func:`simulate_rotation_benchmark` is the small rotation benchmark.
+    ``roll`` and ``template`` as in :func:`simulate_log` (3D mode, a grid
+    template; format-1.1 logs); :func:`simulate_rotation_benchmark` and
+    :func:`simulate_template_benchmark` are the small rotation and template
+    benchmarks.
     """
     names = list(TISSUES) if tissues is None else [resolve_tissue(t).name for t in tissues]
     for nm in names:
@@ -755,7 +848,7 @@ def simulate_benchmark(
                 progress(_base + done, total)
         out[nm] = simulate_log(
             nm, n_trials=n_trials, seed=seed, protocol=protocol, sensors=sensors, roll=roll,
-            progress=step,
+            template=template, progress=step,
         )
     return out
 
@@ -782,3 +875,36 @@ def simulate_rotation_benchmark(
                         flip_duration_s=flip_duration_s)
     return simulate_benchmark(seed=seed, tissues=tissues, n_trials=n_trials, protocol=protocol,
                               sensors=sensors, roll=roll, progress=progress)
+
+
+def simulate_template_benchmark(
+    seed: int = 0,
+    tissues: list[str] | tuple[str, ...] | None = ("gelatin-160",),
+    n_trials: int = 6,
+    gap_m: float = DEFAULT_TEMPLATE_GAP_M,
+    sensed: bool = True,
+    *,
+    roll: RollSchedule | None = None,
+    protocol: InsertionProtocol | None = None,
+    sensors: SensorModel | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, ExperimentLog]:
+    """A small benchmark with a grid template: format-1.1 logs, ``{tissue: log}``.
+
+    :func:`simulate_benchmark` with ``template=GridTemplate(gap_m, sensed)``
+    (default: gelatin 160, six trials, the template 20 mm in front of the
+    tissue, sensorised).  ``sensed=False`` gives the same trials without
+    ``ft/template_force`` (every other stream is identical); ``roll`` makes
+    it 3D.  ``tissues=None`` means every preset.
+
+    Examples
+    --------
+    >>> from needlefuse.data import InsertionProtocol, simulate_template_benchmark
+    >>> logs = simulate_template_benchmark(1, n_trials=1, protocol=InsertionProtocol(final_depth_m=0.03))
+    >>> t = logs["gelatin-160"].trials["t1"]
+    >>> t.template_gap_m, t.ft.template_force.shape == (len(t.ft), 2)
+    (0.02, True)
+    """
+    template = GridTemplate(gap_m=gap_m, sensed=sensed)
+    return simulate_benchmark(seed=seed, tissues=tissues, n_trials=n_trials, protocol=protocol,
+                              sensors=sensors, roll=roll, template=template, progress=progress)

@@ -28,6 +28,7 @@ __all__ = [
     "camera_reference",
     "force_torque_stream",
     "ft_arrays",
+    "template_force_array",
     "ultrasound_stream",
     "us_arrays",
 ]
@@ -38,7 +39,8 @@ DeflectionField = Callable[[ArrayLike, ArrayLike], NDArray]
 # Fields of SensorModel that must be > 0 (rates, lengths); fractions must be in
 # [0, 1]; every other float field is an error size and must be >= 0.
 _POSITIVE = ("ft_rate_hz", "ft_drift_horizon_s", "camera_rate_hz", "shape_spacing_m")
-_FRACTIONS = ("ft_drop_fraction", "us_outlier_fraction", "us_x_missing_fraction")
+_FRACTIONS = ("ft_drop_fraction", "us_outlier_fraction", "us_x_missing_fraction",
+              "template_drop_fraction")
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,12 @@ class SensorModel:
     shape snapshots every ``shape_interval_s`` (``None``: only the final one)
     at points every ``shape_spacing_m`` from ``shape_start_m`` below the entry
     to the tip.
+
+    Sensorised grid template (only with a sensed ``GridTemplate``), sampled
+    with the F/T sensor: white noise ``template_noise_n`` and a bias drift of
+    1-sigma ``template_drift_n`` after ``ft_drift_horizon_s`` on each of
+    ``[Fx, Fy]``, and a fraction ``template_drop_fraction`` of all-NaN rows
+    (a small 6-axis transducer of the ATI Nano17 class; docs/simulator.md).
     """
 
     ft_rate_hz: float = 1000.0
@@ -85,6 +93,9 @@ class SensorModel:
     us_probe_offset_m: float = 0.003
     us_tracking_time_constant_s: float = 0.5
     us_x_missing_fraction: float = 0.0
+    template_noise_n: float = 0.003
+    template_drift_n: float = 0.005
+    template_drop_fraction: float = 5e-4
     camera_rate_hz: float = 15.0
     camera_sigma_m: float = 0.1e-3
     camera_pixel_m: float = 0.192e-3
@@ -119,6 +130,7 @@ class SensorModel:
             ft_noise_mz_nm=0.0, ft_drift_force_n=0.0, ft_drift_moment_nm=0.0,
             ft_drop_fraction=0.0, us_sigma_m=0.0, us_pixel_m=0.0,
             us_outlier_fraction=0.0, us_latency_jitter_s=0.0, camera_sigma_m=0.0,
+            template_noise_n=0.0, template_drift_n=0.0, template_drop_fraction=0.0,
         )
         base.update(overrides)
         return cls(**base)
@@ -212,6 +224,27 @@ def ft_arrays(sensors: SensorModel, rng: np.random.Generator, seen: SensedTruth)
     if seen.roll_rad is not None:
         # sensor noise, drift and drops are in the sensor frame (added above)
         out["roll_rad"] = np.array(seen.roll_rad, float)
+    return out
+
+
+def template_force_array(
+    sensors: SensorModel, rng: np.random.Generator, time_s: NDArray, force_n: NDArray
+) -> NDArray:
+    """The sensorised template's ``ft/template_force`` ``(N, 2)``: the true force
+    ``[Fx, Fy]`` (world frame) the template exerts on the needle plus white
+    noise, bias drift and all-NaN dropped rows (never the first or last).
+
+    ``rng`` is the template sensor's own generator.
+    """
+    s = sensors
+    n = force_n.shape[0]
+    out = np.array(force_n, float) + rng.standard_normal((n, 2)) * s.template_noise_n
+    for j in range(2):
+        out[:, j] += _random_walk(rng, time_s, s.template_drift_n, s.ft_drift_horizon_s)
+    n_drop = (int(rng.binomial(max(n - 2, 0), s.template_drop_fraction))
+              if s.template_drop_fraction > 0 else 0)
+    if n_drop:
+        out[1 + rng.choice(n - 2, size=n_drop, replace=False)] = np.nan
     return out
 
 
