@@ -375,15 +375,26 @@ def simulate(
         0.3, "--flip-duration-s",
         help="How long a flip takes, s (the needle keeps advancing).",
     ),
+    template_gap_mm: float | None = typer.Option(
+        None, "--template-gap", metavar="MM",
+        help="The needle passes through a grid template this far in front of the tissue, mm "
+        "(format 1.1 logs; e.g. 20).",
+    ),
+    template_sensed: bool | None = typer.Option(
+        None, "--template-sensed/--no-template-sensed",
+        help="With --template-gap: log the template's force on the needle (default: sensed).",
+    ),
 ) -> None:
     """Simulate insertion experiments: one log per tissue, OUT_DIR/<tissue>.h5.
 
     With --3d, --flip-at or --roll-offset-deg the needle rolls about its axis
-    and both lateral planes are simulated (format 1.1 logs, docs/simulator.md)."""
+    and both lateral planes are simulated; with --template-gap the needle
+    passes through a grid template (format 1.1 logs, docs/simulator.md)."""
     import math
 
     from needlefuse.data import (
         TISSUES,
+        GridTemplate,
         InsertionProtocol,
         RollSchedule,
         SensorModel,
@@ -424,6 +435,16 @@ def simulate(
                 if msg.startswith(key):
                     msg = opt + msg[len(key):]
             raise _fail(msg, EXIT_USAGE) from None
+    template = None
+    if template_gap_mm is None:
+        if template_sensed is not None:
+            raise _fail("--template-sensed/--no-template-sensed: needs --template-gap", EXIT_USAGE)
+    else:
+        if not (math.isfinite(template_gap_mm) and template_gap_mm >= 0):
+            raise _fail(f"--template-gap: must be a finite distance >= 0 mm, got {template_gap_mm:g}",
+                        EXIT_USAGE)
+        template = GridTemplate(gap_m=template_gap_mm / 1e3,
+                                sensed=True if template_sensed is None else template_sensed)
     _require_folder(out_dir)
     targets = [out_dir / f"{n}.h5" for n in names]
     existing = [p for p in targets if p.exists()]
@@ -440,7 +461,7 @@ def simulate(
             step = None if progress is None else (lambda done, _n, k=k: progress(k * trials + done, _n))
             log = simulate_log(
                 name, n_trials=trials, seed=seed, sensors=sensors, protocol=protocol, roll=roll,
-                progress=step,
+                template=template, progress=step,
             )
             ensure_room_for_log(log, path)  # HDF5 can crash on a full disk: check first
             write_log(log, path)

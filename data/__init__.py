@@ -17,9 +17,11 @@ from ._sim_insertion import (
     simulate_benchmark,
     simulate_log,
     simulate_rotation_benchmark,
+    simulate_template_benchmark,
     simulate_trial,
 )
 from ._sim_sensors import SensorModel
+from ._sim_template import DEFAULT_TEMPLATE_GAP_M, GridTemplate
 from ._sim_tissue import TISSUES, TissueLayer, TissuePreset
 from ._types import (
     ExperimentLog,
@@ -33,11 +35,13 @@ from ._types import (
 )
 
 __all__ = [
+    "DEFAULT_TEMPLATE_GAP_M",
     "PAPER_NEEDLE_GEOMETRY",
     "SIMULATOR_VERSION",
     "TISSUES",
     "ExperimentLog",
     "ForceTorqueStream",
+    "GridTemplate",
     "InsertionProtocol",
     "LogFormatError",
     "Reference",
@@ -57,6 +61,7 @@ __all__ = [
     "simulate_benchmark",
     "simulate_log",
     "simulate_rotation_benchmark",
+    "simulate_template_benchmark",
     "simulate_trial",
     "write_log",
 ]
