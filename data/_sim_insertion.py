@@ -355,6 +355,7 @@ def _insert(
     phi = tissue.bevel_cut_angle_rad
     th, th_prev = 0.0, 0.0
     kfun = tissue.stiffness_n_per_m2
+    closing = tissue.preset.closure_length_m > 0
     tf = None if template is None else np.zeros(n_steps + 1)
     for k in range(1, n_steps + 1):
         b = depths[k]
@@ -362,7 +363,8 @@ def _insert(
         slope = th + 0.5 * (th - th_prev) if k > 1 else th
         py[k] = py[k - 1] + (b - depths[k - 1]) * (slope + phi)
         s_knots, y_knots = ps[: k + 1], py[: k + 1]
-        fnd = Foundation(L - b, kfun, lambda s, sk=s_knots, yk=y_knots: np.interp(s, sk, yk))
+        fnd = Foundation(L - b, tissue.support(b) if closing else kfun,
+                         lambda s, sk=s_knots, yk=y_knots: np.interp(s, sk, yk))
         ke, ff = fe.foundation_terms(fnd)
         if template is None:
             sol = fe.solve_assembled(ke, ff, float(bevel[k]))
@@ -451,6 +453,7 @@ def _insert_planes(
     pxy = np.zeros((n_steps + 1, 2))
     th, th_prev = np.zeros(2), np.zeros(2)
     kfun = tissue.stiffness_n_per_m2
+    closing = tissue.preset.closure_length_m > 0
     tf = None if template is None else np.zeros((2, n_steps + 1))
     for k in range(1, n_steps + 1):
         b = depths[k]
@@ -463,7 +466,7 @@ def _insert_planes(
         def anchor(s, sk=s_knots, pk=p_knots):
             return np.stack([np.interp(s, sk, pk[:, 0]), np.interp(s, sk, pk[:, 1])], axis=-1)
 
-        ke, ff = fe.foundation_terms(Foundation(L - b, kfun, anchor))
+        ke, ff = fe.foundation_terms(Foundation(L - b, tissue.support(b) if closing else kfun, anchor))
         if template is not None:
             if ff.ndim == 2:  # nothing inserted yet: no plane axis
                 ff = np.repeat(ff[..., None], 2, axis=-1)

@@ -10,6 +10,7 @@ stiffness, bevel force and axial force.  See ``docs/simulator.md``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,10 @@ class TissuePreset:
     1-sigma).  The axial force is ``-(axial_cutting_m2 * E(b) +
     axial_friction_m * integral_0^b E ds)`` while moving (friction relaxes to
     half at rest).
+
+    ``closure_length_m`` (0: off): the cut tissue closes onto the shaft over
+    this distance behind the tip, so the springs there stiffen linearly from
+    0 at the tip to ``k(s)`` (:meth:`TissueRealization.support`).
     """
 
     name: str
@@ -73,6 +78,7 @@ class TissuePreset:
     interface_width_m: float = 0.001
     axial_cutting_m2: float = 6.0e-6
     axial_friction_m: float = 2.2e-4
+    closure_length_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.layers:
@@ -138,6 +144,19 @@ class TissueRealization:
     def stiffness_n_per_m2(self, s_m: ArrayLike) -> NDArray:
         """Spring stiffness per unit length ``k(s) = stiffness_ratio * E(s)``."""
         return self.preset.stiffness_ratio * self.youngs_modulus_pa(s_m)
+
+    def support(self, depth_m: float) -> Callable[[ArrayLike], NDArray]:
+        """The springs' stiffness ``k(s)`` (N/m^2) at inserted length ``depth_m``.
+
+        Without a closure length this is :meth:`stiffness_n_per_m2`; with one,
+        ``k(s) min(1, (b - s) / closure_length_m)``: the freshly cut tissue
+        right behind the tip has not yet closed onto the shaft.
+        """
+        ell = self.preset.closure_length_m
+        if not ell > 0:
+            return self.stiffness_n_per_m2
+        b = float(depth_m)
+        return lambda s: self.stiffness_n_per_m2(s) * np.clip((b - np.asarray(s, float)) / ell, 0.0, 1.0)
 
     def bevel_force_n(self, depth_m: ArrayLike) -> NDArray:
         """Lateral (+y) bevel force at the tip at inserted length ``b``."""

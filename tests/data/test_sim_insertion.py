@@ -31,6 +31,14 @@ def _rng(i: int = 0) -> np.random.Generator:
     return np.random.default_rng(1000 + i)
 
 
+def _spring_k(truth, b, s):
+    """Spring stiffness as docs/simulator.md states it: ``k(s)``, ramped from 0 at
+    the tip over the preset's closure length (written out here, not the code's)."""
+    k = truth.tissue.stiffness_n_per_m2(s)
+    ell = truth.tissue.preset.closure_length_m
+    return k if ell == 0 else k * np.clip((b - s) / ell, 0.0, 1.0)
+
+
 # -- wrench convention --------------------------------------------------------------
 
 
@@ -77,7 +85,7 @@ def test_base_loads_balance_the_spring_and_bevel_loads(tissue):
         z = np.linspace(a, L, 40001)
         s = z - a
         u = truth.deflection(b, z)
-        q = -truth.tissue.stiffness_n_per_m2(s) * (u - truth.path(s))
+        q = -_spring_k(truth, b, s) * (u - truth.path(s))
         p = float(truth.tissue.bevel_force_n(b))
         assert p == pytest.approx(truth.grid_bevel_force_n[j])
         total = np.trapezoid(q, z) + p
