@@ -75,12 +75,12 @@ class SensorModel:
     """
 
     ft_rate_hz: float = 1000.0
-    ft_noise_force_n: float = 0.007
+    ft_noise_force_n: float = 0.0015
     ft_noise_fz_n: float = 0.02
-    ft_noise_moment_nm: float = 0.4e-3
+    ft_noise_moment_nm: float = 0.085e-3
     ft_noise_mz_nm: float = 0.1e-3
-    ft_drift_force_n: float = 0.01
-    ft_drift_moment_nm: float = 0.5e-3
+    ft_drift_force_n: float = 0.002
+    ft_drift_moment_nm: float = 0.1e-3
     ft_drift_horizon_s: float = 27.0
     ft_drop_fraction: float = 5e-4
     us_rate_hz: float = 20.0

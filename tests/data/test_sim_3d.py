@@ -235,12 +235,14 @@ def test_both_planes_balance_the_spring_and_bevel_loads_during_a_flip():
         direction = (-math.sin(tr.grid_roll_rad[j]), math.cos(tr.grid_roll_rad[j]))
         planes = ((tr.deflection_x, tr.path_x, tr.grid_base_force_x_n, tr.grid_base_moment_x_nm),
                   (tr.deflection, tr.path, tr.grid_base_force_n, tr.grid_base_moment_nm))
+        # the load scale of both planes (the presets have no lateral tip force)
+        scale = max(p, max(np.trapezoid(np.abs(k * (d(b, z) - pa(s))), z) for d, pa, _, _ in planes))
         for (defl, path, vb, mb), dj in zip(planes, direction):
             q = -k * (defl(b, z) - path(s))
             total = np.trapezoid(q, z) + p * dj
             moment = np.trapezoid(q * z, z) + p * dj * L
-            assert vb[j] == pytest.approx(total, abs=3e-4 * p)
-            assert mb[j] == pytest.approx(-moment, abs=3e-4 * p * L)
+            assert vb[j] == pytest.approx(total, abs=3e-4 * scale)
+            assert mb[j] == pytest.approx(-moment, abs=3e-4 * scale * L)
 
 
 # -- flips steer; no flips still leave the plane -----------------------------------------------
@@ -258,15 +260,20 @@ def test_a_flip_reverses_the_curvature_and_no_flip_still_leaves_the_plane():
                         roll=RollSchedule(flips_m=(0.070, 0.105))).truth
     straight = _simulate("gelatin-160", rng=_rng(6), sensors=quiet, roll=RollSchedule()).truth
     s, y = flipped.path_depth_m, flipped.path_m
-    before = _mean_curvature(s, y, 0.040, 0.068)
-    between = _mean_curvature(s, y, 0.078, 0.103)
-    after = _mean_curvature(s, y, 0.113, 0.138)
+    slope = np.gradient(y, s)
+    phi = flipped.tissue.bevel_cut_angle_rad
+    # each flip turns the cut from +phi to -phi about the tip tangent: the path's
+    # slope drops by about 2 phi across the first flip and rises across the second,
+    # and between the flips the path heads towards -y
+    before, between, after = (float(np.interp(d, s, slope)) for d in (0.066, 0.090, 0.115))
     assert before > 0 and between < 0 and after > 0
-    assert abs(between) > 0.3 * before
-    # same tissue, same needle without flips: curvature keeps its sign, and the
-    # path is the flipped one's until the first flip
+    assert 1.5 * phi < before - float(np.interp(0.074, s, slope)) < 2.5 * phi
+    assert np.interp(0.103, s, y) < np.interp(0.072, s, y)
+    # same tissue, same needle without flips: the path keeps rising, and it is
+    # the flipped one's until the first flip
     s2, y2 = straight.path_depth_m, straight.path_m
     assert _mean_curvature(s2, y2, 0.078, 0.103) > 0
+    assert np.interp(0.103, s2, y2) > np.interp(0.072, s2, y2)
     np.testing.assert_allclose(np.interp(0.06, s, y), np.interp(0.06, s2, y2), rtol=1e-9)
     assert flipped.tip_deflection_m[-1] < 0.8 * straight.tip_deflection_m[-1]
     # the 4-degree bevel misalignment puts a few tenths of a millimetre into x

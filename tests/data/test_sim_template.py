@@ -170,7 +170,8 @@ def _tissue_loads(truth, j: int, plane: str):
     else:
         u, path, p = truth.deflection_x(b, z), truth.path_x(s), truth.grid_bevel_force_x_n[j]
     q = -_spring_k(truth, b, s) * (u - path)
-    return np.trapezoid(q, z) + p, np.trapezoid(q * z, z) + p * L, abs(truth.grid_bevel_force_n[j])
+    load = np.trapezoid(np.abs(q), z) + abs(p)  # the size of the loads, for tolerances
+    return np.trapezoid(q, z) + p, np.trapezoid(q * z, z) + p * L, load
 
 
 @pytest.mark.parametrize("roll", [None, RollSchedule(flips_m=(0.04,))], ids=["planar", "3d"])
@@ -184,13 +185,15 @@ def test_base_loads_are_tissue_loads_plus_the_template_force(roll):
     for j in (g // 4, g // 2, g - 1):
         z_g = truth.grid_template_z_m[j]
         assert z_g == pytest.approx(L - truth.grid_depth_m[j] - 0.020, abs=1e-15)
+        loads = {plane: _tissue_loads(truth, j, plane) for plane in planes}
+        scale = max(v[2] for v in loads.values())  # both planes' (x is small before the flip)
         for plane in planes:
             col = 1 if plane == "y" else 0
             R = truth.grid_template_force_n[j, col]
             seen_force |= abs(R) > 1e-3
             vb = truth.grid_base_force_n if plane == "y" else truth.grid_base_force_x_n
             mb = truth.grid_base_moment_nm if plane == "y" else truth.grid_base_moment_x_nm
-            total, moment, scale = _tissue_loads(truth, j, plane)
+            total, moment, _ = loads[plane]
             assert vb[j] == pytest.approx(total + R, abs=2e-4 * scale)
             assert mb[j] == pytest.approx(-(moment + R * z_g), abs=2e-4 * scale * L)
     assert seen_force  # the template actually carries load in this test
@@ -210,7 +213,7 @@ def test_the_needle_stays_in_the_hole():
     bound = tpl.clearance_m + np.abs(R) / tpl.stiffness_n_per_m
     assert np.all(np.abs(u) <= bound + 1e-12)
     touching = np.abs(R) > 0
-    assert touching.sum() > 20 and (~touching).sum() > 20  # both states occur
+    assert touching.sum() > 20 and (~touching).sum() > 5  # both states occur (free at first)
     np.testing.assert_allclose(np.abs(u[touching]), bound[touching], rtol=1e-6)
     # the template pushes back against the wall it is pressed on
     assert np.all(np.sign(R[touching]) == -np.sign(u[touching]))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from needlefuse.data._sim_beam import paper_needle
 from needlefuse.data._sim_insertion import simulate_log, simulate_trial
 from needlefuse.data._sim_tissue import TISSUES, TissuePreset, resolve_tissue
 from needlefuse.model import ParameterError
@@ -51,9 +52,13 @@ def test_porcine_is_layered_and_gelatin_homogeneous():
         gel = TISSUES[name].realize(rng).youngs_modulus_pa(s)
         assert abs(gel.mean() - e0) < 0.1 * e0
         assert 0.002 < np.std(gel) / gel.mean() < 0.1
-    # spring stiffness from the modulus
-    k = TISSUES["gelatin-160"].stiffness_ratio
-    assert 1.5 <= k <= 3.0
+    # spring stiffness from the modulus: Vesic (1961) for a beam on an elastic solid,
+    # k = 0.65 (E_s B^4 / EI)^(1/12) E_s / (1 - nu^2), for the 18G needle in gelatin (nu 0.45-0.5)
+    needle = paper_needle()
+    ratio = 0.65 * (45e3 * 1.27e-3**4 / needle.flexural_rigidity_nm2) ** (1 / 12)
+    lo, hi = ratio / (1 - 0.45**2), ratio / (1 - 0.5**2)
+    for name in TISSUES:
+        assert 0.9 * lo <= TISSUES[name].stiffness_ratio <= 1.1 * hi
 
 
 def test_unknown_tissue_is_a_parameter_error_listing_the_names():
