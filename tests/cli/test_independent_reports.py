@@ -263,7 +263,8 @@ def sim_logs(tmp_path_factory):
     a = ExperimentLog(needle=gel.needle, trials=trials, needle_geometry=gel.needle_geometry)
     paths = {"A": d / "a.h5", "B": d / "b.h5", "C": d / "c.h5"}
     write_log(a, paths["A"])
-    write_log(simulate_log("porcine-loin", n_trials=3, seed=13, protocol=proto), paths["B"])
+    # seed 15 (simulator version 2): a rejection at 30 mm, see the t-test below
+    write_log(simulate_log("porcine-loin", n_trials=3, seed=15, protocol=proto), paths["B"])
     short = InsertionProtocol(final_depth_m=0.085)
     write_log(simulate_log("porcine-loin", n_trials=3, seed=14, protocol=short), paths["C"])
     return paths
@@ -288,7 +289,7 @@ def test_ttests_match_independent_implementation(sim_logs):
 
 
 def test_ttests_reject_decision_on_a_single_file(sim_logs):
-    # file B alone: porcine-loin at 30 mm rejects (p ~ 0.042), so both
+    # file B alone: porcine-loin at 30 mm rejects (p ~ 0.048), so both
     # branches of the decision are compared
     _, want = _check_ttests([sim_logs["B"]])
     assert want[("porcine-loin", 30.0)]["reject"]
