@@ -136,6 +136,20 @@ class FilterConfig:
         (``fusion/_errormodel.py``, docs/fusion.md).  The estimate itself is
         unchanged.  Only without ultrasound (a filter that fuses detections
         should carry the states instead).
+    sigma_from_innovations : bool
+        With detections: the reported sigma is the filter's own times
+        ``sqrt(a)``, a variance scale measured from the detections'
+        innovations (``fusion/_sigmascale.py``, docs/fusion.md "Honest
+        uncertainty").  The gain depends only on the ratios of prior, process
+        and measurement noise, so the estimate is untouched; their common
+        size is what the world decides (how much loads and biases really
+        wander compared with the random walks assumed): on the project's
+        simulator the filter's own sigma covered 0.76-0.81 of the samples
+        where the world matched it and 0.61 with 3x the drift.
+    sigma_scale_pseudo_detections : float
+        Weight of the prior ``a = 1`` (and of the stated detection noise),
+        in detections: a few, so that the first second of detections already
+        counts and one odd detection cannot swing the scale.
     """
 
     order: int = 1
@@ -169,6 +183,8 @@ class FilterConfig:
     sigma_includes_bias: bool = False
     rw_tip_n_per_sqrt_rad: float = 0.03
     tip_in_needle_frame: bool = True
+    sigma_from_innovations: bool = True
+    sigma_scale_pseudo_detections: float = 4.0
 
     def __post_init__(self) -> None:
         if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 0:
@@ -198,6 +214,9 @@ class FilterConfig:
             v = getattr(self, name)
             if not (v > 0):  # inf allowed: no bound
                 raise ValueError(f"{name} must be > 0, got {v!r}")
+        v = self.sigma_scale_pseudo_detections
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"sigma_scale_pseudo_detections must be finite and > 0, got {v!r}")
         if self.ft_gate_max_run_s > MAX_GATE_RUN_S:
             raise ValueError(
                 f"ft_gate_max_run_s must be <= {MAX_GATE_RUN_S} s, got {self.ft_gate_max_run_s!r}"

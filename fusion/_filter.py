@@ -20,6 +20,7 @@ from needlefuse.model import (
 
 from . import _errormodel as E
 from . import _kernels as K
+from . import _sigmascale as SC
 from ._config import FilterConfig
 
 __all__ = ["FilterRun", "filter_insertion", "ft_counts", "load_model_of", "measure_ft_noise", "run_filter"]
@@ -98,6 +99,10 @@ class FilterRun:
     us_held : (K,) bool
         Detections (input order) still held at the end because no F/T sample
         ever updated the state (they were not fused).
+    sigma_scale : (N,) float
+        The variance scale measured from the detections that multiplies the
+        filter's own tip variance in the reported sigma
+        (``FilterConfig.sigma_from_innovations``; 1 where off).
     """
 
     estimate: TrialEstimate
@@ -107,10 +112,55 @@ class FilterRun:
     ft_nis: NDArray
     counts: dict
     us_held: NDArray
+    sigma_scale: NDArray | None = None
 
     def ft_summary(self) -> dict[str, int]:
         """Force/torque samples per outcome (keys ``FT_COUNT_KEYS``), as online."""
         return dict(self.counts)
+
+
+def sigma_scaled(cfg: FilterConfig) -> bool:
+    """Whether the reported sigma carries the detections' variance scale."""
+    return cfg.use_ultrasound and cfg.sigma_from_innovations and not cfg.has_error_model
+
+
+def sigma_scale_series(
+    c: K.Consts, cfg: FilterConfig, t: NDArray, d: K.Dets, w: K.Work, *, smooth: bool = False
+) -> NDArray:
+    """Per sample, the variance scale of :mod:`._sigmascale` after a whole run.
+
+    Causal: detection ``j`` is folded in at the first sample ``k`` with
+    ``det_t < t_k - (history_s + SETTLE_S)``, exactly as
+    :class:`OnlineEstimator` does at that sample, from the same stored
+    pre-detection states (final by then: no replay reaches them).  With
+    ``smooth`` (offline) every sample gets the scale of all detections.
+    """
+    df, di = d.f, d.i
+    n = t.size
+    first = int(d.count[K.CNT_FIRST_UPDATE])
+    lam = np.ones(n)
+    if first < 0:
+        return lam
+    settle = cfg.history_s + SC.SETTLE_S
+    fold = np.searchsorted(t - settle, df[:, K.D_TIME_S], side="right")
+    scale = SC.SigmaScale(cfg.sigma_scale_pseudo_detections)
+    gate = cfg.gate_chi2
+    value = 1.0
+    start = 0  # first sample not yet assigned
+    for j in range(df.shape[0]):
+        k = int(fold[j])
+        if k >= n and not smooth:
+            break
+        if not smooth and k > start:
+            lam[start:k] = value
+            start = k
+        if SC.eligible(df, di, j, first, gate):
+            step = di[j, K.I_SLOT] - 1
+            scale.add(df[j, K.D_TIME_S], df[j, K.D_Y_M], df[j, K.D_R_M2], SC.row_of(c, df, j),
+                      w.pre_x[step], w.pre_p[step])
+            value = scale.value()
+    lam[start:] = value
+    return lam
 
 
 def f64(a: ArrayLike) -> NDArray:
@@ -603,10 +653,13 @@ def run_filter(
         out_var = np.empty(n_samples)
         out_var_x = np.empty(n_samples if two else 1)
         E.error_steps(err[0], samples, err[1], 0, n_samples, out_var, out_var_x)
+    lam = np.ones(n_samples)
+    if sigma_scaled(cfg) and m:
+        lam = sigma_scale_series(consts, cfg, t, dets, work, smooth=smooth)
     # a sample whose state was restarted has no estimate (like a dropped row)
     valid = flags[:, K.F_VALID] & ~reset
     tip = np.where(valid, out_tip, np.nan)
-    sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0)), np.nan)
+    sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0) * lam), np.nan)
     used = np.zeros(ut.size, dtype=bool)
     nis = np.full(ut.size, np.nan)
     gate = cfg.gate_chi2
@@ -621,7 +674,7 @@ def run_filter(
         params, params_x = world_params(cfg, out_x, samples.f[:, K.S_ROLL_RAD])
         x_fields = dict(
             tip_x_m=np.where(valid, out_tip_x, np.nan),
-            tip_x_sigma_m=np.where(valid, np.sqrt(np.maximum(out_var_x, 0.0)), np.nan),
+            tip_x_sigma_m=np.where(valid, np.sqrt(np.maximum(out_var_x, 0.0) * lam), np.nan),
             params_x=params_x,
         )
     estimate = TrialEstimate(
@@ -648,4 +701,5 @@ def run_filter(
         ft_nis=samples.f[:, K.S_FT_NIS].copy(),
         counts=ft_counts(flags),
         us_held=held,
+        sigma_scale=lam,
     )

@@ -14,6 +14,7 @@ from needlefuse.model import DataError, Needle, ParameterError
 
 from . import _errormodel as E
 from . import _kernels as K
+from . import _sigmascale as SC
 from ._config import VARIANT_CONFIGS, FilterConfig
 from ._filter import (
     FT_COUNT_KEYS,
@@ -24,6 +25,7 @@ from ._filter import (
     measure_ft_noise,
     new_counts,
     shape_rows2,
+    sigma_scaled,
     work_of,
 )
 
@@ -204,6 +206,13 @@ class OnlineEstimator:
         self._evar_x = np.zeros(1)
         if self._err is not None:
             self._error_steps = K.bound(E.error_steps, *self._err, self._s, 0, 0, self._evar, self._evar_x)
+        # kf-us: the reported variance times the scale measured from the detections
+        # (fusion/_sigmascale.py), folded in exactly as the batch path does
+        self._scale = SC.SigmaScale(cfg.sigma_scale_pseudo_detections) if sigma_scaled(cfg) else None
+        self._lam = 1.0
+        self._fold = 0  # detection rows before this one have been folded in (or passed over)
+        self._first_global = -1  # global index of the first accepted F/T update
+        self._settle = cfg.history_s + SC.SETTLE_S
         if warm_up:
             self.warm_up()
 
@@ -299,6 +308,8 @@ class OnlineEstimator:
             for a in (self._df, self._di):
                 a[: keep.size] = a[keep]
             self._m = keep.size
+            # the forgotten rows are the oldest, folded in already (older than the settle time)
+            self._fold = max(self._fold - gone.size, 0)
         if self._len >= self._cap * 3 // 4:
             self._alloc(self._cap * 2)
         else:
@@ -403,6 +414,11 @@ class OnlineEstimator:
             self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar, self._evar_x)
             var = float(self._evar[0])
             var_x = float(self._evar_x[0])
+        if self._scale is not None:
+            self._fold_detections(t)
+            lam = self._lam
+            var = max(var, 0.0) * lam
+            var_x = max(var_x, 0.0) * lam
         # a restarted state is no estimate of this sample (flagged, counted)
         skipped = not valid or smp.flags.item(pos, K.F_RESET)
         if two:
@@ -470,6 +486,8 @@ class OnlineEstimator:
         self._df[j] = (t, z, y, r, math.nan, 0.0, ux, 0.0)  # columns K.D_*
         self._di[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
         self._m = m + 1
+        if j < self._fold:  # among the folded rows: far too late, it will be dropped
+            self._fold += 1
         self._reslot()
         state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
         if state == K.DET_DROPPED:
@@ -477,6 +495,8 @@ class OnlineEstimator:
             for a in (self._df, self._di):
                 a[j:m] = a[j + 1 : m + 1]
             self._m = m
+            if j < self._fold:
+                self._fold -= 1
             self._reslot()
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
             depth = float(self._s.f[self._len - 1, K.S_DEPTH_M])
@@ -484,14 +504,15 @@ class OnlineEstimator:
                 tip, var, tip_x, var_x = self._readout2(
                     self._c, self._w, depth, float(self._s.f[self._len - 1, K.S_ROLL_RAD])
                 )
+                lam = self._lam
                 self._last_estimate = self._last_estimate._replace(
-                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0)),
-                    tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0)),
+                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * lam),
+                    tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0) * lam),
                 )
             else:
                 tip, var = self._readout(self._c, self._w, depth)
                 self._last_estimate = self._last_estimate._replace(
-                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0))
+                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * self._lam)
                 )
 
     def deflection(self, z_m: ArrayLike, planes: str = "y") -> tuple[NDArray, ...]:
@@ -526,7 +547,7 @@ class OnlineEstimator:
                 else:
                     gw = shape_rows2(self.needle, self.config.world(), depth, roll, z)[plane]
                     var = E.shape_error_variance(self._err[1].c, gw, g)
-                out += [mean, np.sqrt(np.maximum(var, 0.0))]
+                out += [mean, np.sqrt(np.maximum(var, 0.0) * self._lam)]
             return tuple(out) if planes == "both" else tuple(out[:2])
         g = self.load_model.shape_map(self.needle, depth, z)
         nl = self.load_model.n_params
@@ -540,7 +561,7 @@ class OnlineEstimator:
             gw = np.concatenate([gw, np.zeros(gw.shape[:-1] + (pad,))], axis=-1)
             gf = np.concatenate([g, np.zeros(g.shape[:-1] + (self._n_state - nl,))], axis=-1)
             var = E.shape_error_variance(self._err[1].c, gw, gf)
-        return mean, np.sqrt(np.maximum(var, 0.0))
+        return mean, np.sqrt(np.maximum(var, 0.0) * self._lam)
 
     def ultrasound_summary(self) -> dict[str, int]:
         """Detections since the start: used, rejected by the gate, dropped (too late), pending.
@@ -582,7 +603,44 @@ class OnlineEstimator:
         rejected = int(np.sum(attached & (gate > 0) & (self._df[rows, K.D_NIS] > gate)))
         return int(attached.sum()) - rejected, rejected
 
+    @property
+    def sigma_scale(self) -> float:
+        """The variance scale measured from the detections so far (1 before any,
+        and for ``kf``): the reported variances are the filter's own times this
+        (``FilterConfig.sigma_from_innovations``; :attr:`covariance` is not scaled)."""
+        return self._lam
+
     # -- internals ----------------------------------------------------------------
+    def _fold_detections(self, t: float) -> None:
+        """Fold in the detections that no late detection can replay any more
+        (acquired before ``t - history_s - SETTLE_S``), in acquisition order:
+        :func:`~needlefuse.fusion._filter.sigma_scale_series` online."""
+        if self._first_global < 0:
+            first = int(self._count[K.CNT_FIRST_UPDATE])
+            if first < 0:
+                return
+            self._first_global = self._base + first
+        thr = t - self._settle
+        df, di, i, m = self._df, self._di, self._fold, self._m
+        if i >= m or not (df[i, K.D_TIME_S] < thr):
+            return
+        first_buf = self._first_global - self._base
+        gate = self.config.gate_chi2
+        scale = self._scale
+        assert scale is not None
+        pre_x, pre_p = self._w.pre_x, self._w.pre_p
+        changed = False
+        while i < m and df[i, K.D_TIME_S] < thr:
+            if SC.eligible(df, di, i, first_buf, gate):
+                step = di[i, K.I_SLOT] - 1
+                scale.add(df[i, K.D_TIME_S], df[i, K.D_Y_M], df[i, K.D_R_M2], SC.row_of(self._c, df, i),
+                          pre_x[step], pre_p[step])
+                changed = True
+            i += 1
+        self._fold = i
+        if changed:
+            self._lam = scale.value()
+
     def _noise2(self, fy: float, mx: float, fx: float, my: float) -> tuple[float, float, float, float]:
         """Both planes: the noise of the y pair (as :meth:`_noise`) and of the x pair."""
         w = self.config.noise_window

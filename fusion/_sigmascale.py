@@ -1,0 +1,138 @@
+"""An honest reported sigma for ``kf-us``: a variance scale measured from the detections.
+
+The Kalman gain depends only on the ratios of the prior, the process noise
+and the measurement noise; their common size is what the reported sigma
+needs and what the world decides (how much the loads and biases really wander
+compared with the random walks assumed).  Each detection's innovation
+``nu = y - h x`` has variance ``a·hPhᵀ + R_true`` if the filter's covariance is
+``a`` times too small or large.  So, per detection (``S = hPhᵀ + R`` the
+filter's own innovation variance)::
+
+    h = hPhᵀ / S,  r = R / S,  n = nu² / S,      E[n] = a·h + b·r
+
+and ``a`` is the least-squares solution given ``b`` (the true detection noise
+as a multiple of the stated one), with ``nu0`` pseudo-detections at ``a = 1``::
+
+    a = (nu0 + Σ h n − b Σ h r) / (nu0 + Σ h²)
+
+(without R, ``h = 1``: the posterior-mean-like ``(nu0 + Σ NIS) / (nu0 + k)``
+of a conjugate prior of ``nu0`` pseudo-detections).  ``b`` is *measured*, not
+taken from the log: a stated ``sigma_m`` that is 2x too large would make
+``a`` collapse (NIS then measures R, not P).  Three consecutive detections
+within ``TRIPLET_SPAN_S``, read against one state, see the same needle: the
+middle one minus the linear interpolation of its neighbours is pure detection
+noise (second differences, as the F/T noise is measured from first
+differences), so ``b = (nu0 + Σ d²/Var_stated(d)) / (nu0 + k)``.
+
+The estimate is untouched: only the reported sigma is multiplied by
+``sqrt(a)``.  Causality and ``batch == online``: a detection is folded in
+only once no late detection can replay its step any more (older than
+``history_s + SETTLE_S``), from the stored pre-detection state of its step;
+both paths call :class:`SigmaScale` with the same numbers in the same order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _kernels as K
+
+__all__ = ["LAMBDA_FLOOR", "SETTLE_S", "TRIPLET_SPAN_S", "SigmaScale", "eligible", "row_of"]
+
+#: A detection is folded in once it is older than ``history_s + SETTLE_S``:
+#: then no admissible late detection (at most ``history_s`` late) can roll the
+#: filter back to its step.  Smaller than the online buffer's 0.5 s margin, so
+#: its step is still in the buffer.
+SETTLE_S = 0.25
+
+#: Largest time span of the three detections of a noise triplet (s).  Over
+#: 0.4 s the needle advances 2 mm at 5 mm/s and the deflection at the imaged
+#: point is still linear in time to a few µm; at lower detection rates ``b``
+#: keeps its prior (1: the stated noise).
+TRIPLET_SPAN_S = 0.4
+
+#: Lower bound of the scale (a variance ratio): a sigma never shrinks by more than 10x.
+LAMBDA_FLOOR = 0.01
+
+
+def row_of(c: K.Consts, df: NDArray, j: int) -> NDArray:
+    """The y-plane measurement row of detection ``j`` (as the kernels build it)."""
+    row = np.zeros(c.x0.size)
+    if c.planes == 2:
+        K.shape_row2(df[j, K.D_Z_M], df[j, K.D_DEPTH_M], df[j, K.D_ROLL_RAD], c.length_m,
+                     c.ei_nm2, c.cols, K.PLANE_Y, row)
+    else:
+        K.shape_row(df[j, K.D_Z_M], df[j, K.D_DEPTH_M], c.length_m, c.ei_nm2,
+                    c.cols[0], c.cols[1], row)
+    return row
+
+
+def eligible(df: NDArray, di: NDArray, j: int, first_update: int, gate: float) -> bool:
+    """Whether detection row ``j`` counts: fused (attached, within the gate),
+    acquired after the first F/T update step (``first_update``, in the same
+    index base as the rows' slots; < 0 would mean none yet... then nothing
+    counts), and the first fused detection of its step (a second one in the
+    same step was applied after it, not against the stored state)."""
+    if di[j, K.I_STATE] != K.DET_ATTACHED:
+        return False
+    if gate > 0.0 and not (df[j, K.D_NIS] <= gate):
+        return False
+    slot = di[j, K.I_SLOT]
+    if slot - 1 <= first_update:
+        return False
+    i = j - 1
+    while i >= 0 and di[i, K.I_SLOT] == slot:
+        if di[i, K.I_STATE] == K.DET_ATTACHED:
+            return False
+        i -= 1
+    return True
+
+
+class SigmaScale:
+    """Running estimate of the variance scale ``a`` (module docstring)."""
+
+    __slots__ = ("nu0", "a1", "a2", "a3", "b1", "b2", "chain")
+
+    def __init__(self, pseudo_detections: float) -> None:
+        self.nu0 = float(pseudo_detections)
+        self.a1 = self.a2 = self.a3 = 0.0
+        self.b1 = self.b2 = 0.0
+        # the last two counted detections: (time, y, row, R)
+        self.chain: list[tuple[float, float, NDArray, float]] = []
+
+    def add(self, t: float, y: float, r: float, row: NDArray, x: NDArray, p: NDArray) -> None:
+        """One detection at time ``t`` with value ``y``, noise variance ``r`` and
+        row ``row``, against the state ``x``, ``p`` it was applied to."""
+        hph = float(row @ (p @ row))
+        innov = y - float(row @ x)
+        s = hph + r
+        h = hph / s
+        self.a1 += h * (innov * innov / s)
+        self.a2 += h * (r / s)
+        self.a3 += h * h
+        chain = self.chain
+        if len(chain) == 2 and t - chain[0][0] <= TRIPLET_SPAN_S:
+            (t0, y0, row0, r0), (t1, y1, row1, r1) = chain
+            # all three against one state: the model's prediction removes the
+            # trend, its error is (nearly) common to all three and cancels
+            e0 = y0 - float(row0 @ x)
+            e1 = y1 - float(row1 @ x)
+            e2 = innov
+            w = (t1 - t0) / (t - t0)
+            d = e1 - ((1.0 - w) * e0 + w * e2)
+            self.b1 += d * d / (r1 + (1.0 - w) ** 2 * r0 + w * w * r)
+            self.b2 += 1.0
+        self.chain = [chain[-1], (t, y, row, r)] if chain else [(t, y, row, r)]
+
+    def value(self) -> float:
+        """The current scale ``a`` (multiplies the reported variance)."""
+        nu0 = self.nu0
+        b = (nu0 + self.b1) / (nu0 + self.b2)
+        a = (nu0 + self.a1 - b * self.a2) / (nu0 + self.a3)
+        return max(a, LAMBDA_FLOOR)
+
+    @property
+    def noise_scale(self) -> float:
+        """The measured detection noise as a multiple of the stated variance (``b``)."""
+        return (self.nu0 + self.b1) / (self.nu0 + self.b2)
