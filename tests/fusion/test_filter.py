@@ -131,7 +131,9 @@ def test_equal_to_filterpy_kalman_filter(layout):
 
 @pytest.mark.parametrize("layout", list(LAYOUTS))
 def test_rts_smoother_equal_to_filterpy(layout):
-    cfg = LAYOUTS[layout]
+    # filterpy's covariance is the filter's own: without the variance scale measured
+    # from the detections (offline, all of them; tests/fusion/test_sigmascale.py)
+    cfg = LAYOUTS[layout].with_(sigma_from_innovations=False)
     t, depth, w, us, _ = synthetic(n=SMALL // 2)
     res = _run(t, depth, w, config=cfg, smooth=True, **us)
     _, _, ref_x, ref_p = filterpy_reference(t, depth, w, us, cfg)
