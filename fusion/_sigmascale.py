@@ -70,10 +70,11 @@ def row_of(c: K.Consts, df: NDArray, j: int) -> NDArray:
 
 def eligible(df: NDArray, di: NDArray, j: int, first_update: int, gate: float) -> bool:
     """Whether detection row ``j`` counts: fused (attached, within the gate),
-    acquired after the first F/T update step (``first_update``, in the same
-    index base as the rows' slots; < 0 would mean none yet... then nothing
-    counts), and the first fused detection of its step (a second one in the
-    same step was applied after it, not against the stored state)."""
+    attached after the first F/T update step ``first_update`` (in the index
+    base of the rows' slots; a detection held until then was applied against
+    that update's state, with its own depth), and the first fused detection of
+    its step (a second one in the same step was applied after it, not against
+    the stored pre-detection state)."""
     if di[j, K.I_STATE] != K.DET_ATTACHED:
         return False
     if gate > 0.0 and not (df[j, K.D_NIS] <= gate):

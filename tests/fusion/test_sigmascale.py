@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from _synthetic import C, MODEL, NEEDLE, L, synthetic
+from _synthetic import MODEL, NEEDLE, C, L, synthetic
 from _synthetic import run_arrays as _run
 
 from needlefuse.fusion import FilterConfig, OnlineEstimator, run_filter
@@ -45,7 +45,8 @@ def scaled_world(lam, seed, n=9000, us_rate=20.0, latency=0.09, knot_m=KNOT_M):
     knots = np.arange(depth[0], depth[-1] + knot_m, knot_m)
     t_k = np.interp(knots, depth, t, right=t[-1] + knot_m / 0.005)
     q = qd[0][None, :] * np.diff(knots)[:, None] + qd[1][None, :] * np.diff(t_k)[:, None]
-    xk = np.vstack([rng.standard_normal(x0.size) * np.sqrt(lam * np.diag(p0)), np.zeros((q.shape[0], x0.size))])
+    xk = np.vstack([rng.standard_normal(x0.size) * np.sqrt(lam * np.diag(p0)),
+                    np.zeros((q.shape[0], x0.size))])
     xk[1:] = xk[0] + np.cumsum(rng.standard_normal(q.shape) * np.sqrt(lam * q), axis=0)
     x = np.stack([np.interp(depth, knots, xk[:, i]) for i in range(x0.size)], axis=1)
     # the biases drift in time like the sensor's (a random walk per sample)
@@ -101,25 +102,19 @@ def test_scaled_sigma_covers_68_percent_in_a_world_whose_variances_are_lam_times
 def test_a_misstated_detection_noise_is_measured_not_trusted():
     """The log says 2x the real detection sigma: b (measured from detection triplets)
     finds ~1/4, so the scale does not collapse (NIS alone would read the overstated R
-    as an over-cautious P)."""
-    ft, us, tip = scaled_world(1.0, 3)
+    as an over-cautious P: with b = 1 the scale falls to the floor)."""
+    ft, us, _ = scaled_world(1.0, 3)
     us2 = UltrasoundStream(us.time_s, us.z_m, us.deflection_m, us.sigma_m * 2.0, us.available_time_s)
     cfg = WORLD_CFG
-    c = SC.SigmaScale(cfg.sigma_scale_pseudo_detections)
-    # feed the detections by hand through the same accounting as run_filter
-    run = run_filter(NEEDLE, ft, us2, config=cfg)
-    lam = run.sigma_scale[-1]
-    assert c.value() == 1.0  # no detection: the prior
-    # stated R = (0.3 mm)^2 + (0.05 mm)^2, real (0.15)^2 + (0.05)^2: b ~ 0.27
     r_stated = 0.3e-3**2 + cfg.us_model_sigma_m**2
     r_true = 0.15e-3**2 + cfg.us_model_sigma_m**2
-    b = _measured_noise_scale(ft, us2, cfg)
+    b, lam = _measured_noise_scale(ft, us2, cfg)
     assert b == pytest.approx(r_true / r_stated, rel=0.25)
     assert 0.5 < lam < 2.0
 
 
 def _measured_noise_scale(ft, us, cfg):
-    """``b`` of a whole run, by re-running the batch accounting with a spy."""
+    """``b`` and the final scale of a whole run (``b`` read by a spy on the accounting)."""
     seen = []
     orig = SC.SigmaScale.value
 
@@ -129,15 +124,16 @@ def _measured_noise_scale(ft, us, cfg):
 
     SC.SigmaScale.value = spy
     try:
-        run_filter(NEEDLE, ft, us, config=cfg)
+        run = run_filter(NEEDLE, ft, us, config=cfg)
     finally:
         SC.SigmaScale.value = orig
-    return seen[-1]
+    return seen[-1], run.sigma_scale[-1]
 
 
 def test_sigma_scale_by_hand():
     """One detection, then a triplet: the formulas of the module, by hand."""
     sc = SC.SigmaScale(4.0)
+    assert sc.value() == 1.0 and sc.noise_scale == 1.0  # no detection: the prior
     row = np.array([2.0, 0.0])
     p = np.diag([1.0, 5.0])  # h P h' = 4
     x = np.array([0.5, 7.0])
