@@ -213,6 +213,7 @@ class OnlineEstimator:
         self._fold = 0  # detection rows before this one have been folded in (or passed over)
         self._first_global = -1  # global index of the first accepted F/T update
         self._settle = cfg.history_s + SC.SETTLE_S
+        self._fold_t = math.inf  # acquisition time of row self._fold (a float: no numpy access per sample)
         if warm_up:
             self.warm_up()
 
@@ -242,6 +243,10 @@ class OnlineEstimator:
         dummy.add_ft(n * 1e-3 + 2e-3, b, [math.nan] * 6)
         dummy.add_ft(n * 1e-3 + 3e-3, b, [0.0, 1.0, 0.0, -1.0, 0.0, 0.0])  # a glitch: gated
         dummy.deflection([0.0, self.needle.length_m], planes="both" if self.planes == 2 else "y")
+        if dummy._scale is not None:
+            # the variance scale's first detection (its row kernel loads from the cache)
+            dummy._first_global = 0
+            dummy._fold_detections(math.inf)
         dummy.ultrasound_summary()
         dummy.ft_summary()
 
@@ -310,6 +315,7 @@ class OnlineEstimator:
             self._m = keep.size
             # the forgotten rows are the oldest, folded in already (older than the settle time)
             self._fold = max(self._fold - gone.size, 0)
+            self._set_fold_t()
         if self._len >= self._cap * 3 // 4:
             self._alloc(self._cap * 2)
         else:
@@ -415,7 +421,13 @@ class OnlineEstimator:
             var = float(self._evar[0])
             var_x = float(self._evar_x[0])
         if self._scale is not None:
-            self._fold_detections(t)
+            if self._first_global < 0:
+                # recorded at once: the buffer index is shifted (and clamped) by trimming
+                first = int(self._count[K.CNT_FIRST_UPDATE])
+                if first >= 0:
+                    self._first_global = self._base + first
+            if self._fold_t < t - self._settle:
+                self._fold_detections(t)
             lam = self._lam
             var = max(var, 0.0) * lam
             var_x = max(var_x, 0.0) * lam
@@ -488,6 +500,7 @@ class OnlineEstimator:
         self._m = m + 1
         if j < self._fold:  # among the folded rows: far too late, it will be dropped
             self._fold += 1
+        self._set_fold_t()
         self._reslot()
         state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
         if state == K.DET_DROPPED:
@@ -497,6 +510,7 @@ class OnlineEstimator:
             self._m = m
             if j < self._fold:
                 self._fold -= 1
+            self._set_fold_t()
             self._reslot()
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
             depth = float(self._s.f[self._len - 1, K.S_DEPTH_M])
@@ -616,14 +630,9 @@ class OnlineEstimator:
         (acquired before ``t - history_s - SETTLE_S``), in acquisition order:
         :func:`~needlefuse.fusion._filter.sigma_scale_series` online."""
         if self._first_global < 0:
-            first = int(self._count[K.CNT_FIRST_UPDATE])
-            if first < 0:
-                return
-            self._first_global = self._base + first
+            return  # no F/T update yet: nothing can count (batch: the same rows fail `eligible`)
         thr = t - self._settle
         df, di, i, m = self._df, self._di, self._fold, self._m
-        if i >= m or not (df[i, K.D_TIME_S] < thr):
-            return
         first_buf = self._first_global - self._base
         gate = self.config.gate_chi2
         scale = self._scale
@@ -638,8 +647,12 @@ class OnlineEstimator:
                 changed = True
             i += 1
         self._fold = i
+        self._set_fold_t()
         if changed:
             self._lam = scale.value()
+
+    def _set_fold_t(self) -> None:
+        self._fold_t = float(self._df[self._fold, K.D_TIME_S]) if self._fold < self._m else math.inf
 
     def _noise2(self, fy: float, mx: float, fx: float, my: float) -> tuple[float, float, float, float]:
         """Both planes: the noise of the y pair (as :meth:`_noise`) and of the x pair."""

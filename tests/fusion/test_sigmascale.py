@@ -208,3 +208,38 @@ def test_no_detections_or_kf_leave_sigma_unscaled():
     assert est.sigma_scale == 1.0
     with pytest.raises(ValueError, match="sigma_scale_pseudo_detections"):
         FilterConfig(sigma_scale_pseudo_detections=0.0)
+
+
+def test_online_sigma_equals_the_batch_path_in_both_planes():
+    """Rolled insertion, x detections partly missing, a trimmed 0.5 s history: the
+    scale (from the y coordinate of each detection) online equals batch, bit for bit."""
+    from _synthetic import synthetic3d
+
+    d = synthetic3d(n=7000, roll0=0.2, flips_at_m=(0.05,), flip_s=0.2)
+    us = d["us"]
+    ux = us["us_deflection_x_m"].copy()
+    ux[1::4] = np.nan
+    cfg = FilterConfig(history_s=0.5)
+    run = run_filter(NEEDLE, ForceTorqueStream(d["t"], d["depth"], d["w"], roll_rad=d["roll"]),
+                     UltrasoundStream(us["us_time_s"], us["us_z_m"], us["us_deflection_m"], us["us_sigma_m"],
+                                      us["us_available_time_s"], deflection_x_m=ux), config=cfg)
+    res = run.estimate
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg, planes=2)
+    ua = us["us_available_time_s"]
+    order = np.lexsort((us["us_time_s"], ua))
+    j = 0
+    got = []
+    for k in range(d["t"].size):
+        while j < order.size and ua[order[j]] <= d["t"][k]:
+            i = order[j]
+            est.add_us(us["us_time_s"][i], us["us_z_m"][i], us["us_deflection_m"][i], us["us_sigma_m"][i],
+                       deflection_x_m=ux[i])
+            j += 1
+        e = est.add_ft(d["t"][k], d["depth"][k], d["w"][k], d["roll"][k])
+        got.append((e.tip_sigma_m, e.tip_x_sigma_m, e.skipped))
+    got = np.array(got)
+    ok = ~got[:, 2].astype(bool)
+    np.testing.assert_array_equal(got[ok, 0], res.tip_sigma_m[ok])
+    np.testing.assert_array_equal(got[ok, 1], res.tip_x_sigma_m[ok])
+    assert est._len < d["t"].size  # trimmed
+    assert est.sigma_scale == run.sigma_scale[-1] != 1.0
