@@ -583,6 +583,66 @@ def _default_logs() -> list[Path]:
 _JSON_HELP = f"Print the JSON report only (layout in {_EVALUATION_DOC})."
 
 
+def _read_configs(paths: list[Path] | None, allowed: Sequence[str]) -> dict[str, Any]:
+    """``--config`` files by the variant they are for (kf-us's also serves kf-us-smoothed).
+
+    A bad file is a usage error (exit 2) naming the file and the key."""
+    from needlefuse.fusion import read_config
+
+    configs: dict[str, Any] = {}
+    with _domain_errors():
+        for path in paths or []:
+            cfg, variant, _ = read_config(path)
+            if variant in configs:
+                raise _fail(f"{path}: a second --config for {variant!r}", EXIT_USAGE)
+            configs[variant] = cfg
+    bases = {"kf-us" if m.startswith("kf-us") else m for m in allowed}
+    for variant in configs:
+        if variant not in bases:
+            raise _fail(
+                f"--config: the file is for {variant!r}, which is not among the variants run "
+                f"({', '.join(allowed)})", EXIT_USAGE,
+            )
+    return configs
+
+
+def _run_with(variant: Any, needle: Any, trial: Any, configs: dict[str, Any]) -> Any:
+    """The variant's estimate, with its ``--config`` if one was given."""
+    cfg = configs.get(variant.tuned_as) if variant.tuned_as else None
+    return variant.run(needle, trial, cfg)
+
+
+_CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, one per kf variant)."
+
+
+def _cross_validated(
+    paths: list[Path], names: list[str], depths_mm: Sequence[float], configs: dict[str, Any],
+    jobs: int, scheduler: str | None, max_evaluations: int,
+) -> Any:
+    """``evaluate --cv``: tune per held-out trial, then evaluate each trial with its own configuration."""
+    from .evaluation import evaluate_logs, get_variant
+    from .evaluation._tune import cross_validate
+
+    if configs:
+        raise _fail("--cv tunes its own configurations: it cannot be combined with --config", EXIT_USAGE)
+    tuned = sorted({v.tuned_as for v in map(get_variant, names) if v.tuned_as})
+    if not tuned:
+        raise _fail("--cv: none of the variants is a filter (kf, kf-us, kf-us-smoothed): nothing to tune",
+                    EXIT_USAGE)
+    loaded = _load_logs(paths)
+    file_names = [str(lg.path) for lg in loaded]
+    with _domain_errors(), _progress("cross-validating (tuning per held-out trial)") as progress:
+        cvr = cross_validate(loaded, tuned, names=file_names, jobs=jobs if jobs > 1 else None,
+                             scheduler=scheduler, progress=progress, max_evaluations=max_evaluations)
+    with _domain_errors():
+        report = evaluate_logs(loaded, names, depths_mm=depths_mm, trial_configs=cvr.trial_configs)
+    report.warnings.extend(cvr.skipped)
+    report.provenance["cross_validation"] = {
+        "scheme": "leave-one-trial-out per tissue", "tuned": tuned, "folds": cvr.folds,
+    }
+    return report
+
+
 @app.command(cls=_Command)
 def evaluate(
     logs: list[Path] | None = typer.Argument(
@@ -603,6 +663,19 @@ def evaluate(
     no_timing: bool = typer.Option(
         False, "--no-timing", help="Leave the timing block out of the JSON report (byte-stable output)."
     ),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
+    cv: bool = typer.Option(
+        False, "--cv",
+        help="Leave-one-trial-out per tissue: tune the kf variants on the other trials, evaluate on "
+        "the held-out one (docs/tuning.md).",
+    ),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse[dask])."
+    ),
+    cv_evaluations: int = typer.Option(
+        200, "--cv-evaluations", min=1, metavar="N",
+        help="With --cv: objective evaluations per fold's tuning.",
+    ),
 ) -> None:
     """Tip-path errors per estimator variant and tissue (the paper's Tables II-III).
 
@@ -620,11 +693,20 @@ def evaluate(
             depths_mm = tuple(float(x) for x in depths.split(",") if x.strip())
         except ValueError:
             raise _fail(f"--depths: not a comma-separated list of numbers: {depths!r}", EXIT_USAGE) from None
+    configs = _read_configs(config, names)
+    if scheduler and not cv:
+        raise _fail("--scheduler: only used with --cv (the tuning runs there)", EXIT_USAGE)
     paths = list(logs) if logs else _default_logs()
-    with _domain_errors(), _progress("evaluating", len(paths)) as progress:
-        # paths, not loaded logs: each file is read where it is evaluated (a
-        # worker process with --jobs)
-        report = evaluate_logs(paths, names, depths_mm=depths_mm, progress=progress, jobs=jobs)
+    if cv:
+        report = _cross_validated(paths, names, depths_mm, configs, jobs, scheduler, cv_evaluations)
+    else:
+        with _domain_errors(), _progress("evaluating", len(paths)) as progress:
+            # paths, not loaded logs: each file is read where it is evaluated (a
+            # worker process with --jobs)
+            report = evaluate_logs(paths, names, depths_mm=depths_mm, progress=progress, jobs=jobs,
+                                   configs=configs)
+        if configs:
+            report.provenance["configs"] = {v: str(p) for v, p in zip(configs, config or [])}
     if not logs:
         from .evaluation import benchmark_provenance
 
@@ -683,12 +765,16 @@ def estimate(
         ..., "--out", "-o", metavar="FILE", help="Results file (HDF5, layout in docs/cli.md)."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
+    from needlefuse.model import UnidentifiableError
+
     from .evaluation import get_variant, write_results
 
     (name,) = _resolve_models([model], [])
     variant = get_variant(name)
+    configs = _read_configs(config, [name])
     _check_output(out, force)
     loaded = _load_logs(list(logs))
     runs = []
@@ -696,9 +782,16 @@ def estimate(
     with _domain_errors(), _progress("estimating", total) as progress:
         for lg in loaded:
             for trial in lg.trials.values():
-                runs.append((lg, trial, variant.run(lg.needle, trial)))
+                try:
+                    runs.append((lg, trial, _run_with(variant, lg.needle, trial, configs)))
+                except UnidentifiableError as err:  # a status group in the file, not an exit
+                    runs.append((lg, trial, err))
                 if progress:
                     progress(len(runs), total)
+    for lg, trial, est in runs:
+        if isinstance(est, UnidentifiableError):
+            _warn(f"{lg.path}: trial {trial.name!r}: {variant.name} unidentifiable: "
+                  + " ".join(str(est).split()))
     with _writing(out):  # an OutputError (disk full, read-only, ...): one line, exit 4
         write_results(out, variant, runs)
     _print_out(f"{out}  {variant.name}  {len(runs)} trials")
@@ -718,15 +811,27 @@ def plot(
     ),
     fmt: str = typer.Option("png", "--format", help="File format: png, pdf or svg."),
     dpi: int = typer.Option(150, "--dpi", help="Resolution, dots per inch (50-1200)."),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
+    from needlefuse.model import UnidentifiableError
+
     from ._plots import check_plot_options, plot_stems, plot_tissue
     from .evaluation import get_variant
+
+    def run_or_none(name: str, lg: Any, trial: Any) -> Any:
+        try:
+            return _run_with(get_variant(name), lg.needle, trial, configs)
+        except UnidentifiableError as err:  # drawn as "(no estimate)"
+            _warn(f"{lg.path}: trial {trial.name!r}: {name} unidentifiable: "
+                  + " ".join(str(err).split()))
+            return None
 
     with _domain_errors():  # before any estimate runs: a bad option fails at once
         fmt, dpi = check_plot_options(fmt, dpi)
     names = _resolve_models(models, ["model1", "model2", "model3"])
+    configs = _read_configs(config, names)
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
     with _writing(out):
@@ -737,7 +842,7 @@ def plot(
         done = 0
         for lg in loaded:
             for trial in lg.trials.values():
-                ests = {n: get_variant(n).run(lg.needle, trial) for n in names}
+                ests = {n: run_or_none(n, lg, trial) for n in names}
                 by_tissue.setdefault(trial.tissue, []).append((lg, trial, ests))
                 done += 1
                 if progress:
@@ -781,12 +886,18 @@ def stream(
         "-", "--in", metavar="IN", help="udp://HOST:PORT to listen on, or - (stdin; the default)."
     ),
     sink: str = typer.Option("-", "--out", metavar="OUT", help="udp://HOST:PORT to send to, or - (stdout)."),
+    planes: int = typer.Option(
+        2, "--planes", min=1, max=2, metavar="1|2",
+        help="2: both planes, messages' roll honoured, tip_x_m estimated; 1: the planar filter.",
+    ),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Live estimates: newline JSON samples in, one estimate per force/torque sample out (docs/stream.md).
 
     Ends at EOF (stdin) or on SIGINT/SIGTERM with a one-line summary on stderr."""
     from ._streaming import open_endpoints, serve, stream_needle
 
+    configs = _read_configs(config, [variant])
     with _domain_errors():
         needle_obj = stream_needle(needle)
         try:
@@ -794,11 +905,85 @@ def stream(
         except OSError as err:  # e.g. the port is taken
             raise _fail(f"{source} -> {sink}: {err.strerror or err}", EXIT_USAGE) from None
         try:
-            summary = serve(needle_obj, variant, *endpoints,
+            summary = serve(needle_obj, variant, *endpoints, planes=planes, config=configs.get(variant),
                             on_ready=lambda: _err_line(f"stream: ready ({variant}), in {source}, out {sink}"))
         except OSError as err:  # stdout closed or full
             raise _stdout_failed(err) from None
     _err_line(summary.line())
+
+
+
+@app.command(cls=_Command)
+def tune(
+    logs: list[Path] = typer.Argument(..., metavar="LOG...", help="Logs to tune on."),
+    variant: str = typer.Option(..., "--variant", metavar="kf|kf-us", help="The filter variant to tune."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="TUNED.toml", help="Where to write the tuned configuration."
+    ),
+    objective: str = typer.Option(
+        "innovations", "--objective", metavar="innovations|mae",
+        help="innovations: likelihood of the ultrasound detections' prediction errors (no reference "
+        "needed); mae: tip MAE against the logs' reference (optimistic).",
+    ),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1, metavar="N", help="Worker processes (default: one per CPU)."
+    ),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", metavar="ADDRESS",
+        help="Run on a Dask cluster (tcp://host:8786); needs needlefuse[dask].",
+    ),
+    max_evaluations: int = typer.Option(
+        200, "--max-evaluations", min=1, metavar="N", help="Objective evaluations the optimiser may use."
+    ),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing TUNED.toml."),
+) -> None:
+    """Tune the filter's noise parameters on a lab's own logs; write them as TOML.
+
+    The tuned fields, the objectives and the file are described in docs/tuning.md.
+    Use the file with --config on evaluate, estimate, plot and stream."""
+    from needlefuse.data._atomic import atomic_output
+    from needlefuse.fusion import VARIANT_CONFIGS, config_to_toml
+
+    from .evaluation import evaluate_logs
+    from .evaluation._tune import OBJECTIVES, TUNABLE, tune_logs
+
+    if variant not in TUNABLE:
+        raise _fail(f"--variant: expected one of {', '.join(TUNABLE)}, got {variant!r}", EXIT_USAGE)
+    if objective not in OBJECTIVES:
+        raise _fail(f"--objective: expected one of {', '.join(OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
+    if out.suffix.lower() != ".toml":
+        raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
+    _check_output(out, force)
+    loaded = _load_logs(list(logs))
+    with _domain_errors(), _progress("tuning", max_evaluations) as progress:
+        cap = max_evaluations
+        step = None if progress is None else (lambda k, _v: progress(min(k, cap), cap))
+        result = tune_logs(loaded, variant, objective=objective, jobs=jobs, scheduler=scheduler,
+                           max_evaluations=max_evaluations, progress=step)
+    with _domain_errors():
+        # before/after on the same logs: what the change does where references exist
+        before = evaluate_logs(loaded, [variant], depths_mm=(), configs={variant: VARIANT_CONFIGS[variant]})
+        after = evaluate_logs(loaded, [variant], depths_mm=(), configs={variant: result.config})
+    from .evaluation._evaluation import _sha256, _version
+
+    tuning = {
+        "objective": objective,
+        "value_before": result.initial_value,
+        "value_after": result.value,
+        "terms": result.n_terms,
+        "evaluations": result.evaluations,
+        "converged": result.converged,
+        "tuned": [p.name for p in result.params],
+        "logs": [{"file": str(p), "sha256": _sha256(str(p)) or ""} for p in logs],
+    }
+    text = config_to_toml(result.config, variant, tuning=tuning, version=_version())
+    with _writing(out), atomic_output(out, suffix=".toml.tmp") as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    from ._render_tune import tuning_table
+
+    _print_out(tuning_table(result, before, after), plain=False)
+    _print_out(f"{out}  {variant}  {result.evaluations} evaluations"
+               + ("" if result.converged else f" (optimiser: {result.message})"))
 
 
 def main() -> None:

@@ -17,48 +17,60 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from numpy.typing import NDArray
 
-from needlefuse.data import ForceTorqueStream, Trial
-from needlefuse.fusion import VARIANT_CONFIGS, run_filter
+from needlefuse.data import ForceTorqueStream, Trial, UltrasoundStream
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, detection_predictions, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
     Needle,
     ParameterError,
+    TemplateReaction,
     TrialEstimate,
-    world_wrench,
+    UnidentifiableError,
+    apply_template,
+    point_load_response,
+    template_reaction,
 )
 
-__all__ = ["VARIANTS", "Variant", "get_variant", "variant_names"]
+__all__ = ["VARIANTS", "Variant", "get_variant", "run_variant", "variant_names"]
 
 
 @dataclass(frozen=True)
 class Variant:
     """One estimator variant.
 
-    ``run(needle, trial) -> TrialEstimate``.  ``causal`` means an estimate at
-    time ``t`` uses only data available at ``t``; ``reports_uncertainty`` means
-    ``tip_sigma_m`` is filled.
+    ``run(needle, trial, config=None) -> TrialEstimate``.  ``causal`` means
+    an estimate at time ``t`` uses only data available at ``t``;
+    ``reports_uncertainty`` means ``tip_sigma_m`` is filled.  ``tuned_as``
+    names the :data:`~needlefuse.fusion.VARIANT_CONFIGS` entry whose
+    :class:`~needlefuse.fusion.FilterConfig` the variant runs with (None: it
+    takes no configuration); ``run`` accepts another one as ``config``.
     """
 
     name: str
     description: str
-    run: Callable[[Needle, Trial], TrialEstimate]
+    run: Callable[..., TrialEstimate]
     reports_uncertainty: bool = False
     causal: bool = True
     uses_ultrasound: bool = False
+    tuned_as: str | None = None
 
 
 def _closed_form(name: str) -> Callable[[Needle, Trial], TrialEstimate]:
     model = PAPER_MODELS[name]
 
-    def run(needle: Needle, trial: Trial) -> TrialEstimate:
+    def run(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> TrialEstimate:
+        if config is not None:
+            raise ParameterError(f"{name} takes no filter configuration")
         est = ClosedFormEstimator(needle, model)
-        # both planes from world-frame loads (world_base_loads inside); with no
-        # roll the y plane is bit-identical to base_loads + estimate
-        e = est.estimate_wrench(trial.ft.depth_m, trial.ft.wrench, roll_rad=trial.ft.roll_rad)
-        return dataclasses.replace(e, time_s=trial.ft.time_s, depth_m=trial.ft.depth_m)
+        # both planes from world-frame loads (world_base_loads inside), the
+        # template step (template_reaction + apply_template) inside too; with
+        # no roll and no template the y plane is bit-identical to
+        # base_loads + estimate
+        return est.estimate_stream(trial.ft, template_gap_m=trial.template_gap_m)
 
     return run
 
@@ -78,28 +90,79 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
-def world_frame_stream(ft: ForceTorqueStream) -> ForceTorqueStream:
-    """The stream with its wrench de-rotated to the world frame (roll then None).
+#: Stop-gap reason of the ultrasound filters on a template log without a
+#: sensed force (the template reaction is not yet a filter state).
+FILTER_TEMPLATE_REASON = "template not yet supported by the filter"
 
-    Without a roll the stream itself is returned (1.0 logs: bit-identical).
-    The world-frame wrench still holds both planes (``Fx``/``My`` for x), so
-    a planar filter fed with it filters the world ``y`` plane.
+
+def _template_us(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, template: TemplateReaction
+) -> UltrasoundStream:
+    """Detections with the template force's own bending taken out.
+
+    The filter models the tissue loads only, so each detection is compared
+    with ``u - u_R``: the deflection at its ``z_m`` by the measured template
+    force at its acquisition time (depth and ``R`` interpolated over the
+    F/T samples; a detection beyond the F/T span takes the nearest end).
     """
-    if ft.roll_rad is None:
-        return ft
-    return dataclasses.replace(ft, wrench=world_wrench(ft.wrench, ft.roll_rad), roll_rad=None)
+    t = ft.time_s
+    zg_t = np.interp(us.time_s, t, np.where(template.acting, template.position_m, 0.0))
+    acting = np.interp(us.time_s, t, template.acting.astype(float)) > 0.5
+    out = {}
+    for plane, field in (("y", "deflection_m"), ("x", "deflection_x_m")):
+        vals = getattr(us, field)
+        if vals is None:
+            continue
+        r, _ = template.plane_force(plane)
+        ok = np.isfinite(r)
+        r_t = np.interp(us.time_s, t[ok], r[ok]) if ok.any() else np.zeros_like(us.time_s)
+        zg = np.where(acting, zg_t, 0.0)
+        u_r = np.where(acting, r_t, 0.0) * point_load_response("deflection", zg, us.z_m) / (
+            needle.flexural_rigidity_nm2
+        )
+        out[field] = vals - u_r
+    return dataclasses.replace(us, **out)
 
 
 def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
-    def run(needle: Needle, trial: Trial) -> TrialEstimate:
-        cfg = VARIANT_CONFIGS[base]
+    def run(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> TrialEstimate:
+        cfg = config if config is not None else VARIANT_CONFIGS[base]
+        if cfg.use_ultrasound != VARIANT_CONFIGS[base].use_ultrasound:
+            raise ParameterError(
+                f"{name}: the configuration {'fuses' if cfg.use_ultrasound else 'does not fuse'} "
+                "ultrasound (use_ultrasound); it is not a configuration of this variant"
+            )
         us = trial.us if cfg.use_ultrasound else None
-        # today's filter reads the sensor-frame Fy/Mx as the y plane: give it the
-        # world-frame wrench.  (Once the filter takes roll_rad itself, pass trial.ft.)
-        done = run_filter(needle, world_frame_stream(trial.ft), us, config=cfg, smooth=smooth)
-        return dataclasses.replace(done.estimate, counts=done.ft_summary())
+        # the filter takes the sensor-frame wrench and the roll itself (two
+        # planes when the data need them, planar and bit-identical on 1.0 logs)
+        ft = trial.ft
+        try:
+            template = template_reaction(needle, ft.depth_m, trial.template_gap_m,
+                                         ft.template_force)
+        except UnidentifiableError:
+            if us is None:
+                raise  # kf: force/torque only, the template reaction cannot be identified
+            # kf-us could resolve it with the hole constraint, once the filter has it
+            raise UnidentifiableError(FILTER_TEMPLATE_REASON) from None
+        if template is not None:
+            # the sensed template force as a known input, outside the filter
+            # (stop-gap until the filter takes it): the filter sees the tissue
+            # loads alone, its tip gets the template's own bending added.
+            # The template force's noise is not in tip_sigma_m.
+            ft = dataclasses.replace(
+                ft, wrench=template.tissue_wrench(ft.wrench, needle.clamp_offset_m, ft.roll_rad)
+            )
+            if us is not None:
+                us = _template_us(needle, ft, us, template)
+        # a trial with format-1.1 content gets both planes even without roll or
+        # x detections (its x references want an x estimate); 1.0: planar, as before
+        done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial))
+        est = dataclasses.replace(done.estimate, counts=done.ft_summary())
+        if template is not None:
+            est = apply_template(est, needle, template)
+        return est
 
     return run
 
@@ -108,16 +171,16 @@ VARIANTS.update(
     {
         "kf": Variant(
             "kf", "Kalman filter over load parameters, force/torque only (online)",
-            _kalman("kf"), reports_uncertainty=True,
+            _kalman("kf"), reports_uncertainty=True, tuned_as="kf",
         ),
         "kf-us": Variant(
             "kf-us", "the same filter with ultrasound fused in (online, latency-aware replay)",
-            _kalman("kf-us"), reports_uncertainty=True, uses_ultrasound=True,
+            _kalman("kf-us"), reports_uncertainty=True, uses_ultrasound=True, tuned_as="kf-us",
         ),
         "kf-us-smoothed": Variant(
             "kf-us-smoothed", "kf-us followed by a Rauch-Tung-Striebel smoother (offline)",
             _kalman("kf-us-smoothed", smooth=True), reports_uncertainty=True, causal=False,
-            uses_ultrasound=True,
+            uses_ultrasound=True, tuned_as="kf-us",
         ),
     }
 )
@@ -128,6 +191,36 @@ def series(est: TrialEstimate) -> tuple[NDArray, NDArray]:
     if est.time_s is None or est.depth_m is None:
         raise ParameterError("the estimate has no time_s/depth_m series (not a variant's output)")
     return est.time_s, est.depth_m
+
+
+def filter_planes(trial: Trial) -> int | None:
+    """The planes a filter variant runs on this trial: 2 for a trial with format-1.1
+    content (its x references want an x estimate even without roll or x
+    detections), else the filter's own choice (planar, bit-identical, for 1.0 data)."""
+    return 2 if trial.is_format_1_1 else None
+
+
+def prediction_nis(
+    name: str, needle: Needle, trial: Trial, *, config: FilterConfig | None = None
+) -> NDArray | None:
+    """For a filter variant that does not fuse detections (``kf``): the NIS of each
+    detection against its prediction (``needlefuse.fusion.detection_predictions``),
+    its consistency figure; None for other variants or without detections."""
+    v = get_variant(name)
+    if v.tuned_as is None or v.uses_ultrasound or trial.us is None or not len(trial.us):
+        return None
+    if trial.template_gap_m is not None:
+        return None  # the template's bending is added outside the filter: not compared (yet)
+    cfg = config if config is not None else VARIANT_CONFIGS[v.tuned_as]
+    pred = detection_predictions(needle, trial.ft, trial.us, config=cfg, planes=filter_planes(trial))
+    return pred.nis()
+
+
+def run_variant(
+    name: str, needle: Needle, trial: Trial, *, config: FilterConfig | None = None
+) -> TrialEstimate:
+    """Run variant ``name`` on ``trial``, with ``config`` for a filter variant (None: its default)."""
+    return get_variant(name).run(needle, trial, config)
 
 
 def variant_names() -> list[str]:
