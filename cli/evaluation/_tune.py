@@ -59,22 +59,30 @@ def _around(name: str, default: float, down: float = 30.0, up: float = 30.0) -> 
 
 def _tunable(variant: str) -> tuple[TunedParam, ...]:
     d = VARIANT_CONFIGS[variant]
-    loads = (
-        _around("rw_q_n_per_m_per_sqrt_m", d.rw_q_n_per_m_per_sqrt_m),
+    world = (
         _around("rw_tip_n_per_sqrt_m", d.rw_tip_n_per_sqrt_m),
         _around("rw_bias_fy_n_per_sqrt_s", d.rw_bias_fy_n_per_sqrt_s),
         _around("rw_bias_mx_nm_per_sqrt_s", d.rw_bias_mx_nm_per_sqrt_s),
-        # >= 1 by FilterConfig's contract: how much less than white each F/T sample counts
-        TunedParam("ft_noise_inflation", 1.0, 100.0),
     )
     if variant == "kf":
-        # kf's sigma is its error under the fuller world: the bias prior matters there
-        return loads + (
+        # kf's estimate depends only on its two loads' random walk and the F/T
+        # noise, which force/torque pins and the filter measures; what its sigma
+        # misses is the fuller world it leaves out (tip load, drifting biases:
+        # fusion/_errormodel.py).  Only those are tuned, so the estimate (and
+        # its MAE) is exactly the default's and only the reported sigma changes.
+        return world + (
+            _around("prior_sigma_tip_n", d.prior_sigma_tip_n),
             _around("prior_sigma_bias_fy_n", d.prior_sigma_bias_fy_n),
             _around("prior_sigma_bias_mx_nm", d.prior_sigma_bias_mx_nm),
         )
-    # the model's own shape error near the tip, added to every detection's sigma
-    return loads + (TunedParam("us_model_sigma_m", 1e-6, 2e-3),)
+    return (
+        _around("rw_q_n_per_m_per_sqrt_m", d.rw_q_n_per_m_per_sqrt_m),
+        *world,
+        # >= 1 by FilterConfig's contract: how much less than white each F/T sample counts
+        TunedParam("ft_noise_inflation", 1.0, 100.0),
+        # the model's own shape error near the tip, added to every detection's sigma
+        TunedParam("us_model_sigma_m", 1e-6, 2e-3),
+    )
 
 
 #: Tuned parameters per variant (``us_sigma_m`` is added when a log has

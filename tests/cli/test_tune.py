@@ -88,6 +88,13 @@ def test_tune_lowers_the_objective_within_bounds(log, variant):
     untouched = {f.name for f in dataclasses.fields(FilterConfig)} - {p.name for p in res.params}
     for name in untouched:
         assert getattr(res.config, name) == getattr(VARIANT_CONFIGS[variant], name)
+    if variant == "kf":
+        # kf: only what its sigma's world model assumes is tuned: the estimate is the default's
+        trial = next(iter(log.trials.values()))
+        a = run_filter(log.needle, trial.ft, None, config=VARIANT_CONFIGS["kf"]).estimate
+        b = run_filter(log.needle, trial.ft, None, config=res.config).estimate
+        np.testing.assert_array_equal(a.tip_m, b.tip_m)
+        assert not np.array_equal(a.tip_sigma_m, b.tip_sigma_m, equal_nan=True)
 
 
 @pytest.mark.slow
