@@ -250,7 +250,7 @@ def _metrics(errors: Sequence[TrialErrors]) -> dict[str, Any]:
         s = np.concatenate([x.sigma_m for x in errors if x.sigma_m is not None]) * 1e3
         out["coverage_1sigma"] = float(np.mean(np.abs(e) <= s))
     if errors and all(x.has_x for x in errors):
-        ex = np.concatenate([x.error_x_m for x in errors]) * 1e3  # type: ignore[misc]
+        ex = np.concatenate([x.error_x_m for x in errors]) * 1e3
         out["mae_x_mm"] = float(np.mean(np.abs(ex)))
         out["mae_3d_mm"] = float(np.mean(np.hypot(ex, e)))
     nis = [x.nis for x in errors if x.nis is not None]

@@ -472,7 +472,9 @@ def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: i
         depth = float(np.interp(t_snap, ft_t, ft_d))
     elif picks:
         first = next(iter(picks))
-        depth = float(series(ests[first])[1][picks[first]])
+        first_est = ests[first]
+        assert first_est is not None  # picks holds estimates only
+        depth = float(series(first_est)[1][picks[first]])
     else:
         finite = ft_d[np.isfinite(ft_d)]
         depth = float(finite[-1]) if finite.size else 0.0
@@ -486,6 +488,7 @@ def final_shape(run: PlotRun, names: Sequence[str] | None = None, *, n_points: i
     points: list[tuple[str, str, float, float]] = []
     for name, i in picks.items():
         est = ests[name]
+        assert est is not None  # picks holds estimates only
         shapes[name] = est.shape_at(needle, i, z)
         if any(not isinstance(c, PointLoad) for c in est.load_model.components):
             loads[name] = est.load_model.load_density(est.params[i], needle, series(est)[1][i], z)

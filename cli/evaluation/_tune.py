@@ -229,7 +229,7 @@ def tune_logs(
 
     def config_at(theta: np.ndarray) -> FilterConfig:
         vals = np.exp(np.clip(theta, lo, hi))
-        changes = {p.name: float(v) for p, v in zip(params_t, vals)}
+        changes: dict[str, Any] = {p.name: float(v) for p, v in zip(params_t, vals)}
         if "ft_noise_inflation" in changes:
             changes["ft_noise_inflation"] = max(1.0, changes["ft_noise_inflation"])
         return dataclasses.replace(start, **changes)
