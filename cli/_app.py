@@ -348,7 +348,7 @@ def simulate(
         ..., metavar="OUT_DIR", help="Folder for the logs (created if missing)."
     ),
     tissue: list[str] | None = typer.Option(
-        None, "--tissue", "-t", help="Tissue preset (repeatable). Default: all presets."
+        None, "--tissue", "-t", help="Tissue preset (repeatable). Default: the benchmark's three (the paper's tissues)."
     ),
     trials: int = typer.Option(6, "--trials", min=1, help="Trials per tissue."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same logs)."),
@@ -393,6 +393,7 @@ def simulate(
     import math
 
     from needlefuse.data import (
+        CONTRAST_TISSUES,
         TISSUES,
         GridTemplate,
         InsertionProtocol,
@@ -411,10 +412,12 @@ def simulate(
             f"{free_mm:g} mm",
             EXIT_USAGE,
         )
+    # the default is the benchmark family; the contrast family only on request
+    known = {**TISSUES, **CONTRAST_TISSUES}
     names = _split_csv(tissue) or list(TISSUES)
-    unknown = [n for n in names if n not in TISSUES]
+    unknown = [n for n in names if n not in known]
     if unknown:
-        raise _fail(f"unknown tissue {unknown[0]!r}; known: {', '.join(TISSUES)}", EXIT_USAGE)
+        raise _fail(f"unknown tissue {unknown[0]!r}; known: {', '.join(known)}", EXIT_USAGE)
     roll = None
     if three_d or flip_at_mm or roll_offset_deg is not None:
         flips_mm = sorted(flip_at_mm or ())
@@ -427,7 +430,7 @@ def simulate(
                                 flip_duration_s=flip_duration_s, **offset)
             speed = InsertionProtocol().speed_m_per_s
             for n in names:  # every flip while the logged insertion advances
-                roll.check_protocol(TISSUES[n].pre_insertion_m, final_depth_mm / 1e3, speed)
+                roll.check_protocol(known[n].pre_insertion_m, final_depth_mm / 1e3, speed)
         except ParameterError as err:
             msg = str(err)
             for key, opt in (("flips_m", "--flip-at"), ("offset_rad", "--roll-offset-deg"),

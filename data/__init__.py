@@ -29,7 +29,7 @@ from ._sim_insertion import (
 )
 from ._sim_sensors import SensorModel
 from ._sim_template import DEFAULT_TEMPLATE_GAP_M, GridTemplate
-from ._sim_tissue import TISSUES, TissueLayer, TissuePreset
+from ._sim_tissue import CONTRAST_TISSUES, TISSUES, TissueLayer, TissuePreset
 from ._types import (
     ExperimentLog,
     ForceTorqueStream,
@@ -42,6 +42,7 @@ from ._types import (
 )
 
 __all__ = [
+    "CONTRAST_TISSUES",
     "IMPORT_UNITS",
     "DEFAULT_TEMPLATE_GAP_M",
     "PAPER_NEEDLE_GEOMETRY",

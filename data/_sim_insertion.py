@@ -41,7 +41,14 @@ from ._sim_sensors import (
     us_arrays,
 )
 from ._sim_template import DEFAULT_TEMPLATE_GAP_M, GridTemplate, solve_with_template
-from ._sim_tissue import TISSUES, TissuePreset, TissueRealization, resolve_tissue
+from ._sim_tissue import (
+    TISSUES,
+    TissuePreset,
+    TissueRealization,
+    known_tissues,
+    resolve_tissue,
+    tissue_seed_index,
+)
 from ._types import (
     ExperimentLog,
     ForceTorqueStream,
@@ -773,7 +780,8 @@ def simulate_log(
 
     Deterministic for a given ``(seed, tissue)``: trial ``i`` draws from the
     ``i``-th child of ``np.random.SeedSequence([seed, tissue_index])``, with
-    ``tissue_index`` the tissue's position in :data:`TISSUES`.
+    ``tissue_index`` the tissue's position in :data:`TISSUES` (for a preset of
+    :data:`CONTRAST_TISSUES`, 100 plus its position there).
 
     Examples
     --------
@@ -789,13 +797,14 @@ def simulate_log(
     True
     """
     preset = resolve_tissue(tissue)
-    if preset.name not in TISSUES or TISSUES[preset.name] is not preset:
+    known = known_tissues()
+    if preset.name not in known or known[preset.name] is not preset:
         raise ParameterError(
-            f"simulate_log takes a tissue name; known tissues: {', '.join(TISSUES)} "
+            f"simulate_log takes a tissue name; known tissues: {', '.join(known)} "
             "(use simulate_trial for a custom TissuePreset)"
         )
     _check_n_trials(n_trials)
-    index = list(TISSUES).index(preset.name)
+    index = tissue_seed_index(preset.name)
     children = np.random.SeedSequence([int(seed), index]).spawn(int(n_trials))
     trials = {}
     for i, child in enumerate(children):
@@ -838,9 +847,10 @@ def simulate_benchmark(
     benchmarks.
     """
     names = list(TISSUES) if tissues is None else [resolve_tissue(t).name for t in tissues]
+    known = known_tissues()
     for nm in names:
-        if nm not in TISSUES:
-            raise ParameterError(f"unknown tissue {nm!r}; known tissues: {', '.join(TISSUES)}")
+        if nm not in known:
+            raise ParameterError(f"unknown tissue {nm!r}; known tissues: {', '.join(known)}")
     _check_n_trials(n_trials)
     total = len(names) * int(n_trials)
     out: dict[str, ExperimentLog] = {}

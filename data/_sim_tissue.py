@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from needlefuse.model import ParameterError
 
-__all__ = ["TISSUES", "TissueLayer", "TissuePreset", "TissueRealization", "resolve_tissue"]
+__all__ = ["CONTRAST_TISSUES", "TISSUES", "TissueLayer", "TissuePreset", "TissueRealization", "resolve_tissue"]
 
 
 
@@ -221,8 +221,70 @@ TISSUES: dict[str, TissuePreset] = {
 }
 
 
+#: A second preset family, deliberately *unlike* the paper (issue 14): worlds
+#: where Model 3's assumptions (a distributed load linear in depth, no tip
+#: force) fail, so that the estimators are not judged on one world only.  Not
+#: part of the built-in benchmark (:data:`TISSUES`); ``simulate_log`` and
+#: ``needlefuse simulate --tissue`` take their names.  docs/simulator.md
+#: "Presets unlike the paper", docs/reproduction.md.
+CONTRAST_TISSUES: dict[str, TissuePreset] = {
+    "stiff-phantom": TissuePreset(
+        name="stiff-phantom",
+        description=(
+            "stiff homogeneous phantom (E ~ 120 kPa, e.g. PVC plastisol) with a real "
+            "lateral bevel tip force (~0.5 N) and no closure behind the tip"
+        ),
+        layers=(TissueLayer("stiff phantom", 120e3, modulus_variation=0.05, inhomogeneity=0.05),),
+        pre_insertion_m=0.010,
+        stiffness_ratio=0.3,
+        bevel_force_per_pa=4.0e-6,
+        bevel_cut_angle_rad=0.010,
+        closure_length_m=0.0,
+    ),
+    "layered-phantom": TissuePreset(
+        name="layered-phantom",
+        description=(
+            "layered phantom: soft 20 kPa / stiff 150 kPa / soft 30 kPa / stiff 120 kPa "
+            "slabs (the load is far from linear in depth), bevel tip force ~0.1-0.6 N"
+        ),
+        layers=(
+            TissueLayer("soft gel", 20e3, 0.030, 0.10, 0.05, 0.05),
+            TissueLayer("stiff gel", 150e3, 0.025, 0.10, 0.05, 0.05),
+            TissueLayer("soft gel", 30e3, 0.035, 0.10, 0.05, 0.05),
+            TissueLayer("stiff gel", 120e3, math.inf, 0.0, 0.05, 0.05),
+        ),
+        pre_insertion_m=0.010,
+        stiffness_ratio=0.3,
+        bevel_force_per_pa=4.0e-6,
+        bevel_cut_angle_rad=0.020,
+        closure_length_m=0.0,
+    ),
+}
+
+#: Offset of the contrast family's index in ``SeedSequence([seed, index])``, so
+#: that its draws never coincide with the benchmark tissues'.
+CONTRAST_SEED_OFFSET = 100
+
+
+def tissue_seed_index(name: str) -> int:
+    """The index ``simulate_log`` mixes into its seed for the preset ``name``.
+
+    Position in :data:`TISSUES`, or :data:`CONTRAST_SEED_OFFSET` plus the
+    position in :data:`CONTRAST_TISSUES`.
+    """
+    if name in TISSUES:
+        return list(TISSUES).index(name)
+    return CONTRAST_SEED_OFFSET + list(CONTRAST_TISSUES).index(name)
+
+
+def known_tissues() -> dict[str, TissuePreset]:
+    """Every named preset: :data:`TISSUES`, then :data:`CONTRAST_TISSUES`."""
+    return {**TISSUES, **CONTRAST_TISSUES}
+
+
 def resolve_tissue(tissue: str | TissuePreset) -> TissuePreset:
-    """The preset named ``tissue`` in :data:`TISSUES`, or ``tissue`` itself if a preset.
+    """The preset named ``tissue`` in :data:`TISSUES` or :data:`CONTRAST_TISSUES`,
+    or ``tissue`` itself if a preset.
 
     Raises
     ------
@@ -231,9 +293,10 @@ def resolve_tissue(tissue: str | TissuePreset) -> TissuePreset:
     """
     if isinstance(tissue, TissuePreset):
         return tissue
+    known = known_tissues()
     try:
-        return TISSUES[tissue]
+        return known[tissue]
     except (KeyError, TypeError):
         raise ParameterError(
-            f"unknown tissue {tissue!r}; known tissues: {', '.join(TISSUES)}"
+            f"unknown tissue {tissue!r}; known tissues: {', '.join(known)}"
         ) from None
