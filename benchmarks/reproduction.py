@@ -166,23 +166,27 @@ def _mark(reject: bool | None) -> str:
     return "n/a" if reject is None else ("r" if reject else "-")
 
 
+def _ratio(mae: dict[str, float | None], a: str, b: str, digits: int = 1) -> str:
+    num, den = mae[a], mae[b]
+    return "-" if not (num and den) else f"{num / den:.{digits}f}"
+
+
+def _with_coverage(rows: dict[str, dict[str, Any]], model: str) -> str:
+    if model not in rows:
+        return "-"
+    return f"{rows[model]['mae_mm']:.3f} ({_f(rows[model].get('coverage_1sigma'), 2)})"
+
+
 def _table_iii(t3: dict, paper: dict | None) -> list[str]:
-    head = "| tissue | model1 | model2 | model3 | m1/m3 | m2/m3 | kf (coverage) | kf-us (coverage) | kf-us/model3 |"
+    head = ("| tissue | model1 | model2 | model3 | m1/m3 | m2/m3 | kf (coverage) "
+            "| kf-us (coverage) | kf-us/model3 |")
     lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     for tissue, rows in t3.items():
         mae = {m: rows[m]["mae_mm"] if m in rows else None for m in MODELS}
-
-        def ratio(a: str, b: str, digits: int = 1) -> str:
-            return "-" if not (mae[a] and mae[b]) else f"{mae[a] / mae[b]:.{digits}f}"
-
-        def kf(m: str) -> str:
-            if mae[m] is None:
-                return "-"
-            return f"{mae[m]:.3f} ({_f(rows[m].get('coverage_1sigma'), 2)})"
-
         lines.append(f"| {tissue} | {_f(mae['model1'])} | {_f(mae['model2'])} | {_f(mae['model3'])} "
-                     f"| {ratio('model1', 'model3')} | {ratio('model2', 'model3')} | {kf('kf')} "
-                     f"| {kf('kf-us')} | {ratio('kf-us', 'model3', 2)} |")
+                     f"| {_ratio(mae, 'model1', 'model3')} | {_ratio(mae, 'model2', 'model3')} "
+                     f"| {_with_coverage(rows, 'kf')} | {_with_coverage(rows, 'kf-us')} "
+                     f"| {_ratio(mae, 'kf-us', 'model3', 2)} |")
         if paper is not None and tissue in paper:
             p = paper[tissue]
             lines.append(f"| paper, Tissue {PAPER_TISSUE[tissue]} | {p['model1']:.2f} | {p['model2']:.2f} "
@@ -268,7 +272,8 @@ def render(nums: Numbers) -> str:
             "(ratio: benchmark / paper; ✗ outside a factor of 2)", ""]
     out += lines
     out += ["", f"Values within a factor of 2 of the paper's: **{within} of {total}**."]
-    out += ["", f"### What if the camera were sharper (σ = {SHARP_CAMERA_SIGMA_M * 1e3:.2f} mm instead of 0.1 mm)",
+    sigma_mm = SHARP_CAMERA_SIGMA_M * 1e3
+    out += ["", f"### What if the camera were sharper (σ = {sigma_mm:.2f} mm instead of 0.1 mm)",
             "", "The same trials, seen by a camera with the noise the paper's Table I floor implies "
             "(not the benchmark). Table I:", ""]
     lines, within, total = _table_i(nums.sharp_i, PAPER_TABLE_I)

@@ -348,7 +348,7 @@ def simulate(
         ..., metavar="OUT_DIR", help="Folder for the logs (created if missing)."
     ),
     tissue: list[str] | None = typer.Option(
-        None, "--tissue", "-t", help="Tissue preset (repeatable). Default: the benchmark's three (the paper's tissues)."
+        None, "--tissue", "-t", help="Tissue preset (repeatable). Default: the benchmark's three."
     ),
     trials: int = typer.Option(6, "--trials", min=1, help="Trials per tissue."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same logs)."),

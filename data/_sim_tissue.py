@@ -18,7 +18,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from needlefuse.model import ParameterError
 
-__all__ = ["CONTRAST_TISSUES", "TISSUES", "TissueLayer", "TissuePreset", "TissueRealization", "resolve_tissue"]
+__all__ = [
+    "CONTRAST_TISSUES", "TISSUES", "TissueLayer", "TissuePreset", "TissueRealization", "resolve_tissue",
+]
 
 
 

@@ -84,7 +84,8 @@ def test_without_noise_model3_loses_to_model2_in_the_contrast_family(tissue):
     b, tip = truth.depth_m[-1], truth.tip_deflection_m[-1]
     err = {}
     for k in ("model2", "model3"):
-        est = ClosedFormEstimator(needle, k).estimate([b], [truth.base_force_n[-1]], [truth.base_moment_nm[-1]])
+        est = ClosedFormEstimator(needle, k).estimate([b], [truth.base_force_n[-1]],
+                                                      [truth.base_moment_nm[-1]])
         err[k] = abs(float(est.tip_m[0]) - tip)
     assert err["model3"] > 1.5 * err["model2"]
     assert 5e-3 < tip < 15e-3

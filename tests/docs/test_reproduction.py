@@ -62,7 +62,8 @@ def test_table_iii_rows_and_ratios():
                             "kf-us": {"mae_mm": 0.12, "coverage_1sigma": 0.684}}}
     lines = gen._table_iii(rows, gen.PAPER_TABLE_III)
     assert lines[2] == "| gelatin-160 | 0.900 | 0.450 | 0.300 | 3.0 | 1.5 | - | 0.120 (0.68) | 0.40 |"
-    assert lines[3] == "| paper, Tissue 1 | 1.90 | 0.68 | 0.40 | 4.7 | 1.7 | | | |"  # 1.90/0.40 = 4.7499... in binary
+    # 1.90 / 0.40 is 4.7499... in binary floating point
+    assert lines[3] == "| paper, Tissue 1 | 1.90 | 0.68 | 0.40 | 4.7 | 1.7 | | | |"
 
 
 def test_render_splices_between_the_markers():
