@@ -74,7 +74,7 @@ def test_wrench_convention_with_only_a_tip_force():
 # -- equilibrium in tissue ------------------------------------------------------------
 
 
-@pytest.mark.parametrize("tissue", ["gelatin-194", "porcine-loin"])
+@pytest.mark.parametrize("tissue", ["gelatin-194", "porcine-loin", "stiff-phantom", "layered-phantom"])
 def test_base_loads_balance_the_spring_and_bevel_loads(tissue):
     prot = InsertionProtocol(final_depth_m=0.05)
     trial, truth = simulate_trial(tissue, rng=_rng(3), name="x", protocol=prot,
