@@ -138,6 +138,35 @@ class FilterConfig:
         (``fusion/_errormodel.py``, docs/fusion.md).  The estimate itself is
         unchanged.  Only without ultrasound (a filter that fuses detections
         should carry the states instead).
+    prior_sigma_template_n : float
+        Grid template (format 1.1, ``template_gap_m``): prior 1-sigma of the
+        template's lateral reaction ``R`` per plane (a state of its own while
+        the template acts).  0.5 N: the hand-built and simulated 20 mm-gap
+        insertions need up to ~0.3 N to keep the needle in the hole.
+    rw_template_n_per_sqrt_m : float
+        Random walk of ``R`` per metre of insertion (variance
+        ``rw**2 * |db|``; per second with ``rw_time_fraction`` as the loads).
+        ``R`` follows the tissue loads, which move the tip by millimetres
+        over a few centimetres: 1 N/sqrt(m) lets it change by ~0.2 N over
+        40 mm, the same scale as the tip load's 0.7.
+    template_force_sigma_n : float
+        1-sigma of a sensorised template's force reading (N) per sample and
+        plane, white: a small strain-gauge load cell, like the base sensor's
+        lateral force channels (``ft_sigma_fy_n`` is 0.01 N for the bigger
+        range of the base sensor; 0.005 N for a cell of a few newtons).
+        Not measured from the data (the template reading is one channel per
+        plane with its own slow drift): set it from the cell's datasheet.
+    template_hole_sigma_m : float
+        Without a sensed force: 1-sigma of the hole constraint ``u(z_g) = 0``
+        (m), the radial play of the needle in its hole.  A brachytherapy grid
+        hole is 1.3-1.5 mm across for an 18G (1.27 mm) needle: up to ~0.1 mm
+        of play each side.
+    template_hole_interval_s : float
+        The hole constraint carries the information of one reading per this
+        interval (its noise variance per F/T sample is scaled by
+        ``interval / dt``): the needle's position in the hole is a slowly
+        varying offset, not white noise at the F/T rate, so a constraint
+        repeated at 1 kHz must not count as a thousand independent ones.
     """
 
     order: int = 1
@@ -171,6 +200,11 @@ class FilterConfig:
     sigma_includes_bias: bool = False
     rw_tip_n_per_sqrt_rad: float = 0.03
     tip_in_needle_frame: bool = True
+    prior_sigma_template_n: float = 0.5
+    rw_template_n_per_sqrt_m: float = 1.0
+    template_force_sigma_n: float = 0.005
+    template_hole_sigma_m: float = 0.1e-3
+    template_hole_interval_s: float = 0.1
 
     def __post_init__(self) -> None:
         if isinstance(self.order, bool) or int(self.order) != self.order or self.order < 0:
@@ -183,6 +217,8 @@ class FilterConfig:
         for name in (
             "prior_sigma_q_n_per_m", "prior_sigma_tip_n", "prior_sigma_bias_fy_n",
             "prior_sigma_bias_mx_nm", "ft_sigma_fy_n", "ft_sigma_mx_nm", "us_sigma_m",
+            "prior_sigma_template_n", "template_force_sigma_n", "template_hole_sigma_m",
+            "template_hole_interval_s",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -191,7 +227,7 @@ class FilterConfig:
             "rw_q_n_per_m_per_sqrt_m", "rw_tip_n_per_sqrt_m", "rw_time_fraction",
             "rw_bias_fy_n_per_sqrt_s", "rw_bias_mx_nm_per_sqrt_s", "us_model_sigma_m",
             "gate_chi2", "history_s", "min_depth_m", "ft_gate_chi2", "ft_gate_max_run_s",
-            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad",
+            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad", "rw_template_n_per_sqrt_m",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -268,11 +304,12 @@ class FilterConfig:
     def n_states(self) -> int:
         return self.n_loads + 2 * int(self.bias_states)
 
-    def n_states_of(self, planes: int = 1) -> int:
-        """State size of the planar (1) or the two-plane (2) layout."""
-        return self.n_states if planes == 1 else 2 * self.n_states
+    def n_states_of(self, planes: int = 1, template: bool = False) -> int:
+        """State size of the planar (1) or the two-plane (2) layout (``template``:
+        with the template reaction of both planes, two planes only)."""
+        return self.n_states if planes == 1 else 2 * self.n_states + 2 * int(template)
 
-    def state_names(self, planes: int = 1) -> tuple[str, ...]:
+    def state_names(self, planes: int = 1, template: bool = False) -> tuple[str, ...]:
         """Names of the state columns; with two planes the loads of y (``*_y``),
         of x (``*_x``), then the sensor-frame biases of Fy, Mx, Fx, My."""
         loads = [f"q{i}_n_per_m" for i in range(self.order + 1)]
@@ -284,19 +321,24 @@ class FilterConfig:
         names = [f"{v}_y" for v in loads] + [f"{v}_x" for v in loads]
         if self.bias_states:
             names += ["bias_fy_n", "bias_mx_nm", "bias_fx_n", "bias_my_nm"]
+        if template:
+            names += ["template_n_y", "template_n_x"]
         return tuple(names)
 
-    def prior(self, planes: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    def prior(self, planes: int = 1, template: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Prior mean and covariance (the same for both planes; biases by
-        channel: the x pair of a sensor as its y pair)."""
+        channel: the x pair of a sensor as its y pair; ``template``: the
+        template reactions of y and x last, two planes only)."""
         sig = [self.prior_sigma_q_n_per_m] * (self.order + 1)
         if self.tip_load:
             sig.append(self.prior_sigma_tip_n)
         bias = [self.prior_sigma_bias_fy_n, self.prior_sigma_bias_mx_nm] if self.bias_states else []
         sig = sig + bias if planes == 1 else sig + sig + bias + bias
+        if template and planes == 2:
+            sig = sig + [self.prior_sigma_template_n] * 2
         return np.zeros(len(sig)), np.diag(np.square(sig))
 
-    def process_noise(self, planes: int = 1) -> np.ndarray:
+    def process_noise(self, planes: int = 1, template: bool = False) -> np.ndarray:
         """``(2, n)``: variance per metre of insertion, and per second; with two
         planes ``(3, n)``, the third row per radian of roll (the tip loads)."""
         per_m = [self.rw_q_n_per_m_per_sqrt_m**2] * (self.order + 1)
@@ -310,10 +352,15 @@ class FilterConfig:
             bias_s = [self.rw_bias_fy_n_per_sqrt_s**2, self.rw_bias_mx_nm_per_sqrt_s**2]
         if planes == 1:
             return np.array([per_m + bias_m, per_s + bias_s], dtype=float)
+        tm, ts, tr = [], [], []
+        if template:
+            tm = [self.rw_template_n_per_sqrt_m**2] * 2
+            ts = [v * self.rw_time_fraction for v in tm]
+            tr = [0.0, 0.0]
         return np.array([
-            per_m + per_m + bias_m + bias_m,
-            per_s + per_s + bias_s + bias_s,
-            per_rad + per_rad + [0.0] * (2 * len(bias_m)),
+            per_m + per_m + bias_m + bias_m + tm,
+            per_s + per_s + bias_s + bias_s + ts,
+            per_rad + per_rad + [0.0] * (2 * len(bias_m)) + tr,
         ], dtype=float)
 
 

@@ -47,6 +47,7 @@ class ErrorModel(NamedTuple):
     p0_f: np.ndarray  # (nf, nf): the filter's prior covariance (restart)
     c0: np.ndarray  # (nw + nf, nw + nf): the joint covariance at the start (restart)
     planes: int  # 1 planar (y); 2 both planes: four sensor channels, roll, x tip error
+    template_gap_m: float  # grid template (two planes): as K.Consts; < 0 none
 
 
 class ErrorState(NamedTuple):
@@ -118,6 +119,30 @@ def _tip_error_var(cm, g, nw):
     return var
 
 
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _template_joint(e, p, cm, sc, sf, k, nw):
+    """The template rows of sample k (``K._template_rows``) on the joint covariance:
+    the same measurement of the world's and the filter's template states."""
+    b = sf[k, K.S_DEPTH_M]
+    zg = K._zg(e.length_m, b, e.template_gap_m)
+    if zg <= 0.0:
+        return
+    kinds, planes = e.cols[0], e.cols[2]
+    row, ph, cw = sc[7], sc[3], sc[6]
+    r_tpl = sf[k, K.S_R_TPL]
+    r_hole = sf[k, K.S_R_HOLE]
+    for want in (K.PLANE_Y, K.PLANE_X):
+        if r_tpl > 0.0:
+            val = sf[k, K.S_TPL_Y_N] if want == K.PLANE_Y else sf[k, K.S_TPL_X_N]
+            if np.isfinite(val):
+                for i in range(row.shape[0]):
+                    row[i] = 1.0 if (kinds[i] == K.COL_TEMPLATE and planes[i] == want) else 0.0
+                _joint_update(p, cm, row[nw:], row[:nw], r_tpl, nw, ph, cw)
+        if r_hole > 0.0:
+            K._shape_row2(zg, b, sf[k, K.S_COS], sf[k, K.S_SIN], e.length_m, e.ei_nm2, e.cols, want, row, zg)
+            _joint_update(p, cm, row[nw:], row[:nw], r_hole, nw, ph, cw)
+
+
 @njit(cache=True, error_model="numpy")
 def error_steps(e, s, st, k0, k1, out_var, out_var_x):
     """Samples ``k0..k1-1`` of :class:`~needlefuse.fusion._kernels.Samples` ``s``:
@@ -155,7 +180,7 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
             if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
                 if two:
                     K._ft_rows2(b, sf[k, K.S_COS], sf[k, K.S_SIN], e.length_m, e.clamp_m, kinds, powers,
-                                e.cols[2], sc)
+                                e.cols[2], sc, K._zg(e.length_m, b, e.template_gap_m))
                 else:
                     K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
@@ -163,6 +188,8 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
                 if two:
                     _joint_update(p, cm, hf_fx, hw_fx, sf[k, K.S_R_FX], nw, ph, cw)
                     _joint_update(p, cm, hf_my, hw_my, sf[k, K.S_R_MY], nw, ph, cw)
+            if two and flags[k, K.F_UPDATE] and e.template_gap_m >= 0.0:
+                _template_joint(e, p, cm, sc, sf, k, nw)
             if flags[k, K.F_RESET]:
                 # the filter restarted from its prior: so does its error, as at the
                 # start of an insertion (a world that broke the filter's numbers,
@@ -176,9 +203,10 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
         # tip error row c = [g_w; -g_f]
         if two:
             cs, sn = sf[k, K.S_COS], sf[k, K.S_SIN]
-            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_Y, g)
+            zg = K._zg(e.length_m, b, e.template_gap_m)
+            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_Y, g, zg)
             out_var[k - k0] = _tip_error_var(cm, g, nw)
-            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_X, g)
+            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_X, g, zg)
             out_var_x[k - k0] = _tip_error_var(cm, g, nw)
         else:
             K._shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)

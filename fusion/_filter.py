@@ -14,8 +14,11 @@ from needlefuse.model import (
     LoadModel,
     Needle,
     ParameterError,
+    TemplateReaction,
     TrialEstimate,
     UltrasoundStream,
+    UnidentifiableError,
+    template_position_m,
 )
 
 from . import _errormodel as E
@@ -23,6 +26,13 @@ from . import _kernels as K
 from ._config import FilterConfig
 
 __all__ = ["FilterRun", "filter_insertion", "ft_counts", "load_model_of", "measure_ft_noise", "run_filter"]
+
+#: Why a filter without detections refuses an unsensed template that acts.
+TEMPLATE_UNSENSED_REASON = (
+    "the needle passes through a grid template without a measured template force "
+    "(ft/template_force): force/torque alone cannot tell the template reaction from the "
+    "tissue loads; the filter needs ultrasound beyond the template (kf-us)"
+)
 
 #: ``scipy.stats.median_abs_deviation(d, scale="normal")`` is ``MAD / this``
 #: (the normal distribution's MAD per unit sigma).  The online estimator
@@ -128,12 +138,13 @@ def load_model_of(config: FilterConfig) -> LoadModel:
     return LoadModel.polynomial(config.order, tip_load=config.tip_load)
 
 
-def columns_of(config: FilterConfig, planes: int = 1) -> NDArray:
+def columns_of(config: FilterConfig, planes: int = 1, template: bool = False) -> NDArray:
     """The state layout ``(3, n)``: kind (``K.COL_*``), power, plane.
 
     Two planes: the loads of y, the loads of x (same kinds; the tip load in
     the needle frame when ``config.tip_in_needle_frame``), then the
-    sensor-frame biases of Fy, Mx, Fx, My.
+    sensor-frame biases of Fy, Mx, Fx, My, then (``template``) the grid
+    template's reaction in W, y and x.
     """
     kinds = [K.COL_POLY] * (config.order + 1)
     powers = list(range(config.order + 1))
@@ -152,24 +163,34 @@ def columns_of(config: FilterConfig, planes: int = 1) -> NDArray:
             kinds += [K.COL_BIAS_FX, K.COL_BIAS_MY]
             powers += [0, 0]
             plane += [K.PLANE_X, K.PLANE_X]
+    if template:
+        if planes != 2:
+            raise ParameterError("the grid template needs the two-plane filter (planes=2)")
+        kinds += [K.COL_TEMPLATE, K.COL_TEMPLATE]
+        powers += [0, 0]
+        plane += [K.PLANE_Y, K.PLANE_X]
     return i64([kinds, powers, plane])
 
 
-def consts_of(needle: Needle, config: FilterConfig, planes: int = 1) -> K.Consts:
+def consts_of(
+    needle: Needle, config: FilterConfig, planes: int = 1, template_gap_m: float | None = None
+) -> K.Consts:
     """The kernels' constants: needle, state layout (columns), tuning, prior, noise.
 
     ``planes = 1`` is today's planar filter (y, exactly); ``2`` both planes
-    with the sensor-frame channels and the roll.
+    with the sensor-frame channels and the roll.  ``template_gap_m`` (two
+    planes): a grid template, whose reaction joins the state.
     """
-    x0, p0 = config.prior(planes)
-    qd = config.process_noise(planes)
+    tpl = template_gap_m is not None
+    x0, p0 = config.prior(planes, tpl)
+    qd = config.process_noise(planes, tpl)
     if planes == 1:
         qd = np.vstack([qd, np.zeros((1, qd.shape[1]))])  # no roll: unused row
     return K.Consts(
         length_m=float(needle.length_m),
         ei_nm2=float(needle.flexural_rigidity_nm2),
         clamp_m=float(needle.clamp_offset_m),
-        cols=columns_of(config, planes),
+        cols=columns_of(config, planes, tpl),
         qdiag=f64(qd),
         x0=f64(x0),
         p0=f64(p0),
@@ -178,24 +199,26 @@ def consts_of(needle: Needle, config: FilterConfig, planes: int = 1) -> K.Consts
         ft_gate_chi2=float(config.ft_gate_chi2),
         ft_gate_max_run_s=float(config.ft_gate_max_run_s),
         planes=int(planes),
+        template_gap_m=-1.0 if template_gap_m is None else float(template_gap_m),
     )
 
 
 def error_model_of(
-    needle: Needle, config: FilterConfig, planes: int = 1
+    needle: Needle, config: FilterConfig, planes: int = 1, template_gap_m: float | None = None
 ) -> tuple[E.ErrorModel, E.ErrorState] | None:
-    """The world-model error propagation of a reduced filter (``kf``), or None."""
+    """The world-model error propagation of a reduced filter (``kf``), or None
+    (``template_gap_m``: both models carry the template reaction)."""
     if not config.has_error_model:
         return None
-    cf = consts_of(needle, config, planes)
-    cw = consts_of(needle, config.world(), planes)
+    cf = consts_of(needle, config, planes, template_gap_m)
+    cw = consts_of(needle, config.world(), planes, template_gap_m)
     nf, nw = cf.x0.size, cw.x0.size
     joint = np.zeros((nw + nf, nw + nf))
     joint[:nw, :nw] = cw.p0  # the estimate starts at the prior mean: no spread of its own
     em = E.ErrorModel(
         length_m=cf.length_m, ei_nm2=cf.ei_nm2, clamp_m=cf.clamp_m,
         cols=i64(np.concatenate([cw.cols, cf.cols], axis=1)), qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
-        p0_f=cf.p0.copy(), c0=joint.copy(), planes=int(planes),
+        p0_f=cf.p0.copy(), c0=joint.copy(), planes=int(planes), template_gap_m=cf.template_gap_m,
     )
     st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((8, nw + nf)))
     return em, st
@@ -258,6 +281,15 @@ def measure_ft_noise_pairs(
     return out[0], out[1]
 
 
+def hole_variance(config: FilterConfig, dt_s: ArrayLike) -> NDArray:
+    """Noise variance of the hole constraint at a sample ``dt_s`` after the previous
+    valid one: ``sigma_hole^2 * interval / dt`` (``config.template_hole_*``), so
+    that the constraint carries one reading's information per interval at any
+    F/T rate."""
+    dt = np.asarray(dt_s, dtype=float)
+    return config.template_hole_sigma_m**2 * config.template_hole_interval_s / dt
+
+
 def _carry_finite(a: NDArray) -> NDArray:
     """``a`` with each non-finite entry replaced by the last finite one before it
     (0 before the first finite one: causal, as :class:`OnlineEstimator`)."""
@@ -274,9 +306,12 @@ def _carry_finite(a: NDArray) -> NDArray:
 
 
 def _ft_samples(
-    t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, roll: NDArray | None = None
+    t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, roll: NDArray | None = None,
+    template: tuple[NDArray | None] | None = None,
 ) -> K.Samples:
-    """The kernels' sample arrays; ``roll`` (rad) given: the two-plane filter."""
+    """The kernels' sample arrays; ``roll`` (rad) given: the two-plane filter;
+    ``template`` given, ``(force,)`` with the measured ``(N, 2)`` template force
+    or None (unsensed): its columns (``K.S_TPL_*``, ``K.S_R_TPL``, ``K.S_R_HOLE``)."""
     valid = np.isfinite(w).all(axis=1)
     if roll is not None:
         valid &= np.isfinite(roll)
@@ -317,6 +352,15 @@ def _ft_samples(
                 sf[vi[w_n:], col] = r
         # the bound applies to each sensor channel, the x pair as the y pair
         plausible &= (np.abs(fx) <= config.ft_max_fy_n) & (np.abs(my) <= config.ft_max_mx_nm)
+    if template is not None:
+        sf[:, K.S_TPL_Y_N] = sf[:, K.S_TPL_X_N] = np.nan
+        force = template[0]
+        if force is not None:  # sensed: the reading per sample (NaN rows: dropped)
+            sf[:, K.S_TPL_X_N] = force[:, 0]
+            sf[:, K.S_TPL_Y_N] = force[:, 1]
+            sf[:, K.S_R_TPL] = config.template_force_sigma_n**2
+        else:  # unsensed: the hole constraint, one reading's worth per interval
+            sf[vi[1:], K.S_R_HOLE] = hole_variance(config, t[vi[1:]] - t[vi[:-1]])
     flags = np.zeros((t.size, K.N_F_FIELDS), dtype=np.bool_)
     deep = valid & (b >= config.min_depth_m)
     implausible = deep & ~plausible
@@ -362,6 +406,29 @@ def _check_roll(ft: ForceTorqueStream) -> NDArray | None:
     return f64(r)
 
 
+def _check_template(
+    ft: ForceTorqueStream, gap_m: float | None, length_m: float, depth_m: NDArray
+) -> tuple[float | None, NDArray | None]:
+    """``(gap, force)`` of a template that acts at some sample (``z_g > 0``), else
+    ``(None, None)``: a template that never reaches the free needle changes
+    nothing (the filter is today's, bit for bit).  ``force``: ``ft.template_force``
+    as a float64 copy, None when not measured."""
+    force = getattr(ft, "template_force", None)
+    if gap_m is None:
+        return None, None
+    gap = float(gap_m)
+    if not (np.isfinite(gap) and gap >= 0.0):
+        raise DataError(f"template_gap_m must be finite and >= 0, got {gap_m!r}")
+    if not np.isfinite(template_position_m(length_m, depth_m, gap)).any():
+        return None, None
+    if force is None:
+        return gap, None
+    f = f64(force)
+    if f.shape != (depth_m.size, 2):
+        raise DataError(f"ft.template_force must have shape (N, 2) = ({depth_m.size}, 2), got {f.shape}")
+    return gap, f
+
+
 def planes_of(ft: ForceTorqueStream, us: UltrasoundStream | None) -> int:
     """2 when the data need both planes (a roll that is not all zero, or a
     finite x detection), else 1: a format 1.0 log keeps today's planar filter."""
@@ -374,9 +441,13 @@ def planes_of(ft: ForceTorqueStream, us: UltrasoundStream | None) -> int:
     return 1
 
 
-def _rows2(config: FilterConfig, planar: NDArray, roll_rad: NDArray) -> tuple[NDArray, NDArray]:
-    """Both planes: rows ``(..., n)`` of y and of x from a plane's rows ``(..., nl)``."""
-    cols = columns_of(config, 2)
+def _rows2(
+    config: FilterConfig, planar: NDArray, roll_rad: NDArray, template: NDArray | None = None
+) -> tuple[NDArray, NDArray]:
+    """Both planes: rows ``(..., n)`` of y and of x from a plane's rows ``(..., nl)``;
+    ``template`` (broadcast to ``planar.shape[:-1]``): the template columns' entry
+    in its own plane (its point-load response), the layout with them."""
+    cols = columns_of(config, 2, template is not None)
     n = cols.shape[1]
     nl = planar.shape[-1]
     gy = np.zeros(planar.shape[:-1] + (n,))
@@ -391,21 +462,45 @@ def _rows2(config: FilterConfig, planar: NDArray, roll_rad: NDArray) -> tuple[ND
                 gy[..., k], gx[..., k] = cs * g, -(sn * g)
             else:
                 gy[..., k], gx[..., k] = sn * g, cs * g
+    if template is not None:
+        gy[..., n - 2] = template
+        gx[..., n - 1] = template
     return gy, gx
 
 
+def _green(z_m: ArrayLike, s_m: ArrayLike) -> NDArray:
+    """``EI u(z)`` of a unit point load at ``s_m`` (numpy twin of ``K._green``)."""
+    z, s = np.asarray(z_m, dtype=float), np.asarray(s_m, dtype=float)
+    return np.where(z <= s, z * z * (3.0 * s - z) / 6.0, s * s * (3.0 * z - s) / 6.0)
+
+
+def template_zg(needle: Needle, depth_m: ArrayLike, template_gap_m: float | None) -> NDArray | None:
+    """``z_g`` per depth, 0 where the template does not act (as ``K._zg``); None without one."""
+    if template_gap_m is None:
+        return None
+    return np.nan_to_num(template_position_m(needle.length_m, depth_m, template_gap_m), nan=0.0)
+
+
 def tip_rows2(
-    needle: Needle, config: FilterConfig, depth_m: NDArray, roll_rad: NDArray
+    needle: Needle, config: FilterConfig, depth_m: NDArray, roll_rad: NDArray,
+    template_gap_m: float | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """Both planes: the tip rows ``(N, n)`` of y and of x (numpy twin of ``K._shape_row2``)."""
-    return _rows2(config, load_model_of(config).tip_map(needle, depth_m), roll_rad)
+    """Both planes: the tip rows ``(N, n)`` of y and of x (numpy twin of ``K._shape_row2``;
+    ``template_gap_m``: the layout with the template reaction)."""
+    zg = template_zg(needle, depth_m, template_gap_m)
+    tpl = None if zg is None else _green(needle.length_m, zg) / needle.flexural_rigidity_nm2
+    return _rows2(config, load_model_of(config).tip_map(needle, depth_m), roll_rad, tpl)
 
 
 def shape_rows2(
-    needle: Needle, config: FilterConfig, depth_m: float, roll_rad: float, z_m: NDArray
+    needle: Needle, config: FilterConfig, depth_m: float, roll_rad: float, z_m: NDArray,
+    template_gap_m: float | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """Both planes: the shape rows ``(..., n)`` of y and of x at positions ``z_m``."""
-    return _rows2(config, load_model_of(config).shape_map(needle, depth_m, z_m), roll_rad)
+    """Both planes: the shape rows ``(..., n)`` of y and of x at positions ``z_m``
+    (``template_gap_m`` as :func:`tip_rows2`)."""
+    zg = template_zg(needle, depth_m, template_gap_m)
+    tpl = None if zg is None else _green(z_m, zg) / needle.flexural_rigidity_nm2
+    return _rows2(config, load_model_of(config).shape_map(needle, depth_m, z_m), roll_rad, tpl)
 
 
 def world_params(config: FilterConfig, x: NDArray, roll_rad: NDArray) -> tuple[NDArray, NDArray]:
@@ -450,6 +545,7 @@ def filter_insertion(
     config: FilterConfig | None = None,
     smooth: bool = False,
     planes: int | None = None,
+    template_gap_m: float | None = None,
 ) -> TrialEstimate:
     """Run the filter over a whole insertion.
 
@@ -481,19 +577,32 @@ def filter_insertion(
         with the roll (``ft.roll_rad``, sensor-frame wrench) and x detections
         (``us.deflection_x_m``); None (default): 2 when the data have a
         non-zero roll or a finite x detection, else 1.
+    template_gap_m : float, optional
+        A grid template this far in front of the tissue entry point (the
+        trial's ``template_gap_m``, format 1.1).  While it acts (``z_g = L -
+        b - gap > 0``) its reaction per plane is a state; ``ft.template_force``
+        (``(N, 2)`` world ``[R_x, R_y]``, NaN rows dropped) measures it, else
+        the hole constraint ``u(z_g) = 0`` does (docs/fusion.md).  Needs both
+        planes (None picks them).
 
     Returns
     -------
     TrialEstimate
         Per sample: tip (m), its 1-sigma, the state; per detection: used, NIS.
         With two planes also ``tip_x_m``, ``tip_x_sigma_m``, ``params_x``
-        (``tip_m`` and ``params`` stay the y plane's).
+        (``tip_m`` and ``params`` stay the y plane's).  With a template
+        that acts: ``template`` (a ``TemplateReaction`` with the filter's
+        estimate of the reaction, NaN where there is no estimate), and the
+        tips and shapes include its bending.
 
     Raises
     ------
     DataError
         Input arrays of the wrong shape or length, non-increasing or
         non-finite time, depth outside ``[0, L]``; the message names the field.
+    UnidentifiableError
+        An acting template without ``ft.template_force`` and without
+        ultrasound (``use_ultrasound`` off or no detections).
 
     Examples
     --------
@@ -510,7 +619,9 @@ def filter_insertion(
     >>> res.tip_m.shape, bool(res.tip_sigma_m[-1] < res.tip_sigma_m[0])
     ((1000,), True)
     """
-    return run_filter(needle, ft, us, config=config, smooth=smooth, planes=planes).estimate
+    return run_filter(
+        needle, ft, us, config=config, smooth=smooth, planes=planes, template_gap_m=template_gap_m
+    ).estimate
 
 
 def run_filter(
@@ -521,6 +632,7 @@ def run_filter(
     config: FilterConfig | None = None,
     smooth: bool = False,
     planes: int | None = None,
+    template_gap_m: float | None = None,
     _internals: dict | None = None,
 ) -> FilterRun:
     """:func:`filter_insertion` with what the protections did per sample.
@@ -533,7 +645,7 @@ def run_filter(
 
     Parameters
     ----------
-    needle, ft, us, config, smooth, planes
+    needle, ft, us, config, smooth, planes, template_gap_m
         As for :func:`filter_insertion`.
 
     Returns
@@ -553,20 +665,27 @@ def run_filter(
         )
     t, b, w = _check_ft(ft, needle.length_m)
     roll = _check_roll(ft)
+    gap, tpl_force = _check_template(ft, template_gap_m, needle.length_m, b)
+    has_us = cfg.use_ultrasound and us is not None and len(us) > 0
+    if gap is not None and tpl_force is None and not has_us:
+        raise UnidentifiableError(TEMPLATE_UNSENSED_REASON)
     if planes is None:
-        planes = planes_of(ft, us)
+        planes = 2 if gap is not None else planes_of(ft, us)
     if planes not in (1, 2):
         raise ParameterError(f"planes must be 1 or 2, got {planes!r}")
+    if gap is not None and planes != 2:
+        raise ParameterError("a grid template needs both planes (planes=2 or None)")
     two = planes == 2
     if two and roll is None:
         roll = np.zeros(t.size)
-    samples = _ft_samples(t, b, w, cfg, roll if two else None)
+    samples = _ft_samples(t, b, w, cfg, roll if two else None,
+                          None if gap is None else (tpl_force,))
     n_samples = t.size
-    consts = consts_of(needle, cfg, planes)
+    consts = consts_of(needle, cfg, planes, gap)
     n = consts.x0.size
 
     ux = None
-    if cfg.use_ultrasound and us is not None and len(us):
+    if has_us:
         ut, uz, uy, us_sig, ua, ux = _check_us(us)
         if us_sig is None:
             us_sig = np.full(ut.shape, cfg.us_sigma_m)
@@ -633,7 +752,7 @@ def run_filter(
                 out_x[a:z], out.p[a:z] = K.rts_identity(out_x[a:z], out.p[a:z], qs[a:z])
         out_p = out.p
         if two:
-            gy, gx = tip_rows2(needle, cfg, b, samples.f[:, K.S_ROLL_RAD])
+            gy, gx = tip_rows2(needle, cfg, b, samples.f[:, K.S_ROLL_RAD], gap)
             out_tip = np.einsum("nk,nk->n", gy, out_x)
             out_var = np.einsum("nk,nkl,nl->n", gy, out_p, gy)
             out_tip_x = np.einsum("nk,nk->n", gx, out_x)
@@ -646,7 +765,7 @@ def run_filter(
         final_cov = out_p[-1].copy()
     else:
         final_cov = work.p.copy()
-    err = error_model_of(needle, cfg, planes)
+    err = error_model_of(needle, cfg, planes, gap)
     if err is not None:
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)
@@ -673,6 +792,11 @@ def run_filter(
             tip_x_sigma_m=np.where(valid, np.sqrt(np.maximum(out_var_x, 0.0)), np.nan),
             params_x=params_x,
         )
+    if gap is not None:
+        # the filter's estimate of the reaction, [R_x, R_y] in W, where it acts
+        zg = template_position_m(needle.length_m, b, gap)
+        r = np.where(valid[:, None] & np.isfinite(zg)[:, None], out_x[:, [n - 1, n - 2]], np.nan)
+        x_fields["template"] = TemplateReaction(gap_m=gap, position_m=zg, force_n=r)
     estimate = TrialEstimate(
         tip_m=tip,
         params=params,
@@ -682,7 +806,7 @@ def run_filter(
         tip_sigma_m=sigma,
         final_cov=final_cov,
         state=out_x,
-        state_names=cfg.state_names(planes),
+        state_names=cfg.state_names(planes, gap is not None),
         us_used=used,
         us_nis=nis,
         **x_fields,
@@ -693,7 +817,7 @@ def run_filter(
         # for detection_predictions (fusion/_innovations.py): the states the
         # detections were compared with, and where each detection went
         _internals.update(samples=samples, work=work, out_x=out_x, df=df, di=di, order=order,
-                          planes=planes, config=cfg)
+                          planes=planes, config=cfg, template_gap_m=gap)
     return FilterRun(
         estimate=estimate,
         ft_rejected=flags[:, K.F_REJECTED].copy(),

@@ -58,9 +58,9 @@ class DetectionPredictions:
 
 
 def _rows(needle: Needle, cfg: FilterConfig, planes: int, depth: float, roll: float, z: float,
-          n: int) -> tuple[NDArray, NDArray | None]:
+          n: int, gap: float | None = None) -> tuple[NDArray, NDArray | None]:
     if planes == 2:
-        gy, gx = shape_rows2(needle, cfg, depth, roll, np.array([z]))
+        gy, gx = shape_rows2(needle, cfg, depth, roll, np.array([z]), gap)
         return gy[0], gx[0]
     g = load_model_of(cfg).shape_map(needle, depth, np.array([z]))[0]
     row = np.zeros(n)
@@ -75,13 +75,15 @@ def detection_predictions(
     *,
     config: FilterConfig | None = None,
     planes: int | None = None,
+    template_gap_m: float | None = None,
 ) -> DetectionPredictions:
     """Each detection against the filter's prediction for it (module text).
 
     Parameters
     ----------
-    needle, ft, us, config, planes
-        As for :func:`run_filter`; ``config.use_ultrasound`` decides which of
+    needle, ft, us, config, planes, template_gap_m
+        As for :func:`run_filter` (a grid template: its reaction is in the
+        state and its bending in the predictions); ``config.use_ultrasound`` decides which of
         the two cases applies.
 
     Examples
@@ -104,9 +106,10 @@ def detection_predictions(
     ux_all = getattr(us, "deflection_x_m", None)
     if cfg.use_ultrasound:
         inner: dict = {}
-        run_filter(needle, ft, us, config=cfg, planes=planes, _internals=inner)
+        run_filter(needle, ft, us, config=cfg, planes=planes, template_gap_m=template_gap_m,
+                   _internals=inner)
         df, di, order, work = inner["df"], inner["di"], inner["order"], inner["work"]
-        pl, n = inner["planes"], work.x.size
+        pl, n, gap = inner["planes"], work.x.size, inner["template_gap_m"]
         for r in range(df.shape[0]):
             if di[r, K.I_STATE] != K.DET_ATTACHED:
                 continue
@@ -115,7 +118,7 @@ def detection_predictions(
                 continue
             x, p = work.pre_x[k], work.pre_p[k]
             roll = df[r, K.D_ROLL_RAD] if pl == 2 else 0.0
-            gy, gx = _rows(needle, cfg, pl, df[r, K.D_DEPTH_M], roll, df[r, K.D_Z_M], n)
+            gy, gx = _rows(needle, cfg, pl, df[r, K.D_DEPTH_M], roll, df[r, K.D_Z_M], n, gap)
             j = order[r]
             res[j] = df[r, K.D_Y_M] - gy @ x
             var[j] = gy @ p @ gy + df[r, K.D_R_M2]
@@ -126,9 +129,11 @@ def detection_predictions(
 
     # kf: the estimate at the acquisition sample and its world-model error there
     inner = {}
-    run_filter(needle, ft, None, config=cfg, planes=planes if planes is not None else _planes(ft, us),
+    if planes is None:
+        planes = 2 if template_gap_m is not None else _planes(ft, us)
+    run_filter(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m,
                _internals=inner)
-    samples, out_x, pl = inner["samples"], inner["out_x"], inner["planes"]
+    samples, out_x, pl, gap = inner["samples"], inner["out_x"], inner["planes"], inner["template_gap_m"]
     t = np.asarray(ft.time_s, dtype=float)
     sf, flags = samples.f, samples.flags
     ut = np.asarray(us.time_s, dtype=float)
@@ -142,7 +147,7 @@ def detection_predictions(
     ok &= np.isfinite(r_all) & (r_all > 0)
     valid = flags[:, K.F_VALID] & ~flags[:, K.F_RESET]
     ok &= valid[np.clip(k_of, 0, t.size - 1)]
-    err = error_model_of(needle, cfg, pl)
+    err = error_model_of(needle, cfg, pl, gap)
     world = cfg.world()
     nf = out_x.shape[1]
     nw = err[1].c.shape[0] - nf if err is not None else 0
@@ -155,13 +160,13 @@ def detection_predictions(
         k = int(k_of[j])
         depth = float(np.interp(ut[j], t, sf[:, K.S_DEPTH_M]))
         roll = float(np.interp(ut[j], t, sf[:, K.S_ROLL_RAD])) if pl == 2 else 0.0
-        gfy, gfx = _rows(needle, cfg, pl, depth, roll, uz[j], nf)
+        gfy, gfx = _rows(needle, cfg, pl, depth, roll, uz[j], nf, gap)
         if err is not None:
             if k + 1 > done:  # the joint covariance after sample k
                 E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
                               scratch_x[done:k + 1] if pl == 2 else scratch_x)
                 done = k + 1
-            gwy, gwx = _rows(needle, world, pl, depth, roll, uz[j], nw)
+            gwy, gwx = _rows(needle, world, pl, depth, roll, uz[j], nw, gap)
             vy = float(E.shape_error_variance(err[1].c, gwy, gfy))
             vx = float(E.shape_error_variance(err[1].c, gwx, gfx)) if gfx is not None else np.nan
         else:

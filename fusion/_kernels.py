@@ -95,6 +95,10 @@ COL_BIAS_MX = 3  #: Mx sensor bias (N·m)
 COL_BIAS_FX = 4  #: Fx sensor bias (N), sensor frame
 COL_BIAS_MY = 5  #: My sensor bias (N·m), sensor frame
 COL_TIP_NEEDLE = 6  #: tip load in the needle (sensor) frame (N)
+#: Two planes, a grid template (format 1.1): the template's lateral reaction R
+#: on the needle (N, world frame, component ``plane``), a point load at
+#: ``z_g = L - b - gap`` while ``z_g > 0`` (its rows are zero otherwise).
+COL_TEMPLATE = 7
 PLANE_Y = 0
 PLANE_X = 1
 
@@ -119,7 +123,12 @@ S_TIME_S, S_DEPTH_M, S_FY_N, S_MX_NM, S_DSPAN_M, S_TSPAN_S, S_R_FY, S_R_MX, S_FT
 # two planes only (Consts.planes == 2): the sensor's x pair, its noise, the roll
 # (rad) and the roll travelled since the previous valid sample (rad)
 S_FX_N, S_MY_NM, S_R_FX, S_R_MY, S_ROLL_RAD, S_RSPAN_RAD, S_COS, S_SIN = range(9, 17)
-N_S_FIELDS = 17  # S_COS, S_SIN: cos and sin of the roll (computed once, at the boundary)
+# a grid template (two planes, Consts.template_gap_m >= 0): the measured
+# template force [R_y, R_x] in W (NaN: not measured at this sample), its noise
+# variance (0: no sensed-force row), the hole constraint's noise variance this
+# sample (0: no hole row)
+S_TPL_Y_N, S_TPL_X_N, S_R_TPL, S_R_HOLE = range(17, 21)
+N_S_FIELDS = 21  # S_COS, S_SIN: cos and sin of the roll (computed once, at the boundary)
 # Samples.flags.  Inputs (set at the boundary): F_VALID finite wrench;
 # F_UPDATE valid, deep enough and physically plausible; F_IMPLAUSIBLE valid and
 # deep enough but beyond FilterConfig.ft_max_*.  Written by _steps (outputs,
@@ -149,6 +158,7 @@ class Consts(NamedTuple):
     ft_gate_chi2: float  # F/T innovation gate (NIS per channel); 0 disables
     ft_gate_max_run_s: float  # a rejected run longer than this opens the gate
     planes: int  # 1: today's planar filter (y); 2: both planes, sensor-frame channels, roll
+    template_gap_m: float  # grid template to tissue entry (m); < 0: no template columns
 
 
 class Samples(NamedTuple):
@@ -204,6 +214,17 @@ def bound(kernel, *example_args):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _zg(length_m, depth_m, gap_m):
+    """The template hole's position ``z_g = (L - b) - gap`` (as
+    ``needlefuse.model.template_position_m``), 0 where it does not act
+    (``z_g <= 0``, or no template: ``gap_m < 0``)."""
+    if gap_m < 0.0:
+        return 0.0
+    zg = (length_m - depth_m) - gap_m
+    return zg if zg > 0.0 else 0.0
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
     """Rows with ``Fy = h_fy @ x`` (eq. 7 plus bias) and ``Mx = h_mx @ x``
     (``M_b - c F_b``, eq. 9, moments about the sensor centre, plus bias).
@@ -233,7 +254,7 @@ def _ft_rows(depth_m, length_m, clamp_m, kinds, powers, h_fy, h_mx):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc):
+def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc, zg):
     """Both planes: rows of the four sensor channels ``Fy, Mx, Fx, My`` (sensor
     frame, turned by the roll ``theta`` with ``cs, sn = cos, sin theta``) in
     ``sc[0], sc[1], sc[4], sc[5]``.
@@ -243,6 +264,8 @@ def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc):
     :func:`_ft_rows`); the sensor reads them turned back,
     ``[Fx, Fy]_S = R(theta)^T [Fx, Fy]_W`` (and the moments alike), plus its
     own biases.  A needle-frame tip load enters its sensor pair unturned.
+    The template reaction (``COL_TEMPLATE``) is a world-frame point load at
+    ``zg`` (``h_f = 1``, ``h_m = -(z_g + c)``), nothing where ``zg = 0``.
     """
     b = depth_m
     tip_m = -length_m - clamp_m
@@ -259,11 +282,14 @@ def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc):
         elif kind == COL_TIP:
             hf = 1.0
             hm = tip_m
+        elif kind == COL_TEMPLATE and zg > 0.0:
+            hf = 1.0
+            hm = -zg - clamp_m
         sc[0, k] = 0.0
         sc[1, k] = 0.0
         sc[4, k] = 0.0
         sc[5, k] = 0.0
-        if kind == COL_POLY or kind == COL_TIP:
+        if kind == COL_POLY or kind == COL_TIP or kind == COL_TEMPLATE:
             if planes[k] == PLANE_Y:
                 sc[0, k] = cs * hf
                 sc[1, k] = cs * hm
@@ -292,11 +318,12 @@ def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _shape_row2(z_m, depth_m, cs, sn, length_m, ei_nm2, cols, want, out):
+def _shape_row2(z_m, depth_m, cs, sn, length_m, ei_nm2, cols, want, out, zg):
     """Both planes: row with ``u_want(z) = out @ x`` (world plane ``want``).
 
     World-frame loads of the other plane are zero; a needle-frame tip load
-    turned into the world by the roll (``F_W = R(theta) F_S``).
+    turned into the world by the roll (``F_W = R(theta) F_S``); the template
+    reaction a point load at ``zg`` (:func:`_green`), nothing where ``zg = 0``.
     """
     kinds = cols[0]
     _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, cols[1], out)
@@ -304,13 +331,24 @@ def _shape_row2(z_m, depth_m, cs, sn, length_m, ei_nm2, cols, want, out):
     g_tip = z_m * z_m * (3.0 * length_m - z_m) / 6.0 / ei_nm2
     for k in range(kinds.shape[0]):
         kind = kinds[k]
-        if kind == COL_TIP_NEEDLE:
+        if kind == COL_TEMPLATE:
+            out[k] = _green(z_m, zg) / ei_nm2 if planes[k] == want else 0.0
+        elif kind == COL_TIP_NEEDLE:
             if want == PLANE_Y:
                 out[k] = (cs if planes[k] == PLANE_Y else sn) * g_tip
             else:
                 out[k] = (cs * g_tip) if planes[k] == PLANE_X else -(sn * g_tip)
         elif planes[k] != want:
             out[k] = 0.0
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _green(z_m, s_m):
+    """``EI u(z)`` of a unit point load at ``s_m`` on the cantilever:
+    ``z^2 (3 s - z) / 6`` for ``z <= s``, ``s^2 (3 z - s) / 6`` beyond (0 for ``s = 0``)."""
+    if z_m <= s_m:
+        return z_m * z_m * (3.0 * s_m - z_m) / 6.0
+    return s_m * s_m * (3.0 * z_m - s_m) / 6.0
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -364,15 +402,16 @@ def fill_trig(sf):
 
 
 @njit(cache=True, error_model="numpy")
-def ft_rows2(depth_m, roll_rad, length_m, clamp_m, cols, sc):
-    """:func:`_ft_rows2` from Python (tests)."""
-    _ft_rows2(depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, clamp_m, cols[0], cols[1], cols[2], sc)
+def ft_rows2(depth_m, roll_rad, length_m, clamp_m, cols, sc, zg=0.0):
+    """:func:`_ft_rows2` from Python (tests); ``zg`` the template position (0: none)."""
+    _ft_rows2(depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, clamp_m, cols[0], cols[1], cols[2], sc,
+              zg)
 
 
 @njit(cache=True, error_model="numpy")
-def shape_row2(z_m, depth_m, roll_rad, length_m, ei_nm2, cols, want, out):
-    """:func:`_shape_row2` from Python (tests, the online shape)."""
-    _shape_row2(z_m, depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, ei_nm2, cols, want, out)
+def shape_row2(z_m, depth_m, roll_rad, length_m, ei_nm2, cols, want, out, zg=0.0):
+    """:func:`_shape_row2` from Python (tests, the online shape); ``zg`` as :func:`ft_rows2`."""
+    _shape_row2(z_m, depth_m, np.cos(roll_rad), np.sin(roll_rad), length_m, ei_nm2, cols, want, out, zg)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -390,7 +429,7 @@ def _quad(x, p, g):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols):
+def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols, zg):
     """Both planes: ``(tip_y, var_y, tip_x, var_x)`` (``cs, sn``: cos, sin of the roll).
 
     The rows are scratch ``sc[3]``, ``sc[4]`` (equal to :func:`_shape_row2`
@@ -403,6 +442,8 @@ def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols):
     g_tip = length_m * length_m * (3.0 * length_m - length_m) / 6.0 / ei_nm2
     n = x.shape[0]
     for k in range(n):
+        if kinds[k] == COL_TEMPLATE:
+            g[k] = _green(length_m, zg) / ei_nm2  # then into its plane below
         if kinds[k] == COL_TIP_NEEDLE:
             if planes[k] == PLANE_Y:
                 g[k] = cs * g_tip
@@ -637,7 +678,7 @@ def readout(c, w, depth_m):
 def readout2(c, w, depth_m, roll_rad):
     """Both planes: ``(tip_y, var_y, tip_x, var_x)`` of the current state."""
     return _tips2(w.x, w.p, w.scratch, depth_m, np.cos(roll_rad), np.sin(roll_rad), c.length_m, c.ei_nm2,
-                  c.cols)
+                  c.cols, _zg(c.length_m, depth_m, c.template_gap_m))
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -773,7 +814,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
             if flags[k, F_UPDATE]:
                 if two:
                     _ft_rows2(sf[k, S_DEPTH_M], sf[k, S_COS], sf[k, S_SIN], length, clamp, kinds, powers,
-                              c.cols[2], sc)
+                              c.cols[2], sc, _zg(length, sf[k, S_DEPTH_M], c.template_gap_m))
                 else:
                     _ft_rows(sf[k, S_DEPTH_M], length, clamp, kinds, powers, h_fy, h_mx)
                 # the gate: each channel's NIS against the prediction (both before
@@ -811,6 +852,8 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                         cnt[CNT_FIRST_UPDATE] = k
                         if cnt[CNT_HELD] > 0:
                             _release_held(c, s, d, k)
+                if two and c.template_gap_m >= 0.0:
+                    _template_rows(c, x, p, sc, sf, k)
             if _restart_if_not_finite(x, p, x0, p0):
                 flags[k, F_RESET] = True
                 flags[k, F_REJECTED] = False
@@ -836,9 +879,41 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _template_rows(c, x, p, sc, sf, k):
+    """The grid template's own measurements of sample k (two planes), while it acts.
+
+    Sensed (``S_R_TPL > 0`` and a finite reading): ``R_meas = R + v`` per
+    plane, ``v ~ N(0, S_R_TPL)``.  Unsensed (``S_R_HOLE > 0``): the needle
+    passes through the hole, ``0 = u(z_g) + v`` per plane (the shape row at
+    ``z_g``, ``v ~ N(0, S_R_HOLE)``: the clearance).  Not gated: the template
+    is part of the setup, not a glitching channel.
+    """
+    b = sf[k, S_DEPTH_M]
+    zg = _zg(c.length_m, b, c.template_gap_m)
+    if zg <= 0.0:
+        return
+    kinds, planes = c.cols[0], c.cols[2]
+    row, ph = sc[3], sc[2]
+    n = x.shape[0]
+    r_tpl = sf[k, S_R_TPL]
+    r_hole = sf[k, S_R_HOLE]
+    for want in (PLANE_Y, PLANE_X):
+        if r_tpl > 0.0:
+            val = sf[k, S_TPL_Y_N] if want == PLANE_Y else sf[k, S_TPL_X_N]
+            if np.isfinite(val):
+                for i in range(n):
+                    row[i] = 1.0 if (kinds[i] == COL_TEMPLATE and planes[i] == want) else 0.0
+                scalar_update(x, p, row, val, r_tpl, 0.0, ph)
+        if r_hole > 0.0:
+            _shape_row2(zg, b, sf[k, S_COS], sf[k, S_SIN], c.length_m, c.ei_nm2, c.cols, want, row, zg)
+            scalar_update(x, p, row, 0.0, r_hole, 0.0, ph)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _store2(c, k, x, p, sc, sfk, o):
     """Both planes: outputs of sample k (tips and variances of y and x); ``sfk`` its sample row."""
-    ty, vy, tx, vx = _tips2(x, p, sc, sfk[S_DEPTH_M], sfk[S_COS], sfk[S_SIN], c.length_m, c.ei_nm2, c.cols)
+    ty, vy, tx, vx = _tips2(x, p, sc, sfk[S_DEPTH_M], sfk[S_COS], sfk[S_SIN], c.length_m, c.ei_nm2, c.cols,
+                            _zg(c.length_m, sfk[S_DEPTH_M], c.template_gap_m))
     _store(k, x, p, ty, vy, o.x, o.tip, o.p, o.store_p)
     o.tip[k, 2] = tx
     o.tip[k, 3] = vx
@@ -884,12 +959,13 @@ def _apply_det2(c, df, j, w):
     th = df[j, D_ROLL_RAD]
     cs, sn = np.cos(th), np.sin(th)
     z, b, r = df[j, D_Z_M], df[j, D_DEPTH_M], df[j, D_R_M2]
-    _shape_row2(z, b, cs, sn, c.length_m, c.ei_nm2, c.cols, PLANE_Y, row)
+    zg = _zg(c.length_m, b, c.template_gap_m)
+    _shape_row2(z, b, cs, sn, c.length_m, c.ei_nm2, c.cols, PLANE_Y, row, zg)
     ux = df[j, D_X_M]
     if not np.isfinite(ux):
         df[j, D_NIS] = scalar_update(x, p, row, df[j, D_Y_M], r, c.gate_chi2, ph)
         return
-    _shape_row2(z, b, cs, sn, c.length_m, c.ei_nm2, c.cols, PLANE_X, row_x)
+    _shape_row2(z, b, cs, sn, c.length_m, c.ei_nm2, c.cols, PLANE_X, row_x, zg)
     nis = max(innovation_nis(x, p, row, df[j, D_Y_M], r), innovation_nis(x, p, row_x, ux, r))
     df[j, D_NIS] = nis
     if c.gate_chi2 > 0.0 and nis > c.gate_chi2:

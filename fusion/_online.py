@@ -20,6 +20,7 @@ from ._filter import (
     consts_of,
     error_model_of,
     ft_counts,
+    hole_variance,
     load_model_of,
     measure_ft_noise,
     measure_ft_noise_pairs,
@@ -67,6 +68,16 @@ def _wrench(wrench: object) -> list[float]:
     if len(wrench) != 6:
         raise DataError(f"wrench must have 6 components, got {len(wrench)}")
     return [_real("wrench component", v) for v in wrench]
+
+
+def _template_pair(force: object) -> tuple[float, float]:
+    """``[R_x, R_y]`` as two floats (NaN allowed: a dropped reading, both or none), or DataError."""
+    if isinstance(force, (str, bytes)) or not isinstance(force, (Sequence, np.ndarray)) or len(force) != 2:
+        raise DataError(f"template_force must be two real numbers [R_x, R_y], got {force!r}")
+    rx, ry = _real("template_force component", force[0]), _real("template_force component", force[1])
+    if math.isinf(rx) or math.isinf(ry) or (math.isnan(rx) != math.isnan(ry)):
+        raise DataError(f"template_force must be finite, or all NaN (a dropped reading), got {force!r}")
+    return rx, ry
 
 
 class Estimate(NamedTuple):
@@ -119,6 +130,12 @@ class OnlineEstimator:
         roll, no x detections; a non-zero roll or a finite x detection is
         refused).  2: both planes, the wrench in the sensor frame turned by
         the roll given to :meth:`add_ft`, detections with x.
+    template_gap_m : float, optional
+        A grid template this far in front of the tissue entry point
+        (format 1.1 ``template_gap_m``; needs ``planes=2``): its reaction per
+        plane joins the state, measured by the ``template_force`` given to
+        :meth:`add_ft`, or, without one, by the hole constraint ``u(z_g) = 0``
+        (as :func:`~needlefuse.fusion.run_filter`; docs/fusion.md).
 
     Examples
     --------
@@ -147,10 +164,19 @@ class OnlineEstimator:
         config: FilterConfig | None = None,
         warm_up: bool = True,
         planes: int = 1,
+        template_gap_m: float | None = None,
     ) -> None:
         if planes not in (1, 2) or isinstance(planes, bool):
             raise ParameterError(f"planes must be 1 or 2, got {planes!r}")
         self.planes = int(planes)
+        if template_gap_m is not None:
+            gap = _real("template_gap_m", template_gap_m)
+            if not (math.isfinite(gap) and gap >= 0.0):
+                raise DataError(f"template_gap_m must be finite and >= 0, got {template_gap_m!r}")
+            if self.planes != 2:
+                raise ParameterError("a grid template needs both planes: construct the estimator with planes=2")
+            template_gap_m = gap
+        self.template_gap_m = template_gap_m
         if variant not in VARIANT_CONFIGS:
             raise ParameterError(
                 f"unknown online variant {variant!r}; expected one of {', '.join(VARIANT_CONFIGS)}"
@@ -163,7 +189,7 @@ class OnlineEstimator:
         self.load_model = load_model_of(cfg)
         # the same grouped structures as the batch path (fusion/_kernels.py),
         # as buffers: sample arrays and stored states of the recent history
-        self._c = consts_of(needle, cfg, self.planes)
+        self._c = consts_of(needle, cfg, self.planes, template_gap_m)
         self._n_state = self._c.x0.size
         self._w: K.Work = work_of(self._c, 0)
         self._len = 0  # samples in the buffer
@@ -201,7 +227,7 @@ class OnlineEstimator:
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
         self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
         # kf: the reported sigma is that of the error in the fuller world model
-        self._err = error_model_of(needle, cfg, self.planes)
+        self._err = error_model_of(needle, cfg, self.planes, template_gap_m)
         self._evar = np.zeros(1)
         self._evar_x = np.zeros(1)
         if self._err is not None:
@@ -220,7 +246,8 @@ class OnlineEstimator:
         state is untouched.
         """
         dummy = OnlineEstimator(
-            self.needle, self.variant, config=self.config, warm_up=False, planes=self.planes
+            self.needle, self.variant, config=self.config, warm_up=False, planes=self.planes,
+            template_gap_m=self.template_gap_m,
         )
         b = 0.5 * self.needle.length_m
         wrench = [0.0, 0.01, 0.0, -0.002, 0.0, 0.0]
@@ -324,9 +351,12 @@ class OnlineEstimator:
 
     @property
     def state_names(self) -> tuple[str, ...]:
-        return self.config.state_names(self.planes)
+        return self.config.state_names(self.planes, self.template_gap_m is not None)
 
-    def add_ft(self, time_s: float, depth_m: float, wrench: ArrayLike, roll_rad: float = 0.0) -> Estimate:
+    def add_ft(
+        self, time_s: float, depth_m: float, wrench: ArrayLike, roll_rad: float = 0.0,
+        template_force: ArrayLike | None = None,
+    ) -> Estimate:
         """Process one force/torque sample; returns the estimate after it.
 
         Parameters
@@ -342,6 +372,11 @@ class OnlineEstimator:
         roll_rad : float
             The needle's roll (rad, format 1.1 ``ft/roll_rad``); non-zero only
             with ``planes=2``.
+        template_force : pair of floats, optional
+            With ``template_gap_m``: the measured template force ``[R_x, R_y]``
+            on the needle (N, world frame, format 1.1 ``ft/template_force``);
+            NaN: a dropped reading (no template row this sample); None: no
+            sensorised template, the hole constraint instead.
         """
         t = _real("time_s", time_s)
         b = _real("depth_m", depth_m)
@@ -391,8 +426,20 @@ class OnlineEstimator:
         if math.isfinite(roll):
             self._last_roll = roll
         th = self._last_roll
+        # the template's columns K.S_TPL_Y_N .. K.S_R_HOLE (as _filter._ft_samples)
+        tpl_y = tpl_x = math.nan
+        r_tpl = r_hole = 0.0
+        if self.template_gap_m is not None:
+            if template_force is not None:
+                tpl_x, tpl_y = _template_pair(template_force)
+                r_tpl = self.config.template_force_sigma_n**2
+            elif valid and tspan > 0.0:
+                r_hole = float(hole_variance(self.config, tspan))
+        elif template_force is not None:
+            raise ParameterError("template_force needs an estimator built with template_gap_m")
         smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan,
-                      fx, my, r_fx, r_my, th, rspan, math.cos(th), math.sin(th))
+                      fx, my, r_fx, r_my, th, rspan, math.cos(th), math.sin(th),
+                      tpl_y, tpl_x, r_tpl, r_hole)
         # as _filter._ft_samples: deep enough, and within the plausibility bound
         deep = valid and b >= self._min_depth
         implausible = deep and not (abs(fy) <= self._ft_max[0] and abs(mx) <= self._ft_max[1])
@@ -523,14 +570,15 @@ class OnlineEstimator:
         depth = self._s.f[self._len - 1, K.S_DEPTH_M]
         if self.planes == 2:
             roll = self._s.f[self._len - 1, K.S_ROLL_RAD]
-            gy, gx = shape_rows2(self.needle, self.config, depth, roll, z)
+            gap = self.template_gap_m
+            gy, gx = shape_rows2(self.needle, self.config, depth, roll, z, gap)
             out: list[NDArray] = []
             for g, plane in ((gy, 0), (gx, 1)):
                 mean = g @ self._w.x
                 if self._err is None:
                     var = np.einsum("...k,kl,...l->...", g, self._w.p, g)
                 else:
-                    gw = shape_rows2(self.needle, self.config.world(), depth, roll, z)[plane]
+                    gw = shape_rows2(self.needle, self.config.world(), depth, roll, z, gap)[plane]
                     var = E.shape_error_variance(self._err[1].c, gw, g)
                 out += [mean, np.sqrt(np.maximum(var, 0.0))]
             return tuple(out) if planes == "both" else tuple(out[:2])

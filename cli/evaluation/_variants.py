@@ -20,18 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needlefuse.data import ForceTorqueStream, Trial, UltrasoundStream
+from needlefuse.data import Trial
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, detection_predictions, run_filter
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
     Needle,
     ParameterError,
-    TemplateReaction,
     TrialEstimate,
-    UnidentifiableError,
-    apply_template,
-    point_load_response,
     template_reaction,
 )
 
@@ -90,40 +86,6 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
-#: Stop-gap reason of the ultrasound filters on a template log without a
-#: sensed force (the template reaction is not yet a filter state).
-FILTER_TEMPLATE_REASON = "template not yet supported by the filter"
-
-
-def _template_us(
-    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, template: TemplateReaction
-) -> UltrasoundStream:
-    """Detections with the template force's own bending taken out.
-
-    The filter models the tissue loads only, so each detection is compared
-    with ``u - u_R``: the deflection at its ``z_m`` by the measured template
-    force at its acquisition time (depth and ``R`` interpolated over the
-    F/T samples; a detection beyond the F/T span takes the nearest end).
-    """
-    t = ft.time_s
-    zg_t = np.interp(us.time_s, t, np.where(template.acting, template.position_m, 0.0))
-    acting = np.interp(us.time_s, t, template.acting.astype(float)) > 0.5
-    out = {}
-    for plane, field in (("y", "deflection_m"), ("x", "deflection_x_m")):
-        vals = getattr(us, field)
-        if vals is None:
-            continue
-        r, _ = template.plane_force(plane)
-        ok = np.isfinite(r)
-        r_t = np.interp(us.time_s, t[ok], r[ok]) if ok.any() else np.zeros_like(us.time_s)
-        zg = np.where(acting, zg_t, 0.0)
-        u_r = np.where(acting, r_t, 0.0) * point_load_response("deflection", zg, us.z_m) / (
-            needle.flexural_rigidity_nm2
-        )
-        out[field] = vals - u_r
-    return dataclasses.replace(us, **out)
-
-
 def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
@@ -135,34 +97,19 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
                 "ultrasound (use_ultrasound); it is not a configuration of this variant"
             )
         us = trial.us if cfg.use_ultrasound else None
-        # the filter takes the sensor-frame wrench and the roll itself (two
-        # planes when the data need them, planar and bit-identical on 1.0 logs)
         ft = trial.ft
-        try:
-            template = template_reaction(needle, ft.depth_m, trial.template_gap_m,
-                                         ft.template_force)
-        except UnidentifiableError:
-            if us is None:
-                raise  # kf: force/torque only, the template reaction cannot be identified
-            # kf-us could resolve it with the hole constraint, once the filter has it
-            raise UnidentifiableError(FILTER_TEMPLATE_REASON) from None
-        if template is not None:
-            # the sensed template force as a known input, outside the filter
-            # (stop-gap until the filter takes it): the filter sees the tissue
-            # loads alone, its tip gets the template's own bending added.
-            # The template force's noise is not in tip_sigma_m.
-            ft = dataclasses.replace(
-                ft, wrench=template.tissue_wrench(ft.wrench, needle.clamp_offset_m, ft.roll_rad)
-            )
-            if us is not None:
-                us = _template_us(needle, ft, us, template)
-        # a trial with format-1.1 content gets both planes even without roll or
-        # x detections (its x references want an x estimate); 1.0: planar, as before
-        done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial))
-        est = dataclasses.replace(done.estimate, counts=done.ft_summary())
-        if template is not None:
-            est = apply_template(est, needle, template)
-        return est
+        if us is None:
+            # kf: force/torque only -- an unsensed template that acts cannot be
+            # identified (the model's typed error and reason, as model1-3)
+            template_reaction(needle, ft.depth_m, trial.template_gap_m, ft.template_force)
+        # the filter takes the sensor-frame wrench, the roll and the template
+        # itself (the reaction a state: measured by ft.template_force, else by
+        # the hole constraint; two planes when the data need them, planar and
+        # bit-identical on 1.0 logs); its tips and shapes include the template's
+        # bending and the estimate carries the reaction (est.template)
+        done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial),
+                          template_gap_m=trial.template_gap_m)
+        return dataclasses.replace(done.estimate, counts=done.ft_summary())
 
     return run
 
@@ -209,10 +156,9 @@ def prediction_nis(
     v = get_variant(name)
     if v.tuned_as is None or v.uses_ultrasound or trial.us is None or not len(trial.us):
         return None
-    if trial.template_gap_m is not None:
-        return None  # the template's bending is added outside the filter: not compared (yet)
     cfg = config if config is not None else VARIANT_CONFIGS[v.tuned_as]
-    pred = detection_predictions(needle, trial.ft, trial.us, config=cfg, planes=filter_planes(trial))
+    pred = detection_predictions(needle, trial.ft, trial.us, config=cfg, planes=filter_planes(trial),
+                                 template_gap_m=trial.template_gap_m)
     return pred.nis()
 
 
