@@ -174,7 +174,9 @@ class OnlineEstimator:
             if not (math.isfinite(gap) and gap >= 0.0):
                 raise DataError(f"template_gap_m must be finite and >= 0, got {template_gap_m!r}")
             if self.planes != 2:
-                raise ParameterError("a grid template needs both planes: construct the estimator with planes=2")
+                raise ParameterError(
+                    "a grid template needs both planes: construct the estimator with planes=2"
+                )
             template_gap_m = gap
         self.template_gap_m = template_gap_m
         if variant not in VARIANT_CONFIGS:

@@ -159,7 +159,10 @@ def _results_image(
                 ds = _dataset(g, "template_position_m", tpl.position_m, "m")
                 ds.attrs["template_gap_m"] = tpl.gap_m
                 ds = _dataset(g, "template_force", tpl.force_n, "N")
-                ds.attrs["source"] = "measured"
+                # the closed forms use the reading; the filters estimate it (a state)
+                measured = trial.ft.template_force is not None and np.array_equal(
+                    tpl.force_n, trial.ft.template_force, equal_nan=True)
+                ds.attrs["source"] = "measured" if measured else "estimated"
             last = est.last_valid
             shape = g.create_group("final_shape")
             z = np.linspace(0.0, log.needle.length_m, SHAPE_POINTS)

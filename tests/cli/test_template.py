@@ -12,14 +12,13 @@ template's own bending added (none of this imports needlefuse).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import h5py
 import numpy as np
 import pytest
 from _reference import MIN_DEPTH_M, read_needle, text, tip_models
-from _rotation import EI, C, L, mutate
+from _rotation import L, mutate
 from _template_logs import template_trial, write_template_log
 from typer.testing import CliRunner
 
@@ -162,9 +161,10 @@ def test_without_template_force_rows_are_unidentifiable(tlog, tmp_path):
         for k in ("mae_mm", "rmse_mm", "max_abs_mm", "n_samples", "mae_x_mm", "mae_3d_mm"):
             assert r[k] is None, (m, k)
     assert rows["kf"]["coverage_1sigma"] is None
-    # stop-gap until the filter has the template reaction in its state
-    assert rows["kf-us"]["status"] == "unidentifiable"
-    assert rows["kf-us"]["reason"] == "template not yet supported by the filter"
+    # kf-us: the template reaction is a filter state, resolved by ultrasound
+    # beyond the template (tests/fusion/test_template.py checks its accuracy)
+    assert rows["kf-us"]["status"] == "ok" and not rows["kf-us"].get("reason")
+    assert rows["kf-us"]["mae_mm"] is not None and rows["kf-us"]["coverage_1sigma"] is not None
     # the human table: n/a and the reason, exit 0
     r = CliRunner().invoke(app, ["evaluate", str(p), "--models", "model3"], env={"COLUMNS": "250"})
     assert r.exit_code == 0, r.stderr
@@ -183,53 +183,9 @@ def test_a_template_that_never_reaches_the_free_needle_changes_nothing(tmp_path)
         assert ra["status"] == "ok" and ra["mae_mm"] == rb["mae_mm"]
 
 
-def test_kf_takes_the_sensed_template_as_a_known_load(tlog):
-    """kf on a template log = kf on the tissue-only wrench (the template's share,
-    computed in W by statics and turned into the rolled sensor frame by hand,
-    taken out) plus the template's own tip bending; kf-us likewise with the
-    detections minus the template's bending at their time."""
-    log = read_log(tlog)
-    for name in ("g1", "g2"):
-        trial = log.trials[name]
-        ft = trial.ft
-        zg = L - ft.depth_m - trial.template_gap_m
-        act = zg > 0
-        rx = np.where(act, ft.template_force[:, 0], 0.0)
-        ry = np.where(act, ft.template_force[:, 1], 0.0)
-        z = np.where(act, zg, 0.0)
-        # the template's share in W: F = (Rx, Ry), M = r x F with r = (0, 0, z + c)
-        fx, fy, mx, my = rx, ry, -(z + C) * ry, (z + C) * rx
-        ct, st = np.cos(ft.roll_rad), np.sin(ft.roll_rad)  # into S: R(theta)^T
-        ws = ft.wrench.copy()
-        ws[:, 0] -= ct * fx + st * fy
-        ws[:, 1] -= -st * fx + ct * fy
-        ws[:, 3] -= ct * mx + st * my
-        ws[:, 4] -= -st * mx + ct * my
-        ws[np.isnan(ws[:, :2]).any(axis=1)] = np.nan
-        plain = dataclasses.replace(
-            trial, template_gap_m=None, ft=dataclasses.replace(ft, wrench=ws, template_force=None))
-        want = VARIANTS["kf"].run(log.needle, plain)
-        got = VARIANTS["kf"].run(log.needle, trial)
-        r_tip = ry * z * z * (3 * L - z) / (6 * EI)
-        rx_tip = rx * z * z * (3 * L - z) / (6 * EI)
-        np.testing.assert_allclose(got.tip_m, want.tip_m + r_tip, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(got.tip_sigma_m, want.tip_sigma_m, rtol=1e-9)
-        if want.tip_x_m is not None:
-            np.testing.assert_allclose(got.tip_x_m, want.tip_x_m + rx_tip, rtol=1e-9, atol=1e-12)
-        # kf-us: the detections minus the template's bending at their time (depth
-        # and R interpolated over the F/T samples, R over its non-dropped rows)
-        us = trial.us
-        b_t = np.interp(us.time_s, ft.time_s, ft.depth_m)
-        zg_t = L - b_t - trial.template_gap_m
-        fine = np.isfinite(ft.template_force[:, 1])
-        r_t = np.interp(us.time_s, ft.time_s[fine], ft.template_force[fine, 1])
-        zz = us.z_m
-        assert np.all(zz >= zg_t) and np.all(zg_t > 0)
-        u_r = r_t * zg_t**2 * (3 * zz - zg_t) / (6 * EI)
-        plain_us = dataclasses.replace(plain, us=dataclasses.replace(us, deflection_m=us.deflection_m - u_r))
-        want = VARIANTS["kf-us"].run(log.needle, plain_us)
-        got = VARIANTS["kf-us"].run(log.needle, trial)
-        np.testing.assert_allclose(got.tip_m, want.tip_m + r_tip, rtol=1e-9, atol=1e-12)
+# kf with the sensed template as a known load: tests/fusion/test_template.py
+# (test_a_tight_sensed_force_is_the_known_load_of_the_closed_forms, and filterpy
+# with the template rows)
 
 
 def test_kf_no_worse_than_model3_and_kf_us_runs(tlog):

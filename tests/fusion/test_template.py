@@ -15,9 +15,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from _synthetic import MODEL, rot, sensor_wrench
 from _template_logs import template_trial
 from filterpy.kalman import KalmanFilter
-from _synthetic import MODEL, rot, sensor_wrench
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, run_filter
 from needlefuse.fusion import _kernels as K
@@ -271,7 +271,8 @@ def test_a_template_that_never_reaches_the_free_needle_changes_nothing():
     for variant in ("kf-us", "kf"):
         cfg = VARIANT_CONFIGS[variant]
         a = run_filter(NEEDLE, ft, us, config=cfg, template_gap_m=0.2, planes=2).estimate
-        b = run_filter(NEEDLE, dataclasses.replace(ft, template_force=None), us, config=cfg, planes=2).estimate
+        bare = dataclasses.replace(ft, template_force=None)
+        b = run_filter(NEEDLE, bare, us, config=cfg, planes=2).estimate
         np.testing.assert_array_equal(a.tip_m, b.tip_m)
         np.testing.assert_array_equal(a.tip_sigma_m, b.tip_sigma_m)
         np.testing.assert_array_equal(a.state, b.state)
