@@ -606,6 +606,7 @@ def test_plot_cli_on_an_unsensed_template_log(tmp_path):
     res = CliRunner().invoke(app, ["plot", str(p), "-o", str(tmp_path / "figs"),
                                    "-m", "model3,kf-us"])
     assert res.exit_code == 0, res.stderr
-    assert "model3 unidentifiable" in res.stderr and "kf-us unidentifiable" in res.stderr
+    # kf-us estimates the template reaction (a filter state, resolved by ultrasound)
+    assert "model3 unidentifiable" in res.stderr and "kf-us unidentifiable" not in res.stderr
     assert sorted(x.name for x in (tmp_path / "figs").iterdir()) == [
         "gelatin-final-shape.png", "gelatin-tip-path.png"]
