@@ -138,17 +138,20 @@ class FilterConfig:
         (``fusion/_errormodel.py``, docs/fusion.md).  The estimate itself is
         unchanged.  Only without ultrasound (a filter that fuses detections
         should carry the states instead).
-    prior_sigma_template_n : float
+    prior_sigma_template_nm : float
         Grid template (format 1.1, ``template_gap_m``): prior 1-sigma of the
-        template's lateral reaction ``R`` per plane (a state of its own while
-        the template acts).  0.5 N: the hand-built and simulated 20 mm-gap
-        insertions need up to ~0.3 N to keep the needle in the hole.
-    rw_template_n_per_sqrt_m : float
-        Random walk of ``R`` per metre of insertion (variance
+        template state per plane, ``m = R z_g``: the moment of the template's
+        lateral reaction ``R`` about the clamp tip (N·m).  ``m``, not ``R``:
+        as the hole nears the clamp ``R`` grows like ``1 / z_g`` (a pin
+        support near a fixed end, ``R z_g -> 3 M(0) / 2``) while ``m`` stays
+        finite, so a random walk of ``m`` follows it (``R = m / z_g``) where
+        one of ``R`` cannot (docs/fusion.md).  0.05 N·m: 0.5 N at
+        ``z_g = 0.1 m``; 20 mm-gap insertions need up to ~0.3 N.
+    rw_template_nm_per_sqrt_m : float
+        Random walk of ``m`` per metre of insertion (variance
         ``rw**2 * |db|``; per second with ``rw_time_fraction`` as the loads).
-        ``R`` follows the tissue loads, which move the tip by millimetres
-        over a few centimetres: 1 N/sqrt(m) lets it change by ~0.2 N over
-        40 mm, the same scale as the tip load's 0.7.
+        0.1 N·m/sqrt(m): 1 N/sqrt(m) of ``R`` at ``z_g = 0.1 m``, letting ``R``
+        change by ~0.2 N over 40 mm, the scale of the tip load's 0.7.
     template_force_sigma_n : float
         1-sigma of a sensorised template's force reading (N) per sample and
         plane, white: a small strain-gauge load cell, like the base sensor's
@@ -200,8 +203,8 @@ class FilterConfig:
     sigma_includes_bias: bool = False
     rw_tip_n_per_sqrt_rad: float = 0.03
     tip_in_needle_frame: bool = True
-    prior_sigma_template_n: float = 0.5
-    rw_template_n_per_sqrt_m: float = 1.0
+    prior_sigma_template_nm: float = 0.05
+    rw_template_nm_per_sqrt_m: float = 0.1
     template_force_sigma_n: float = 0.005
     template_hole_sigma_m: float = 0.1e-3
     template_hole_interval_s: float = 0.1
@@ -217,7 +220,7 @@ class FilterConfig:
         for name in (
             "prior_sigma_q_n_per_m", "prior_sigma_tip_n", "prior_sigma_bias_fy_n",
             "prior_sigma_bias_mx_nm", "ft_sigma_fy_n", "ft_sigma_mx_nm", "us_sigma_m",
-            "prior_sigma_template_n", "template_force_sigma_n", "template_hole_sigma_m",
+            "prior_sigma_template_nm", "template_force_sigma_n", "template_hole_sigma_m",
             "template_hole_interval_s",
         ):
             v = getattr(self, name)
@@ -227,7 +230,7 @@ class FilterConfig:
             "rw_q_n_per_m_per_sqrt_m", "rw_tip_n_per_sqrt_m", "rw_time_fraction",
             "rw_bias_fy_n_per_sqrt_s", "rw_bias_mx_nm_per_sqrt_s", "us_model_sigma_m",
             "gate_chi2", "history_s", "min_depth_m", "ft_gate_chi2", "ft_gate_max_run_s",
-            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad", "rw_template_n_per_sqrt_m",
+            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad", "rw_template_nm_per_sqrt_m",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -322,7 +325,7 @@ class FilterConfig:
         if self.bias_states:
             names += ["bias_fy_n", "bias_mx_nm", "bias_fx_n", "bias_my_nm"]
         if template:
-            names += ["template_n_y", "template_n_x"]
+            names += ["template_nm_y", "template_nm_x"]
         return tuple(names)
 
     def prior(self, planes: int = 1, template: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -335,7 +338,7 @@ class FilterConfig:
         bias = [self.prior_sigma_bias_fy_n, self.prior_sigma_bias_mx_nm] if self.bias_states else []
         sig = sig + bias if planes == 1 else sig + sig + bias + bias
         if template and planes == 2:
-            sig = sig + [self.prior_sigma_template_n] * 2
+            sig = sig + [self.prior_sigma_template_nm] * 2
         return np.zeros(len(sig)), np.diag(np.square(sig))
 
     def process_noise(self, planes: int = 1, template: bool = False) -> np.ndarray:
@@ -354,7 +357,7 @@ class FilterConfig:
             return np.array([per_m + bias_m, per_s + bias_s], dtype=float)
         tm, ts, tr = [], [], []
         if template:
-            tm = [self.rw_template_n_per_sqrt_m**2] * 2
+            tm = [self.rw_template_nm_per_sqrt_m**2] * 2
             ts = [v * self.rw_time_fraction for v in tm]
             tr = [0.0, 0.0]
         return np.array([

@@ -136,7 +136,7 @@ def _template_joint(e, p, cm, sc, sf, k, nw):
             val = sf[k, K.S_TPL_Y_N] if want == K.PLANE_Y else sf[k, K.S_TPL_X_N]
             if np.isfinite(val):
                 for i in range(row.shape[0]):
-                    row[i] = 1.0 if (kinds[i] == K.COL_TEMPLATE and planes[i] == want) else 0.0
+                    row[i] = 1.0 / zg if (kinds[i] == K.COL_TEMPLATE and planes[i] == want) else 0.0
                 _joint_update(p, cm, row[nw:], row[:nw], r_tpl, nw, ph, cw)
         if r_hole > 0.0:
             K._shape_row2(zg, b, sf[k, K.S_COS], sf[k, K.S_SIN], e.length_m, e.ei_nm2, e.cols, want, row, zg)

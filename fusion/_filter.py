@@ -474,6 +474,12 @@ def _green(z_m: ArrayLike, s_m: ArrayLike) -> NDArray:
     return np.where(z <= s, z * z * (3.0 * s - z) / 6.0, s * s * (3.0 * z - s) / 6.0)
 
 
+def _per_zg(zg: NDArray) -> NDArray:
+    """``1 / z_g`` where the template acts, 0 elsewhere: the reaction ``R = m / z_g``
+    of the template state ``m``."""
+    return np.divide(1.0, zg, out=np.zeros_like(zg, dtype=float), where=zg > 0)
+
+
 def template_zg(needle: Needle, depth_m: ArrayLike, template_gap_m: float | None) -> NDArray | None:
     """``z_g`` per depth, 0 where the template does not act (as ``K._zg``); None without one."""
     if template_gap_m is None:
@@ -488,7 +494,7 @@ def tip_rows2(
     """Both planes: the tip rows ``(N, n)`` of y and of x (numpy twin of ``K._shape_row2``;
     ``template_gap_m``: the layout with the template reaction)."""
     zg = template_zg(needle, depth_m, template_gap_m)
-    tpl = None if zg is None else _green(needle.length_m, zg) / needle.flexural_rigidity_nm2
+    tpl = None if zg is None else _green(needle.length_m, zg) * _per_zg(zg) / needle.flexural_rigidity_nm2
     return _rows2(config, load_model_of(config).tip_map(needle, depth_m), roll_rad, tpl)
 
 
@@ -499,7 +505,7 @@ def shape_rows2(
     """Both planes: the shape rows ``(..., n)`` of y and of x at positions ``z_m``
     (``template_gap_m`` as :func:`tip_rows2`)."""
     zg = template_zg(needle, depth_m, template_gap_m)
-    tpl = None if zg is None else _green(z_m, zg) / needle.flexural_rigidity_nm2
+    tpl = None if zg is None else _green(z_m, zg) * _per_zg(zg) / needle.flexural_rigidity_nm2
     return _rows2(config, load_model_of(config).shape_map(needle, depth_m, z_m), roll_rad, tpl)
 
 
@@ -793,9 +799,10 @@ def run_filter(
             params_x=params_x,
         )
     if gap is not None:
-        # the filter's estimate of the reaction, [R_x, R_y] in W, where it acts
+        # the filter's estimate of the reaction, [R_x, R_y] = m / z_g in W, where it acts
         zg = template_position_m(needle.length_m, b, gap)
-        r = np.where(valid[:, None] & np.isfinite(zg)[:, None], out_x[:, [n - 1, n - 2]], np.nan)
+        act = valid & np.isfinite(zg)
+        r = np.where(act[:, None], out_x[:, [n - 1, n - 2]] * _per_zg(np.nan_to_num(zg))[:, None], np.nan)
         x_fields["template"] = TemplateReaction(gap_m=gap, position_m=zg, force_n=r)
     estimate = TrialEstimate(
         tip_m=tip,

@@ -95,8 +95,9 @@ COL_BIAS_MX = 3  #: Mx sensor bias (N·m)
 COL_BIAS_FX = 4  #: Fx sensor bias (N), sensor frame
 COL_BIAS_MY = 5  #: My sensor bias (N·m), sensor frame
 COL_TIP_NEEDLE = 6  #: tip load in the needle (sensor) frame (N)
-#: Two planes, a grid template (format 1.1): the template's lateral reaction R
-#: on the needle (N, world frame, component ``plane``), a point load at
+#: Two planes, a grid template (format 1.1): the moment ``m = R z_g`` (N·m) of
+#: the template's lateral reaction R on the needle (world frame, component
+#: ``plane``) about the clamp tip; R = m / z_g is a point load at
 #: ``z_g = L - b - gap`` while ``z_g > 0`` (its rows are zero otherwise).
 COL_TEMPLATE = 7
 PLANE_Y = 0
@@ -264,8 +265,9 @@ def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc, zg)
     :func:`_ft_rows`); the sensor reads them turned back,
     ``[Fx, Fy]_S = R(theta)^T [Fx, Fy]_W`` (and the moments alike), plus its
     own biases.  A needle-frame tip load enters its sensor pair unturned.
-    The template reaction (``COL_TEMPLATE``) is a world-frame point load at
-    ``zg`` (``h_f = 1``, ``h_m = -(z_g + c)``), nothing where ``zg = 0``.
+    The template (``COL_TEMPLATE``, state ``m = R z_g``) is a world-frame point
+    load ``R = m / z_g`` at ``zg`` (``h_f = 1 / z_g``, ``h_m = -(z_g + c) / z_g``),
+    nothing where ``zg = 0``.
     """
     b = depth_m
     tip_m = -length_m - clamp_m
@@ -283,8 +285,8 @@ def _ft_rows2(depth_m, cs, sn, length_m, clamp_m, kinds, powers, planes, sc, zg)
             hf = 1.0
             hm = tip_m
         elif kind == COL_TEMPLATE and zg > 0.0:
-            hf = 1.0
-            hm = -zg - clamp_m
+            hf = 1.0 / zg
+            hm = (-zg - clamp_m) / zg
         sc[0, k] = 0.0
         sc[1, k] = 0.0
         sc[4, k] = 0.0
@@ -323,7 +325,7 @@ def _shape_row2(z_m, depth_m, cs, sn, length_m, ei_nm2, cols, want, out, zg):
 
     World-frame loads of the other plane are zero; a needle-frame tip load
     turned into the world by the roll (``F_W = R(theta) F_S``); the template
-    reaction a point load at ``zg`` (:func:`_green`), nothing where ``zg = 0``.
+    a point load ``m / z_g`` at ``zg`` (:func:`_green`), nothing where ``zg = 0``.
     """
     kinds = cols[0]
     _shape_row(z_m, depth_m, length_m, ei_nm2, kinds, cols[1], out)
@@ -332,7 +334,7 @@ def _shape_row2(z_m, depth_m, cs, sn, length_m, ei_nm2, cols, want, out, zg):
     for k in range(kinds.shape[0]):
         kind = kinds[k]
         if kind == COL_TEMPLATE:
-            out[k] = _green(z_m, zg) / ei_nm2 if planes[k] == want else 0.0
+            out[k] = _green(z_m, zg) / (ei_nm2 * zg) if (planes[k] == want and zg > 0.0) else 0.0
         elif kind == COL_TIP_NEEDLE:
             if want == PLANE_Y:
                 out[k] = (cs if planes[k] == PLANE_Y else sn) * g_tip
@@ -443,7 +445,8 @@ def _tips2(x, p, sc, depth_m, cs, sn, length_m, ei_nm2, cols, zg):
     n = x.shape[0]
     for k in range(n):
         if kinds[k] == COL_TEMPLATE:
-            g[k] = _green(length_m, zg) / ei_nm2  # then into its plane below
+            # R = m / z_g at z_g; then into its plane below
+            g[k] = _green(length_m, zg) / (ei_nm2 * zg) if zg > 0.0 else 0.0
         if kinds[k] == COL_TIP_NEEDLE:
             if planes[k] == PLANE_Y:
                 g[k] = cs * g_tip
@@ -882,8 +885,8 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
 def _template_rows(c, x, p, sc, sf, k):
     """The grid template's own measurements of sample k (two planes), while it acts.
 
-    Sensed (``S_R_TPL > 0`` and a finite reading): ``R_meas = R + v`` per
-    plane, ``v ~ N(0, S_R_TPL)``.  Unsensed (``S_R_HOLE > 0``): the needle
+    Sensed (``S_R_TPL > 0`` and a finite reading): ``R_meas = m / z_g + v``
+    per plane, ``v ~ N(0, S_R_TPL)``.  Unsensed (``S_R_HOLE > 0``): the needle
     passes through the hole, ``0 = u(z_g) + v`` per plane (the shape row at
     ``z_g``, ``v ~ N(0, S_R_HOLE)``: the clearance).  Not gated: the template
     is part of the setup, not a glitching channel.
@@ -902,7 +905,7 @@ def _template_rows(c, x, p, sc, sf, k):
             val = sf[k, S_TPL_Y_N] if want == PLANE_Y else sf[k, S_TPL_X_N]
             if np.isfinite(val):
                 for i in range(n):
-                    row[i] = 1.0 if (kinds[i] == COL_TEMPLATE and planes[i] == want) else 0.0
+                    row[i] = 1.0 / zg if (kinds[i] == COL_TEMPLATE and planes[i] == want) else 0.0
                 scalar_update(x, p, row, val, r_tpl, 0.0, ph)
         if r_hole > 0.0:
             _shape_row2(zg, b, sf[k, S_COS], sf[k, S_SIN], c.length_m, c.ei_nm2, c.cols, want, row, zg)

@@ -113,7 +113,8 @@ def test_template_rows_from_statics_and_the_textbook_point_load(roll):
         sc = np.zeros((12, n))
         K.ft_rows2(depth, roll, L, C, cols, sc, zg)
         rows = np.stack([sc[0], sc[1], sc[4], sc[5]])
-        np.testing.assert_allclose(rows[:, n - 2 :], _template_sensor_rows(zg, roll), rtol=1e-12, atol=1e-15)
+        want = _template_sensor_rows(zg, roll) / zg if zg > 0 else np.zeros((4, 2))
+        np.testing.assert_allclose(rows[:, n - 2 :], want, rtol=1e-12, atol=1e-15)
         # the tissue columns are the rows without a template, exactly
         sc0 = np.zeros((12, n - 2))
         K.ft_rows2(depth, roll, L, C, plain, sc0)
@@ -123,14 +124,15 @@ def test_template_rows_from_statics_and_the_textbook_point_load(roll):
                 g = np.zeros(n)
                 K.shape_row2(z, depth, roll, L, EI, cols, want, g, zg)
                 other = (n - 1) if col == n - 2 else (n - 2)
-                want_g = _point_load_eiu(z, zg) / EI if zg > 0 else 0.0
+                # the state is m = R z_g: R = m / z_g bends the needle
+                want_g = _point_load_eiu(z, zg) / (EI * zg) if zg > 0 else 0.0
                 assert g[col] == pytest.approx(want_g, rel=1e-12, abs=1e-18)
                 assert g[other] == 0.0
 
 
 def _filterpy_template(tr, cfg, *, sensed, n):
     """The two-plane filter with the template written out for filterpy: 12 states
-    (kf-us's 10, then R_y, R_x), F/T rows of test_3d plus the statics above,
+    (kf-us's 10, then m_y, m_x with R = m / z_g), F/T rows of test_3d plus the statics above,
     then per sample the template's measurements, detections on time."""
     t, b, roll, w = tr.time_s[:n], tr.depth_m[:n], tr.roll_rad[:n], tr.wrench[:n]
     tf = tr.template_force[:n]
@@ -157,7 +159,7 @@ def _filterpy_template(tr, cfg, *, sensed, n):
         h[:, :10] = _det_rows_ref(depth, th, z)
         zg = zg_of(depth)
         if zg > 0:
-            h[0, 10] = h[1, 11] = _point_load_eiu(z, zg) / EI
+            h[0, 10] = h[1, 11] = _point_load_eiu(z, zg) / (EI * zg)
         return h
 
     last = None
@@ -172,14 +174,14 @@ def _filterpy_template(tr, cfg, *, sensed, n):
             if b[k] >= cfg.min_depth_m:
                 h = np.zeros((4, m))
                 h[:, :10] = _rows_ref(b[k], roll[k])
-                h[:, 10:] = _template_sensor_rows(zg_of(b[k]), roll[k])
-                kf.update(np.array([[w[k, 1]], [w[k, 3]], [w[k, 0]], [w[k, 4]]]), R=r_ft, H=h)
                 zg = zg_of(b[k])
+                h[:, 10:] = _template_sensor_rows(zg, roll[k]) / zg if zg > 0 else 0.0
+                kf.update(np.array([[w[k, 1]], [w[k, 3]], [w[k, 0]], [w[k, 4]]]), R=r_ft, H=h)
                 if zg > 0 and sensed:
                     for col, val in ((10, tf[k, 1]), (11, tf[k, 0])):
                         if np.isfinite(val):
                             hr = np.zeros((1, m))
-                            hr[0, col] = 1.0
+                            hr[0, col] = 1.0 / zg
                             kf.update(np.array([[val]]), R=np.array([[cfg.template_force_sigma_n**2]]), H=hr)
                 elif zg > 0 and last is not None:
                     # one hole reading's information per template_hole_interval_s
@@ -201,16 +203,17 @@ def test_equal_to_filterpy_with_the_template_rows(sensed):
     res = run_filter(NEEDLE, ft, us, config=CFG_PLAIN, template_gap_m=tr.gap_m).estimate
     ref_x, ref_p = _filterpy_template(tr, CFG_PLAIN, sensed=sensed, n=n)
     assert res.state.shape == ref_x.shape == (n, 12)
-    assert res.state_names[-2:] == ("template_n_y", "template_n_x")
+    assert res.state_names[-2:] == ("template_nm_y", "template_nm_x")
     scale = np.abs(ref_x).max(axis=0) + 1e-12
     assert np.max(np.abs(res.state - ref_x) / scale) < 1e-8
     dd = np.sqrt(np.outer(np.diag(ref_p), np.diag(ref_p)))
     np.testing.assert_allclose(res.final_cov / dd, ref_p / dd, rtol=1e-7, atol=1e-9)
-    # the estimate carries the reaction [R_x, R_y] (W) and the tip includes its bending
+    # the estimate carries the reaction [R_x, R_y] = m / z_g (W) and the tip includes its bending
     ok = np.isfinite(res.tip_m)
-    np.testing.assert_array_equal(res.template.force_n[ok], res.state[ok][:, [11, 10]])
     zg = L - tr.depth_m[:n] - tr.gap_m
-    tissue = res.tip_m - res.state[:, 10] * zg**2 * (3 * L - zg) / (6 * EI)
+    r_est = res.state[ok][:, [11, 10]] / zg[ok, None]
+    np.testing.assert_allclose(res.template.force_n[ok], r_est, rtol=1e-14)
+    tissue = res.tip_m - res.state[:, 10] / zg * zg**2 * (3 * L - zg) / (6 * EI)
     g = res.load_model.tip_map(NEEDLE, tr.depth_m[:n])
     np.testing.assert_allclose(tissue[ok], np.einsum("nk,nk->n", g, res.params)[ok], rtol=1e-9, atol=1e-12)
 
@@ -358,3 +361,24 @@ def test_kf_us_without_a_sensed_force_on_hand_written_template_logs():
     assert mae < 0.16e-3
     assert 0.45 <= cover <= 0.99
     assert np.mean(np.abs(np.concatenate(free))) > 1.1 * mae
+
+
+def test_the_template_reaching_the_clamp_and_stopping():
+    """Gap 60 mm to 150 mm: z_g reaches 0 at b = 130 mm, where the exact hole
+    constraint needs R ~ 1/z_g (the log reads -61 N at z_g = 0.2 mm).  The state
+    m = R z_g stays finite there, so without a sensed force kf-us follows it and
+    goes on after the template stops acting; read as a free cantilever it is
+    millimetres off."""
+    tr = template_trial("g3", "gelatin", seed=3, gap=0.06, final_depth=0.15, dropped_template=(50, 550))
+    zg = L - tr.depth_m - tr.gap_m
+    assert np.nanmin(tr.template_force[zg > 0, 1]) < -50 and (zg <= 0).sum() > 50
+    ft, us = _streams(tr, sensed=False)
+    est = run_filter(NEEDLE, ft, us, config=VARIANT_CONFIGS["kf-us"], template_gap_m=tr.gap_m).estimate
+    e, _ = _tip_errors(tr, est)
+    after = tr.ref_time_s[(tr.ref_time_s >= tr.time_s[0]) & (tr.ref_time_s <= tr.time_s[-1])] > np.interp(
+        0.0, -zg, tr.time_s)
+    assert np.mean(np.abs(e)) < 0.25e-3 and np.mean(np.abs(e[after])) < 0.25e-3
+    # where the template no longer acts the reported reaction is NaN
+    assert np.isnan(est.template.force_n[zg <= 0]).all()
+    free = run_filter(NEEDLE, ft, us, config=VARIANT_CONFIGS["kf-us"], planes=2).estimate
+    assert np.mean(np.abs(_tip_errors(tr, free)[0])) > 10 * np.mean(np.abs(e))
