@@ -24,9 +24,11 @@ from ._sim_insertion import (
     simulate_benchmark,
     simulate_log,
     simulate_rotation_benchmark,
+    simulate_template_benchmark,
     simulate_trial,
 )
 from ._sim_sensors import SensorModel
+from ._sim_template import DEFAULT_TEMPLATE_GAP_M, GridTemplate
 from ._sim_tissue import TISSUES, TissueLayer, TissuePreset
 from ._types import (
     ExperimentLog,
@@ -41,12 +43,14 @@ from ._types import (
 
 __all__ = [
     "IMPORT_UNITS",
+    "DEFAULT_TEMPLATE_GAP_M",
     "PAPER_NEEDLE_GEOMETRY",
     "SIMULATOR_VERSION",
     "TISSUES",
     "ExperimentLog",
     "ForceTorqueStream",
     "ImportMappingError",
+    "GridTemplate",
     "InsertionProtocol",
     "LogFormatError",
     "Reference",
@@ -69,6 +73,7 @@ __all__ = [
     "simulate_benchmark",
     "simulate_log",
     "simulate_rotation_benchmark",
+    "simulate_template_benchmark",
     "simulate_trial",
     "write_log",
 ]
