@@ -382,3 +382,36 @@ def test_the_template_reaching_the_clamp_and_stopping():
     assert np.isnan(est.template.force_n[zg <= 0]).all()
     free = run_filter(NEEDLE, ft, us, config=VARIANT_CONFIGS["kf-us"], planes=2).estimate
     assert np.mean(np.abs(_tip_errors(tr, free)[0])) > 10 * np.mean(np.abs(e))
+
+
+@pytest.fixture(scope="module")
+def sim_template_logs(tmp_path_factory):
+    """The simulator's template preset (gelatin 160, gap 20 mm, 140 mm), sensed and not:
+    an independent implementation (FE beam with the hole as a stiff spring with
+    25 um play, tissue springs, sensor noise and drift of the template cell)."""
+    from needlefuse.data import simulate_template_benchmark, write_log
+
+    d = tmp_path_factory.mktemp("simtpl")
+    out = {}
+    for sensed in (True, False):
+        log = simulate_template_benchmark(0, n_trials=6, sensed=sensed)["gelatin-160"]
+        out[sensed] = d / f"sensed{int(sensed)}.h5"
+        write_log(log, out[sensed])
+    return out
+
+
+def test_on_simulated_template_logs(sim_template_logs):
+    """Issue 11's Done-when on the simulator's preset: with the sensed force kf
+    is no worse than model3; without it model3 and kf are unidentifiable and
+    kf-us reaches mae_mm <= 0.12 with coverage_1sigma within 0.45-0.92."""
+    from needlefuse.cli.evaluation import evaluate_logs
+
+    rows = {(s, r["model"]): r for s, p in sim_template_logs.items()
+            for r in evaluate_logs([str(p)], ["model3", "kf", "kf-us"]).results}
+    assert rows[(True, "kf")]["mae_mm"] <= rows[(True, "model3")]["mae_mm"]
+    for m in ("model3", "kf"):
+        assert rows[(False, m)]["status"] == "unidentifiable"
+    kfus = rows[(False, "kf-us")]
+    assert kfus["status"] == "ok"
+    assert kfus["mae_mm"] <= 0.12
+    assert 0.45 <= kfus["coverage_1sigma"] <= 0.92
