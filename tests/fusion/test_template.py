@@ -13,6 +13,7 @@ against their exact tips.
 
 import dataclasses
 
+import numba
 import numpy as np
 import pytest
 from _synthetic import MODEL, rot, sensor_wrench
@@ -33,6 +34,7 @@ from needlefuse.model import (
 L, C, EI = 0.19, 0.05275, 0.0207
 NEEDLE = Needle(length_m=L, clamp_offset_m=C, flexural_rigidity_nm2=EI)
 CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0, ft_gate_chi2=0.0)
+PURE_PYTHON = bool(numba.config.DISABLE_JIT)
 
 
 # -- the two-plane kf-us rows by linearity from the spec's definitions (as test_3d) --
@@ -400,6 +402,8 @@ def sim_template_logs(tmp_path_factory):
     return out
 
 
+@pytest.mark.skipif(PURE_PYTHON, reason="12 simulated 140 mm insertions: minutes without the JIT "
+                    "(the kernels equal their pure-Python reference in the other tests)")
 def test_on_simulated_template_logs(sim_template_logs):
     """Issue 11's Done-when on the simulator's preset: with the sensed force kf
     is no worse than model3; without it model3 and kf are unidentifiable and
