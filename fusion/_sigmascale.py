@@ -60,8 +60,11 @@ def row_of(c: K.Consts, df: NDArray, j: int) -> NDArray:
     """The y-plane measurement row of detection ``j`` (as the kernels build it)."""
     row = np.zeros(c.x0.size)
     if c.planes == 2:
-        K.shape_row2(df[j, K.D_Z_M], df[j, K.D_DEPTH_M], df[j, K.D_ROLL_RAD], c.length_m,
-                     c.ei_nm2, c.cols, K.PLANE_Y, row)
+        # a grid template (Consts.template_gap_m >= 0): its hole's z_g as K._zg
+        b = df[j, K.D_DEPTH_M]
+        zg = max((c.length_m - b) - c.template_gap_m, 0.0) if c.template_gap_m >= 0.0 else 0.0
+        K.shape_row2(df[j, K.D_Z_M], b, df[j, K.D_ROLL_RAD], c.length_m,
+                     c.ei_nm2, c.cols, K.PLANE_Y, row, zg)
     else:
         K.shape_row(df[j, K.D_Z_M], df[j, K.D_DEPTH_M], c.length_m, c.ei_nm2,
                     c.cols[0], c.cols[1], row)
