@@ -915,6 +915,10 @@ def stream(
         help="2: both planes, messages' roll honoured, tip_x_m estimated; 1: the planar filter.",
     ),
     config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
+    template_gap_mm: float | None = typer.Option(
+        None, "--template-gap-mm", min=0.0, metavar="MM",
+        help="A grid template this far in front of the tissue (ft messages may carry template_force).",
+    ),
 ) -> None:
     """Live estimates: newline JSON samples in, one estimate per force/torque sample out (docs/stream.md).
 
@@ -929,7 +933,9 @@ def stream(
         except OSError as err:  # e.g. the port is taken
             raise _fail(f"{source} -> {sink}: {err.strerror or err}", EXIT_USAGE) from None
         try:
+            gap_m = None if template_gap_mm is None else template_gap_mm / 1e3
             summary = serve(needle_obj, variant, *endpoints, planes=planes, config=configs.get(variant),
+                            template_gap_m=gap_m,
                             on_ready=lambda: _err_line(f"stream: ready ({variant}), in {source}, out {sink}"))
         except OSError as err:  # stdout closed or full
             raise _stdout_failed(err) from None

@@ -320,6 +320,7 @@ def serve(
     on_ready: Callable[[], None] | None = None,
     planes: int = 2,
     config: Any = None,
+    template_gap_m: float | None = None,
 ) -> StreamSummary:
     """Run the bridge until the input ends (EOF) or SIGINT/SIGTERM; returns the summary.
 
@@ -341,6 +342,9 @@ def serve(
         detection is then a bad message).
     config : FilterConfig, optional
         The variant's configuration (``stream --config``); default its defaults.
+    template_gap_m : float, optional
+        The grid template's gap in front of the tissue (m); ``ft`` messages may
+        then carry ``template_force`` (a sensorised template).
     on_ready : callable, optional
         Called once the estimator is built and warm, before the first read.
     """
@@ -348,7 +352,7 @@ def serve(
 
     est = estimator
     if est is None:
-        est = OnlineEstimator(needle, variant, config=config, planes=planes)
+        est = OnlineEstimator(needle, variant, config=config, planes=planes, template_gap_m=template_gap_m)
     bridge = StreamBridge(est)
     summary = bridge.summary
     lat = summary.latency_ns

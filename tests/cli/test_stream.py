@@ -298,3 +298,20 @@ def test_sigterm_on_udp_without_messages(log_path):
             proc.kill()
     assert proc.returncode == 0
     assert err.strip().splitlines()[-1].startswith("stream: 0 messages in, 0 estimates out, 0 bad")
+
+
+def test_template_force_reaches_the_estimator(needle):
+    # a sensorised template: the bridge hands template_force to add_ft, the result is
+    # what the estimator gives when fed directly
+    gap = 0.02
+    msgs = []
+    for k in range(300):
+        depth = 0.03 + 1e-4 * k
+        msgs.append({"type": "ft", "time_s": k * 1e-3, "depth_m": depth,
+                     "wrench": [0.0, 0.05, 0.0, -0.011, 0.0, 0.0], "template_force": [0.0, -0.01]})
+    bridge = StreamBridge(OnlineEstimator(needle, "kf", planes=2, template_gap_m=gap))
+    direct = OnlineEstimator(needle, "kf", planes=2, template_gap_m=gap)
+    for m in msgs:
+        r = json.loads(bridge.handle(json.dumps(m)))
+        e = direct.add_ft(m["time_s"], m["depth_m"], m["wrench"], 0.0, template_force=m["template_force"])
+        assert r["type"] == "estimate" and r["tip_m"] == pytest.approx(e.tip_m, abs=1e-12)
