@@ -925,6 +925,10 @@ def stream(
     Ends at EOF (stdin) or on SIGINT/SIGTERM with a one-line summary on stderr."""
     from ._streaming import open_endpoints, serve, stream_needle
 
+    # typer's min=0.0 lets inf through (nan fails it); inf is a bad option, not bad data
+    if template_gap_mm is not None and not math.isfinite(template_gap_mm):
+        raise _fail(f"--template-gap-mm: must be a finite distance >= 0 mm, got {template_gap_mm:g}",
+                    EXIT_USAGE)
     configs = _read_configs(config, [variant])
     with _domain_errors():
         needle_obj = stream_needle(needle)
