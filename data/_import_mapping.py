@@ -455,6 +455,9 @@ def _load_toml(path: Path) -> dict[str, Any]:
         raise ImportMappingError(f"{path}: cannot read ({err.strerror or err})") from None
     except tomllib.TOMLDecodeError as err:
         raise ImportMappingError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError as err:  # tomllib decodes UTF-8 itself and lets this through
+        raise ImportMappingError(f"{path}: not valid TOML: not UTF-8 text ({err.reason} at byte "
+                                 f"{err.start})") from None
     ctx = _Ctx(path)
     if doc.get("format") != MAPPING_FORMAT:
         raise ctx.fail("format", f"must be {MAPPING_FORMAT!r}, got {doc.get('format')!r}")
@@ -504,7 +507,8 @@ def _needle(doc: dict[str, Any], ctx: _Ctx) -> tuple[Needle, dict[str, float] | 
                            "missing rigidity: flexural_rigidity_nm2 or all of " + ", ".join(_GEOMETRY))
         needle = Needle(length_m=vals["length_m"], clamp_offset_m=vals["clamp_offset_m"],
                         flexural_rigidity_nm2=rigidity)
-    except (ParameterError, DataError) as err:
+    except (ParameterError, DataError, ValueError) as err:
+        # Needle and tube_rigidity raise a plain ValueError ("length_m must be finite and > 0")
         if isinstance(err, ImportMappingError):
             raise
         raise ctx.fail("needle", str(err)) from None

@@ -70,3 +70,46 @@ def test_simulate_new_modes_disk_full_is_exit_4(runner, tmp_path, monkeypatch, e
     assert res.exit_code == 4, res.output
     _one_line(res.stderr, str(out / "gelatin-160.h5"), os.strerror(errno.ENOSPC))
     assert list(Path(out).iterdir()) == []
+
+
+_MAPPING = """format = "needlefuse-import"
+version = 1
+[needle]
+length_m = {length}
+clamp_offset_m = 0.05275
+flexural_rigidity_nm2 = 0.7
+[[trial]]
+name = "t1"
+tissue = "gelatin-160"
+  [trial.ft]
+  source = "ft.csv"
+  time = "t"
+  depth = "pos"
+  wrench = ["fx", "fy", "fz", "mx", "my", "mz"]
+"""
+
+
+def _bad_mappings(folder: Path) -> dict[str, tuple[Path, str]]:
+    """Mapping files the importer once let through as internal errors (exit 1), and the words
+    their one line must carry."""
+    (folder / "ft.csv").write_text("t,pos,fx,fy,fz,mx,my,mz\n0,0,0,0,0,0,0,0\n0.01,0.001,0,0,0,0,0,0\n")
+    negative = folder / "negative.toml"
+    negative.write_text(_MAPPING.format(length="-0.19"))
+    latin1 = folder / "latin1.toml"
+    latin1.write_bytes(_MAPPING.format(length="0.19").replace('"t1"', '"t\xe9"').encode("latin-1"))
+    return {"negative": (negative, "length_m"), "latin1": (latin1, "UTF-8")}
+
+
+@pytest.mark.parametrize("case", ["negative", "latin1"])
+@pytest.mark.parametrize("command", ["import", "stream"])
+def test_bad_mapping_needle_or_encoding_is_bad_input(runner, tmp_path, case, command):
+    path, word = _bad_mappings(tmp_path)[case]
+    out = tmp_path / "log.h5"
+    args = (["import", str(path), "-o", str(out)] if command == "import"
+            else ["stream", "--needle", str(path)])
+    res = runner.invoke(app, args, input="")
+    assert res.exit_code == 3, res.output
+    _one_line(res.stderr, str(path), word)
+    assert not out.exists() and [p for p in tmp_path.iterdir() if TEMP_MARK in p.name] == []
+    debug = runner.invoke(app, ["--debug", *args], input="")
+    assert debug.exit_code == 3 and "Traceback" in debug.stderr, debug.output
