@@ -120,6 +120,39 @@ def sensor_wrench(depth, roll, py, px):
     return w
 
 
+# -- the two-plane kf-us rows by linearity from the spec's definitions (test_3d, test_template) --
+
+
+def world_of(x, roll, nl=3):
+    """World-frame loads per plane of a two-plane kf-us state (needle-frame tip turned)."""
+    py, px = np.array(x[:nl], float), np.array(x[nl : 2 * nl], float)
+    t_n = np.array([x[2 * nl - 1], x[nl - 1]])  # needle frame (x, y)
+    px[-1], py[-1] = rot(np.array([roll]))[0] @ t_n
+    return py, px
+
+
+def sensor_rows_ref(depth, roll, n=10):
+    """Measurement rows [Fy, Mx, Fx, My] of each unit tissue/bias state, from the spec's
+    definitions (:func:`sensor_wrench`, model-layer base maps), biases added."""
+    out = np.zeros((4, n))
+    for i in range(n):
+        x = np.eye(n)[i]
+        py, px = world_of(x, roll)
+        w = sensor_wrench(np.array([depth]), np.array([roll]), py[None], px[None])[0]
+        out[:, i] = np.array([w[1], w[3], w[0], w[4]]) + x[6:10]
+    return out
+
+
+def detection_rows_ref(depth, roll, z, n=10):
+    """Detection rows (world y, world x) of each unit tissue state, by linearity."""
+    out = np.zeros((2, n))
+    g = MODEL.shape_map(NEEDLE, depth, np.array([z]))[0]
+    for i in range(n):
+        py, px = world_of(np.eye(n)[i], roll)
+        out[0, i], out[1, i] = g @ py, g @ px
+    return out
+
+
 def synthetic3d(n=4000, seed=0, roll0=0.0, flips_at_m=(), flip_s=0.2, us_rate=20.0, latency=0.08,
                 ft_noise=(0.01, 5e-4), bias=True, us_noise_m=0.15e-3, nan_rows=(5, 100)):
     """A rolled insertion: world loads in both planes, the sensor turning with the needle.

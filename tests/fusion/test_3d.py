@@ -5,7 +5,19 @@ the simulated flips' known loads) and its online/batch contract."""
 import numba
 import numpy as np
 import pytest
-from _synthetic import EI, MODEL, NEEDLE, C, L, rot, run3d, sensor_wrench, synthetic3d
+from _synthetic import (
+    EI,
+    MODEL,
+    NEEDLE,
+    C,
+    L,
+    detection_rows_ref,
+    rot,
+    run3d,
+    sensor_rows_ref,
+    synthetic3d,
+    world_of,
+)
 from filterpy.kalman import KalmanFilter, rts_smoother
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, OnlineEstimator, run_filter
@@ -16,38 +28,6 @@ from needlefuse.model import ForceTorqueStream, ParameterError, UltrasoundStream
 PURE_PYTHON = bool(numba.config.DISABLE_JIT)
 SMALL = 500 if PURE_PYTHON else 1500
 CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0, ft_gate_chi2=0.0)
-
-
-def _world_of(x, roll, nl=3):
-    """World-frame loads per plane of a two-plane kf-us state (needle-frame tip turned)."""
-    py, px = np.array(x[:nl], float), np.array(x[nl : 2 * nl], float)
-    t_n = np.array([x[2 * nl - 1], x[nl - 1]])  # needle frame (x, y)
-    t_w = rot(np.array([roll]))[0] @ t_n
-    px[-1], py[-1] = t_w
-    return py, px
-
-
-def _sensor_of(x, depth, roll):
-    """Sensor reading [Fy, Mx, Fx, My] of state x, from the spec's definitions
-    (tests/_synthetic.sensor_wrench, model-layer base maps), biases added."""
-    py, px = _world_of(x, roll)
-    w = sensor_wrench(np.array([depth]), np.array([roll]), py[None], px[None])[0]
-    return np.array([w[1], w[3], w[0], w[4]]) + np.asarray(x[6:10])
-
-
-def _rows_ref(depth, roll, n=10):
-    """Measurement rows of the four channels by linearity (unit states)."""
-    return np.stack([_sensor_of(np.eye(n)[i], depth, roll) for i in range(n)], axis=1)
-
-
-def _det_rows_ref(depth, roll, z, n=10):
-    """Detection rows (world y, world x) by linearity."""
-    out = np.zeros((2, n))
-    for i in range(n):
-        py, px = _world_of(np.eye(n)[i], roll)
-        g = MODEL.shape_map(NEEDLE, depth, np.array([z]))[0]
-        out[0, i], out[1, i] = g @ py, g @ px
-    return out
 
 
 def test_derotation_rows_give_the_specs_worked_example():
@@ -78,13 +58,13 @@ def test_kernel_rows_equal_the_spec_rotation_of_the_model_layer_maps(roll):
     sc = np.zeros((12, 10))
     for depth in (0.01, 0.07, 0.15):
         K.ft_rows2(depth, roll, L, C, cols, sc)
-        ref = _rows_ref(depth, roll)
+        ref = sensor_rows_ref(depth, roll)
         np.testing.assert_allclose(np.stack([sc[0], sc[1], sc[4], sc[5]]), ref, rtol=1e-12, atol=1e-14)
         for z in (0.05, L):
             gy, gx = np.zeros(10), np.zeros(10)
             K.shape_row2(z, depth, roll, L, EI, cols, K.PLANE_Y, gy)
             K.shape_row2(z, depth, roll, L, EI, cols, K.PLANE_X, gx)
-            np.testing.assert_allclose(np.stack([gy, gx]), _det_rows_ref(depth, roll, z), rtol=1e-12,
+            np.testing.assert_allclose(np.stack([gy, gx]), detection_rows_ref(depth, roll, z), rtol=1e-12,
                                        atol=1e-15)
 
 
@@ -116,7 +96,7 @@ def filterpy_reference_3d(d, cfg):
             kf.predict()
             if depth[k] >= cfg.min_depth_m:
                 z = np.array([[w[k, 1]], [w[k, 3]], [w[k, 0]], [w[k, 4]]])
-                kf.update(z, R=r_ft, H=_rows_ref(depth[k], roll[k]))
+                kf.update(z, R=r_ft, H=sensor_rows_ref(depth[k], roll[k]))
             last = k
         for j in np.flatnonzero(slot == k):
             if ut[j] > t[k] and len(xs) == k:
@@ -125,7 +105,7 @@ def filterpy_reference_3d(d, cfg):
             f = (ut[j] - t[k]) / (t[tk1] - t[k]) if tk1 > k and ut[j] > t[k] else 0.0
             b = depth[k] + (depth[tk1] - depth[k]) * f
             th = roll[k] + (roll[tk1] - roll[k]) * f
-            h = _det_rows_ref(b, th, uz[j])
+            h = detection_rows_ref(b, th, uz[j])
             if np.isfinite(ux[j]):
                 kf.update(np.array([[uy[j]], [ux[j]]]), R=np.eye(2) * ur[j], H=h)
             else:
@@ -155,8 +135,8 @@ def test_equal_to_filterpy_kalman_filter_in_both_planes_with_a_flip():
     # tips from the reference state, world frame, each plane
     ok = np.isfinite(res.tip_m)
     g = MODEL.tip_map(NEEDLE, d["depth"])
-    ty = np.array([g[k] @ _world_of(ref_x[k], d["roll"][k])[0] for k in range(SMALL)])
-    tx = np.array([g[k] @ _world_of(ref_x[k], d["roll"][k])[1] for k in range(SMALL)])
+    ty = np.array([g[k] @ world_of(ref_x[k], d["roll"][k])[0] for k in range(SMALL)])
+    tx = np.array([g[k] @ world_of(ref_x[k], d["roll"][k])[1] for k in range(SMALL)])
     np.testing.assert_allclose(res.tip_m[ok], ty[ok], rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(res.tip_x_m[ok], tx[ok], rtol=1e-8, atol=1e-12)
 
@@ -172,8 +152,8 @@ def test_rts_smoother_equal_to_filterpy_in_both_planes():
                                 Qs=list(qs[1:]) + [qs[0]])
     res = run3d(d["t"], d["depth"], d["w"], d["roll"], config=CFG_PLAIN, smooth=True, **d["us"])
     g = MODEL.tip_map(NEEDLE, d["depth"])
-    ty = np.array([g[k] @ _world_of(sx[k, :, 0], d["roll"][k])[0] for k in range(sx.shape[0])])
-    tx = np.array([g[k] @ _world_of(sx[k, :, 0], d["roll"][k])[1] for k in range(sx.shape[0])])
+    ty = np.array([g[k] @ world_of(sx[k, :, 0], d["roll"][k])[0] for k in range(sx.shape[0])])
+    tx = np.array([g[k] @ world_of(sx[k, :, 0], d["roll"][k])[1] for k in range(sx.shape[0])])
     ok = np.isfinite(res.tip_m)
     np.testing.assert_allclose(res.tip_m[ok], ty[ok], rtol=1e-7, atol=1e-12)
     np.testing.assert_allclose(res.tip_x_m[ok], tx[ok], rtol=1e-7, atol=1e-12)

@@ -16,7 +16,7 @@ import dataclasses
 import numba
 import numpy as np
 import pytest
-from _synthetic import MODEL, rot, sensor_wrench
+from _synthetic import detection_rows_ref, sensor_rows_ref
 from _template_logs import template_trial
 from filterpy.kalman import KalmanFilter
 
@@ -35,38 +35,6 @@ L, C, EI = 0.19, 0.05275, 0.0207
 NEEDLE = Needle(length_m=L, clamp_offset_m=C, flexural_rigidity_nm2=EI)
 CFG_PLAIN = FilterConfig(noise_window=0, gate_chi2=0.0, ft_gate_chi2=0.0)
 PURE_PYTHON = bool(numba.config.DISABLE_JIT)
-
-
-# -- the two-plane kf-us rows by linearity from the spec's definitions (as test_3d) --
-
-
-def _world_of(x, roll, nl=3):
-    """World-frame loads per plane of a two-plane kf-us state (needle-frame tip turned)."""
-    py, px = np.array(x[:nl], float), np.array(x[nl : 2 * nl], float)
-    t_n = np.array([x[2 * nl - 1], x[nl - 1]])
-    px[-1], py[-1] = rot(np.array([roll]))[0] @ t_n
-    return py, px
-
-
-def _rows_ref(depth, roll, n=10):
-    """Sensor channels [Fy, Mx, Fx, My] of each unit tissue/bias state."""
-    out = np.zeros((4, n))
-    for i in range(n):
-        x = np.eye(n)[i]
-        py, px = _world_of(x, roll)
-        w = sensor_wrench(np.array([depth]), np.array([roll]), py[None], px[None])[0]
-        out[:, i] = np.array([w[1], w[3], w[0], w[4]]) + x[6:10]
-    return out
-
-
-def _det_rows_ref(depth, roll, z, n=10):
-    """Detection rows (world y, world x) of each unit tissue state."""
-    out = np.zeros((2, n))
-    for i in range(n):
-        py, px = _world_of(np.eye(n)[i], roll)
-        g = MODEL.shape_map(NEEDLE, depth, np.array([z]))[0]
-        out[0, i], out[1, i] = g @ py, g @ px
-    return out
 
 
 def _streams(tr, *, sensed=True, n=None):
@@ -158,7 +126,7 @@ def _filterpy_template(tr, cfg, *, sensed, n):
 
     def det_row(depth, th, z):
         h = np.zeros((2, m))
-        h[:, :10] = _det_rows_ref(depth, th, z)
+        h[:, :10] = detection_rows_ref(depth, th, z)
         zg = zg_of(depth)
         if zg > 0:
             h[0, 10] = h[1, 11] = _point_load_eiu(z, zg) / (EI * zg)
@@ -175,7 +143,7 @@ def _filterpy_template(tr, cfg, *, sensed, n):
             kf.predict()
             if b[k] >= cfg.min_depth_m:
                 h = np.zeros((4, m))
-                h[:, :10] = _rows_ref(b[k], roll[k])
+                h[:, :10] = sensor_rows_ref(b[k], roll[k])
                 zg = zg_of(b[k])
                 h[:, 10:] = _template_sensor_rows(zg, roll[k]) / zg if zg > 0 else 0.0
                 kf.update(np.array([[w[k, 1]], [w[k, 3]], [w[k, 0]], [w[k, 4]]]), R=r_ft, H=h)
