@@ -198,3 +198,24 @@ def run3d(t, depth, w, roll=None, *, config=None, smooth=False, planes=None, us_
                               deflection_x_m=us_deflection_x_m)
     return filter_insertion(NEEDLE, ForceTorqueStream(t, depth, w, roll_rad=roll), us, config=config,
                             smooth=smooth, planes=planes)
+
+
+def feed_online(est, t, depth, w, us, roll=None, deflection_x_m=None):
+    """Feed an ``OnlineEstimator`` as a live loop would and return its estimates, one per F/T
+    sample: each detection once it is available (``us_available_time_s <= t[k]``, in order of
+    availability, ties by acquisition time), then the F/T sample ``k`` (with ``roll[k]`` if
+    given; ``deflection_x_m`` per detection if given)."""
+    ua = us["us_available_time_s"]
+    order = np.lexsort((us["us_time_s"], ua))
+    j = 0
+    out = []
+    for k in range(t.size):
+        while j < order.size and ua[order[j]] <= t[k]:
+            i = order[j]
+            extra = {} if deflection_x_m is None else {"deflection_x_m": deflection_x_m[i]}
+            est.add_us(us["us_time_s"][i], us["us_z_m"][i], us["us_deflection_m"][i], us["us_sigma_m"][i],
+                       **extra)
+            j += 1
+        out.append(est.add_ft(t[k], depth[k], w[k]) if roll is None else
+                   est.add_ft(t[k], depth[k], w[k], roll[k]))
+    return out

@@ -12,6 +12,7 @@ from _synthetic import (
     C,
     L,
     detection_rows_ref,
+    feed_online,
     rot,
     run3d,
     sensor_rows_ref,
@@ -305,19 +306,8 @@ def test_online_estimator_replays_the_batch_path_in_both_planes(variant):
                                       us["us_available_time_s"], deflection_x_m=ux), config=cfg)
     res = run.estimate
     est = OnlineEstimator(NEEDLE, variant, planes=2)
-    ua = us["us_available_time_s"]
-    order = np.lexsort((us["us_time_s"], ua))
-    j = 0
-    got = []
-    for k in range(d["t"].size):
-        while j < order.size and ua[order[j]] <= d["t"][k]:
-            i = order[j]
-            est.add_us(us["us_time_s"][i], us["us_z_m"][i], us["us_deflection_m"][i], us["us_sigma_m"][i],
-                       deflection_x_m=ux[i])
-            j += 1
-        e = est.add_ft(d["t"][k], d["depth"][k], w[k], d["roll"][k])
-        got.append((e.tip_m, e.tip_sigma_m, e.tip_x_m, e.tip_x_sigma_m, e.skipped))
-    got = np.array(got)
+    got = np.array([(e.tip_m, e.tip_sigma_m, e.tip_x_m, e.tip_x_sigma_m, e.skipped)
+                    for e in feed_online(est, d["t"], d["depth"], w, us, d["roll"], ux)])
     skipped = got[:, 4].astype(bool)
     np.testing.assert_array_equal(skipped, ~np.isfinite(w).all(axis=1))
     for col, ref in enumerate((res.tip_m, res.tip_sigma_m, res.tip_x_m, res.tip_x_sigma_m)):

@@ -3,7 +3,7 @@
 import numba
 import numpy as np
 import pytest
-from _synthetic import EI, MODEL, NEEDLE, C, L, synthetic
+from _synthetic import EI, MODEL, NEEDLE, C, L, feed_online, synthetic
 from _synthetic import run_arrays as _run
 from filterpy.kalman import KalmanFilter, rts_smoother
 
@@ -248,19 +248,9 @@ def test_online_estimator_replays_the_batch_path_sample_for_sample():
     us = dict(us, us_available_time_s=ua)
     res = _run(t, depth, w, **us)
     est = OnlineEstimator(NEEDLE, "kf-us")
-    order = np.lexsort((us["us_time_s"], ua))
-    j = 0
-    tips, sigmas, skipped = [], [], []
-    for k in range(t.size):
-        while j < order.size and ua[order[j]] <= t[k]:
-            d = order[j]
-            est.add_us(us["us_time_s"][d], us["us_z_m"][d], us["us_deflection_m"][d], us["us_sigma_m"][d])
-            j += 1
-        e = est.add_ft(t[k], depth[k], w[k])
-        tips.append(e.tip_m)
-        sigmas.append(e.tip_sigma_m)
-        skipped.append(e.skipped)
-    tips, sigmas, skipped = map(np.array, (tips, sigmas, skipped))
+    got = feed_online(est, t, depth, w, us)
+    tips, sigmas, skipped = (np.array([getattr(e, a) for e in got])
+                             for a in ("tip_m", "tip_sigma_m", "skipped"))
     np.testing.assert_array_equal(skipped, ~np.isfinite(w).all(axis=1))
     np.testing.assert_array_equal(tips[~skipped], res.tip_m[~skipped])
     np.testing.assert_array_equal(sigmas[~skipped], res.tip_sigma_m[~skipped])
@@ -323,17 +313,7 @@ def test_ultrasound_makes_the_tip_more_certain_and_more_accurate():
 
 
 def _feed_online(est, t, depth, w, us):
-    ua = us["us_available_time_s"]
-    order = np.lexsort((us["us_time_s"], ua))
-    j = 0
-    tips = np.empty(t.size)
-    for k in range(t.size):
-        while j < order.size and ua[order[j]] <= t[k]:
-            d = order[j]
-            est.add_us(us["us_time_s"][d], us["us_z_m"][d], us["us_deflection_m"][d], us["us_sigma_m"][d])
-            j += 1
-        tips[k] = est.add_ft(t[k], depth[k], w[k]).tip_m
-    return tips
+    return np.array([e.tip_m for e in feed_online(est, t, depth, w, us)])
 
 
 def test_long_online_run_with_a_bounded_history_matches_the_batch_path():

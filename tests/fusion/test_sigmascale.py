@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from _synthetic import MODEL, NEEDLE, C, L, synthetic
+from _synthetic import MODEL, NEEDLE, C, L, feed_online, synthetic
 from _synthetic import run_arrays as _run
 
 from needlefuse.fusion import FilterConfig, OnlineEstimator, run_filter
@@ -162,18 +162,9 @@ def test_online_sigma_equals_the_batch_path_with_trimming_late_and_dropped_detec
     cfg = FilterConfig(history_s=0.5)
     res = _run(t, depth, w, config=cfg, **us)
     est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
-    order = np.lexsort((us["us_time_s"], ua))
-    j = 0
-    sig = np.empty(t.size)
-    skipped = np.zeros(t.size, dtype=bool)
-    for k in range(t.size):
-        while j < order.size and ua[order[j]] <= t[k]:
-            d = order[j]
-            est.add_us(us["us_time_s"][d], us["us_z_m"][d], us["us_deflection_m"][d], us["us_sigma_m"][d])
-            j += 1
-        e = est.add_ft(t[k], depth[k], w[k])
-        sig[k] = e.tip_sigma_m
-        skipped[k] = e.skipped
+    got = feed_online(est, t, depth, w, us)
+    sig = np.array([e.tip_sigma_m for e in got])
+    skipped = np.array([e.skipped for e in got])
     assert est._len < t.size  # the buffer was trimmed
     np.testing.assert_array_equal(sig[~skipped], res.tip_sigma_m[~skipped])
     run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w),
@@ -183,13 +174,7 @@ def test_online_sigma_equals_the_batch_path_with_trimming_late_and_dropped_detec
     # and the shape sigma online carries the same scale
     off = OnlineEstimator(NEEDLE, "kf-us", config=cfg.with_(sigma_from_innovations=False))
     # (a fresh run without the scale: same state, sigma without sqrt(lam))
-    j = 0
-    for k in range(t.size):
-        while j < order.size and ua[order[j]] <= t[k]:
-            d = order[j]
-            off.add_us(us["us_time_s"][d], us["us_z_m"][d], us["us_deflection_m"][d], us["us_sigma_m"][d])
-            j += 1
-        off.add_ft(t[k], depth[k], w[k])
+    feed_online(off, t, depth, w, us)
     np.testing.assert_array_equal(off.state, est.state)
     z = np.array([0.1, L])
     _, s_on = est.deflection(z)
@@ -225,19 +210,8 @@ def test_online_sigma_equals_the_batch_path_in_both_planes():
                                       us["us_available_time_s"], deflection_x_m=ux), config=cfg)
     res = run.estimate
     est = OnlineEstimator(NEEDLE, "kf-us", config=cfg, planes=2)
-    ua = us["us_available_time_s"]
-    order = np.lexsort((us["us_time_s"], ua))
-    j = 0
-    got = []
-    for k in range(d["t"].size):
-        while j < order.size and ua[order[j]] <= d["t"][k]:
-            i = order[j]
-            est.add_us(us["us_time_s"][i], us["us_z_m"][i], us["us_deflection_m"][i], us["us_sigma_m"][i],
-                       deflection_x_m=ux[i])
-            j += 1
-        e = est.add_ft(d["t"][k], d["depth"][k], d["w"][k], d["roll"][k])
-        got.append((e.tip_sigma_m, e.tip_x_sigma_m, e.skipped))
-    got = np.array(got)
+    got = np.array([(e.tip_sigma_m, e.tip_x_sigma_m, e.skipped)
+                    for e in feed_online(est, d["t"], d["depth"], d["w"], us, d["roll"], ux)])
     ok = ~got[:, 2].astype(bool)
     np.testing.assert_array_equal(got[ok, 0], res.tip_sigma_m[ok])
     np.testing.assert_array_equal(got[ok, 1], res.tip_x_sigma_m[ok])
