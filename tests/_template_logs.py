@@ -13,7 +13,7 @@ import dataclasses
 
 import h5py
 import numpy as np
-from _rotation import EI, C, L, _integral, influence
+from _rotation import EI, C, L, _integral, influence, write_hand_log
 
 R_NOISE_N = 0.003
 
@@ -96,29 +96,13 @@ def template_trial(name, tissue, *, seed, gap=0.02, n=600, final_depth=0.12, rol
 
 
 def write_template_log(path, trials, *, sensed=True, with_us=True):
-    with h5py.File(path, "w") as f:
-        f.attrs["format"] = "needlefuse-log"
-        f.attrs["format_version"] = "1.1"
-        g = f.create_group("needle")
-        g.attrs["length_m"] = L
-        g.attrs["clamp_offset_m"] = C
-        g.attrs["flexural_rigidity_nm2"] = EI
+    """:func:`_rotation.write_hand_log`'s format-1.1 file, plus each trial's ``template_gap_m``
+    and (``sensed``) its ``ft/template_force``."""
+    write_hand_log(path, trials, with_us=with_us)
+    with h5py.File(path, "a") as f:
         for tr in trials:
-            g = f.create_group(f"trials/{tr.name}")
-            g.attrs["tissue"] = tr.tissue
+            g = f[f"trials/{tr.name}"]
             g.attrs["template_gap_m"] = tr.gap_m
-            g["ft/time_s"] = tr.time_s
-            g["ft/depth_m"] = tr.depth_m
-            g["ft/wrench"] = tr.wrench
-            g["ft/roll_rad"] = tr.roll_rad
             if sensed:
                 g["ft/template_force"] = tr.template_force
-            if with_us:
-                for k, v in tr.us.items():
-                    g[f"us/{k}"] = v
-            ref = g.create_group("reference")
-            ref.attrs["source"] = "camera"
-            ref["tip/time_s"] = tr.ref_time_s
-            ref["tip/deflection_m"] = tr.ref_y_m
-            ref["tip/deflection_x_m"] = tr.ref_x_m
     return path
