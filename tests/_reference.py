@@ -66,3 +66,12 @@ def tip_models(fy, mx, b, L, c, ei) -> dict:
     out["model2"] = uniform_tip + ft * L**3 / (3 * ei)
     out["model3"] = model3_tip(fy, mx, b, L, c, ei)
     return out
+
+
+def spring_k(truth, b, s):
+    """The simulator's spring stiffness as docs/simulator.md states it: ``k(s)``, ramped from 0
+    at the tip over the preset's closure length (written out here, not the code's); ``truth`` is
+    a simulated trial's truth (its ``tissue``), ``b`` the inserted length, ``s`` positions."""
+    k = truth.tissue.stiffness_n_per_m2(s)
+    ell = truth.tissue.preset.closure_length_m
+    return k if ell == 0 else k * np.clip((b - s) / ell, 0.0, 1.0)

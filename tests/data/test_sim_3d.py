@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 import pytest
+from _reference import spring_k
 
 from needlefuse.data import ForceTorqueStream, paper_needle
 from needlefuse.data._sim_insertion import (
@@ -41,14 +42,6 @@ needs_11 = pytest.mark.skipif(not HAS_11_TYPES, reason="format-1.1 stream types 
 
 def _rng(i: int = 0) -> np.random.Generator:
     return np.random.default_rng(3000 + i)
-
-
-def _spring_k(truth, b, s):
-    """Spring stiffness as docs/simulator.md states it: ``k(s)``, ramped from 0 at
-    the tip over the preset's closure length (written out here, not the code's)."""
-    k = truth.tissue.stiffness_n_per_m2(s)
-    ell = truth.tissue.preset.closure_length_m
-    return k if ell == 0 else k * np.clip((b - s) / ell, 0.0, 1.0)
 
 
 def _de_rotate(wrench: np.ndarray, roll: np.ndarray) -> dict[str, np.ndarray]:
@@ -230,7 +223,7 @@ def test_both_planes_balance_the_spring_and_bevel_loads_during_a_flip():
         a = L - b
         z = np.linspace(a, L, 40001)
         s = z - a
-        k = _spring_k(tr, b, s)
+        k = spring_k(tr, b, s)
         p = float(tr.tissue.bevel_force_n(b))
         direction = (-math.sin(tr.grid_roll_rad[j]), math.cos(tr.grid_roll_rad[j]))
         planes = ((tr.deflection_x, tr.path_x, tr.grid_base_force_x_n, tr.grid_base_moment_x_nm),

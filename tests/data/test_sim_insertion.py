@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _reference import spring_k
 
 from needlefuse.data._sim_beam import PAPER_NEEDLE_GEOMETRY, paper_needle
 from needlefuse.data._sim_insertion import (
@@ -29,14 +30,6 @@ SHORT = InsertionProtocol(final_depth_m=0.04)
 
 def _rng(i: int = 0) -> np.random.Generator:
     return np.random.default_rng(1000 + i)
-
-
-def _spring_k(truth, b, s):
-    """Spring stiffness as docs/simulator.md states it: ``k(s)``, ramped from 0 at
-    the tip over the preset's closure length (written out here, not the code's)."""
-    k = truth.tissue.stiffness_n_per_m2(s)
-    ell = truth.tissue.preset.closure_length_m
-    return k if ell == 0 else k * np.clip((b - s) / ell, 0.0, 1.0)
 
 
 # -- wrench convention --------------------------------------------------------------
@@ -85,7 +78,7 @@ def test_base_loads_balance_the_spring_and_bevel_loads(tissue):
         z = np.linspace(a, L, 40001)
         s = z - a
         u = truth.deflection(b, z)
-        q = -_spring_k(truth, b, s) * (u - truth.path(s))
+        q = -spring_k(truth, b, s) * (u - truth.path(s))
         p = float(truth.tissue.bevel_force_n(b))
         assert p == pytest.approx(truth.grid_bevel_force_n[j])
         total = np.trapezoid(q, z) + p

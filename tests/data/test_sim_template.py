@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+from _reference import spring_k
 
 from needlefuse.data import (
     GridTemplate,
@@ -39,14 +40,6 @@ SHORT = InsertionProtocol(final_depth_m=0.06)
 
 def _rng(i: int = 0) -> np.random.Generator:
     return np.random.default_rng(5000 + i)
-
-
-def _spring_k(truth, b, s):
-    """Spring stiffness as docs/simulator.md states it: ``k(s)``, ramped from 0 at
-    the tip over the preset's closure length (written out here, not the code's)."""
-    k = truth.tissue.stiffness_n_per_m2(s)
-    ell = truth.tissue.preset.closure_length_m
-    return k if ell == 0 else k * np.clip((b - s) / ell, 0.0, 1.0)
 
 
 # -- static cases against the textbook propped cantilever -----------------------------
@@ -169,7 +162,7 @@ def _tissue_loads(truth, j: int, plane: str):
         u, path, p = truth.deflection(b, z), truth.path(s), truth.grid_bevel_force_n[j]
     else:
         u, path, p = truth.deflection_x(b, z), truth.path_x(s), truth.grid_bevel_force_x_n[j]
-    q = -_spring_k(truth, b, s) * (u - path)
+    q = -spring_k(truth, b, s) * (u - path)
     load = np.trapezoid(np.abs(q), z) + abs(p)  # the size of the loads, for tolerances
     return np.trapezoid(q, z) + p, np.trapezoid(q * z, z) + p * L, load
 
