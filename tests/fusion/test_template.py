@@ -188,12 +188,15 @@ def test_equal_to_filterpy_with_the_template_rows(sensed):
     np.testing.assert_allclose(tissue[ok], np.einsum("nk,nk->n", g, res.params)[ok], rtol=1e-9, atol=1e-12)
 
 
-def _online(tr, variant, *, sensed, n, us):
+def _online(tr, variant, *, sensed, n, us, available_s=None):
+    """An online estimator fed the first n samples live, each detection (index order) once
+    ``available_s`` (default: its acquisition time) has come; (estimator, estimates)."""
+    at = us.time_s if available_s is None else available_s
     est = OnlineEstimator(NEEDLE, variant, planes=2, template_gap_m=tr.gap_m)
     j = 0
     got = []
     for k in range(n):
-        while variant != "kf" and j < us.time_s.size and us.time_s[j] <= tr.time_s[k]:
+        while variant != "kf" and j < us.time_s.size and at[j] <= tr.time_s[k]:
             est.add_us(us.time_s[j], us.z_m[j], us.deflection_m[j], us.sigma_m[j])
             j += 1
         e = est.add_ft(tr.time_s[k], tr.depth_m[k], tr.wrench[k], tr.roll_rad[k],
@@ -211,17 +214,7 @@ def test_online_estimator_replays_the_batch_path_with_a_template(variant, sensed
     us = dataclasses.replace(us, available_time_s=us.time_s + 0.07)
     run = run_filter(NEEDLE, ft, us, config=VARIANT_CONFIGS[variant], template_gap_m=tr.gap_m)
     res = run.estimate
-    est = OnlineEstimator(NEEDLE, variant, planes=2, template_gap_m=tr.gap_m)
-    j = 0
-    got = []
-    for k in range(n):
-        while variant != "kf" and j < us.time_s.size and us.available_time_s[j] <= tr.time_s[k]:
-            est.add_us(us.time_s[j], us.z_m[j], us.deflection_m[j], us.sigma_m[j])
-            j += 1
-        e = est.add_ft(tr.time_s[k], tr.depth_m[k], tr.wrench[k], tr.roll_rad[k],
-                       template_force=tr.template_force[k] if sensed else None)
-        got.append((e.tip_m, e.tip_sigma_m, e.tip_x_m, e.tip_x_sigma_m, e.skipped))
-    got = np.array(got)
+    est, got = _online(tr, variant, sensed=sensed, n=n, us=us, available_s=us.available_time_s)
     skipped = got[:, 4].astype(bool)
     np.testing.assert_array_equal(skipped, ~np.isfinite(tr.wrench[:n]).all(axis=1))
     for col, ref in enumerate((res.tip_m, res.tip_sigma_m, res.tip_x_m, res.tip_x_sigma_m)):
