@@ -767,9 +767,9 @@ def identify(
     _emit(report, as_json, [identification_table(report)])
 
 
-def _check_output(path: Path, force: bool) -> None:
+def _check_output(path: Path, force: bool, example: str = "results.h5") -> None:
     if path.is_dir():
-        raise _fail(f"{path}: is a directory; --out takes a results file name (e.g. results.h5)", EXIT_USAGE)
+        raise _fail(f"{path}: is a directory; --out takes a file name (e.g. {example})", EXIT_USAGE)
     if path.exists() and not force:
         raise _fail(f"{path}: exists (use --force to overwrite)", EXIT_USAGE)
     if path.parent.exists() and not path.parent.is_dir():
@@ -889,7 +889,7 @@ def import_(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
 ) -> None:
     """CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says."""
-    _check_output(out, force)
+    _check_output(out, force, "log.h5")
     from needlefuse.data import import_to_file
 
     with _domain_errors():
@@ -987,7 +987,7 @@ def tune(
         raise _fail(f"--objective: expected one of {', '.join(OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
     if out.suffix.lower() != ".toml":
         raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
-    _check_output(out, force)
+    _check_output(out, force, "tuned.toml")
     loaded = _load_logs(list(logs))
     with _domain_errors(), _progress("tuning", max_evaluations) as progress:
         cap = max_evaluations
