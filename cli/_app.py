@@ -670,7 +670,7 @@ def evaluate(
         "the held-out one (docs/tuning.md).",
     ),
     scheduler: str | None = typer.Option(
-        None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse[dask])."
+        None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse\\[dask])."
     ),
     cv_evaluations: int = typer.Option(
         200, "--cv-evaluations", min=1, metavar="N",
@@ -930,7 +930,7 @@ def tune(
     ),
     scheduler: str | None = typer.Option(
         None, "--scheduler", metavar="ADDRESS",
-        help="Run on a Dask cluster (tcp://host:8786); needs needlefuse[dask].",
+        help="Run on a Dask cluster (tcp://host:8786); needs needlefuse\\[dask].",
     ),
     max_evaluations: int = typer.Option(
         200, "--max-evaluations", min=1, metavar="N", help="Objective evaluations the optimiser may use."
