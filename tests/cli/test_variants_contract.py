@@ -117,3 +117,134 @@ def test_variant_contract_with_roll(name, rolled_trial):
     np.testing.assert_allclose(turned.tip_m, est.tip_m, **tol)
     if est.tip_x_m is not None:
         np.testing.assert_allclose(turned.tip_x_m, est.tip_x_m, **tol)
+
+
+# --- template data (format 1.1, grid template): sensed and unsensed ------------------------------
+
+def _cut_any(trial: Trial, t_end: float) -> Trial:
+    """``_cut`` for a trial with any 1.1 content: every per-sample array of the F/T
+    stream and every per-detection array of the ultrasound stream truncated."""
+    k = int(np.searchsorted(trial.ft.time_s, t_end, side="right"))
+    n = len(trial.ft)
+    ft = dataclasses.replace(trial.ft, **{
+        f.name: getattr(trial.ft, f.name)[:k] for f in dataclasses.fields(trial.ft)
+        if isinstance(getattr(trial.ft, f.name), np.ndarray) and len(getattr(trial.ft, f.name)) == n})
+    us = trial.us
+    if us is not None:
+        keep = us.available_s <= t_end
+        m = len(us)
+        us = dataclasses.replace(us, **{
+            f.name: getattr(us, f.name)[keep] for f in dataclasses.fields(us)
+            if isinstance(getattr(us, f.name), np.ndarray) and len(getattr(us, f.name)) == m})
+    return dataclasses.replace(trial, ft=ft, us=us)
+
+
+@pytest.fixture(scope="module")
+def template_logs(tmp_path_factory):
+    """One hand-written template trial (tests/_template_logs.py: independent beam
+    integrals, template reaction from u(z_g) = 0, roll 0.4 rad with a flip at 70 mm),
+    written with and without ft/template_force; the same trial with a template
+    that never reaches the free needle (gap > L), and without a template."""
+    from _template_logs import template_trial, write_template_log
+
+    from needlefuse.data import read_log
+
+    d = tmp_path_factory.mktemp("tpl-contract")
+    tr = template_trial("t1", "gel", seed=11, roll0=0.4, flip_at=0.07, n=400, dropped_template=(50, 300))
+    far = template_trial("t1", "gel", seed=12, gap=0.2, n=300, dropped_template=())
+    logs = {
+        "sensed": read_log(write_template_log(d / "sensed.h5", [tr])),
+        "unsensed": read_log(write_template_log(d / "unsensed.h5", [tr], sensed=False)),
+        "far": read_log(write_template_log(d / "far.h5", [far], sensed=False)),
+    }
+    return tr, logs
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variant_contract_with_sensed_template(name, template_logs):
+    """Sensed template: every variant estimates both planes, NaN exactly where the
+    wrench or (while the template acts) its measured force is missing, near the
+    log's exact deflection; deterministic, causal where it says so, invariant to a
+    further constant sensor roll, ultrasound changing exactly the variants using it."""
+    tr, logs = template_logs
+    needle, trial = logs["sensed"].needle, logs["sensed"].trials["t1"]
+    v = VARIANTS[name]
+    est = v.run(needle, trial)
+    n = len(trial.ft)
+    assert est.tip_m.shape == est.time_s.shape == (n,)
+    assert est.tip_x_m is not None and est.tip_x_m.shape == (n,)
+    # the template acts at rows 50 and 300 (z_g = L - b - gap > 0 there), where its force is dropped
+    zg = needle.length_m - trial.ft.depth_m - tr.gap_m
+    assert zg[50] > 0 and zg[300] > 0
+    missing = np.zeros(n, bool)
+    missing[[9, 50, 300]] = True  # the dropped wrench row and the two dropped template rows
+    usable = ~missing & (trial.ft.depth_m >= 0.005)
+    assert np.isnan(est.tip_m[missing]).all() and np.isnan(est.tip_x_m[missing]).all()
+    assert np.isfinite(est.tip_m[usable]).all() and np.isfinite(est.tip_x_m[usable]).all()
+    if v.reports_uncertainty:
+        assert (est.tip_sigma_m[usable] > 0).all()
+        if est.tip_x_sigma_m is not None:
+            assert (est.tip_x_sigma_m[usable] > 0).all()
+    # near the truth: the log's reference is the exact beam deflection (+ 30 um noise);
+    # the deflection reaches ~1.4 mm in y, the closed forms' model error is ~0.2 mm MAE
+    ok = np.isfinite(est.tip_m)
+    for tip, ref in ((est.tip_m, tr.ref_y_m), (est.tip_x_m, tr.ref_x_m)):
+        err = np.interp(tr.ref_time_s, est.time_s[ok], tip[ok]) - ref
+        assert np.mean(np.abs(err)) < 0.3e-3
+    np.testing.assert_array_equal(v.run(needle, trial).tip_m, est.tip_m)
+    t_cut = float(trial.ft.time_s[n // 2])
+    early = v.run(needle, _cut_any(trial, t_cut))
+    m = len(early.tip_m)
+    if v.causal:
+        np.testing.assert_array_equal(early.tip_m, est.tip_m[:m])
+        np.testing.assert_array_equal(early.tip_x_m, est.tip_x_m[:m])
+    else:
+        assert not np.allclose(early.tip_m, est.tip_m[:m], equal_nan=True)
+    no_us = v.run(needle, dataclasses.replace(trial, us=None))
+    assert np.array_equal(no_us.tip_m, est.tip_m, equal_nan=True) != v.uses_ultrasound
+    # the template force is logged in W: turning the sensor further changes nothing
+    turned = v.run(needle, _extra_roll(trial, 2.1))
+    tol = {"rtol": 1e-7, "atol": 1e-12} if name.startswith("model") else {"rtol": 0, "atol": 6e-5}
+    np.testing.assert_allclose(turned.tip_m, est.tip_m, **tol)
+    np.testing.assert_allclose(turned.tip_x_m, est.tip_x_m, **tol)
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variant_contract_with_unsensed_template(name, template_logs):
+    """Without ft/template_force the base wrench does not determine the tissue
+    loads: a variant either refuses the trial (UnidentifiableError with a reason
+    naming the template) or, if it can resolve the template another way (ultrasound
+    beyond it), meets the sensed contract's accuracy."""
+    from needlefuse.model import UnidentifiableError
+
+    tr, logs = template_logs
+    needle, trial = logs["unsensed"].needle, logs["unsensed"].trials["t1"]
+    v = VARIANTS[name]
+    try:
+        est = v.run(needle, trial)
+    except UnidentifiableError as err:
+        assert "template" in str(err)
+        if not v.uses_ultrasound:
+            # force/torque alone: the spec's reason, pointing at what would help
+            assert "ultrasound" in str(err)
+        return
+    assert v.uses_ultrasound, "a force/torque-only variant cannot resolve an unsensed template"
+    ok = np.isfinite(est.tip_m)
+    err = np.interp(tr.ref_time_s, est.time_s[ok], est.tip_m[ok]) - tr.ref_y_m
+    assert np.mean(np.abs(err)) < 0.3e-3
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variant_contract_template_that_never_acts(name, template_logs):
+    """A template that never reaches the free needle (gap > L, no force logged) gives
+    exactly the estimates of the same trial without a template."""
+    _, logs = template_logs
+    needle, trial = logs["far"].needle, logs["far"].trials["t1"]
+    assert (needle.length_m - trial.ft.depth_m - trial.template_gap_m <= 0).all()
+    v = VARIANTS[name]
+    est = v.run(needle, trial)
+    plain = v.run(needle, dataclasses.replace(trial, template_gap_m=None))
+    np.testing.assert_array_equal(est.tip_m, plain.tip_m)
+    np.testing.assert_array_equal(est.tip_x_m, plain.tip_x_m)
+    if v.reports_uncertainty:
+        np.testing.assert_array_equal(est.tip_sigma_m, plain.tip_sigma_m)
