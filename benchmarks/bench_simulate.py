@@ -14,23 +14,26 @@ import time
 from needlefuse.data import simulate_benchmark, simulate_rotation_benchmark
 
 
-def _best(fn, repeat: int) -> tuple[float, dict]:
-    best, logs = float("inf"), {}
+def _best(fn, repeat: int) -> tuple[float, float, dict]:
+    """Best wall time and best CPU time of this process (the latter is what a
+    machine shared with other jobs still measures fairly)."""
+    best, best_cpu, logs = float("inf"), float("inf"), {}
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         logs = fn()
         best = min(best, time.perf_counter() - t0)
-    return best, logs
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return best, best_cpu, logs
 
 
 def main(repeat: int = 3) -> dict:
-    best, logs = _best(lambda: simulate_benchmark(seed=2016), repeat)
+    best, cpu, logs = _best(lambda: simulate_benchmark(seed=2016), repeat)
     n = sum(len(t.ft) for lg in logs.values() for t in lg.trials.values())
     n_trials = sum(len(lg.trials) for lg in logs.values())
-    best3, logs3 = _best(lambda: simulate_rotation_benchmark(seed=2016), repeat)
+    best3, cpu3, logs3 = _best(lambda: simulate_rotation_benchmark(seed=2016), repeat)
     n3 = sum(len(t.ft) for lg in logs3.values() for t in lg.trials.values())
-    return {"trials": n_trials, "ft_samples": n, "best_s": best, "target_s": 30.0,
-            "3d_ft_samples": n3, "3d_best_s": best3, "3d_over_planar": best3 / best}
+    return {"trials": n_trials, "ft_samples": n, "best_s": best, "cpu_s": cpu, "target_s": 30.0,
+            "3d_ft_samples": n3, "3d_best_s": best3, "3d_cpu_s": cpu3, "3d_over_planar_cpu": cpu3 / cpu}
 
 
 if __name__ == "__main__":
