@@ -1,8 +1,9 @@
 """Simulating the 18-trial benchmark (3 tissues x 6 trials). Target (issue 2): <= 30 s.
 
-Also the same benchmark in 3D with needle rotation (issue 10: both lateral
-planes, 180-degree flips at 70 and 105 mm, ``simulate_rotation_benchmark``),
-reported against the planar figure (no target of its own).
+Also, without targets of their own: the same benchmark in 3D with needle
+rotation (issue 10: both lateral planes, 180-degree flips at 70 and 105 mm,
+``simulate_rotation_benchmark``) and the template benchmark (6 gelatin-160
+trials through a 20 mm grid template).
 
 Run: ``python benchmarks/bench_simulate.py``
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import time
 
-from needlefuse.data import simulate_benchmark, simulate_rotation_benchmark
+from needlefuse.data import simulate_benchmark, simulate_rotation_benchmark, simulate_template_benchmark
 
 
 def _best(fn, repeat: int) -> tuple[float, float, dict]:
@@ -32,8 +33,10 @@ def main(repeat: int = 3) -> dict:
     n_trials = sum(len(lg.trials) for lg in logs.values())
     best3, cpu3, logs3 = _best(lambda: simulate_rotation_benchmark(seed=2016), repeat)
     n3 = sum(len(t.ft) for lg in logs3.values() for t in lg.trials.values())
+    best_tpl, _, _ = _best(lambda: simulate_template_benchmark(2016), repeat)
     return {"trials": n_trials, "ft_samples": n, "best_s": best, "cpu_s": cpu, "target_s": 30.0,
-            "3d_ft_samples": n3, "3d_best_s": best3, "3d_cpu_s": cpu3, "3d_over_planar_cpu": cpu3 / cpu}
+            "3d_ft_samples": n3, "3d_best_s": best3, "3d_cpu_s": cpu3, "3d_over_planar_cpu": cpu3 / cpu,
+            "template_6_trials_best_s": best_tpl}
 
 
 if __name__ == "__main__":
