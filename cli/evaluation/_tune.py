@@ -6,10 +6,10 @@ filter predicted for it from the data before it (for ``kf-us`` the filter's
 own innovation and its variance ``S = h P h' + R``; for ``kf``, which never
 fuses detections, its estimate at the detection and the variance of its
 error from the error model plus ``R``).  The objective is the mean over
-detections of ``log(2 pi S) + min(nu^2 / S, cap)``: the Gaussian negative
-log-likelihood, with the squared term capped at the filter's own gate so
-that an outlier detection (which the gate would reject) cannot dominate the
-fit.  Its minimum is where the predicted spread matches the observed one:
+detections of the negative log-likelihood of ``nu`` under a Gaussian of
+variance ``S`` mixed with a uniform outlier component
+(:data:`OUTLIER_FRACTION` over :data:`OUTLIER_RANGE_M`), so that an outlier
+detection cannot dominate the fit.  Its minimum is where the predicted spread matches the observed one:
 the uncertainty the filter reports is then honest on these logs.  The
 force/torque noise itself is not tuned: the filter measures it from each
 log (``noise_window``).
@@ -42,6 +42,14 @@ __all__ = [
 ]
 
 OBJECTIVES = ("innovations", "mae")
+
+#: The objective's outlier model: a detection is an outlier with this
+#: probability, spread uniformly over this width (m).  Needle trackers lose the
+#: needle for a few percent of frames and then report a point millimetres away
+#: (our simulator: 3 % within 1.5-5 mm); 10 mm is the lateral field in which a
+#: tracker searches.
+OUTLIER_FRACTION = 0.05
+OUTLIER_RANGE_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -118,8 +126,12 @@ def trial_terms(item: tuple[Needle, Trial], arg: tuple[str, FilterConfig, str]) 
     s_all = np.concatenate([pred.variance_m2, pred.variance_x_m2])
     ok = np.isfinite(r_all) & np.isfinite(s_all) & (s_all > 0)
     r, s = r_all[ok], s_all[ok]
-    cap = config.gate_chi2 if config.gate_chi2 > 0 else math.inf
-    terms = np.log(2.0 * math.pi * s) + np.minimum(r * r / s, cap)
+    # Gaussian with a uniform outlier component (a detection that locked onto
+    # something else): -log[(1 - eps) N(r; 0, s) + eps / W].  A cap on the
+    # squared term instead would reward shrinking s without bound (capped
+    # points cost the same however small s gets).
+    gauss = math.log1p(-OUTLIER_FRACTION) - 0.5 * (np.log(2.0 * math.pi * s) + r * r / s)
+    terms = -np.logaddexp(gauss, math.log(OUTLIER_FRACTION / OUTLIER_RANGE_M))
     return float(terms.sum()), int(terms.size)
 
 
