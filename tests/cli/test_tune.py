@@ -62,14 +62,18 @@ def test_kf_prediction_variance_at_the_tip_is_its_reported_sigma(log):
 
 
 def test_objective_terms_by_hand(log):
-    # the capped Gaussian negative log-likelihood, recomputed from the predictions
+    # the Gaussian + uniform-outlier negative log-likelihood, recomputed from the predictions
     item = (log.needle, next(iter(log.trials.values())))
     cfg = VARIANT_CONFIGS["kf-us"]
     total, count = trial_terms(item, ("kf-us", cfg, "innovations"))
     pred = detection_predictions(item[0], item[1].ft, item[1].us, config=cfg)
     ok = np.isfinite(pred.residual_m)
     nis = pred.residual_m[ok] ** 2 / pred.variance_m2[ok]
-    expect = sum(math.log(2 * math.pi * s) + min(q, cfg.gate_chi2) for s, q in zip(pred.variance_m2[ok], nis))
+    eps, width = 0.05, 0.01
+    expect = sum(
+        -math.log((1 - eps) * math.exp(-0.5 * q) / math.sqrt(2 * math.pi * s) + eps / width)
+        for s, q in zip(pred.variance_m2[ok], nis)
+    )
     assert count == ok.sum()
     assert total == pytest.approx(expect, rel=1e-12)
 
