@@ -72,6 +72,7 @@ def scaled_world(lam, seed, n=9000, us_rate=20.0, latency=0.09, knot_m=KNOT_M):
     return ForceTorqueStream(t, depth, w), us, tip
 
 
+@pytest.mark.slow  # 40 filter runs: seconds with the JIT, many minutes without (CI's no-JIT pass skips it)
 @pytest.mark.parametrize("lam, unscaled_range", [(4.0, (0.35, 0.50)), (0.25, (0.93, 1.0))])
 def test_scaled_sigma_covers_68_percent_in_a_world_whose_variances_are_lam_times_larger(
     lam, unscaled_range
