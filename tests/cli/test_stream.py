@@ -209,6 +209,9 @@ def test_udp_loopback_small_trial_at_1khz(needle, tmp_path):
     msgs = msgs[: last_ft + 1]
     port_in, port_out = _free_port(), _free_port()
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    # room for every reply even if the receiving thread is scheduled late (2 cores,
+    # a sender and a server process): the test checks the bridge, not the test's reader
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     rx.bind(("127.0.0.1", port_out))
     rx.settimeout(10.0)
     proc = subprocess.Popen(
@@ -234,8 +237,10 @@ def test_udp_loopback_small_trial_at_1khz(needle, tmp_path):
         k = 0
         for m in msgs:
             if m["type"] == "ft":
-                while time.perf_counter() < t0 + k * 1e-3:  # steady 1 kHz
-                    pass
+                # steady 1 kHz, sleeping rather than spinning: a spin holds the GIL
+                # and starves the receiving thread
+                while (wait := t0 + k * 1e-3 - time.perf_counter()) > 0:
+                    time.sleep(wait)
                 k += 1
             tx.sendto(json.dumps(m).encode(), ("127.0.0.1", port_in))
         th.join(timeout=30)

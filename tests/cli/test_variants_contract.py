@@ -163,7 +163,7 @@ def template_logs(tmp_path_factory):
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_variant_contract_with_sensed_template(name, template_logs):
     """Sensed template: every variant estimates both planes, NaN exactly where the
-    wrench or (while the template acts) its measured force is missing, near the
+    wrench or (closed forms, while the template acts) its measured force is missing, near the
     log's exact deflection; deterministic, causal where it says so, invariant to a
     further constant sensor roll, ultrasound changing exactly the variants using it."""
     tr, logs = template_logs
@@ -177,7 +177,11 @@ def test_variant_contract_with_sensed_template(name, template_logs):
     zg = needle.length_m - trial.ft.depth_m - tr.gap_m
     assert zg[50] > 0 and zg[300] > 0
     missing = np.zeros(n, bool)
-    missing[[9, 50, 300]] = True  # the dropped wrench row and the two dropped template rows
+    # the dropped wrench row, and for the closed forms the two dropped template rows
+    # (they cannot subtract an unknown force); a filter carries the template's
+    # reaction in its state, so a dropped reading is just a sample without that
+    # measurement and still has an estimate
+    missing[[9] if v.tuned_as else [9, 50, 300]] = True
     usable = ~missing & (trial.ft.depth_m >= 0.005)
     assert np.isnan(est.tip_m[missing]).all() and np.isnan(est.tip_x_m[missing]).all()
     assert np.isfinite(est.tip_m[usable]).all() and np.isfinite(est.tip_x_m[usable]).all()
