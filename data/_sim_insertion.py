@@ -75,7 +75,7 @@ __all__ = [
 
 #: Bumped whenever the simulated physics or sensors change, so that cached
 #: benchmark logs are never reused across versions.
-SIMULATOR_VERSION = "2"
+SIMULATOR_VERSION = "3"
 
 
 @dataclass(frozen=True)

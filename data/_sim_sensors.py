@@ -97,7 +97,7 @@ class SensorModel:
     template_drift_n: float = 0.005
     template_drop_fraction: float = 5e-4
     camera_rate_hz: float = 15.0
-    camera_sigma_m: float = 0.1e-3
+    camera_sigma_m: float = 0.05e-3
     camera_pixel_m: float = 0.192e-3
     shape_interval_s: float | None = 1.0
     shape_spacing_m: float = 0.003

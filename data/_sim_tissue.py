@@ -183,7 +183,7 @@ _GEL = "gelatin phantom, homogeneous up to a few % smooth inhomogeneity"
 #: "Calibration"): Vesic's foundation modulus k ~ 0.3 E for the 18G needle, no
 #: lateral tip force (the bevel steers through the cut angle), the cut tissue
 #: closing onto the shaft over 20 mm behind the tip.
-_CALIBRATED = dict(stiffness_ratio=0.3, bevel_force_per_pa=0.0, closure_length_m=0.020)
+_CALIBRATED = dict(stiffness_ratio=2.0, bevel_force_per_pa=6.0e-6, closure_length_m=0.080)
 
 #: Tissue presets by name (the seed paper's Tissues 1-3).
 TISSUES: dict[str, TissuePreset] = {
@@ -192,7 +192,7 @@ TISSUES: dict[str, TissuePreset] = {
         description=f"Tissue 1: 160 g/l {_GEL} (E ~ 45 kPa)",
         layers=(TissueLayer("gelatin 160 g/l", 45e3, modulus_variation=0.02, inhomogeneity=0.03),),
         pre_insertion_m=0.010,
-        bevel_cut_angle_rad=0.035,
+        bevel_cut_angle_rad=0.02625,
         **_CALIBRATED,
     ),
     "gelatin-194": TissuePreset(
@@ -200,7 +200,7 @@ TISSUES: dict[str, TissuePreset] = {
         description=f"Tissue 2: 194 g/l {_GEL} (E ~ 60 kPa)",
         layers=(TissueLayer("gelatin 194 g/l", 60e3, modulus_variation=0.02, inhomogeneity=0.03),),
         pre_insertion_m=0.010,
-        bevel_cut_angle_rad=0.035,
+        bevel_cut_angle_rad=0.02625,
         **_CALIBRATED,
     ),
     "porcine-loin": TissuePreset(
@@ -217,7 +217,7 @@ TISSUES: dict[str, TissuePreset] = {
             TissueLayer("muscle", 55e3, math.inf, 0.0, 0.15, 0.25),
         ),
         pre_insertion_m=0.015,
-        bevel_cut_angle_rad=0.045,
+        bevel_cut_angle_rad=0.03375,
         **_CALIBRATED,
     ),
 }
