@@ -30,12 +30,14 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "reproduction.md"
 #: Variants evaluated (Table III, the kf rows with their 1-sigma coverage).
 MODELS = ("model1", "model2", "model3", "kf", "kf-us")
 PAPER_MODELS = ("model1", "model2", "model3")
+#: Variants whose 1-sigma coverage is judged against truth.
+FILTER_MODELS = ("model3", "kf", "kf-us")
 
-#: The what-if camera: 1-sigma of the reference (tip and shape points) that
-#: the paper's own Table I floor implies (0.024-0.031 mm at m = 2 with F_t;
-#: the camera's 0.192 mm pixels fitted by a least-squares polynomial, its
-#: Algorithm 1).  The benchmark keeps SensorModel's 0.1 mm.
-SHARP_CAMERA_SIGMA_M = 0.04e-3
+#: The what-if camera: simulator version 2's 1-sigma of the reference (tip and
+#: shape points), twice the benchmark's 0.05 mm (SensorModel.camera_sigma_m,
+#: which the paper's own Table I floor implies: 0.024-0.042 mm at m = 0-2 with
+#: F_t).  It shows how much of Table I is the camera.
+WHATIF_CAMERA_SIGMA_M = 0.1e-3
 DEPTHS_MM = (34.5, 69.0, 103.5, 138.0)
 
 #: The paper's tissues by benchmark preset (Lehmann et al. 2016, Section V).
@@ -88,6 +90,7 @@ class Numbers:
     sharp_ii: dict[str, dict[str, tuple[bool | None, ...]]] = field(default_factory=dict)
     sharp_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
     sharp_contrast_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
+    truth_iii: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
 
 def _tables(logs: Sequence[Any], models: Sequence[str], *, ttests: bool = True) -> tuple[dict, dict, dict]:
@@ -146,15 +149,21 @@ def compute(
                                "trials": trials})
     nums.table_iii, nums.table_ii, nums.table_i = _tables(main, models)
     nums.contrast_iii, nums.contrast_ii, nums.contrast_i = _tables(contrast, models)
-    # the same trials seen by a sharper camera: the camera draws from its own
+    # the same trials seen by another camera: the camera draws from its own
     # generator, so truth, F/T and ultrasound are those of the benchmark
-    sharp = SensorModel(camera_sigma_m=SHARP_CAMERA_SIGMA_M)
+    sharp = SensorModel(camera_sigma_m=WHATIF_CAMERA_SIGMA_M)
     sharp_main = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto, sensors=sharp)
                   for t in TISSUES]
     sharp_contrast = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto,
                                    sensors=sharp) for t in CONTRAST_TISSUES]
     _, nums.sharp_ii, nums.sharp_i = _tables(sharp_main, PAPER_MODELS)
     nums.sharp_contrast_i = _tables(sharp_contrast, (), ttests=False)[2]
+    # ... and by a noise-free camera: the filters' errors and coverage against
+    # the simulation's truth (a noisy reference mixes in its own noise)
+    exact = SensorModel(camera_sigma_m=0.0)
+    truth = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto, sensors=exact)
+             for t in (*TISSUES, *CONTRAST_TISSUES)]
+    nums.truth_iii = _tables(truth, FILTER_MODELS, ttests=True)[0]
     return nums
 
 
@@ -272,15 +281,15 @@ def render(nums: Numbers) -> str:
             "(ratio: benchmark / paper; ✗ outside a factor of 2)", ""]
     out += lines
     out += ["", f"Values within a factor of 2 of the paper's: **{within} of {total}**."]
-    sigma_mm = SHARP_CAMERA_SIGMA_M * 1e3
-    out += ["", f"### What if the camera were sharper (σ = {sigma_mm:.2f} mm instead of 0.1 mm)",
-            "", "The same trials, seen by a camera with the noise the paper's Table I floor implies "
-            "(not the benchmark). Table I:", ""]
+    sigma_mm = WHATIF_CAMERA_SIGMA_M * 1e3
+    out += ["", f"### What if the camera were noisier (σ = {sigma_mm:.2f} mm instead of 0.05 mm)",
+            "", "The same trials, seen by a camera with twice the benchmark's noise (simulator "
+            "version 2's camera). Table I:", ""]
     lines, within, total = _table_i(nums.sharp_i, PAPER_TABLE_I)
     out += lines
     out += ["", f"Values within a factor of 2: **{within} of {total}**. Table II cells as in the paper: "
             f"**{_table_ii(nums.sharp_ii, PAPER_TABLE_II)[1]} of 36**.", ""]
-    out += ["The contrast family through the sharper camera, Table I against the paper's gelatin "
+    out += ["The contrast family through the noisier camera, Table I against the paper's gelatin "
             "(stiff-phantom next to Tissue 1, layered-phantom next to Tissue 2):", ""]
     relabeled = dict(zip(PAPER_TABLE_I, nums.sharp_contrast_i.values()))
     lines, within, total = _table_i(relabeled, PAPER_TABLE_I)
@@ -288,6 +297,16 @@ def render(nums: Numbers) -> str:
     out += [lines[0].replace("gelatin-160", names[0] if names else "-").replace(
         "gelatin-194", names[1] if len(names) > 1 else "-")] + lines[1:]
     out += ["", f"Values within a factor of 2: **{within} of {total}**."]
+    out += ["", "### The filters against truth", "",
+            "The same trials seen by a noise-free camera, so that the error and the 1σ coverage "
+            "measure the estimator and not the reference (both families):", ""]
+    out += ["| tissue | model3 | kf (coverage) | kf-us (coverage) | kf-us/model3 |", "|---|---|---|---|---|"]
+    for tissue, rows in nums.truth_iii.items():
+        m3 = rows.get("model3", {}).get("mae_mm")
+        kfus = rows.get("kf-us", {}).get("mae_mm")
+        ratio = "-" if not (m3 and kfus) else f"{kfus / m3:.2f}"
+        out.append(f"| {tissue} | {_f(m3)} | {_with_coverage(rows, 'kf')} | {_with_coverage(rows, 'kf-us')} "
+                   f"| {ratio} |")
     out += ["", "### The contrast family (`CONTRAST_TISSUES`, unlike the paper)", ""]
     out += _table_iii(nums.contrast_iii, None)
     out += [""]

@@ -180,9 +180,11 @@ class TissueRealization:
 
 _GEL = "gelatin phantom, homogeneous up to a few % smooth inhomogeneity"
 #: Calibrated toward the seed paper's findings (issue 14, docs/simulator.md
-#: "Calibration"): Vesic's foundation modulus k ~ 0.3 E for the 18G needle, no
-#: lateral tip force (the bevel steers through the cut angle), the cut tissue
-#: closing onto the shaft over 20 mm behind the tip.
+#: "Calibration, version 3"): a lateral bevel tip force of 6e-6 m^2 x E
+#: (0.27-0.36 N, inside the paper's F_t < 0.5 N; the paper's Table I fits want
+#: one), taken up by a stiff foundation (k = 2 E, the stiff end of the usual
+#: Winkler range) through a long soft zone behind the tip (the cut closing
+#: over 80 mm), so that Model 3 still wins Table III.
 _CALIBRATED = dict(stiffness_ratio=2.0, bevel_force_per_pa=6.0e-6, closure_length_m=0.080)
 
 #: Tissue presets by name (the seed paper's Tissues 1-3).

@@ -26,7 +26,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from _reference import MIN_DEPTH_M, model3_tip, read_needle, text
+from _reference import MIN_DEPTH_M, read_needle, text, tip_models
 from scipy import stats
 from typer.testing import CliRunner
 
@@ -117,14 +117,14 @@ def _ref_identify(paths, max_order):
     return rows, fits
 
 
-def _ref_ttests(paths, depths_mm):
+def _ref_ttests(paths, depths_mm, model="model3"):
     per = {}  # (tissue, depth) -> ([measured], [estimated])
     for path in paths:
         L, c, ei, trials = _read(path)
         for tr in trials:
             t, b, w = tr["ft/time_s"], tr["ft/depth_m"], tr["ft/wrench"]
             ok = ~np.isnan(w).all(axis=1) & (b >= MIN_DEPTH_M)
-            uhat = model3_tip(w[ok, 1], w[ok, 3], b[ok], L, c, ei)
+            uhat = tip_models(w[ok, 1], w[ok, 3], b[ok], L, c, ei)[model]
             tref = tr["ref/tip/time_s"]
             uref = tr["ref/tip/deflection_m"]
             keep = (tref >= t[0]) & (tref <= t[-1])
@@ -215,16 +215,16 @@ def _check_identify(paths, max_order=2):
     return rep, rows, fits
 
 
-def _check_ttests(paths, depths_mm=DEPTHS_MM):
+def _check_ttests(paths, depths_mm=DEPTHS_MM, model="model3"):
     rep = _run(
-        ["evaluate", *map(str, paths), "--models", "model3", "--json",
+        ["evaluate", *map(str, paths), "--models", model, "--json",
          "--depths", ",".join(f"{d:g}" for d in depths_mm)]
     )
     assert rep["report"] == "needlefuse-evaluation" and rep["version"] == 1
-    want = _ref_ttests(paths, depths_mm)
+    want = _ref_ttests(paths, depths_mm, model)
     got = {}
     for r in rep["ttests"]:
-        assert r["model"] == "model3"
+        assert r["model"] == model
         got[(r["tissue"], float(r["depth_mm"]))] = r
     assert set(got) == set(want)
     for key, w in want.items():
@@ -263,8 +263,8 @@ def sim_logs(tmp_path_factory):
     a = ExperimentLog(needle=gel.needle, trials=trials, needle_geometry=gel.needle_geometry)
     paths = {"A": d / "a.h5", "B": d / "b.h5", "C": d / "c.h5"}
     write_log(a, paths["A"])
-    # seed 15 (simulator version 2): a rejection at 30 mm, see the t-test below
-    write_log(simulate_log("porcine-loin", n_trials=3, seed=15, protocol=proto), paths["B"])
+    # seed 16 (simulator version 3): Model 2 rejected at 90 mm, see the t-test below
+    write_log(simulate_log("porcine-loin", n_trials=3, seed=16, protocol=proto), paths["B"])
     short = InsertionProtocol(final_depth_m=0.085)
     write_log(simulate_log("porcine-loin", n_trials=3, seed=14, protocol=short), paths["C"])
     return paths
@@ -289,10 +289,10 @@ def test_ttests_match_independent_implementation(sim_logs):
 
 
 def test_ttests_reject_decision_on_a_single_file(sim_logs):
-    # file B alone: porcine-loin at 30 mm rejects (p ~ 0.048), so both
-    # branches of the decision are compared
-    _, want = _check_ttests([sim_logs["B"]])
-    assert want[("porcine-loin", 30.0)]["reject"]
+    # file B alone, Model 2: porcine-loin at 90 mm rejects (p ~ 0.011), at
+    # 60 mm not (p ~ 0.37), so both branches of the decision are compared
+    _, want = _check_ttests([sim_logs["B"]], model="model2")
+    assert want[("porcine-loin", 90.0)]["reject"]
     assert not want[("porcine-loin", 60.0)]["reject"]
 
 

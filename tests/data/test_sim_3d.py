@@ -255,26 +255,29 @@ def test_a_flip_reverses_the_curvature_and_no_flip_still_leaves_the_plane():
     s, y = flipped.path_depth_m, flipped.path_m
     slope = np.gradient(y, s)
     phi = flipped.tissue.bevel_cut_angle_rad
-    # each flip turns the cut from +phi to -phi about the tip tangent: the path's
-    # slope drops by about 2 phi across the first flip and rises across the second,
-    # and between the flips the path heads towards -y
+    # each flip turns the cut from +phi to -phi about the tip tangent (and, in
+    # simulator version 3, the bevel's lateral tip force from +y to -y): the
+    # path's slope drops by 2 phi or more across the first flip and rises across
+    # the second, and between the flips the path bends far less than without
     before, between, after = (float(np.interp(d, s, slope)) for d in (0.066, 0.090, 0.115))
-    assert before > 0 and between < 0 and after > 0
-    assert 1.5 * phi < before - float(np.interp(0.074, s, slope)) < 2.5 * phi
-    assert np.interp(0.103, s, y) < np.interp(0.072, s, y)
+    assert before > 0 and after > 0 and between < 0.5 * before
+    assert 1.5 * phi < before - float(np.interp(0.074, s, slope)) < 4.0 * phi
+    assert after - float(np.interp(0.100, s, slope)) > 1.5 * phi
     # same tissue, same needle without flips: the path keeps rising, and it is
     # the flipped one's until the first flip
     s2, y2 = straight.path_depth_m, straight.path_m
     assert _mean_curvature(s2, y2, 0.078, 0.103) > 0
+    assert _mean_curvature(s, y, 0.078, 0.103) < 0.5 * _mean_curvature(s2, y2, 0.078, 0.103)
     assert np.interp(0.103, s2, y2) > np.interp(0.072, s2, y2)
     np.testing.assert_allclose(np.interp(0.06, s, y), np.interp(0.06, s2, y2), rtol=1e-9)
     assert flipped.tip_deflection_m[-1] < 0.8 * straight.tip_deflection_m[-1]
-    # the 4-degree bevel misalignment puts a few tenths of a millimetre into x
+    # the 4-degree bevel misalignment puts tan(4 deg) of the y deflection into x
+    # (0.3-1.2 mm for the 4-16 mm deflections of the presets)
     x_end = straight.tip_deflection_x_m[-1]
-    assert -0.6e-3 < x_end < -0.15e-3
+    assert -1.2e-3 < x_end < -0.15e-3
     assert x_end / straight.tip_deflection_m[-1] == pytest.approx(-math.tan(DEFAULT_ROLL_OFFSET_RAD),
                                                                   rel=1e-6)
-    assert np.all(np.abs(flipped.tip_deflection_x_m) < 1e-3)
+    assert np.all(np.abs(flipped.tip_deflection_x_m) < 1.5e-3)
 
 
 # -- sensors in 3D -------------------------------------------------------------------------------

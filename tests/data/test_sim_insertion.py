@@ -115,9 +115,12 @@ def test_full_insertion_deflects_a_few_mm(tissue):
     trial, truth = simulate_trial(tissue, rng=_rng(7), name="t1", sensors=sensors, return_truth=True)
     assert truth.depth_m[-1] == pytest.approx(0.14)
     tip = truth.tip_deflection_m[-1]
-    assert 4e-3 < tip < 12e-3   # the paper's Fig. 3 loads give ~6.7 mm at 140 mm
+    # the paper's Fig. 3 loads give ~6.7 mm at 140 mm; simulator version 3 trades
+    # deflection (14-16 mm) for the paper's Table I (docs/simulator.md, "Calibration,
+    # version 3"); an 18G needle bending more than 20 mm over 140 mm would not be one
+    assert 4e-3 < tip < 20e-3
     assert 0.05 < abs(truth.base_force_n[-1]) < 0.5
-    assert abs(truth.base_moment_nm[-1]) < 0.01                     # |M_b| < 10 mN m
+    assert abs(truth.base_moment_nm[-1]) < 0.03                     # |M_b| < 30 mN m (v3: 14-17)
     # deflection grows with depth
     assert truth.tip_deflection_m[trial.ft.depth_m < 0.05].max() < tip / 2
     # axial force of the order of 1-3 N while cutting

@@ -57,8 +57,11 @@ def test_porcine_is_layered_and_gelatin_homogeneous():
     needle = paper_needle()
     ratio = 0.65 * (45e3 * 1.27e-3**4 / needle.flexural_rigidity_nm2) ** (1 / 12)
     lo, hi = ratio / (1 - 0.45**2), ratio / (1 - 0.5**2)
+    assert 0.29 < lo < hi < 0.33
+    # version 3 uses k = 2 E, the stiff end of the 1.5-3 E quoted for Winkler
+    # springs (docs/simulator.md): between Vesic's value and that bound
     for name in TISSUES:
-        assert 0.9 * lo <= TISSUES[name].stiffness_ratio <= 1.1 * hi
+        assert 0.9 * lo <= TISSUES[name].stiffness_ratio <= 3.0
 
 
 def test_unknown_tissue_is_a_parameter_error_listing_the_names():

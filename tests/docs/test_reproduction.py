@@ -92,9 +92,33 @@ def test_the_cheap_setting_runs_end_to_end():
         assert cells[col] == f"{nums.table_iii['gelatin-160'][model]['mae_mm']:.3f}"
 
 
+@pytest.fixture(scope="module")
+def benchmark_numbers():
+    return gen.compute()
+
+
 @pytest.mark.slow
-def test_the_committed_doc_is_the_scripts_output_on_the_cached_benchmark():
-    """Regenerate on the built-in benchmark (about 2 minutes): the doc must match."""
+def test_the_committed_doc_is_the_scripts_output_on_the_cached_benchmark(benchmark_numbers):
+    """Regenerate on the built-in benchmark (about 40 s): the doc must match."""
     committed = gen.generated_block((ROOT / "docs" / "reproduction.md").read_text(encoding="utf-8"))
-    assert committed == gen.render(gen.compute()), (
+    assert committed == gen.render(benchmark_numbers), (
         "docs/reproduction.md is stale: run python benchmarks/reproduction.py --write")
+
+
+@pytest.mark.slow
+def test_the_benchmark_shows_the_papers_findings(benchmark_numbers):
+    """Issue 14's targets on the built-in benchmark (default seed); Table I is 11 of 12
+    (docs/reproduction.md says which value is out of reach and why)."""
+    nums = benchmark_numbers
+    for tissue, rows in nums.table_iii.items():
+        m1, m2, m3 = (rows[m]["mae_mm"] for m in gen.PAPER_MODELS)
+        assert m1 > m2 > m3 and m1 / m3 >= 3 and m2 / m3 >= 1.5, tissue
+        assert 0.15 <= m3 <= 0.60, tissue
+        assert rows["kf-us"]["mae_mm"] <= 0.8 * m3, tissue
+    assert gen._table_ii(nums.table_ii, gen.PAPER_TABLE_II)[1] >= 30
+    assert gen._table_i(nums.table_i, gen.PAPER_TABLE_I)[1] >= 11
+    for m in gen.PAPER_MODELS[2:]:   # Model 3 is never rejected, as in the paper
+        assert not any(nums.table_ii[t][m][i] for t in nums.table_ii for i in range(4))
+    # honest kf-us against truth (a noise-free camera), in both preset families
+    for tissue, rows in nums.truth_iii.items():
+        assert 0.62 <= rows["kf-us"]["coverage_1sigma"] <= 0.82, tissue
