@@ -625,14 +625,7 @@ def tip_readout(x, p, g, depth_m, length_m, ei_nm2, kinds, powers):
     """Tip deflection ``g x`` (m) and its variance ``g P gᵀ`` at ``depth_m``
     (``g`` is scratch: it receives the tip row)."""
     _shape_row(length_m, depth_m, length_m, ei_nm2, kinds, powers, g)
-    n = x.shape[0]
-    tip = 0.0
-    var = 0.0
-    for i in range(n):
-        tip += g[i] * x[i]
-        for j in range(n):
-            var += g[i] * p[i, j] * g[j]
-    return tip, var
+    return _quad(x, p, g)
 
 
 # -- the update ---------------------------------------------------------------------
