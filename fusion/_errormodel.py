@@ -53,8 +53,7 @@ class ErrorModel(NamedTuple):
 class ErrorState(NamedTuple):
     p: np.ndarray  # (nf, nf): the filter's own covariance (recomputed: gains need it)
     c: np.ndarray  # (nw + nf, nw + nf): joint covariance of [x_world, x_hat]
-    scratch: np.ndarray  # (16, nw + nf): Fy, Mx, tip row (world then filter), ph, Fx, My, cw,
-    #   template / x tip row; 8-15 the four channels' C w and gains (_joint_update4)
+    scratch: np.ndarray  # (8, nw + nf): Fy, Mx, tip row (world then filter), ph, Fx, My, cw
 
 
 # One row call per kind over the world's and the filter's columns side by side
@@ -107,140 +106,17 @@ def _joint_update(p, cm, hf, hw, r, nw, ph, cw):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _joint_update4(p, cm, sc, sf, k, nw):
-    """Both planes: the four channels of sample k (Fy, Mx, Fx, My: rows ``sc[0, 1, 4, 5]``)
-    in sequence, as four :func:`_joint_update` calls, with one pass over ``C``.
-
-    Update m adds ``u cwᵀ + cw uᵀ + a u uᵀ`` (``cw = C_m w_m``), so
-    ``C_{m+1} w' = C_m w' + cw (uᵀ w') + u (cwᵀ w' + a uᵀ w')``: the
-    ``C_0 w_m`` of all four in one pass, corrected by the earlier updates in
-    ``O(n)`` each, and ``C`` updated once at the end (as ``K._ft_update2``;
-    equal to the four calls up to round-off).  Scratch rows 8-15: ``C w_m``, gains.
-    """
-    nf = p.shape[0]
-    n = nw + nf
-    h0, h1, h2, h3 = sc[0], sc[1], sc[4], sc[5]
-    c0, c1, c2, c3 = sc[8], sc[9], sc[10], sc[11]
-    ph = sc[3]
-    for i in range(n):
-        a0 = 0.0
-        a1 = 0.0
-        a2 = 0.0
-        a3 = 0.0
-        for j in range(nw):
-            cij = cm[i, j]
-            a0 += cij * h0[j]
-            a1 += cij * h1[j]
-            a2 += cij * h2[j]
-            a3 += cij * h3[j]
-        for j in range(nw, n):
-            cij = cm[i, j]
-            a0 -= cij * h0[j]
-            a1 -= cij * h1[j]
-            a2 -= cij * h2[j]
-            a3 -= cij * h3[j]
-        c0[i] = a0
-        c1[i] = a1
-        c2[i] = a2
-        c3[i] = a3
-    amp = sc[7, :4]  # a_m of each update (row 7 is free here)
-    for m in range(4):
-        hm = h0 if m == 0 else (h1 if m == 1 else (h2 if m == 2 else h3))
-        cwm = c0 if m == 0 else (c1 if m == 1 else (c2 if m == 2 else c3))
-        um = sc[12 + m]
-        r = sf[k, K.S_R_FY + m] if m < 2 else sf[k, K.S_R_FX + m - 2]
-        # the filter's gain and its own update (as _joint_update)
-        s = r
-        for i in range(nf):
-            acc = 0.0
-            for j in range(nf):
-                acc += p[i, j] * hm[nw + j]
-            ph[i] = acc
-            s += hm[nw + i] * acc
-        inv_s = 1.0 / s
-        for i in range(nf):
-            um[i] = ph[i] * inv_s
-        for i in range(nf):
-            phi = ph[i]
-            for j in range(nf):
-                p[i, j] -= (phi * ph[j]) * inv_s
-        a = r
-        for j in range(nw):
-            a += hm[j] * cwm[j]
-        for j in range(nf):
-            a -= hm[nw + j] * cwm[nw + j]
-        amp[m] = a
-        # the later channels' C w' after this update
-        for q in range(m + 1, 4):
-            hq = h0 if q == 0 else (h1 if q == 1 else (h2 if q == 2 else h3))
-            cwq = c0 if q == 0 else (c1 if q == 1 else (c2 if q == 2 else c3))
-            beta = 0.0  # u^T w' = -K . hf'
-            for i in range(nf):
-                beta -= um[i] * hq[nw + i]
-            gam = 0.0  # cw^T w'
-            for j in range(nw):
-                gam += cwm[j] * hq[j]
-            for j in range(nf):
-                gam -= cwm[nw + j] * hq[nw + j]
-            gam += a * beta
-            for i in range(n):
-                cwq[i] += cwm[i] * beta
-            for i in range(nf):
-                cwq[nw + i] += um[i] * gam
-    u0, u1, u2, u3 = sc[12], sc[13], sc[14], sc[15]
-    a0, a1, a2, a3 = amp[0], amp[1], amp[2], amp[3]
-    # C += sum_m u cw^T + cw u^T + a u u^T (u = [0; K]): rows and columns of the filter's part
-    for i in range(nf):
-        k0, k1, k2, k3 = u0[i], u1[i], u2[i], u3[i]
-        for j in range(n):
-            cm[nw + i, j] += ((k0 * c0[j] + k1 * c1[j]) + k2 * c2[j]) + k3 * c3[j]
-    for i in range(n):
-        d0, d1, d2, d3 = c0[i], c1[i], c2[i], c3[i]
-        for j in range(nf):
-            cm[i, nw + j] += ((d0 * u0[j] + d1 * u1[j]) + d2 * u2[j]) + d3 * u3[j]
-    for i in range(nf):
-        b0, b1, b2, b3 = a0 * u0[i], a1 * u1[i], a2 * u2[i], a3 * u3[i]
-        for j in range(nf):
-            cm[nw + i, nw + j] += ((b0 * u0[j] + b1 * u1[j]) + b2 * u2[j]) + b3 * u3[j]
-
-
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _tip_error_var(cm, g, nw):
-    """``c C cᵀ`` with ``c = [g_w; -g_f]`` (``g`` holds the world's row, then the
-    filter's; its filter part is negated in place, so that ``g`` becomes ``c``)."""
+    """``c C cᵀ`` with ``c = [g_w; -g_f]`` (``g`` holds the world's row, then the filter's)."""
     n = cm.shape[0]
-    # the sign once, not per entry in the inner loop (the same products: bitwise equal)
-    for i in range(nw, n):
-        g[i] = -g[i]
     var = 0.0
     for i in range(n):
+        gi = g[i] if i < nw else -g[i]
         acc = 0.0
         for j in range(n):
-            acc += cm[i, j] * g[j]
-        var += g[i] * acc
+            acc += cm[i, j] * (g[j] if j < nw else -g[j])
+        var += gi * acc
     return var
-
-
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _tip_error_var2(cm, gy, gx, nw):
-    """Both planes: :func:`_tip_error_var` of the y and the x tip rows in one pass
-    over ``C`` (each sum in the same order: bitwise what two calls give)."""
-    n = cm.shape[0]
-    for i in range(nw, n):
-        gy[i] = -gy[i]
-        gx[i] = -gx[i]
-    vy = 0.0
-    vx = 0.0
-    for i in range(n):
-        ay = 0.0
-        ax = 0.0
-        for j in range(n):
-            cij = cm[i, j]
-            ay += cij * gy[j]
-            ax += cij * gx[j]
-        vy += gy[i] * ay
-        vx += gx[i] * ax
-    return vy, vx
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -278,7 +154,8 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
     n = cm.shape[0]
     nw = n - nf
     h_fy, h_mx, g, ph, cw = sc[0], sc[1], sc[2], sc[3], sc[6]
-    gx = sc[7]  # the x tip row (row 7 is the template's row only inside an update)
+    h_fx, h_my = sc[4], sc[5]
+    hw_fx, hf_fx, hw_my, hf_my = h_fx[:nw], h_fx[nw:], h_my[:nw], h_my[nw:]
     two = e.planes == 2
     # views: the world's and the filter's parts of each row
     hw_fy, hf_fy, hw_mx, hf_mx = h_fy[:nw], h_fy[nw:], h_mx[:nw], h_mx[nw:]
@@ -306,11 +183,11 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
                                 e.cols[2], sc, K._zg(e.length_m, b, e.template_gap_m))
                 else:
                     K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
+                _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
+                _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
                 if two:
-                    _joint_update4(p, cm, sc, sf, k, nw)
-                else:
-                    _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
-                    _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
+                    _joint_update(p, cm, hf_fx, hw_fx, sf[k, K.S_R_FX], nw, ph, cw)
+                    _joint_update(p, cm, hf_my, hw_my, sf[k, K.S_R_MY], nw, ph, cw)
             if two and flags[k, K.F_UPDATE] and e.template_gap_m >= 0.0:
                 _template_joint(e, p, cm, sc, sf, k, nw)
             if flags[k, K.F_RESET]:
@@ -328,8 +205,9 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
             cs, sn = sf[k, K.S_COS], sf[k, K.S_SIN]
             zg = K._zg(e.length_m, b, e.template_gap_m)
             K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_Y, g, zg)
-            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_X, gx, zg)
-            out_var[k - k0], out_var_x[k - k0] = _tip_error_var2(cm, g, gx, nw)
+            out_var[k - k0] = _tip_error_var(cm, g, nw)
+            K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_X, g, zg)
+            out_var_x[k - k0] = _tip_error_var(cm, g, nw)
         else:
             K._shape_row(e.length_m, b, e.length_m, e.ei_nm2, kinds, powers, g)
             out_var[k - k0] = _tip_error_var(cm, g, nw)

@@ -270,7 +270,7 @@ def error_model_of(
         cols=i64(np.concatenate([cw.cols, cf.cols], axis=1)), qdiag_f=cf.qdiag, qdiag_w=cw.qdiag,
         p0_f=cf.p0.copy(), c0=joint.copy(), planes=int(planes), template_gap_m=cf.template_gap_m,
     )
-    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((16, nw + nf)))
+    st = E.ErrorState(p=cf.p0.copy(), c=joint, scratch=np.zeros((8, nw + nf)))
     return em, st
 
 
