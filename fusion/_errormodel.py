@@ -144,10 +144,12 @@ def _template_joint(e, p, cm, sc, sf, k, nw):
 
 
 @njit(cache=True, error_model="numpy")
-def error_steps(e, s, st, k0, k1, out_var, out_var_x):
+def error_steps(e, s, st, k0, k1, out_var, out_var_x, two):
     """Samples ``k0..k1-1`` of :class:`~needlefuse.fusion._kernels.Samples` ``s``:
     propagate the joint covariance; ``out_var[k - k0]`` = variance of the tip error (m²),
-    with two planes ``out_var_x[k - k0]`` that of the x tip."""
+    with two planes ``out_var_x[k - k0]`` that of the x tip.  ``two``:
+    :func:`~needlefuse.fusion._kernels.two_flag` (``None``: planar, the
+    two-plane branches pruned at compile time)."""
     p, cm = st.p, st.c
     sc = st.scratch
     nf = p.shape[0]
@@ -156,7 +158,6 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
     h_fy, h_mx, g, ph, cw = sc[0], sc[1], sc[2], sc[3], sc[6]
     h_fx, h_my = sc[4], sc[5]
     hw_fx, hf_fx, hw_my, hf_my = h_fx[:nw], h_fx[nw:], h_my[:nw], h_my[nw:]
-    two = e.planes == 2
     # views: the world's and the filter's parts of each row
     hw_fy, hf_fy, hw_mx, hf_mx = h_fy[:nw], h_fy[nw:], h_mx[:nw], h_mx[nw:]
     kinds, powers = e.cols[0], e.cols[1]
@@ -170,7 +171,7 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
                 p[i, i] += e.qdiag_f[0, i] * dsp + e.qdiag_f[1, i] * tsp
             for i in range(nw):
                 cm[i, i] += e.qdiag_w[0, i] * dsp + e.qdiag_w[1, i] * tsp
-            if two:
+            if two is not None:
                 rsp = sf[k, K.S_RSPAN_RAD]
                 for i in range(nf):
                     p[i, i] += e.qdiag_f[2, i] * rsp
@@ -178,17 +179,17 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
                     cm[i, i] += e.qdiag_w[2, i] * rsp
             # a sample the filter's gate rejected was not used: neither is it here
             if flags[k, K.F_UPDATE] and not flags[k, K.F_REJECTED]:
-                if two:
+                if two is not None:
                     K._ft_rows2(b, sf[k, K.S_COS], sf[k, K.S_SIN], e.length_m, e.clamp_m, kinds, powers,
                                 e.cols[2], sc, K._zg(e.length_m, b, e.template_gap_m))
                 else:
                     K._ft_rows(b, e.length_m, e.clamp_m, kinds, powers, h_fy, h_mx)
                 _joint_update(p, cm, hf_fy, hw_fy, sf[k, K.S_R_FY], nw, ph, cw)
                 _joint_update(p, cm, hf_mx, hw_mx, sf[k, K.S_R_MX], nw, ph, cw)
-                if two:
+                if two is not None:
                     _joint_update(p, cm, hf_fx, hw_fx, sf[k, K.S_R_FX], nw, ph, cw)
                     _joint_update(p, cm, hf_my, hw_my, sf[k, K.S_R_MY], nw, ph, cw)
-            if two and flags[k, K.F_UPDATE] and e.template_gap_m >= 0.0:
+            if two is not None and flags[k, K.F_UPDATE] and e.template_gap_m >= 0.0:
                 _template_joint(e, p, cm, sc, sf, k, nw)
             if flags[k, K.F_RESET]:
                 # the filter restarted from its prior: so does its error, as at the
@@ -201,7 +202,7 @@ def error_steps(e, s, st, k0, k1, out_var, out_var_x):
                     for j in range(n):
                         cm[i, j] = e.c0[i, j]
         # tip error row c = [g_w; -g_f]
-        if two:
+        if two is not None:
             cs, sn = sf[k, K.S_COS], sf[k, K.S_SIN]
             zg = K._zg(e.length_m, b, e.template_gap_m)
             K._shape_row2(e.length_m, b, cs, sn, e.length_m, e.ei_nm2, e.cols, K.PLANE_Y, g, zg)

@@ -790,7 +790,7 @@ def run_filter(
         p=np.empty((n_samples if smooth else 1, n, n)),
         store_p=bool(smooth),
     )
-    K.run_trial(consts, samples, dets, work, out)
+    K.run_trial(consts, samples, dets, work, out, K.two_flag(consts.planes))
     out_x, out_tip, out_var = out.x, out.tip[:, 0], out.tip[:, 1]
     out_tip_x, out_var_x = out.tip[:, 2], out.tip[:, 3]
     flags = samples.flags
@@ -826,7 +826,7 @@ def run_filter(
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)
         out_var_x = np.empty(n_samples if two else 1)
-        E.error_steps(err[0], samples, err[1], 0, n_samples, out_var, out_var_x)
+        E.error_steps(err[0], samples, err[1], 0, n_samples, out_var, out_var_x, K.two_flag(planes))
     lam = np.ones(n_samples)
     if sigma_scaled(cfg) and m:
         lam = sigma_scale_series(consts, cfg, t, dets, work, smooth=smooth)

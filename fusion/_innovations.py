@@ -164,7 +164,7 @@ def detection_predictions(
         if err is not None:
             if k + 1 > done:  # the joint covariance after sample k
                 E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
-                              scratch_x[done:k + 1] if pl == 2 else scratch_x)
+                              scratch_x[done:k + 1] if pl == 2 else scratch_x, K.two_flag(pl))
                 done = k + 1
             gwy, gwx = _rows(needle, world, pl, depth, roll, uz[j], nw, gap)
             vy = float(E.shape_error_variance(err[1].c, gwy, gfy))

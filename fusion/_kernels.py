@@ -192,6 +192,13 @@ class Out(NamedTuple):
     store_p: bool
 
 
+def two_flag(planes: int) -> bool | None:
+    """The ``two`` argument of the event kernels: ``None`` for a planar filter
+    (numba then prunes the two-plane branches and never compiles their
+    kernels), ``True`` for two planes."""
+    return True if int(planes) == 2 else None
+
+
 def bound(kernel, *example_args):
     """The compiled entry point of ``kernel`` for the types of ``example_args``.
 
@@ -764,7 +771,7 @@ def _restart_if_not_finite(x, p, x0, p0):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _steps(c, s, d, w, o, k0, k1, out_from):
+def _steps(c, s, d, w, o, k0, k1, out_from, two):
     """Force/torque samples k0..k1-1: predict, update, store the pre-detection
     state; then per sample the detections attached to it, the outputs (mean,
     tip and its variance; from sample ``out_from`` on) and, with
@@ -772,7 +779,11 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
 
     No flag arguments on purpose: numba types a constant ``True`` / ``0`` at a
     call site as a literal and compiles one specialisation per literal
-    combination (seven of this function before).  Applying the slots is
+    combination (seven of this function before).  The one exception is
+    ``two``, passed down unchanged from the entry point: ``None`` for the
+    planar filter, ``True`` for two planes.  On ``None`` numba prunes every
+    ``two is not None`` branch before typing, so a planar (format 1.0) run
+    never compiles the two-plane kernels (about a third of a cold start).  Applying the slots is
     always right (only attached detections are applied, and none is attached
     to a step before it is processed); a replay passes ``out_from = k1``.
 
@@ -789,7 +800,6 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
     slots, cnt = d.slots, d.count
     gate, max_run, x0, p0 = c.ft_gate_chi2, c.ft_gate_max_run_s, c.x0, c.p0
     n = x.shape[0]
-    two = c.planes == 2
     sc = w.scratch
     for k in range(k0, k1):
         # this step's verdicts: outputs, rewritten when a replay redoes the step
@@ -800,7 +810,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
         if flags[k, F_VALID]:
             dsp = sf[k, S_DSPAN_M]
             tsp = sf[k, S_TSPAN_S]
-            if two:
+            if two is not None:
                 rsp = sf[k, S_RSPAN_RAD]
                 for i in range(n):
                     p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp + qd[2, i] * rsp
@@ -808,7 +818,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                 for i in range(n):
                     p[i, i] += qd[0, i] * dsp + qd[1, i] * tsp
             if flags[k, F_UPDATE]:
-                if two:
+                if two is not None:
                     _ft_rows2(sf[k, S_DEPTH_M], sf[k, S_COS], sf[k, S_SIN], length, clamp, kinds, powers,
                               c.cols[2], sc, _zg(length, sf[k, S_DEPTH_M], c.template_gap_m))
                 else:
@@ -820,7 +830,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                 # channels: each inlined copy costs cold compile time; the
                 # columns are adjacent: S_MX_NM = S_FY_N + 1, S_R_MX = S_R_FY + 1)
                 # (two planes: the four sensor channels, _ft_nis2 / _ft_update2)
-                if two:
+                if two is not None:
                     nis = _ft_nis2(x, p, sc, sf, k)
                 else:
                     nis = 0.0
@@ -838,7 +848,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                     use = opened or not beyond
                     flags[k, F_REJECTED] = not use
                 if use:
-                    if two:
+                    if two is not None:
                         _ft_update2(x, p, sc, sf, k)
                     else:
                         for m in range(2):
@@ -848,7 +858,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
                         cnt[CNT_FIRST_UPDATE] = k
                         if cnt[CNT_HELD] > 0:
                             _release_held(c, s, d, k)
-                if two and c.template_gap_m >= 0.0:
+                if two is not None and c.template_gap_m >= 0.0:
                     _template_rows(c, x, p, sc, sf, k)
             if _restart_if_not_finite(x, p, x0, p0):
                 flags[k, F_RESET] = True
@@ -859,9 +869,9 @@ def _steps(c, s, d, w, o, k0, k1, out_from):
             for j in range(n):
                 pre_p[k, i, j] = p[i, j]
         if slots[k + 1, 1] > slots[k + 1, 0]:  # most steps have no detection: skip the call
-            _apply_slot(c, d, w, k + 1)
+            _apply_slot(c, d, w, k + 1, two)
         if k >= out_from:
-            if two:
+            if two is not None:
                 _store2(c, k, x, p, sc, sf[k], o)
             else:
                 tip, var = tip_readout(x, p, row, sf[k, S_DEPTH_M], length, ei, kinds, powers)
@@ -916,10 +926,10 @@ def _store2(c, k, x, p, sc, sfk, o):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _output(c, s, w, o, k):
+def _output(c, s, w, o, k, two):
     """Outputs of sample k from the current state (after its detections)."""
     x, p = w.x, w.p
-    if c.planes == 2:
+    if two is not None:
         _store2(c, k, x, p, w.scratch, s.f[k], o)
         return
     tip, var = tip_readout(x, p, w.scratch[3], s.f[k, S_DEPTH_M], c.length_m, c.ei_nm2,
@@ -928,14 +938,14 @@ def _output(c, s, w, o, k):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _apply_slot(c, d, w, slot):
+def _apply_slot(c, d, w, slot, two):
     """The detections attached to step ``slot - 1`` (acquired in its interval)."""
     df, di = d.f, d.i
     x, p, row, ph = w.x, w.p, w.scratch[3], w.scratch[2]
     kinds, powers = c.cols[0], c.cols[1]
     for j in range(d.slots[slot, 0], d.slots[slot, 1]):
         if di[j, I_STATE] == DET_ATTACHED and di[j, I_SLOT] == slot:
-            if c.planes == 2:
+            if two is not None:
                 _apply_det2(c, df, j, w)
                 continue
             _shape_row(df[j, D_Z_M], df[j, D_DEPTH_M], c.length_m, c.ei_nm2, kinds, powers, row)
@@ -1049,7 +1059,7 @@ def _release_held(c, s, d, k):
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _recompute(c, s, d, w, o, step, k):
+def _recompute(c, s, d, w, o, step, k, two):
     """Restart from the state before ``step``'s detections and redo steps up to k-1.
 
     With ``o.store_p`` (offline smoothing) the posteriors of the redone steps
@@ -1062,20 +1072,20 @@ def _recompute(c, s, d, w, o, step, k):
         x[i] = c.x0[i] if step < 0 else w.pre_x[step, i]
         for j in range(n):
             p[i, j] = c.p0[i, j] if step < 0 else w.pre_p[step, i, j]
-    _apply_slot(c, d, w, step + 1)
+    _apply_slot(c, d, w, step + 1, two)
     if o.store_p and step >= 0:
         for i in range(n):
             o.x[step, i] = x[i]
             for j in range(n):
                 o.p[step, i, j] = p[i, j]
-    _steps(c, s, d, w, o, step + 1, k, k)
+    _steps(c, s, d, w, o, step + 1, k, k, two)
 
 
 # -- the late-detection logic (shared by batch and online) ---------------------------------
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _on_arrival(c, s, d, w, o, j, k):
+def _on_arrival(c, s, d, w, o, j, k, two):
     """Detection j arrives before sample k is processed (samples 0..k-1 known).
 
     Acquired after the newest sample: pending until the next one.  More than
@@ -1108,12 +1118,12 @@ def _on_arrival(c, s, d, w, o, j, k):
     step = _attach(s, d, j, step, k)
     if step == STEP_HELD:
         return DET_HELD
-    _recompute(c, s, d, w, o, step, k)
+    _recompute(c, s, d, w, o, step, k, two)
     return DET_ATTACHED
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def _on_sample(c, s, d, w, o, k):
+def _on_sample(c, s, d, w, o, k, two):
     """Process sample k (its arrays already written) with the pending detections."""
     n_det = d.f.shape[0]
     t_k = s.f[k, S_TIME_S]
@@ -1144,8 +1154,8 @@ def _on_sample(c, s, d, w, o, k):
                     touched = True
             j += 1
         if touched:
-            _recompute(c, s, d, w, o, k - 1, k)
-    _steps(c, s, d, w, o, k, k + 1, k + 1)
+            _recompute(c, s, d, w, o, k - 1, k, two)
+    _steps(c, s, d, w, o, k, k + 1, k + 1, two)
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired exactly at this sample belong to step k
         j = lo
@@ -1154,27 +1164,27 @@ def _on_sample(c, s, d, w, o, k):
                 d.count[CNT_PENDING] -= 1
                 _attach(s, d, j, k, k + 1)
             j += 1
-    _apply_slot(c, d, w, k + 1)
-    _output(c, s, w, o, k)
+    _apply_slot(c, d, w, k + 1, two)
+    _output(c, s, w, o, k, two)
 
 
 # The entry points of the online estimator: thin wrappers, so that the batch
 # replay (run_trial) compiles the two event kernels without a CPython wrapper
 # each (~0.4 s of a cold start apiece that a batch evaluate never calls).
 @njit(cache=True, error_model="numpy")
-def on_arrival(c, s, d, w, o, j, k):
-    """:func:`_on_arrival` from Python (the online estimator)."""
-    return _on_arrival(c, s, d, w, o, j, k)
+def on_arrival(c, s, d, w, o, j, k, two):
+    """:func:`_on_arrival` from Python (the online estimator); ``two``: :func:`two_flag`."""
+    return _on_arrival(c, s, d, w, o, j, k, two)
 
 
 @njit(cache=True, error_model="numpy")
-def on_sample(c, s, d, w, o, k):
-    """:func:`_on_sample` from Python (the online estimator)."""
-    _on_sample(c, s, d, w, o, k)
+def on_sample(c, s, d, w, o, k, two):
+    """:func:`_on_sample` from Python (the online estimator); ``two``: :func:`two_flag`."""
+    _on_sample(c, s, d, w, o, k, two)
 
 
 @njit(cache=True, error_model="numpy")
-def run_trial(c, s, d, w, o):
+def run_trial(c, s, d, w, o, two):
     """Causal replay of a whole trial, event for event what
     :class:`~needlefuse.fusion.OnlineEstimator` does (the same two event kernels).
 
@@ -1189,7 +1199,7 @@ def run_trial(c, s, d, w, o):
     k = np.int64(0)
     while True:
         while a_ptr < n_det and di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP] <= k:
-            _on_arrival(c, s, d, w, o, di[a_ptr, I_BY_AVAIL], k)
+            _on_arrival(c, s, d, w, o, di[a_ptr, I_BY_AVAIL], k, two)
             a_ptr += 1
         if k == n_samples:
             break
@@ -1199,10 +1209,10 @@ def run_trial(c, s, d, w, o):
             stop = n_samples
             if a_ptr < n_det:
                 stop = min(stop, di[di[a_ptr, I_BY_AVAIL], I_AVAIL_STEP])
-            _steps(c, s, d, w, o, k, stop, k)
+            _steps(c, s, d, w, o, k, stop, k, two)
             k = stop
             continue
-        _on_sample(c, s, d, w, o, k)
+        _on_sample(c, s, d, w, o, k, two)
         k += 1
 
 

@@ -226,8 +226,9 @@ class OnlineEstimator:
         self._last_estimate: Estimate | None = None
         # the kernels' specialisations for these argument types, resolved once
         args = (self._c, self._s, self._d, self._w, self._o)
-        self._on_sample = K.bound(K.on_sample, *args, 0)
-        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0)
+        self._two = K.two_flag(self.planes)
+        self._on_sample = K.bound(K.on_sample, *args, 0, self._two)
+        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0, self._two)
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
         self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
         # kf: the reported sigma is that of the error in the fuller world model
@@ -235,7 +236,8 @@ class OnlineEstimator:
         self._evar = np.zeros(1)
         self._evar_x = np.zeros(1)
         if self._err is not None:
-            self._error_steps = K.bound(E.error_steps, *self._err, self._s, 0, 0, self._evar, self._evar_x)
+            self._error_steps = K.bound(E.error_steps, self._err[0], self._s, self._err[1], 0, 0,
+                                        self._evar, self._evar_x, self._two)
         # kf-us: the reported variance times the scale measured from the detections
         # (fusion/_sigmascale.py), folded in exactly as the batch path does
         self._scale = SC.SigmaScale(cfg.sigma_scale_pseudo_detections) if sigma_scaled(cfg) else None
@@ -469,10 +471,11 @@ class OnlineEstimator:
         self._len += 1
         self._last_t = t
         # pending detections, the step, its detections and the readout: the batch kernel
-        self._on_sample(self._c, smp, self._d, self._w, self._o, pos)
+        self._on_sample(self._c, smp, self._d, self._w, self._o, pos, self._two)
         tip, var, tip_x, var_x = self._o.tip[pos].tolist()
         if self._err is not None:
-            self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar, self._evar_x)
+            self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar, self._evar_x,
+                              self._two)
             var = float(self._evar[0])
             var_x = float(self._evar_x[0])
         if self._scale is not None:
@@ -557,7 +560,7 @@ class OnlineEstimator:
             self._fold += 1
         self._set_fold_t()
         self._reslot()
-        state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len)
+        state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len, self._two)
         if state == K.DET_DROPPED:
             self.n_us_dropped += 1
             for a in (self._df, self._di):

@@ -464,8 +464,11 @@ def test_read_only_strided_and_online_inputs_share_one_specialisation_per_kernel
     _run(ro[0], ro[1], ro[2][:, :], **us)
     _run(t, depth, np.asfortranarray(w), smooth=True, **us)
     _feed_online(OnlineEstimator(NEEDLE, "kf-us"), t, depth, w, us)
-    for kernel in (K.run_trial, K._rts_backward):
-        assert len(kernel.signatures) == 1, kernel
+    # one planar specialisation (``two`` typed none; two-plane runs elsewhere in the
+    # session add their own, ``two`` a boolean)
+    planar = [sig for sig in K.run_trial.signatures if isinstance(sig[-1], numba.types.NoneType)]
+    assert len(planar) == 1, K.run_trial.signatures
+    assert len(K._rts_backward.signatures) == 1
     # the online estimator calls on_sample / on_arrival with the batch path's argument types
     est = OnlineEstimator(NEEDLE, "kf-us")
     args = (est._c, est._s, est._d, est._w, est._o)
@@ -489,7 +492,7 @@ def _batch_groups(t, depth, w, us):
         _run(t, depth, w, **us)
     finally:
         F.K.run_trial = orig
-    return seen[0]
+    return seen[0][:5]   # without the planes flag (two_flag)
 
 
 def test_measured_ft_noise_is_the_normal_scaled_mad_of_differences():
@@ -540,3 +543,34 @@ def test_warm_up_leaves_the_estimator_as_new(variant):
     a = [warm.add_ft(*row).tip_sigma_m for row in zip(t, depth, w)]
     b = [cold.add_ft(*row).tip_sigma_m for row in zip(t, depth, w)]
     np.testing.assert_array_equal(a, b)
+
+
+_PLANAR_ONLY = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from _synthetic import NEEDLE, feed_online, synthetic, run_arrays
+from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, _errormodel as E, _kernels as K
+t, depth, w, us, _ = synthetic(n=300)
+run_arrays(t, depth, w, **us)
+run_arrays(t, depth, w, config=VARIANT_CONFIGS["kf"])
+run_arrays(t, depth, w, smooth=True, **us)
+feed_online(OnlineEstimator(NEEDLE, "kf-us"), t, depth, w, us)
+two_plane = (K._ft_rows2, K._ft_nis2, K._ft_update2, K._store2, K._tips2, K._apply_det2,
+             K._shape_row2, K._template_rows, E._template_joint)
+print(sum(len(k.signatures) for k in two_plane), len(K.run_trial.signatures))
+"""
+
+
+@pytest.mark.skipif(PURE_PYTHON, reason="compilation exists only with the JIT")
+def test_a_planar_run_compiles_no_two_plane_kernel():
+    """The ``two`` flag (None) prunes the two-plane branches before typing: a fresh
+    process that runs only planar filters (batch kf-us, kf, online) never compiles
+    a two-plane kernel (the cold-start budget, docs/performance.md)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", _PLANAR_ONLY, str(here)], capture_output=True,
+                         text=True, timeout=600, check=True).stdout.split()
+    assert out == ["0", "1"], out
