@@ -636,6 +636,11 @@ def _simulate(
                 why="from the pre-insertion depth to the needle length")
     if roll is not None:
         roll.check_protocol(pre, protocol.final_depth_m, protocol.speed_m_per_s)
+    if template is not None:
+        # the template sits on the needle between the clamp and the tissue: a gap
+        # as long as the needle's outside part at the start would never touch it
+        check_range("template gap_m", template.gap_m, 0.0, L - pre, high_open=True, unit="m",
+                    why="up to the needle's length outside the tissue at the start")
     r_tissue, r_ft, r_us, r_cam = rng.spawn(4)
 
     real = preset.realize(r_tissue, max_depth_m=max(L, protocol.final_depth_m) + 0.01)

@@ -229,15 +229,8 @@ def test_no_template_force_once_the_template_is_behind_the_clamp():
     assert np.max(np.abs(truth.grid_template_force_n[before, 1])) > 0.01
     late = truth.depth_m >= 0.1301
     assert np.max(np.abs(truth.template_force_n[late])) < 1e-6
-    # and a template that never reaches the needle changes nothing
-    far = GridTemplate(gap_m=0.25)
-    _, t_far = simulate_trial("gelatin-160", rng=_rng(3), name="x", template=far,
-                              protocol=SHORT, return_truth=True)
-    _, t_none = simulate_trial("gelatin-160", rng=_rng(3), name="x", protocol=SHORT,
-                               return_truth=True)
-    assert np.all(t_far.template_force_n == 0.0)
-    np.testing.assert_allclose(t_far.wrench, t_none.wrench, rtol=1e-7, atol=1e-12)
-    np.testing.assert_allclose(t_far.tip_deflection_m, t_none.tip_deflection_m, rtol=1e-7, atol=1e-15)
+    # (a template that would never reach the needle is refused:
+    # test_a_gap_the_needle_never_reaches_is_refused)
 
 
 def test_the_sensed_force_has_the_documented_noise_and_sensing_changes_nothing_else():
@@ -313,3 +306,18 @@ def test_simulate_command_with_a_template(tmp_path):
         res = run(app, [base[0], str(out), *base[1:], *bad])
         assert res.exit_code == 2 and words in res.stderr, res.output
         assert not out.exists()
+
+
+def test_a_gap_the_needle_never_reaches_is_refused():
+    """The template sits on the needle between clamp and tissue: a gap as long as the
+    outside part at the start (190 - 10 mm for gelatin-160) would never touch it."""
+    from needlefuse.data import InsertionProtocol, simulate_trial
+    from needlefuse.model import ParameterError
+
+    proto = InsertionProtocol(final_depth_m=0.02)
+    for gap in (0.180, 0.185, 1e6):
+        with pytest.raises(ParameterError, match=r"template gap_m must be in \[0, 0.18\) m"):
+            simulate_trial("gelatin-160", rng=np.random.default_rng(0), name="t1", protocol=proto,
+                           template=GridTemplate(gap_m=gap))
+    simulate_trial("gelatin-160", rng=np.random.default_rng(0), name="t1", protocol=proto,
+                   template=GridTemplate(gap_m=0.179))
