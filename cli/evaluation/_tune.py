@@ -206,7 +206,8 @@ def tune_logs(
     runner
         A ready :class:`Runner` (then ``jobs``/``scheduler`` are ignored).
     max_evaluations : int
-        Objective evaluations the optimiser may use.
+        Objective evaluations allowed (a hard limit, the start included); at
+        the limit the best point evaluated is returned, ``converged=False``.
     progress : callable, optional
         ``progress(evaluation, value)`` after each evaluation.
 
@@ -250,8 +251,22 @@ def tune_logs(
     run = runner if runner is not None else make_runner(items, jobs=jobs, scheduler=scheduler)
     history: list[float] = []
     n_terms = [0]
+    # each point once (L-BFGS-B starts by re-evaluating theta0), the best so far
+    # kept, and a hard budget: the optimiser is stopped at max_evaluations
+    # rather than finishing its finite-difference gradient
+    seen: dict[bytes, float] = {}
+    best: list[Any] = [math.inf, None]
+
+    class _Budget(Exception):
+        pass
+
     try:
         def value(theta: np.ndarray) -> float:
+            key = np.asarray(theta, dtype=float).tobytes()
+            if key in seen:
+                return seen[key]
+            if len(history) >= max_evaluations:
+                raise _Budget
             parts = run.map(trial_terms, (variant, config_at(theta), objective))
             total = math.fsum(p[0] for p in parts)
             count = sum(p[1] for p in parts)
@@ -260,27 +275,37 @@ def tune_logs(
                 raise DataError(f"tune: no {what} in the given logs: the {objective!r} objective needs them")
             n_terms[0] = count
             v = total / count
+            seen[key] = v
             history.append(v)
+            if v < best[0]:
+                best[:] = [v, np.array(theta, dtype=float)]
             if progress is not None:
                 progress(len(history), v)
             return v
 
         theta0 = np.clip(np.log([getattr(start, p.name) for p in params_t]), lo, hi)
         v0 = value(theta0)
-        res = minimize(
-            value, theta0, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-            # steps of 1 % in each log-parameter; stop at 1e-6 relative
-            options={"maxfun": max_evaluations, "eps": 1e-2, "ftol": 1e-6},
-        )
-        cfg = config_at(np.asarray(res.x))
-        v = float(res.fun)
+        try:
+            res = minimize(
+                value, theta0, method="L-BFGS-B", bounds=list(zip(lo, hi)),
+                # steps of 1 % in each log-parameter; stop at 1e-6 relative
+                options={"maxfun": max_evaluations, "eps": 1e-2, "ftol": 1e-6},
+            )
+            x, v, converged, message = np.asarray(res.x), float(res.fun), bool(res.success), str(res.message)
+            if best[0] < v:  # never report worse than a point already evaluated
+                x, v = best[1], float(best[0])
+        except _Budget:
+            x, v, converged = best[1], float(best[0]), False
+            message = f"stopped at the evaluation budget (--max-evaluations {max_evaluations})"
+        # the start itself, not its exp(log(...)) round trip
+        cfg = start if np.array_equal(x, theta0) else config_at(x)
     finally:
         if own:
             run.close()
     return TuneResult(
         variant=variant, objective=objective, config=cfg, initial=start, value=v, initial_value=v0,
-        n_terms=n_terms[0], params=params_t, evaluations=len(history), converged=bool(res.success),
-        message=str(res.message), history=history,
+        n_terms=n_terms[0], params=params_t, evaluations=len(history), converged=converged,
+        message=message, history=history,
     )
 
 

@@ -79,6 +79,18 @@ def test_objective_terms_by_hand(log):
 
 
 # -- tuning --------------------------------------------------------------------------------
+def test_max_evaluations_is_a_hard_budget_and_the_best_point_is_returned(log):
+    # kf-us tunes 6+ fields: one finite-difference gradient alone needs more than 3
+    res = tune_logs([log], "kf-us", jobs=1, max_evaluations=3)
+    assert res.evaluations == 3 == len(res.history)
+    assert res.initial_value == res.history[0]          # the start is evaluated once
+    assert res.value == min(res.history)
+    assert not res.converged and "budget" in res.message
+    one = tune_logs([log], "kf-us", jobs=1, max_evaluations=1)
+    assert one.evaluations == 1 and one.value == one.initial_value
+    assert one.config == VARIANT_CONFIGS["kf-us"]       # nothing better was seen: the start
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["kf-us", "kf"])
 def test_tune_lowers_the_objective_within_bounds(log, variant):
