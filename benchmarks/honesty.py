@@ -1,6 +1,6 @@
 """Is the reported 1-sigma honest in worlds other than the defaults'? (docs/fusion.md)
 
-Usage (from the repository root; about three minutes on 2 cores)::
+Usage (from the repository root; about 80 s on this 2-core machine)::
 
     python benchmarks/honesty.py            # markdown table on stdout
     python benchmarks/honesty.py --trials 2 # quicker, noisier
