@@ -967,7 +967,8 @@ def tune(
         help="Run on a Dask cluster (tcp://host:8786); needs needlefuse\\[dask].",
     ),
     max_evaluations: int = typer.Option(
-        200, "--max-evaluations", min=1, metavar="N", help="Objective evaluations allowed, the start included (a hard limit)."
+        200, "--max-evaluations", min=1, metavar="N",
+        help="Objective evaluations allowed, the start included (a hard limit)."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing TUNED.toml."),
 ) -> None:

@@ -119,12 +119,19 @@ class FilterConfig:
         needle rolls (variance ``rw**2 * |dtheta|``): the process noise that
         grows with the roll rate.  The needle-frame tip load turns with the
         bevel exactly; what a flip changes besides its direction (the cut's
-        size in the newly faced tissue) is this.  A 180°
-        flip adds ``0.03 * sqrt(pi) = 0.053 N`` 1-sigma, ~1/5 of a typical
-        tip load (0.25 N): its direction is modelled (it turns with the
-        needle), only its size may change in the newly faced tissue.  On
-        simulated flips 0 / 0.03 / 0.05 / 0.1 gave 0.35 / 0.37 / 0.39 / 0.42 mm
-        3D error 0.05-0.2 s after the flip (docs/fusion.md).
+        size in the newly faced tissue, and how much of it the tissue behind
+        the tip takes up) is this.  A 180° flip adds ``0.6 * sqrt(pi) = 1.06 N``
+        1-sigma: after a flip the tip load is re-learnt.  With simulator
+        version 2 (no lateral tip force) 0.03 was enough (0.053 N per flip);
+        version 3's 0.27-0.36 N bevel force, taken up by the tissue behind the
+        tip, made that filter diverge after the second flip (3D error
+        1.2-1.4 mm against Model 3's 1.0-1.2, docs/fusion.md).
+    rw_q_n_per_m_per_sqrt_rad : float
+        Two planes only: the same for the distributed load (N/m per
+        sqrt(rad)).  A flip reverses the bevel's load, and with it the tissue's
+        reaction behind the tip, within the millimetre or two the flip takes:
+        faster than the walk per metre can follow.  ``10 * sqrt(pi) = 18 N/m``
+        per flip, about the prior's 20 N/m.
     tip_in_needle_frame : bool
         Two planes only: the tip load is the bevel's cutting load, fixed to the
         needle, and turns with the roll (``True``); ``False`` keeps it a
@@ -215,7 +222,8 @@ class FilterConfig:
     min_depth_m: float = MIN_DEPTH_M
     sigma_includes_tip_load: bool = False
     sigma_includes_bias: bool = False
-    rw_tip_n_per_sqrt_rad: float = 0.03
+    rw_tip_n_per_sqrt_rad: float = 0.45
+    rw_q_n_per_m_per_sqrt_rad: float = 10.0
     tip_in_needle_frame: bool = True
     prior_sigma_template_nm: float = 0.05
     rw_template_nm_per_sqrt_m: float = 0.1
@@ -246,7 +254,8 @@ class FilterConfig:
             "rw_q_n_per_m_per_sqrt_m", "rw_tip_n_per_sqrt_m", "rw_time_fraction",
             "rw_bias_fy_n_per_sqrt_s", "rw_bias_mx_nm_per_sqrt_s", "us_model_sigma_m",
             "gate_chi2", "history_s", "min_depth_m", "ft_gate_chi2", "ft_gate_max_run_s",
-            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad", "rw_template_nm_per_sqrt_m",
+            "us_future_horizon_s", "rw_tip_n_per_sqrt_rad", "rw_q_n_per_m_per_sqrt_rad",
+            "rw_template_nm_per_sqrt_m",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -362,12 +371,13 @@ class FilterConfig:
 
     def process_noise(self, planes: int = 1, template: bool = False) -> np.ndarray:
         """``(2, n)``: variance per metre of insertion, and per second; with two
-        planes ``(3, n)``, the third row per radian of roll (the tip loads)."""
+        planes ``(3, n)``, the third row per radian of roll (loads and tip loads)."""
         per_m = [self.rw_q_n_per_m_per_sqrt_m**2] * (self.order + 1)
         if self.tip_load:
             per_m.append(self.rw_tip_n_per_sqrt_m**2)
         per_s = [v * self.rw_time_fraction for v in per_m]
-        per_rad = [0.0] * (self.order + 1) + ([self.rw_tip_n_per_sqrt_rad**2] if self.tip_load else [])
+        per_rad = [self.rw_q_n_per_m_per_sqrt_rad**2] * (self.order + 1) + (
+            [self.rw_tip_n_per_sqrt_rad**2] if self.tip_load else [])
         bias_m, bias_s = [], []
         if self.bias_states:
             bias_m = [0.0, 0.0]
@@ -394,11 +404,15 @@ class FilterConfig:
 #: directions only drift: on the project's simulator with low F/T noise the
 #: 5-state filter was up to 1.4x worse than Model 3, the 2-state one 0.94-0.99x
 #: (docs/fusion.md).  What it leaves out still makes its error, so its sigma is
-#: that of its error in the 5-state world (``sigma_includes_*``).
+#: that of its error in the 5-state world (``sigma_includes_*``).  The
+#: distributed loads' noise per radian of roll is kf-us's only (see its field).
 VARIANT_CONFIGS: dict[str, FilterConfig] = {
     "kf": FilterConfig(
         use_ultrasound=False, tip_load=False, bias_states=False,
         sigma_includes_tip_load=True, sigma_includes_bias=True,
+        # force/torque pin kf's two load directions directly: no detections to
+        # re-learn from after a flip, so no extra load noise at one either
+        rw_q_n_per_m_per_sqrt_rad=0.0,
     ),
     "kf-us": FilterConfig(),
 }

@@ -167,7 +167,7 @@ def sigma_scale_series(
         if SC.eligible(df, di, j, first, gate):
             step = di[j, K.I_SLOT] - 1
             scale.add(df[j, K.D_TIME_S], df[j, K.D_Y_M], df[j, K.D_R_M2], SC.row_of(c, df, j),
-                      w.pre_x[step], w.pre_p[step])
+                      w.pre_x[step], w.pre_p[step], df[j, K.D_ROLL_RAD])
             value = scale.value()
     lam[start:] = value
     return lam

@@ -702,7 +702,7 @@ class OnlineEstimator:
             if SC.eligible(df, di, i, first_buf, gate):
                 step = di[i, K.I_SLOT] - 1
                 scale.add(df[i, K.D_TIME_S], df[i, K.D_Y_M], df[i, K.D_R_M2], SC.row_of(self._c, df, i),
-                          pre_x[step], pre_p[step])
+                          pre_x[step], pre_p[step], df[i, K.D_ROLL_RAD])
                 changed = True
             i += 1
         self._fold = i

@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 
 from . import _kernels as K
 
-__all__ = ["LAMBDA_FLOOR", "SETTLE_S", "TRIPLET_SPAN_S", "SigmaScale", "eligible", "row_of"]
+__all__ = ["LAMBDA_FLOOR", "SETTLE_S", "TRIPLET_MAX_ROLL_RAD", "TRIPLET_SPAN_S", "SigmaScale", "eligible",
+           "row_of"]
 
 #: A detection is folded in once it is older than ``history_s + SETTLE_S``:
 #: then no admissible late detection (at most ``history_s`` late) can roll the
@@ -51,6 +52,13 @@ SETTLE_S = 0.25
 #: point is still linear in time to a few µm; at lower detection rates ``b``
 #: keeps its prior (1: the stated noise).
 TRIPLET_SPAN_S = 0.4
+
+#: Largest roll change within a noise triplet (rad).  The three detections are
+#: read against one state, whose error is common to all three only if their
+#: rows are alike; across a bevel flip the needle-frame tip load turns with the
+#: roll and the state's error no longer cancels (it read as detection noise and
+#: inflated ``b`` 5-30x on flip trials, collapsing the scale).
+TRIPLET_MAX_ROLL_RAD = 0.05
 
 #: Lower bound of the scale (a variance ratio): a sigma never shrinks by more than 10x.
 LAMBDA_FLOOR = 0.01
@@ -102,12 +110,14 @@ class SigmaScale:
         self.nu0 = float(pseudo_detections)
         self.a1 = self.a2 = self.a3 = 0.0
         self.b1 = self.b2 = 0.0
-        # the last two counted detections: (time, y, row, R)
-        self.chain: list[tuple[float, float, NDArray, float]] = []
+        # the last two counted detections: (time, y, row, R, roll)
+        self.chain: list[tuple[float, float, NDArray, float, float]] = []
 
-    def add(self, t: float, y: float, r: float, row: NDArray, x: NDArray, p: NDArray) -> None:
+    def add(self, t: float, y: float, r: float, row: NDArray, x: NDArray, p: NDArray,
+            roll_rad: float = 0.0) -> None:
         """One detection at time ``t`` with value ``y``, noise variance ``r`` and
-        row ``row``, against the state ``x``, ``p`` it was applied to."""
+        row ``row``, against the state ``x``, ``p`` it was applied to; ``roll_rad``
+        the needle's roll at acquisition (0 in a planar filter)."""
         hph = float(row @ (p @ row))
         innov = y - float(row @ x)
         s = hph + r
@@ -116,8 +126,10 @@ class SigmaScale:
         self.a2 += h * (r / s)
         self.a3 += h * h
         chain = self.chain
-        if len(chain) == 2 and t - chain[0][0] <= TRIPLET_SPAN_S:
-            (t0, y0, row0, r0), (t1, y1, row1, r1) = chain
+        if (len(chain) == 2 and t - chain[0][0] <= TRIPLET_SPAN_S
+                and abs(roll_rad - chain[0][4]) <= TRIPLET_MAX_ROLL_RAD
+                and abs(roll_rad - chain[1][4]) <= TRIPLET_MAX_ROLL_RAD):
+            (t0, y0, row0, r0, _), (t1, y1, row1, r1, _) = chain
             # all three against one state: the model's prediction removes the
             # trend, its error is (nearly) common to all three and cancels
             e0 = y0 - float(row0 @ x)
@@ -127,7 +139,7 @@ class SigmaScale:
             d = e1 - ((1.0 - w) * e0 + w * e2)
             self.b1 += d * d / (r1 + (1.0 - w) ** 2 * r0 + w * w * r)
             self.b2 += 1.0
-        self.chain = [chain[-1], (t, y, row, r)] if chain else [(t, y, row, r)]
+        self.chain = [chain[-1], (t, y, row, r, roll_rad)] if chain else [(t, y, row, r, roll_rad)]
 
     def value(self) -> float:
         """The current scale ``a`` (multiplies the reported variance)."""

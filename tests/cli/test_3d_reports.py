@@ -270,3 +270,19 @@ def test_estimate_writes_the_x_plane(log11, tmp_path):
         names = []
         f.visit(names.append)
     assert not [n for n in names if "_x_" in n or n.endswith("_x")]
+
+
+@pytest.mark.slow
+def test_simulated_flips_kf_us_beats_model3():
+    """On the simulator (version 3: a bevel tip force the tissue takes up behind the
+    tip, which reverses at each flip), two flips: kf-us stays far below Model 3 in 3D,
+    with an honest sigma against truth.  With version 2's roll noise it diverged after
+    the second flip (1.2-1.4 mm against Model 3's 1.0-1.2) and covered 0.36-0.41."""
+    from needlefuse.cli.evaluation import evaluate_logs
+    from needlefuse.data import RollSchedule, SensorModel, simulate_log
+
+    log = simulate_log("gelatin-194", n_trials=3, seed=7, sensors=SensorModel(camera_sigma_m=0.0),
+                       roll=RollSchedule(flips_m=(0.070, 0.105)))
+    rows = {r["model"]: r for r in evaluate_logs([log], ["model3", "kf-us"]).results}
+    assert rows["kf-us"]["mae_3d_mm"] < 0.3 * rows["model3"]["mae_3d_mm"]
+    assert 0.55 <= rows["kf-us"]["coverage_1sigma"] <= 0.80

@@ -235,8 +235,13 @@ def test_flips_are_followed_and_3d_kf_us_beats_the_per_plane_filter():
         before = np.nanmean(e3[(t > tf - 0.5) & (t < tf)])
         after = (t > tf) & (t < tf + 0.4)
         # the needle-frame tip load turns with the bevel: the error right after
-        # the flip stays near what it was, and well below the per-plane filter's
-        assert np.nanmean(e3[after]) < 1.8 * before
+        # the flip stays within about twice what it was, and well below the
+        # per-plane filter's.  (Since the tip load's size is re-learnt at each
+        # flip, rw_tip_n_per_sqrt_rad 0.45, the transient is 1.3-1.8x here, where
+        # this synthetic world keeps it constant; on simulator version 3 not
+        # re-learning it diverged: tests/cli/test_3d_reports.py,
+        # test_simulated_flips_kf_us_beats_model3.)
+        assert np.nanmean(e3[after]) < 2.2 * before
         assert np.nanmean(e3[after]) < 0.8 * np.nanmean(e_pp[after])
         late = (t > tf + 0.5) & (t < tf + 1.0)
         assert np.nanmean(e3[late]) < 1.3 * before
@@ -431,3 +436,4 @@ def test_pooled_noise_is_the_isotropic_sigma_and_turns_with_nothing():
     c, s = np.cos(0.9), np.sin(0.9)
     turned = measure_ft_noise_pairs(c * fx - s * fy, s * fx + c * fy, c * mx - s * my, s * mx + c * my, cfg)
     np.testing.assert_allclose(turned, (rf, rm), rtol=1e-12)
+
