@@ -120,8 +120,10 @@ class FilterConfig:
         grows with the roll rate.  The needle-frame tip load turns with the
         bevel exactly; what a flip changes besides its direction (the cut's
         size in the newly faced tissue, and how much of it the tissue behind
-        the tip takes up) is this.  A 180° flip adds ``0.6 * sqrt(pi) = 1.06 N``
-        1-sigma: after a flip the tip load is re-learnt.  With simulator
+        the tip takes up) is this.  A 180° flip adds ``0.45 * sqrt(pi) = 0.80 N``
+        1-sigma: after a flip the tip load is re-learnt (0.3 still diverged on
+        some version 3 trials; 0.6 doubled the error right after a flip where
+        the tip load really stays the same, tests/fusion/test_3d.py).  With simulator
         version 2 (no lateral tip force) 0.03 was enough (0.053 N per flip);
         version 3's 0.27-0.36 N bevel force, taken up by the tissue behind the
         tip, made that filter diverge after the second flip (3D error
