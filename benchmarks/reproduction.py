@@ -87,9 +87,9 @@ class Numbers:
     contrast_iii: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
     contrast_ii: dict[str, dict[str, tuple[bool | None, ...]]] = field(default_factory=dict)
     contrast_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
-    sharp_ii: dict[str, dict[str, tuple[bool | None, ...]]] = field(default_factory=dict)
-    sharp_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
-    sharp_contrast_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
+    whatif_ii: dict[str, dict[str, tuple[bool | None, ...]]] = field(default_factory=dict)
+    whatif_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
+    whatif_contrast_i: dict[str, dict[tuple[int, bool], tuple[float, float]]] = field(default_factory=dict)
     truth_iii: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
 
@@ -151,13 +151,13 @@ def compute(
     nums.contrast_iii, nums.contrast_ii, nums.contrast_i = _tables(contrast, models)
     # the same trials seen by another camera: the camera draws from its own
     # generator, so truth, F/T and ultrasound are those of the benchmark
-    sharp = SensorModel(camera_sigma_m=WHATIF_CAMERA_SIGMA_M)
-    sharp_main = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto, sensors=sharp)
+    whatif = SensorModel(camera_sigma_m=WHATIF_CAMERA_SIGMA_M)
+    whatif_main = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto, sensors=whatif)
                   for t in TISSUES]
-    sharp_contrast = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto,
-                                   sensors=sharp) for t in CONTRAST_TISSUES]
-    _, nums.sharp_ii, nums.sharp_i = _tables(sharp_main, PAPER_MODELS)
-    nums.sharp_contrast_i = _tables(sharp_contrast, (), ttests=False)[2]
+    whatif_contrast = [simulate_log(t, n_trials=trials, seed=BENCHMARK_SEED, protocol=proto,
+                                   sensors=whatif) for t in CONTRAST_TISSUES]
+    _, nums.whatif_ii, nums.whatif_i = _tables(whatif_main, PAPER_MODELS)
+    nums.whatif_contrast_i = _tables(whatif_contrast, (), ttests=False)[2]
     # ... and by a noise-free camera: the filters' errors and coverage against
     # the simulation's truth (a noisy reference mixes in its own noise)
     exact = SensorModel(camera_sigma_m=0.0)
@@ -285,15 +285,15 @@ def render(nums: Numbers) -> str:
     out += ["", f"### What if the camera were noisier (σ = {sigma_mm:.2f} mm instead of 0.05 mm)",
             "", "The same trials, seen by a camera with twice the benchmark's noise (simulator "
             "version 2's camera). Table I:", ""]
-    lines, within, total = _table_i(nums.sharp_i, PAPER_TABLE_I)
+    lines, within, total = _table_i(nums.whatif_i, PAPER_TABLE_I)
     out += lines
     out += ["", f"Values within a factor of 2: **{within} of {total}**. Table II cells as in the paper: "
-            f"**{_table_ii(nums.sharp_ii, PAPER_TABLE_II)[1]} of 36**.", ""]
+            f"**{_table_ii(nums.whatif_ii, PAPER_TABLE_II)[1]} of 36**.", ""]
     out += ["The contrast family through the noisier camera, Table I against the paper's gelatin "
             "(stiff-phantom next to Tissue 1, layered-phantom next to Tissue 2):", ""]
-    relabeled = dict(zip(PAPER_TABLE_I, nums.sharp_contrast_i.values()))
+    relabeled = dict(zip(PAPER_TABLE_I, nums.whatif_contrast_i.values()))
     lines, within, total = _table_i(relabeled, PAPER_TABLE_I)
-    names = list(nums.sharp_contrast_i)
+    names = list(nums.whatif_contrast_i)
     out += [lines[0].replace("gelatin-160", names[0] if names else "-").replace(
         "gelatin-194", names[1] if len(names) > 1 else "-")] + lines[1:]
     out += ["", f"Values within a factor of 2: **{within} of {total}**."]

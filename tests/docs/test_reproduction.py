@@ -26,7 +26,7 @@ def _numbers(t3, t2, t1):
     n = gen.Numbers(provenance={"simulator_version": 0, "seed": 1, "trials": 6})
     n.table_iii, n.table_ii, n.table_i = t3, t2, t1
     n.contrast_iii, n.contrast_ii, n.contrast_i = {}, {}, {}
-    n.sharp_ii, n.sharp_i, n.sharp_contrast_i = t2, t1, {}
+    n.whatif_ii, n.whatif_i, n.whatif_contrast_i = t2, t1, {}
     return n
 
 
