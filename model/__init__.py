@@ -15,12 +15,17 @@ from ._estimators import (
     world_base_loads,
     world_wrench,
 )
+from ._limits import DEPTH_TOLERANCE_M, ROLL_MAX_ABS_RAD, US_SIGMA_MAX_M, US_TIME_MARGIN_S
 from ._loads import LoadComponent, LoadModel, PointLoad, PolynomialLoad, point_load_response
 from ._needle import Needle
 from ._streams import ForceTorqueStream, UltrasoundStream
 from ._template import TemplateReaction, template_position_m, template_reaction
 
 __all__ = [
+    "DEPTH_TOLERANCE_M",
+    "ROLL_MAX_ABS_RAD",
+    "US_SIGMA_MAX_M",
+    "US_TIME_MARGIN_S",
     "MIN_DEPTH_M",
     "PAPER_MODELS",
     "ClosedFormEstimator",
