@@ -7,9 +7,10 @@ from ._config import VARIANT_CONFIGS, FilterConfig
 from ._configio import config_from_toml, config_to_toml, read_config
 from ._filter import FilterRun, filter_insertion, ft_counts, load_model_of, measure_ft_noise, run_filter
 from ._innovations import DetectionPredictions, detection_predictions
-from ._online import Estimate, OnlineEstimator
+from ._online import ConcurrentUseError, Estimate, OnlineEstimator
 
 __all__ = [
+    "ConcurrentUseError",
     "DetectionPredictions",
     "Estimate",
     "OnlineEstimator",

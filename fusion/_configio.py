@@ -43,6 +43,30 @@ CONFIG_VERSION = 1
 _TOP_KEYS = {"format", "version", "variant", "needlefuse_version", "config", "tuning"}
 
 
+#: The deepest ``[tuning]`` value accepted (tables and arrays within each other).
+_MAX_TUNING_NESTING = 32
+
+
+def _nesting(value: Any) -> int:
+    """How deep tables and arrays nest in ``value`` (0 for a scalar); iterative, any depth."""
+    deepest = 0
+    stack = [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, Mapping):
+            items = list(v.values())
+        elif isinstance(v, list | tuple):
+            items = list(v)
+        else:
+            deepest = max(deepest, d)
+            continue
+        deepest = max(deepest, d + 1)
+        if deepest > _MAX_TUNING_NESTING:
+            return deepest
+        stack.extend((x, d + 1) for x in items)
+    return deepest
+
+
 def _fields() -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(FilterConfig)}
 
@@ -139,6 +163,10 @@ def config_from_toml(
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ParameterError(f"{source}: not a valid TOML file ({err})") from None
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively: a file
+        # nested thousands deep is not a config file, and not a crash either
+        raise ParameterError(f"{source}: not a config file (values nested too deep)") from None
     fmt = doc.get("format")
     if fmt != CONFIG_FORMAT:
         raise ParameterError(f"{source}: format: expected {CONFIG_FORMAT!r}, got {fmt!r}")
@@ -174,6 +202,9 @@ def config_from_toml(
     tuning = doc.get("tuning", {})
     if not isinstance(tuning, dict):
         raise ParameterError(f"{source}: tuning: expected a table")
+    if _nesting(tuning) > _MAX_TUNING_NESTING:
+        # written back by config_to_toml (recursively): a bound keeps that finite
+        raise ParameterError(f"{source}: tuning: nested deeper than {_MAX_TUNING_NESTING} levels")
     return config, file_variant, tuning
 
 

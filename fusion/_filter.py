@@ -6,9 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import norm
 
 from needlefuse.model import (
+    DEPTH_TOLERANCE_M,
+    ROLL_MAX_ABS_RAD,
+    US_SIGMA_MAX_M,
     DataError,
     ForceTorqueStream,
     LoadModel,
@@ -36,14 +38,13 @@ TEMPLATE_UNSENSED_REASON = (
 )
 
 #: ``scipy.stats.median_abs_deviation(d, scale="normal")`` is ``MAD / this``
-#: (the normal distribution's MAD per unit sigma).  The online estimator
-#: measures its noise at sample ``noise_window`` inside a 1 kHz loop, where
-#: scipy's function costs ~0.6 ms a call (array-API dispatch); the same
-#: arithmetic in two ``np.median`` calls costs ~20 µs and is tested equal.
-_NORMAL_MAD = float(norm.ppf(0.75))
-
-
-
+#: (the normal distribution's MAD per unit sigma, ``scipy.stats.norm.ppf(0.75)``,
+#: the same double; tested against scipy).  The online estimator measures its
+#: noise at sample ``noise_window`` inside a 1 kHz loop, where scipy's function
+#: costs ~0.6 ms a call (array-API dispatch); the same arithmetic in two
+#: ``np.median`` calls costs ~20 µs and is tested equal.  A literal, not
+#: scipy.stats: importing that costs ~0.5 s of every ``import needlefuse.fusion``.
+_NORMAL_MAD = 0.6744897501960817
 
 #: Keys of the force/torque counts (``ft_counts``, ``FilterRun.ft_summary``,
 #: ``OnlineEstimator.ft_summary``); every sample is in exactly one of them.
@@ -436,23 +437,47 @@ def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray,
     if n > 1 and not (np.diff(t) > 0).all():
         k = int(np.argmin(np.diff(t) > 0)) + 1
         raise DataError(
-            f"ft.time_s must increase strictly: sample {k} ({t[k]!r} s) is not after the previous one"
+            f"ft.time_s must increase strictly: sample {k} ({float(t[k])!r} s) is not after the "
+            "previous one"
         )
+    b = within_needle(b, length_m)
     bad = ~((b >= 0.0) & (b <= length_m))
     if bad.any():
         k = int(np.argmax(bad))
-        raise DataError(f"ft.depth_m must be within [0, L] = [0, {length_m}] m: sample {k} is {b[k]!r}")
+        raise DataError(
+            f"ft.depth_m must be within [0, L] = [0, {float(length_m)!r}] m: sample {k} is {float(b[k])!r}"
+        )
     return f64(t), f64(b), w
 
 
+def within_needle(a: NDArray, length_m: float) -> NDArray:
+    """``a`` (depths or detection positions) with values up to ``L + DEPTH_TOLERANCE_M``
+    set to ``L`` (as the log readers and :class:`OnlineEstimator` accept them); a copy
+    where one is changed, else ``a`` itself."""
+    over = (a > length_m) & (a <= length_m + DEPTH_TOLERANCE_M)
+    if not over.any():
+        return a
+    out = np.array(a, dtype=np.float64, copy=True)
+    out[over] = length_m
+    return out
+
+
 def _check_roll(ft: ForceTorqueStream) -> NDArray | None:
-    """The roll (rad) as a float64 copy, None when the stream has none."""
+    """The roll (rad) as a float64 copy, None when the stream has none; a finite
+    roll beyond ``ROLL_MAX_ABS_RAD`` is a DataError (a non-finite one: a dropped reading)."""
     roll = getattr(ft, "roll_rad", None)
     if roll is None:
         return None
     r = np.asarray(roll, dtype=float)
     if r.shape != (len(ft),):
         raise DataError(f"ft.roll_rad must be 1-D of length N = {len(ft)} (wrench rows), got shape {r.shape}")
+    big = np.isfinite(r) & (np.abs(r) > ROLL_MAX_ABS_RAD)
+    if big.any():
+        k = int(np.argmax(big))
+        raise DataError(
+            f"ft.roll_rad must be within +-{ROLL_MAX_ABS_RAD!r} rad (a few turns): "
+            f"sample {k} is {float(r[k])!r}"
+        )
     return f64(r)
 
 
@@ -468,7 +493,7 @@ def _check_template(
         return None, None
     gap = float(gap_m)
     if not (np.isfinite(gap) and gap >= 0.0):
-        raise DataError(f"template_gap_m must be finite and >= 0, got {gap_m!r}")
+        raise DataError(f"template_gap_m must be finite and >= 0, got {gap!r}")
     if not np.isfinite(template_position_m(length_m, depth_m, gap)).any():
         return None, None
     if force is None:
@@ -749,10 +774,13 @@ def run_filter(
             ua = ut  # offline: every detection at its acquisition time
     else:
         ut = uz = uy = us_sig = ua = np.zeros(0)
+    uz = within_needle(uz, needle.length_m)
     usable = (
         (uz >= 0) & (uz <= needle.length_m) & np.isfinite(uy) & np.isfinite(ut)
-        # a non-finite or non-positive sigma would make the update itself NaN
-        & np.isfinite(us_sig) & (us_sig > 0)
+        # a non-finite or non-positive sigma would make the update itself NaN; one
+        # beyond US_SIGMA_MAX_M carries no information (and squared, may overflow):
+        # ignored, as OnlineEstimator.add_us refuses it
+        & np.isfinite(us_sig) & (us_sig > 0) & (us_sig <= US_SIGMA_MAX_M)
     )
     # a detection stamped more than the horizon after the newest F/T sample
     # when it arrives has a wrong clock: ignored (the online API raises)

@@ -29,12 +29,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needlefuse.model import ForceTorqueStream, Needle, UltrasoundStream
+from needlefuse.model import US_SIGMA_MAX_M, ForceTorqueStream, Needle, UltrasoundStream
 
 from . import _errormodel as E
 from . import _kernels as K
 from ._config import FilterConfig
-from ._filter import error_model_of, load_model_of, run_filter, shape_rows2
+from ._filter import error_model_of, load_model_of, run_filter, shape_rows2, within_needle
 
 __all__ = ["DetectionPredictions", "detection_predictions"]
 
@@ -137,14 +137,15 @@ def detection_predictions(
     t = np.asarray(ft.time_s, dtype=float)
     sf, flags = samples.f, samples.flags
     ut = np.asarray(us.time_s, dtype=float)
-    uz = np.asarray(us.z_m, dtype=float)
+    uz = within_needle(np.asarray(us.z_m, dtype=float), needle.length_m)
     uy = np.asarray(us.deflection_m, dtype=float)
     sig = np.full(k_us, cfg.us_sigma_m) if us.sigma_m is None else np.asarray(us.sigma_m, dtype=float)
-    r_all = sig**2 + cfg.us_model_sigma_m**2
+    with np.errstate(over="ignore"):  # an absurd sigma (1e200) is left out below, not squared into a warning
+        r_all = sig**2 + cfg.us_model_sigma_m**2
     ux = np.full(k_us, np.nan) if ux_all is None else np.asarray(ux_all, dtype=float)
     k_of = np.searchsorted(t, ut, side="right") - 1
     ok = (k_of >= 0) & np.isfinite(uy) & (uz >= 0) & (uz <= needle.length_m)
-    ok &= np.isfinite(r_all) & (r_all > 0)
+    ok &= np.isfinite(sig) & (sig > 0) & (sig <= US_SIGMA_MAX_M)  # as run_filter's admissible rows
     valid = flags[:, K.F_VALID] & ~flags[:, K.F_RESET]
     ok &= valid[np.clip(k_of, 0, t.size - 1)]
     err = error_model_of(needle, cfg, pl, gap)

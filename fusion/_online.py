@@ -2,15 +2,25 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
+import threading
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from needlefuse.model import DataError, Needle, ParameterError
+from needlefuse.model import (
+    DEPTH_TOLERANCE_M,
+    ROLL_MAX_ABS_RAD,
+    US_SIGMA_MAX_M,
+    DataError,
+    Needle,
+    NeedlefuseError,
+    ParameterError,
+)
 
 from . import _errormodel as E
 from . import _kernels as K
@@ -31,7 +41,7 @@ from ._filter import (
     work_of,
 )
 
-__all__ = ["Estimate", "OnlineEstimator"]
+__all__ = ["ConcurrentUseError", "Estimate", "OnlineEstimator"]
 
 #: Samples kept before the oldest step a late detection can reach (s).  The
 #: F/T gate looks back up to ``ft_gate_max_run_s`` (<= MAX_GATE_RUN_S, 0.25 s)
@@ -42,6 +52,26 @@ _TRIM_MARGIN_S = 0.5
 _F64 = np.dtype(np.float64)
 
 
+def _exclusive(method):
+    """``method`` under the estimator's non-blocking lock (the threading contract)."""
+
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        if not self._lock.acquire(False):
+            raise self._busy()
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self._lock.release()
+
+    return guarded
+
+
+class ConcurrentUseError(NeedlefuseError, RuntimeError):
+    """An :class:`OnlineEstimator` was called while another call on it was still running
+    (from another thread): the estimator is one thread's at a time."""
+
+
 def _real(name: str, value: object) -> float:
     """``value`` as a float if it is a real number (not a string, not a bool), else DataError."""
     # the common cases first (float, numpy float64: a float subclass), without the
@@ -49,8 +79,33 @@ def _real(name: str, value: object) -> float:
     if isinstance(value, float):
         return float(value)
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise DataError(f"{name} must be a real number, got {value!r}")
-    return float(value)
+        raise DataError(f"{name} must be a real number, got {_show(value)}")
+    try:
+        return float(value)
+    except OverflowError:
+        # an int beyond the float range (10**400): bad data, not a crash
+        raise DataError(f"{name} is out of the floating-point range, got {_show(value)}") from None
+
+
+def _show(value: object) -> str:
+    """A value for a message: numbers as plain numbers (not ``np.float64(...)``), others by repr."""
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        text = str(int(value))
+        return text if len(text) <= 40 else f"{text[:12]}...({len(text)} digits)"
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _depth(name: str, value: float, length_m: float) -> float:
+    """A depth or a detection's z within ``[0, L]``; up to ``L + DEPTH_TOLERANCE_M`` counts as
+    ``L`` (as the log readers accept it), else DataError."""
+    if 0.0 <= value <= length_m:
+        return value
+    if length_m < value <= length_m + DEPTH_TOLERANCE_M:
+        return length_m
+    raise DataError(f"{name} must be within [0, L] = [0, {length_m!r}], got {value!r}")
 
 
 def _wrench(wrench: object) -> list[float]:
@@ -117,6 +172,17 @@ class OnlineEstimator:
     linear filter.  Detections more than ``config.history_s`` late are
     dropped; outliers are rejected by an innovation gate.
 
+    A call that raises (a :class:`~needlefuse.model.NeedlefuseError`: bad
+    data, a parameter the estimator was not built for) changes nothing: every
+    input is checked before the first change of the state, so the estimates
+    after a refused call are bit for bit those without it.
+
+    Threads: an estimator is used by one thread at a time (a control loop).
+    A call made while another call on the same estimator is still running
+    (from another thread) raises :class:`ConcurrentUseError` at once and
+    changes nothing; it never waits and never corrupts the state.  Calls from
+    different threads one after the other are fine.
+
     Parameters
     ----------
     needle : Needle
@@ -141,7 +207,15 @@ class OnlineEstimator:
 
     Examples
     --------
-    >>> from needlefuse.model import DataError, Needle, ParameterError
+    >>> from needlefuse.model import (
+    DEPTH_TOLERANCE_M,
+    ROLL_MAX_ABS_RAD,
+    US_SIGMA_MAX_M,
+    DataError,
+    Needle,
+    NeedlefuseError,
+    ParameterError,
+)
     >>> from needlefuse.fusion import OnlineEstimator
     >>> needle = Needle(length_m=0.19, flexural_rigidity_nm2=0.0207, clamp_offset_m=0.05275)
     >>> est = OnlineEstimator(needle, variant="kf-us")
@@ -186,6 +260,9 @@ class OnlineEstimator:
                 f"unknown online variant {variant!r}; expected one of {', '.join(VARIANT_CONFIGS)}"
             )
         self.needle = needle
+        self._length = float(needle.length_m)
+        # the threading contract (class docstring): one call at a time
+        self._lock = threading.Lock()
         self.variant = variant
         self.config = cfg = config or VARIANT_CONFIGS[variant]
         if variant == "kf" and cfg.use_ultrasound:
@@ -399,25 +476,47 @@ class OnlineEstimator:
             NaN: a dropped reading (no template row this sample); None: no
             sensorised template, the hole constraint instead.
         """
+        if not self._lock.acquire(False):
+            raise self._busy()
+        try:
+            return self._add_ft(time_s, depth_m, wrench, roll_rad, template_force)
+        finally:
+            self._lock.release()
+
+    def _add_ft(
+        self, time_s: object, depth_m: object, wrench: object, roll_rad: object, template_force: object,
+    ) -> Estimate:
+        # Transactional: everything that can raise is checked before the first
+        # change of the estimator's state (a refused call leaves it bit for bit).
         t = _real("time_s", time_s)
-        b = _real("depth_m", depth_m)
         if not math.isfinite(t):
-            raise DataError(f"time_s must be finite, got {time_s!r}")
+            raise DataError(f"time_s must be finite, got {t!r}")
         if t <= self._last_t:
             raise DataError(
                 f"time_s must increase: {t!r} is not after the previous sample ({self._last_t!r})"
             )
-        if not (0.0 <= b <= self.needle.length_m):
-            raise DataError(f"depth_m must be within [0, L] = [0, {self.needle.length_m}], got {depth_m!r}")
+        b = _depth("depth_m", _real("depth_m", depth_m), self._length)
         w = _wrench(wrench)
         fy = w[1]
         mx = w[3]
         roll = roll_rad if type(roll_rad) is float else _real("roll_rad", roll_rad)
         two = self.planes == 2
-        if roll != 0.0 and not two:
-            raise ParameterError(
-                "a non-zero roll_rad needs both planes: construct the estimator with planes=2"
-            )
+        if roll != 0.0:
+            if not two:
+                raise ParameterError(
+                    "a non-zero roll_rad needs both planes: construct the estimator with planes=2"
+                )
+            if abs(roll) > ROLL_MAX_ABS_RAD and math.isfinite(roll):  # (NaN, inf: a dropped roll)
+                raise DataError(
+                    f"roll_rad must be within +-{ROLL_MAX_ABS_RAD!r} rad (a few turns), got {roll!r}"
+                )
+        tpl_y = tpl_x = math.nan
+        sensed = template_force is not None
+        if sensed:
+            if self.template_gap_m is None:
+                raise ParameterError("template_force needs an estimator built with template_gap_m")
+            tpl_x, tpl_y = _template_pair(template_force)
+        # -- commit: nothing below raises --
         # a finite sum means every component is finite (a NaN or an infinity makes
         # it non-finite); only a non-finite sum, possibly an overflow, needs the loop
         valid = math.isfinite(sum(w)) or all(math.isfinite(v) for v in w)
@@ -448,16 +547,12 @@ class OnlineEstimator:
             self._last_roll = roll
         th = self._last_roll
         # the template's columns K.S_TPL_Y_N .. K.S_R_HOLE (as _filter._ft_samples)
-        tpl_y = tpl_x = math.nan
         r_tpl = r_hole = 0.0
         if self.template_gap_m is not None:
-            if template_force is not None:
-                tpl_x, tpl_y = _template_pair(template_force)
+            if sensed:
                 r_tpl = self.config.template_force_sigma_n**2
             elif valid and tspan > 0.0:
                 r_hole = float(hole_variance(self.config, tspan))
-        elif template_force is not None:
-            raise ParameterError("template_force needs an estimator built with template_gap_m")
         smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan,
                       fx, my, r_fx, r_my, th, rspan, math.cos(th), math.sin(th),
                       tpl_y, tpl_x, r_tpl, r_hole)
@@ -515,26 +610,37 @@ class OnlineEstimator:
         x-plane position of the same detection, which then updates both
         planes (None or NaN: y only).  Ignored by the ``kf`` variant.
         """
+        if not self._lock.acquire(False):
+            raise self._busy()
+        try:
+            self._add_us(time_s, z_m, deflection_m, sigma_m, deflection_x_m)
+        finally:
+            self._lock.release()
+
+    def _add_us(
+        self, time_s: object, z_m: object, deflection_m: object, sigma_m: object, deflection_x_m: object,
+    ) -> None:
+        # Transactional as _add_ft: every check before the first change.
         t = _real("time_s", time_s)
         z = _real("z_m", z_m)
         y = _real("deflection_m", deflection_m)
         if not (math.isfinite(t) and math.isfinite(y)):
-            raise DataError(f"detection time and deflection must be finite, got {time_s!r}, {deflection_m!r}")
-        if not (0.0 <= z <= self.needle.length_m):
-            raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
+            raise DataError(f"detection time and deflection must be finite, got {t!r}, {y!r}")
+        z = _depth("z_m", z, self._length)
         ux = math.nan if deflection_x_m is None else _real("deflection_x_m", deflection_x_m)
         if math.isinf(ux):
-            raise DataError(f"deflection_x_m must be finite or NaN, got {deflection_x_m!r}")
+            raise DataError(f"deflection_x_m must be finite or NaN, got {ux!r}")
         if math.isfinite(ux) and self.planes != 2:
             raise ParameterError("an x detection needs both planes: construct the estimator with planes=2")
         sig = self.config.us_sigma_m if sigma_m is None else _real("sigma_m", sigma_m)
-        if not (math.isfinite(sig) and sig > 0):
-            raise DataError(f"sigma_m must be finite and > 0, got {sigma_m!r}")
+        if not (math.isfinite(sig) and 0.0 < sig <= US_SIGMA_MAX_M):
+            raise DataError(f"sigma_m must be finite, > 0 and <= US_SIGMA_MAX_M = {US_SIGMA_MAX_M!r} m, "
+                            f"got {sig!r}")
         horizon = self.config.us_future_horizon_s
         if self.n_samples and t > self._last_t + horizon:
             # a wrong clock (an epoch time?): it would wait for ever
             raise DataError(
-                f"detection time {t!r} s is more than us_future_horizon_s = {horizon} s after "
+                f"detection time {t!r} s is more than us_future_horizon_s = {horizon!r} s after "
                 f"the newest force/torque sample ({self._last_t!r} s)"
             )
         if not self.config.use_ultrasound:
@@ -587,6 +693,7 @@ class OnlineEstimator:
                     tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * self._lam)
                 )
 
+    @_exclusive
     def deflection(self, z_m: ArrayLike, planes: str = "y") -> tuple[NDArray, ...]:
         """Current needle shape and its 1-sigma at positions ``z_m`` (m).
 
@@ -636,6 +743,7 @@ class OnlineEstimator:
             var = E.shape_error_variance(self._err[1].c, gw, gf)
         return mean, np.sqrt(np.maximum(var, 0.0) * self._lam)
 
+    @_exclusive
     def ultrasound_summary(self) -> dict[str, int]:
         """Detections since the start: used, rejected by the gate, dropped (too late), pending.
 
@@ -654,6 +762,7 @@ class OnlineEstimator:
             "pending": int(np.sum((state == K.DET_PENDING) | (state == K.DET_HELD))),
         }
 
+    @_exclusive
     def ft_summary(self) -> dict[str, int]:
         """Force/torque samples since the start, by what happened to them.
 
@@ -684,6 +793,12 @@ class OnlineEstimator:
         return self._lam
 
     # -- internals ----------------------------------------------------------------
+    def _busy(self) -> ConcurrentUseError:
+        return ConcurrentUseError(
+            "OnlineEstimator called while another call on it is running (another thread?): "
+            "an estimator is used by one thread at a time (docs/fusion.md)"
+        )
+
     def _fold_detections(self, t: float) -> None:
         """Fold in the detections that no late detection can replay any more
         (acquired before ``t - history_s - SETTLE_S``), in acquisition order:

@@ -33,6 +33,8 @@ both paths call :class:`SigmaScale` with the same numbers in the same order.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -121,6 +123,11 @@ class SigmaScale:
         hph = float(row @ (p @ row))
         innov = y - float(row @ x)
         s = hph + r
+        if not (math.isfinite(s) and s > 0.0 and math.isfinite(innov)):
+            # an absurd detection (the filters bound sigma by US_SIGMA_MAX_M) or a
+            # state without a finite variance: inf / inf would make the scale NaN
+            # for the rest of the run; it tells nothing about the scale: left out
+            return
         h = hph / s
         self.a1 += h * (innov * innov / s)
         self.a2 += h * (r / s)
