@@ -3,12 +3,23 @@ benchmark (~470k F/T samples) against a plain vectorised numpy computation of th
 closed forms alone, on the same in-memory logs.  Target (issue 3): at most 12x.
 
 Run: ``python benchmarks/bench_evaluate.py``  (simulates the benchmark if not cached)
+
+``python benchmarks/bench_evaluate.py --filters [--long]`` (issue 19): ``evaluate --jobs 1``
+of model3, kf, kf-us and kf-us-smoothed, each in a fresh process (its wall time and its peak
+resident memory), on the benchmark's ~30-s trials or (``--long``) on one simulated trial of
+2 million F/T samples (cached under ``$NEEDLEFUSE_CACHE_DIR``); ratios to model3.  Targets:
+kf <= 2x, kf-us <= 2.5x model3's wall time; on the long trial peak memory kf, kf-us <= 2x,
+kf-us-smoothed <= 2.5x model3's.
 """
 
 from __future__ import annotations
 
+import os
 import platform
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -76,7 +87,76 @@ def main(repeat: int = 3) -> dict:
     }
 
 
+FILTER_MODELS = ("model3", "kf", "kf-us", "kf-us-smoothed")
+TARGET_TIME = {"kf": 2.0, "kf-us": 2.5}
+TARGET_MEM = {"kf": 2.0, "kf-us": 2.0, "kf-us-smoothed": 2.5}
+
+
+def long_log_path() -> Path:
+    """One simulated trial of 2 million F/T samples at 1 kHz (0.14 m at 0.07 mm/s), cached."""
+    from needlefuse.data import InsertionProtocol, simulate_log, write_log
+
+    root = Path(os.environ.get("NEEDLEFUSE_CACHE_DIR", "/tmp")) / "bench"
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / "long-2M.h5"
+    if not path.exists():
+        proto = InsertionProtocol(final_depth_m=0.14, speed_m_per_s=0.14 / 1999.0)
+        log = simulate_log("gelatin-160", n_trials=1, seed=7, protocol=proto)
+        tmp = path.with_suffix(".tmp.h5")
+        write_log(log, tmp)
+        tmp.replace(path)
+    return path
+
+
+def _cli(model: str, paths: list[Path]) -> dict:
+    """``needlefuse evaluate --models model --jobs 1 --json paths`` in a child process: its wall
+    time (process start, reading the logs, the variant, the metrics) and its peak RSS."""
+    exe = Path(sys.executable).with_name("needlefuse")
+    cmd = [str(exe), "evaluate", "--models", model, "--jobs", "1", "--json", *map(str, paths)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{model}: exit {proc.returncode}: {proc.stderr.read().decode()[-500:]}")
+    return {"model": model, "wall_s": wall, "peak_mib": usage.ru_maxrss / 1024.0}
+
+
+def filters(long: bool, repeat: int = 3) -> dict:
+    """Each model in a fresh process (peak memory is per process); median wall time of
+    ``repeat``, interleaved (model3, kf, ... then again) so that machine noise hits all alike."""
+    paths = [long_log_path()] if long else [Path(p) for p in benchmark_logs()]
+    _cli("kf-us", paths[:1])  # numba's cache filled, not timed
+    runs: dict[str, list[dict]] = {m: [] for m in FILTER_MODELS}
+    for _ in range(repeat):
+        for model in FILTER_MODELS:
+            runs[model].append(_cli(model, paths))
+    out = {}
+    for model, rs in runs.items():
+        out[model] = {"wall_s": float(np.median([r["wall_s"] for r in rs])),
+                      "peak_mib": float(max(r["peak_mib"] for r in rs))}
+    base = out["model3"]
+    for r in out.values():
+        r["time_ratio"] = r["wall_s"] / base["wall_s"]
+        r["mem_ratio"] = r["peak_mib"] / base["peak_mib"]
+    return out
+
+
 if __name__ == "__main__":
+    if "--filters" in sys.argv:
+        long = "--long" in sys.argv
+        res = filters(long, repeat=1 if long else 3)
+        print(f"{'long 2M-sample trial' if long else 'benchmark 30-s trials'}, {platform.processor()}, "
+              f"{time.strftime('%Y-%m-%d')}")
+        for model, r in res.items():
+            goal_t = TARGET_TIME.get(model)
+            goal_m = TARGET_MEM.get(model) if long else None
+            print(f"{model:15s} {r['wall_s']:7.2f} s  x{r['time_ratio']:.2f}"
+                  + (f" (<= {goal_t})" if goal_t else "")
+                  + f"   peak {r['peak_mib']:7.0f} MiB  x{r['mem_ratio']:.2f}"
+                  + (f" (<= {goal_m})" if goal_m else ""))
+        sys.exit(0)
     r = main()
     for k, v in r.items():
         print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")

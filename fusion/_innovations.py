@@ -34,7 +34,17 @@ from needlefuse.model import US_SIGMA_MAX_M, ForceTorqueStream, Needle, Ultrasou
 from . import _errormodel as E
 from . import _kernels as K
 from ._config import FilterConfig
-from ._filter import error_model_of, load_model_of, run_filter, shape_rows2, within_needle
+from ._filter import (
+    _green,
+    _per_zg,
+    _rows2,
+    error_model_of,
+    load_model_of,
+    run_filter,
+    shape_rows2,
+    template_zg,
+    within_needle,
+)
 
 __all__ = ["DetectionPredictions", "detection_predictions"]
 
@@ -65,6 +75,20 @@ def _rows(needle: Needle, cfg: FilterConfig, planes: int, depth: float, roll: fl
     g = load_model_of(cfg).shape_map(needle, depth, np.array([z]))[0]
     row = np.zeros(n)
     row[: g.size] = g
+    return row, None
+
+
+def _rows_all(needle: Needle, cfg: FilterConfig, planes: int, depth: NDArray, roll: NDArray | None,
+              z: NDArray, n: int, gap: float | None = None) -> tuple[NDArray, NDArray | None]:
+    """:func:`_rows` of many detections at once: rows ``(M, n)`` at per-detection depth,
+    roll and ``z`` (y; x for two planes, else None)."""
+    planar = load_model_of(cfg).shape_map(needle, depth, z[:, None])[:, 0]
+    if planes == 2:
+        zg = template_zg(needle, depth, gap)
+        tpl = None if zg is None else _green(z, zg) * _per_zg(zg) / needle.flexural_rigidity_nm2
+        return _rows2(cfg, planar, roll, tpl)
+    row = np.zeros((depth.size, n))
+    row[:, : planar.shape[1]] = planar
     return row, None
 
 
@@ -144,41 +168,56 @@ def detection_predictions(
         r_all = sig**2 + cfg.us_model_sigma_m**2
     ux = np.full(k_us, np.nan) if ux_all is None else np.asarray(ux_all, dtype=float)
     k_of = np.searchsorted(t, ut, side="right") - 1
-    ok = (k_of >= 0) & np.isfinite(uy) & (uz >= 0) & (uz <= needle.length_m)
+    ok = (k_of >= 0) & np.isfinite(ut) & np.isfinite(uy) & (uz >= 0) & (uz <= needle.length_m)
     ok &= np.isfinite(sig) & (sig > 0) & (sig <= US_SIGMA_MAX_M)  # as run_filter's admissible rows
     valid = flags[:, K.F_VALID] & ~flags[:, K.F_RESET]
     ok &= valid[np.clip(k_of, 0, t.size - 1)]
+    # every admissible detection at once, in sample order: the depth and roll at
+    # acquisition (one interpolation over contiguous columns, not one per
+    # detection over a strided one: that made the cost samples x detections)
+    # and the rows; only the error model's covariance is stepped in order
+    sel = np.flatnonzero(ok)
+    sel = sel[np.argsort(k_of[sel], kind="stable")]
+    ks = k_of[sel]
+    depth = np.interp(ut[sel], t, np.ascontiguousarray(sf[:, K.S_DEPTH_M]))
+    roll = np.interp(ut[sel], t, np.ascontiguousarray(sf[:, K.S_ROLL_RAD])) if pl == 2 else None
     err = error_model_of(needle, cfg, pl, gap)
-    world = cfg.world()
     nf = out_x.shape[1]
-    nw = err[1].c.shape[0] - nf if err is not None else 0
-    scratch_var = np.empty(t.size)
-    scratch_x = np.empty(t.size if pl == 2 else 1)
-    done = 0
-    for j in np.argsort(np.where(ok, k_of, t.size), kind="stable"):
-        if not ok[j]:
-            break
-        k = int(k_of[j])
-        depth = float(np.interp(ut[j], t, sf[:, K.S_DEPTH_M]))
-        roll = float(np.interp(ut[j], t, sf[:, K.S_ROLL_RAD])) if pl == 2 else 0.0
-        gfy, gfx = _rows(needle, cfg, pl, depth, roll, uz[j], nf, gap)
-        if err is not None:
-            if k + 1 > done:  # the joint covariance after sample k
-                E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
-                              scratch_x[done:k + 1] if pl == 2 else scratch_x, K.two_flag(pl))
-                done = k + 1
-            gwy, gwx = _rows(needle, world, pl, depth, roll, uz[j], nw, gap)
-            vy = float(E.shape_error_variance(err[1].c, gwy, gfy))
-            vx = float(E.shape_error_variance(err[1].c, gwx, gfx)) if gfx is not None else np.nan
-        else:
-            p = inner["work"].pre_p[k]  # no detections: the posterior of sample k
-            vy = float(gfy @ p @ gfy)
-            vx = float(gfx @ p @ gfx) if gfx is not None else np.nan
-        res[j] = uy[j] - gfy @ out_x[k]
-        var[j] = vy + r_all[j]
-        if gfx is not None and np.isfinite(ux[j]):
-            res_x[j] = ux[j] - gfx @ out_x[k]
-            var_x[j] = vx + r_all[j]
+    gfy, gfx = _rows_all(needle, cfg, pl, depth, roll, uz[sel], nf, gap)
+    xk = out_x[ks]
+    res[sel] = uy[sel] - np.einsum("mk,mk->m", gfy, xk)
+    has_x = gfx is not None
+    if has_x:
+        xs = np.isfinite(ux[sel])
+        res_x[sel[xs]] = ux[sel[xs]] - np.einsum("mk,mk->m", gfx[xs], xk[xs])
+    if err is None:
+        p = inner["work"].pre_p[ks]  # no detections: the posterior of each sample k
+        vy = np.einsum("mk,mkl,ml->m", gfy, p, gfy)
+        vx = np.einsum("mk,mkl,ml->m", gfx, p, gfx) if has_x else None
+    else:
+        nw = err[1].c.shape[0] - nf
+        gwy, gwx = _rows_all(needle, cfg.world(), pl, depth, roll, uz[sel], nw, gap)
+        vy = np.empty(sel.size)
+        vx = np.empty(sel.size) if has_x else None
+        scratch_var = np.empty(t.size)
+        scratch_x = np.empty(t.size if pl == 2 else 1)
+        two = K.two_flag(pl)
+        # detections of one sample share its joint covariance: one step and one
+        # quadratic form per sample that has detections
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        ends = np.r_[starts[1:], ks.size]
+        done = 0
+        for a, z in zip(starts.tolist(), ends.tolist()):
+            k = int(ks[a])
+            E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
+                          scratch_x[done:k + 1] if pl == 2 else scratch_x, two)
+            done = k + 1
+            vy[a:z] = E.shape_error_variance(err[1].c, gwy[a:z], gfy[a:z])
+            if has_x:
+                vx[a:z] = E.shape_error_variance(err[1].c, gwx[a:z], gfx[a:z])
+    var[sel] = vy + r_all[sel]
+    if has_x:
+        var_x[sel[xs]] = vx[xs] + r_all[sel[xs]]
     return DetectionPredictions(res, var, res_x, var_x)
 
 
