@@ -833,7 +833,7 @@ def run_filter(
         cuts = [0, *np.flatnonzero(reset).tolist(), n_samples]
         for a, z in zip(cuts[:-1], cuts[1:]):
             if z > a:
-                out_x[a:z], out.p[a:z] = K.rts_identity(out_x[a:z], out.p[a:z], qs[a:z])
+                K.rts_identity_inplace(out_x[a:z], out.p[a:z], qs[a:z])
         out_p = out.p
         if two:
             gy, gx = tip_rows2(needle, cfg, b, samples.f[:, K.S_ROLL_RAD], gap)

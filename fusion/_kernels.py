@@ -1237,6 +1237,33 @@ def rts_identity(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray) -> tuple[np.nda
     return sx, sp
 
 
+#: Steps per block of :func:`rts_identity_inplace` (a few MiB of gains at most).
+RTS_BLOCK = 4096
+
+
+def rts_identity_inplace(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray, block: int = RTS_BLOCK) -> None:
+    """:func:`rts_identity` with bounded memory: ``xs``, ``ps`` are overwritten with the
+    smoothed states, block by block from the end (gains of one block at a time, not
+    ``N x n x n`` of each of ``P^-``, ``C``, the smoothed ``P`` and the solve's temporaries).
+    The same operations on the same numbers in the same order: bitwise equal to
+    :func:`rts_identity` (each block's batched solve factors the same matrices).
+    """
+    n_s, n = xs.shape
+    idx = np.arange(n)
+    z = n_s - 1  # steps k < z are still filtered; xs[z], ps[z] are smoothed (the last: both)
+    while z > 0:
+        a = max(z - block, 0)
+        pp = ps[a:z].copy()
+        pp[:, idx, idx] += qs[a + 1 : z + 1]
+        cs = np.ascontiguousarray(np.linalg.solve(pp, ps[a:z]).transpose(0, 2, 1))
+        sx = xs[a : z + 1].copy()
+        sp = ps[a : z + 1].copy()
+        _rts_backward(xs[a : z + 1], ps[a : z + 1], pp, cs, sx, sp)
+        xs[a:z] = sx[:-1]
+        ps[a:z] = sp[:-1]
+        z = a
+
+
 @njit(cache=True, error_model="numpy")
 def _rts_backward(xs, ps, pp, cs, sx, sp):
     """sx[k] = xs[k] + C_k (sx[k+1] - xs[k]); sp[k] = P_k + C_k (sp[k+1] - P^-_{k+1}) C_kᵀ."""
