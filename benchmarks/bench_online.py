@@ -2,11 +2,13 @@
 bare filterpy ``KalmanFilter.predict() + update()`` of a 2-state model, side by side
 in one process.  Target (issue 3): our median <= half of filterpy's.
 
-Run: ``python benchmarks/bench_online.py``
+Run: ``python benchmarks/bench_online.py``; ``--floor``: issue 19's comparison with a bare
+numba 5-state Kalman step called from Python on the same floats (:func:`floor_ratio`).
 """
 
 from __future__ import annotations
 
+import math
 import platform
 import time
 
@@ -175,7 +177,84 @@ def two_planes(n: int = 20000, repeat: int = 5) -> dict:
     return out
 
 
+def _floor_kernel():
+    """A bare numba 5-state Kalman step (F = I, diagonal Q, two scalar updates), compiled
+    once: the floor of issue 19 (what one compiled call from Python costs at best)."""
+    from numba import njit
+
+    @njit(cache=True)
+    def step(x, p, q, h1, z1, r1, h2, z2, r2, ph):
+        n = x.shape[0]
+        for i in range(n):
+            p[i, i] += q[i]
+        for h, z, r in ((h1, z1, r1), (h2, z2, r2)):
+            s = r
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += p[i, j] * h[j]
+                ph[i] = acc
+                s += h[i] * acc
+            nu = z
+            for i in range(n):
+                nu -= h[i] * x[i]
+            for i in range(n):
+                x[i] += ph[i] * nu / s
+            for i in range(n):
+                for j in range(n):
+                    p[i, j] -= ph[i] * ph[j] / s
+        return x[0]
+
+    return step
+
+
+def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
+    """``add_ft`` (kf-us; detections fed as they arrive) against the floor on the same floats,
+    interleaved sample by sample in one process: medians, their ratio, add_ft's p99 and
+    max, add_us's median (issue 19: <= 4x planar, <= 5x two planes, add_us <= 60x)."""
+    log = simulate_log("gelatin-160", n_trials=1, seed=7)
+    trial = log.trials["t1"]
+    ft, us = trial.ft, trial.us
+    m = min(n, len(ft))
+    est = OnlineEstimator(log.needle, "kf-us", planes=planes)
+    step = _floor_kernel()
+    x, p, q = np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9)
+    h1, h2, ph = np.ones(5) * 0.1, np.ones(5) * 0.2, np.zeros(5)
+    step(x, p, q, h1, 0.0, 1e-4, h2, 0.0, 1e-6, ph)
+    order = np.argsort(us.available_s, kind="stable")
+    j = 0
+    t_ft, t_fl, t_us = np.empty(m), np.empty(m), []
+    for i in range(m):
+        while j < len(order) and us.available_s[order[j]] <= ft.time_s[i]:
+            d = order[j]
+            t0 = time.perf_counter_ns()
+            est.add_us(us.time_s[d], us.z_m[d], us.deflection_m[d])
+            t_us.append(time.perf_counter_ns() - t0)
+            j += 1
+        w = ft.wrench[i]
+        t0 = time.perf_counter_ns()
+        est.add_ft(ft.time_s[i], ft.depth_m[i], w)
+        t1 = time.perf_counter_ns()
+        step(x, p, q, h1, float(w[1]), 1e-4, h2, float(w[3]), 1e-6, ph)
+        t2 = time.perf_counter_ns()
+        t_ft[i], t_fl[i] = t1 - t0, t2 - t1
+    med_ft, med_fl = float(np.median(t_ft) / 1e3), float(np.median(t_fl) / 1e3)
+    med_us = float(np.median(t_us) / 1e3) if t_us else math.nan
+    return {f"planes{planes}_add_ft_median_us": med_ft, f"planes{planes}_floor_median_us": med_fl,
+            f"planes{planes}_add_ft_over_floor": med_ft / med_fl,
+            f"planes{planes}_add_ft_p99_us": float(np.percentile(t_ft, 99) / 1e3),
+            f"planes{planes}_add_ft_max_us": float(np.max(t_ft[1000:]) / 1e3),
+            f"planes{planes}_add_us_median_us": med_us, f"planes{planes}_add_us_over_floor": med_us / med_fl}
+
+
 if __name__ == "__main__":
+    import sys
+
+    if "--floor" in sys.argv:
+        for planes in (1, 2):
+            for k, v in floor_ratio(planes=planes).items():
+                print(f"{k}: {v:.3f}")
+        sys.exit(0)
     for k, v in two_planes().items():
         print(f"{k}: {v:.3f}")
     for k, v in pending_cost().items():

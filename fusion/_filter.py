@@ -166,9 +166,8 @@ def sigma_scale_series(
             lam[start:k] = value
             start = k
         if SC.eligible(df, di, j, first, gate):
-            step = di[j, K.I_SLOT] - 1
             scale.add(df[j, K.D_TIME_S], df[j, K.D_Y_M], df[j, K.D_R_M2], SC.row_of(c, df, j),
-                      w.pre_x[step], w.pre_p[step], df[j, K.D_ROLL_RAD])
+                      *pre_state(df, j, w.x.size), df[j, K.D_ROLL_RAD])
             value = scale.value()
     lam[start:] = value
     return lam
@@ -275,12 +274,32 @@ def error_model_of(
     return em, st
 
 
-def work_of(consts: K.Consts, n_samples: int) -> K.Work:
-    """Filter state at the prior, buffers for ``n_samples`` steps, scratch rows."""
+def pre_state(df: NDArray, j: int, n: int) -> tuple[NDArray, NDArray]:
+    """Batch: detection row ``j``'s stored pre-detection state ``(x, P)`` of its step
+    (the snapshot columns ``K.D_PRE``..., written by the kernels; views)."""
+    a = K.D_PRE
+    return df[j, a : a + n], df[j, a + n : a + n + n * n].reshape(n, n)
+
+
+def replay_window(t: NDArray, history_s: float) -> int:
+    """Rows of the ring of stored pre-detection states (``Work.pre_*``) that a batch
+    run needs: a late detection rolls back to the step holding its acquisition time,
+    at most ``history_s`` before the newest sample (and one step before that), so the
+    ring must hold the steps from there to the newest; at least 1, at most ``t.size``."""
+    if t.size == 0:
+        return 1
+    lo = np.searchsorted(t, t - history_s, side="left")
+    return int(min(max(int(np.max(np.arange(t.size) - lo)) + 3, 1), t.size))
+
+
+def work_of(consts: K.Consts, n_samples: int, ring: int | None = None) -> K.Work:
+    """Filter state at the prior, the stored pre-detection states (a ring of ``ring``
+    rows, default ``n_samples``: every step), scratch rows."""
     n = consts.x0.shape[0]
+    rows = n_samples if ring is None else ring
     return K.Work(
         x=consts.x0.copy(), p=consts.p0.copy(),
-        pre_x=np.zeros((n_samples, n)), pre_p=np.zeros((n_samples, n, n)),
+        pre_x=np.zeros((rows, n)), pre_p=np.zeros((rows, n, n)),
         scratch=np.zeros((6, n)) if consts.planes == 1 else np.zeros((12, max(n, 4))),
     )
 
@@ -715,6 +734,7 @@ def run_filter(
     planes: int | None = None,
     template_gap_m: float | None = None,
     _internals: dict | None = None,
+    _every_step: bool = False,
 ) -> FilterRun:
     """:func:`filter_insertion` with what the protections did per sample.
 
@@ -794,7 +814,8 @@ def run_filter(
     slots = np.arange(n_samples + 1)
     avail = ua[order]
     m = det_t.size
-    df = np.zeros((m, K.N_D_FIELDS))
+    # (the snapshot columns K.D_PRE...: each detection's pre-detection state)
+    df = np.zeros((m, K.D_PRE + n + n * n))
     df[:, K.D_TIME_S] = det_t
     df[:, K.D_Z_M] = uz[order]
     df[:, K.D_Y_M] = uy[order]
@@ -811,7 +832,9 @@ def run_filter(
     slot_ranges[:, 0] = np.searchsorted(det_slot, slots, side="left")
     slot_ranges[:, 1] = np.searchsorted(det_slot, slots, side="right")
     dets = K.Dets(df, di, slot_ranges, new_counts())
-    work = work_of(consts, n_samples)
+    # the stored pre-detection states: only the replay window (a ring), not N x n x n
+    # (``_every_step``: all of them, for detection_predictions of a filter without detections)
+    work = work_of(consts, n_samples, None if _every_step else replay_window(t, cfg.history_s))
     out = K.Out(
         x=np.empty((n_samples, n)),
         tip=np.empty((n_samples, 4)),

@@ -40,6 +40,7 @@ from ._filter import (
     _rows2,
     error_model_of,
     load_model_of,
+    pre_state,
     run_filter,
     shape_rows2,
     template_zg,
@@ -140,7 +141,7 @@ def detection_predictions(
             k = int(di[r, K.I_SLOT]) - 1
             if k < 0:
                 continue
-            x, p = work.pre_x[k], work.pre_p[k]
+            x, p = pre_state(df, r, n)
             roll = df[r, K.D_ROLL_RAD] if pl == 2 else 0.0
             gy, gx = _rows(needle, cfg, pl, df[r, K.D_DEPTH_M], roll, df[r, K.D_Z_M], n, gap)
             j = order[r]
@@ -156,7 +157,7 @@ def detection_predictions(
     if planes is None:
         planes = 2 if template_gap_m is not None else _planes(ft, us)
     run_filter(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m,
-               _internals=inner)
+               _internals=inner, _every_step=not cfg.has_error_model)
     samples, out_x, pl, gap = inner["samples"], inner["out_x"], inner["planes"], inner["template_gap_m"]
     t = np.asarray(ft.time_s, dtype=float)
     sf, flags = samples.f, samples.flags

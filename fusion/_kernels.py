@@ -142,6 +142,11 @@ D_TIME_S, D_Z_M, D_Y_M, D_R_M2, D_NIS, D_DEPTH_M = range(6)
 # two planes: the x deflection (NaN: y only) and the roll at acquisition
 D_X_M, D_ROLL_RAD = 6, 7
 N_D_FIELDS = 8
+#: Batch only: ``Dets.f`` may carry, from this column on, each attached
+#: detection's pre-detection state (``n`` means, then the ``n x n`` covariance
+#: row by row) as stored for its step: what the variance scale and the
+#: detection predictions read after a run, now that ``Work.pre_*`` is a ring.
+D_PRE = N_D_FIELDS
 I_SLOT, I_STATE, I_AVAIL_STEP, I_BY_AVAIL = range(4)
 N_I_FIELDS = 4
 
@@ -179,8 +184,8 @@ class Dets(NamedTuple):
 class Work(NamedTuple):
     x: np.ndarray  # (n,) current mean
     p: np.ndarray  # (n, n) current covariance
-    pre_x: np.ndarray  # (N, n) state after step k's F/T update, before its detections
-    pre_p: np.ndarray  # (N, n, n)
+    pre_x: np.ndarray  # (W, n) state after step k's F/T update, before its detections, in row k % W
+    pre_p: np.ndarray  # (W, n, n)   (a ring: W covers the replay window; online W = buffer, k < W)
     scratch: np.ndarray  # (6, n): rows h_fy, h_mx, ph, row, h_fx, h_my; two planes
     #                      (12, max(n, 4)): also P h per channel (6-9), innovation variances (10)
 
@@ -792,6 +797,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from, two):
     reference-count updates comparable to the Kalman step itself.
     """
     x, p, pre_x, pre_p = w.x, w.p, w.pre_x, w.pre_p
+    ring = pre_x.shape[0]
     h_fy, h_mx, ph, row = w.scratch[0], w.scratch[1], w.scratch[2], w.scratch[3]
     length, clamp, ei = c.length_m, c.clamp_m, c.ei_nm2
     kinds, powers, qd = c.cols[0], c.cols[1], c.qdiag
@@ -864,11 +870,13 @@ def _steps(c, s, d, w, o, k0, k1, out_from, two):
                 flags[k, F_RESET] = True
                 flags[k, F_REJECTED] = False
                 flags[k, F_GATE_OPEN] = False
+        kr = k % ring
         for i in range(n):
-            pre_x[k, i] = x[i]
+            pre_x[kr, i] = x[i]
             for j in range(n):
-                pre_p[k, i, j] = p[i, j]
+                pre_p[kr, i, j] = p[i, j]
         if slots[k + 1, 1] > slots[k + 1, 0]:  # most steps have no detection: skip the call
+            _snap_slot(d, w, k + 1)
             _apply_slot(c, d, w, k + 1, two)
         if k >= out_from:
             if two is not None:
@@ -935,6 +943,27 @@ def _output(c, s, w, o, k, two):
     tip, var = tip_readout(x, p, w.scratch[3], s.f[k, S_DEPTH_M], c.length_m, c.ei_nm2,
                            c.cols[0], c.cols[1])
     _store(k, x, p, tip, var, o.x, o.tip, o.p, o.store_p)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _snap_slot(d, w, slot):
+    """Batch: copy step ``slot - 1``'s stored pre-detection state into the snapshot
+    columns (``D_PRE``...) of its attached detections, for the variance scale and the
+    detection predictions after the run (the ring ``Work.pre_*`` forgets old steps).
+    The last copy is of the step's final state: every (re)write of the step's
+    pre-state while a detection is attached to it, and every attachment, copies.
+    Online (``Dets.f`` without the columns) a no-op."""
+    df, di = d.f, d.i
+    n = w.x.shape[0]
+    if df.shape[1] < D_PRE + n + n * n:
+        return
+    kr = (slot - 1) % w.pre_x.shape[0]
+    for j in range(d.slots[slot, 0], d.slots[slot, 1]):
+        if di[j, I_STATE] == DET_ATTACHED and di[j, I_SLOT] == slot:
+            for i in range(n):
+                df[j, D_PRE + i] = w.pre_x[kr, i]
+                for m in range(n):
+                    df[j, D_PRE + n + i * n + m] = w.pre_p[kr, i, m]
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
@@ -1068,10 +1097,13 @@ def _recompute(c, s, d, w, o, step, k, two):
     """
     x, p = w.x, w.p
     n = x.shape[0]
+    sr = step % w.pre_x.shape[0]
     for i in range(n):
-        x[i] = c.x0[i] if step < 0 else w.pre_x[step, i]
+        x[i] = c.x0[i] if step < 0 else w.pre_x[sr, i]
         for j in range(n):
-            p[i, j] = c.p0[i, j] if step < 0 else w.pre_p[step, i, j]
+            p[i, j] = c.p0[i, j] if step < 0 else w.pre_p[sr, i, j]
+    if step >= 0:
+        _snap_slot(d, w, step + 1)
     _apply_slot(c, d, w, step + 1, two)
     if o.store_p and step >= 0:
         for i in range(n):
@@ -1164,6 +1196,7 @@ def _on_sample(c, s, d, w, o, k, two):
                 d.count[CNT_PENDING] -= 1
                 _attach(s, d, j, k, k + 1)
             j += 1
+        _snap_slot(d, w, k + 1)
     _apply_slot(c, d, w, k + 1, two)
     _output(c, s, w, o, k, two)
 

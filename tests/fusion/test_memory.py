@@ -1,0 +1,65 @@
+"""Batch memory: the stored pre-detection states are a ring over the replay window, not
+N x n x n; the results are bit for bit those of keeping every step."""
+
+import numpy as np
+import pytest
+
+from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, run_filter
+from needlefuse.fusion._filter import replay_window
+from needlefuse.model import ForceTorqueStream, UltrasoundStream
+from tests._synthetic import NEEDLE, synthetic, synthetic3d
+
+
+def test_the_replay_window_holds_history_s_of_samples_and_one_step_more():
+    t = np.arange(10000) * 1e-3
+    # a detection up to 0.5 s late rolls back to the step before its acquisition: 500 + 1 + margin
+    assert 501 < replay_window(t, 0.5) <= 505
+    assert replay_window(t[:3], 0.5) == 3 and replay_window(t[:0], 0.5) == 1
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+@pytest.mark.parametrize("planes", [1, 2])
+def test_a_ring_of_stored_states_gives_the_results_of_storing_every_step(planes, smooth):
+    cfg = FilterConfig(history_s=0.3)  # a short window: the ring really wraps (6000 samples)
+    if planes == 2:
+        d = synthetic3d(n=6000, latency=0.2)
+        u = d["us"]
+        ft = ForceTorqueStream(d["t"], d["depth"], d["w"], roll_rad=d["roll"])
+        us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
+                              u["us_available_time_s"], deflection_x_m=u["us_deflection_x_m"])
+    else:
+        t, depth, w, u, _ = synthetic(n=6000, latency=0.2)
+        ua = u["us_available_time_s"].copy()
+        ua[::5] += 0.25  # some too late for the window: dropped alike
+        ft = ForceTorqueStream(t, depth, w)
+        us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"], ua)
+    assert replay_window(np.asarray(ft.time_s), cfg.history_s) < len(ft) / 10
+    for variant_cfg in (cfg, VARIANT_CONFIGS["kf-us"].with_(history_s=0.3)):
+        ring = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
+        full = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth, _every_step=True)
+        for name in ("tip_m", "tip_sigma_m", "us_nis", "us_used", "state"):
+            np.testing.assert_array_equal(getattr(ring.estimate, name), getattr(full.estimate, name))
+        np.testing.assert_array_equal(ring.sigma_scale, full.sigma_scale)
+        assert np.isfinite(ring.estimate.us_nis).sum() > 50
+
+
+def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
+    """What the variance scale and the predictions read (the snapshot columns) is what they
+    read before the ring: the pre-detection state stored for the step, after every replay."""
+    from needlefuse.fusion import _kernels as K
+    from needlefuse.fusion._filter import pre_state
+
+    t, depth, w, u, _ = synthetic(n=4000, latency=0.15)
+    us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
+                          u["us_available_time_s"])
+    inner: dict = {}
+    run_filter(NEEDLE, ForceTorqueStream(t, depth, w), us, _internals=inner, _every_step=True)
+    df, di, work = inner["df"], inner["di"], inner["work"]
+    n = work.x.size
+    attached = np.flatnonzero(di[:, K.I_STATE] == K.DET_ATTACHED)
+    assert attached.size > 50
+    for j in attached:
+        step = di[j, K.I_SLOT] - 1
+        x, p = pre_state(df, j, n)
+        np.testing.assert_array_equal(x, work.pre_x[step])
+        np.testing.assert_array_equal(p, work.pre_p[step])
