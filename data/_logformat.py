@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needlefuse.model import Needle
+from needlefuse.model._limits import DEPTH_TOLERANCE_M, ROLL_MAX_ABS_RAD, detection_problem
 
 from ._atomic import atomic_output
 from ._heapguard import PROBE_TIMEOUT_S, probe_metadata, suspicious_heaps
@@ -43,8 +44,8 @@ FORMAT_VERSION = "1.0"
 #: Written instead of FORMAT_VERSION when a log holds a format-1.1 object.
 FORMAT_VERSION_1_1 = "1.1"
 
-#: Absolute tolerance on ``0 <= depth_m <= L``.
-_DEPTH_TOL_M = 1e-12
+#: Absolute tolerance on ``0 <= depth_m <= L``: the one of every layer (model/_limits.py).
+_DEPTH_TOL_M = DEPTH_TOLERANCE_M
 #: Relative tolerance between ``flexural_rigidity_nm2`` and the tube geometry.
 _RIGIDITY_RTOL = 0.01
 
@@ -198,6 +199,85 @@ def _readonly(arr: NDArray) -> NDArray:
 
 
 # ---------------------------------------------------------------------------
+# self-contained files (issue 20: data from outside the file)
+# ---------------------------------------------------------------------------
+
+_SELF_CONTAINED = "a log must be self-contained (copy the data into the file)"
+
+
+def _not_self_contained_link(parent: h5py.Group, name: str) -> str:
+    """The problem of a link that is neither hard nor soft (it is not followed)."""
+    try:
+        link = parent.get(name, getlink=True)
+    except _TRANSLATED:  # a link class h5py cannot describe
+        link = None
+    if isinstance(link, h5py.ExternalLink):
+        return f"an external link to {link.filename!r}:{link.path!r}; {_SELF_CONTAINED}"
+    return f"a user-defined link (not followed); {_SELF_CONTAINED}"
+
+
+def _outside_storage(item: h5py.Dataset) -> str | None:
+    """Why a dataset's values live outside the file (virtual or external storage), or None."""
+    if item.is_virtual:
+        return f"a virtual dataset (its values come from other datasets or files); {_SELF_CONTAINED}"
+    plist = item.id.get_create_plist()
+    if plist.get_external_count() > 0:
+        name = plist.get_external(0)[0]
+        name = name.decode("utf-8", "replace") if isinstance(name, bytes) else str(name)
+        return f"stores its values in an external file {name!r}; {_SELF_CONTAINED}"
+    return None
+
+
+def _scan_self_contained(h5: h5py.File) -> tuple[str, str] | None:
+    """The first object anywhere in the file that reaches outside it: ``(path, problem)``.
+
+    Visits every link without following soft or external ones (H5Lvisit
+    recurses through hard links only, so link cycles end), and checks the
+    storage of every dataset, also of objects the reader would ignore: the
+    report's SHA-256 covers only this file.  Low-level h5py with the raw
+    byte names (a name that is not UTF-8 must not break the walk); an object
+    that cannot be opened is skipped here, the reader reports it if it needs it.
+    """
+    found: list[tuple[str, str]] = []
+    links = h5.id.links
+
+    def visit(name: bytes) -> int | None:
+        # an exception must not escape into HDF5's iteration: nothing here raises
+        try:
+            path = "/" + name.decode("utf-8", "replace")
+            kind = links.get_info(name).type
+            if kind == h5py.h5l.TYPE_EXTERNAL:
+                target, obj = links.get_val(name)
+                found.append((path, f"an external link to {_text(target)!r}:{_text(obj)!r}; "
+                                    f"{_SELF_CONTAINED}"))
+                return 1
+            if kind == h5py.h5l.TYPE_SOFT:
+                return None
+            if kind != h5py.h5l.TYPE_HARD:
+                found.append((path, f"a user-defined link (not followed); {_SELF_CONTAINED}"))
+                return 1
+            oid = h5py.h5o.open(h5.id, name)
+            if isinstance(oid, h5py.h5d.DatasetID):
+                problem = _outside_storage(h5py.Dataset(oid))
+                if problem:
+                    found.append((path, problem))
+                    return 1
+        except Exception:  # noqa: BLE001 - a corrupt object: the reader reports it if needed
+            return None
+        return None
+
+    try:
+        links.visit(visit)
+    except Exception:  # noqa: BLE001 - a corrupt link table: the reader reports what it needs
+        pass
+    return found[0] if found else None
+
+
+def _text(value: object) -> str:
+    return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+
+
+# ---------------------------------------------------------------------------
 # reader
 # ---------------------------------------------------------------------------
 
@@ -211,6 +291,16 @@ class _Reader:
         self.h5 = h5
         self.file_size = file_size
         self.obj = "/"
+        self.minor = 0  # the minor format version, once read
+
+    def require_1_1(self, path: str, what: str = "") -> None:
+        """Refuse a format-1.1 object in a file that says 1.0 (it would change the results)."""
+        if self.minor < 1:
+            raise self.fail(
+                path,
+                f"{what or 'a format 1.1 object'} in a format_version 1.0 file; "
+                f"set format_version to \"1.1\" (or remove the object)",
+            )
 
     def fail(self, obj: str, problem: str) -> LogFormatError:
         return LogFormatError(self.file, obj, problem)
@@ -225,7 +315,10 @@ class _Reader:
         key = name.encode("utf-8", "surrogateescape")
         if not parent.id.links.exists(key):
             return None
-        hard = parent.id.links.get_info(key).type == h5py.h5l.TYPE_HARD
+        kind = parent.id.links.get_info(key).type
+        if kind not in (h5py.h5l.TYPE_HARD, h5py.h5l.TYPE_SOFT):
+            raise self.fail(path, _not_self_contained_link(parent, name))
+        hard = kind == h5py.h5l.TYPE_HARD
         try:
             return parent[name]
         except KeyError as exc:
@@ -276,6 +369,9 @@ class _Reader:
             raise self.fail(path, f"expected shape {expected}, got {_shape_str(item.shape)}")
         if item.dtype.kind not in "iuf":
             raise self.fail(path, f"not numeric (dtype {item.dtype})")
+        outside = _outside_storage(item)
+        if outside:
+            raise self.fail(path, outside)
         if item.shape[0] > max_rows:
             raise self.fail(
                 path, f"declares {item.shape[0]} rows, more than the limit of {max_rows:.0e}"
@@ -401,6 +497,11 @@ class _Reader:
         if fmt.strip() != FORMAT_NAME:
             raise self.fail("/", f"format is {fmt.strip()!r}, not {FORMAT_NAME!r}")
         version = self.version(root)
+        m = re.fullmatch(r"v?[0-9]+(?:\.([0-9]+))?(?:\.[0-9]+)?", version)
+        self.minor = int(m.group(1) or 0) if m else 0
+        outside = _scan_self_contained(root)
+        if outside:
+            raise self.fail(*outside)
         needle, geometry = self.needle(root)
         trials = self.trials(root, needle)
         return ExperimentLog(
@@ -434,9 +535,10 @@ class _Reader:
                 )
             return _NUMERIC_VERSIONS[value]
         text = text.strip()
-        m = re.fullmatch(r"v?(\d+)(?:\.(\d+))?(?:\.\d+)?", text)
+        # ASCII digits only: "١.٠" (Arabic-Indic) is no version, though str.isdigit says so
+        m = re.fullmatch(r"v?([0-9]+)(?:\.([0-9]+))?(?:\.[0-9]+)?", text)
         if m is None:
-            raise self.fail("/", f"malformed format_version {text!r}")
+            raise self.fail("/", f"malformed format_version {text!r} (write \"1.0\" or \"1.1\", ASCII)")
         if int(m.group(1)) != 1:
             raise self.fail("/", f"unsupported format_version {text!r} (major version must be 1)")
         return text
@@ -520,6 +622,9 @@ class _Reader:
         names = list(g.keys())
         if not names:
             raise self.fail(path, "no trials")
+        for name in names:
+            if isinstance(name, bytes):  # h5py gives the raw bytes of a name that is not UTF-8
+                raise self.fail(path, f"trial name {name!r} is not valid UTF-8 text")
         return {name: self.trial(g, path, name, needle) for name in names}
 
     def trial(self, parent: h5py.Group, parent_path: str, name: str, needle: Needle) -> Trial:
@@ -532,8 +637,10 @@ class _Reader:
         gap = self.num_attr(g, path, "template_gap_m", required=False)  # finite, if present
         if gap is not None and gap < 0:
             raise self.fail(path, f"attribute 'template_gap_m' must be >= 0, got {_fmt(gap)}")
+        if gap is not None:
+            self.require_1_1(path, "attribute 'template_gap_m' (a template, format 1.1)")
         ft = self.ft(g, path, needle, has_template=gap is not None)
-        us = self.us(g, path)
+        us = self.us(g, path, needle, ft)
         reference = self.reference(g, path)
         return Trial(
             name=name, tissue=tissue, ft=ft, us=us, reference=reference, description=description,
@@ -553,6 +660,9 @@ class _Reader:
             g, path, "template_force", 2, columns=2, max_rows=cap, required=False
         )
         assert t_item is not None and d_item is not None and w_item is not None
+        for item, ipath in ((r_item, rpath), (f_item, fpath)):
+            if item is not None:
+                self.require_1_1(ipath)
         if f_item is not None and not has_template:
             raise self.fail(
                 fpath, "present, but the trial has no 'template_gap_m' attribute (no template)"
@@ -591,6 +701,14 @@ class _Reader:
         if r_item is not None:
             roll = self.data(r_item, rpath)
             self.finite(roll, rpath)
+            big = np.abs(roll) > ROLL_MAX_ABS_RAD
+            if big.any():
+                i = int(np.flatnonzero(big)[0])
+                raise self.fail(
+                    rpath,
+                    f"value {_fmt(roll[i])} at index {i} is beyond +-{ROLL_MAX_ABS_RAD:g} rad "
+                    f"(ROLL_MAX_ABS_RAD): degrees read as radians, or a stamp?",
+                )
             roll = _readonly(roll)
         template = None
         if f_item is not None:
@@ -607,7 +725,8 @@ class _Reader:
             roll_rad=roll, template_force=template,
         )
 
-    def us(self, trial: h5py.Group, trial_path: str) -> UltrasoundStream | None:
+    def us(self, trial: h5py.Group, trial_path: str, needle: Needle,
+           ft: ForceTorqueStream) -> UltrasoundStream | None:
         g, path = self.group(trial, trial_path, "us", required=False)
         if g is None:
             return None
@@ -619,6 +738,8 @@ class _Reader:
         a_item, apath = self.meta(g, path, "available_time_s", 1, max_rows=cap, required=False)
         x_item, xpath = self.meta(g, path, "deflection_x_m", 1, max_rows=cap, required=False)
         assert t_item is not None and z_item is not None and d_item is not None
+        if x_item is not None:
+            self.require_1_1(xpath)
         k = t_item.shape[0]
         for item, ipath in (
             (z_item, zpath), (d_item, dpath), (s_item, spath), (a_item, apath), (x_item, xpath)
@@ -640,6 +761,9 @@ class _Reader:
         avail = None if a_item is None else self.data(a_item, apath)
         if avail is not None:
             self.finite(avail, apath)
+        # before the order of the two clocks: a unit or clock mistake is the likelier cause
+        self.detections(trial_path, needle, ft, t, z, sigma, avail)
+        if avail is not None:
             early = avail < t
             if early.any():
                 i = int(np.flatnonzero(early)[0])
@@ -662,6 +786,15 @@ class _Reader:
             deflection_x_m=dx,
         )
 
+    def detections(self, trial_path: str, needle: Needle, ft: ForceTorqueStream, t: NDArray,
+                   z: NDArray, sigma: NDArray | None, avail: NDArray | None) -> None:
+        """The rules of ``OnlineEstimator.add_us`` on every detection (model/_limits.py)."""
+        span = (float(ft.time_s[0]), float(ft.time_s[-1]))
+        found = detection_problem(needle.length_m, span, t, z, sigma_m=sigma, available_time_s=avail)
+        if found is not None:
+            field, _, message = found
+            raise self.fail(f"{trial_path}/us/{field}", message)
+
     def reference(self, trial: h5py.Group, trial_path: str) -> Reference | None:
         g, path = self.group(trial, trial_path, "reference", required=False)
         if g is None:
@@ -676,6 +809,8 @@ class _Reader:
             d_item, dpath = self.meta(tg, tip_path, "deflection_m", 1, max_rows=cap)
             x_item, xpath = self.meta(tg, tip_path, "deflection_x_m", 1, max_rows=cap, required=False)
             assert t_item is not None and d_item is not None
+            if x_item is not None:
+                self.require_1_1(xpath)
             self.same_length(d_item, dpath, t_item.shape[0])
             if x_item is not None:
                 self.same_length(x_item, xpath, t_item.shape[0])
@@ -702,6 +837,8 @@ class _Reader:
                 required=False,
             )
             assert t_item is not None and z_item is not None and d_item is not None
+            if x_item is not None:
+                self.require_1_1(xpath)
             self.same_length(z_item, zpath, t_item.shape[0])
             for item, ipath in ((d_item, dpath), (x_item, xpath)):
                 if item is not None and item.shape != z_item.shape:

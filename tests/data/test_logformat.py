@@ -628,9 +628,10 @@ def test_unreadable_file(valid: Path) -> None:
         os.chmod(valid, stat.S_IRUSR | stat.S_IWUSR)
 
 
-def test_dataset_read_failure_is_translated(valid: Path, tmp_path: Path) -> None:
-    # The file opens fine but reading one dataset fails inside HDF5 (its raw
-    # data lives in an external file that is gone), as with some truncations.
+def test_external_raw_storage_is_refused(valid: Path, tmp_path: Path) -> None:
+    # Issue 20: raw data in an external file is outside the log (and outside its
+    # SHA-256): refused whether that file exists or not, before any of it is read
+    # (this used to read the external bytes, or zeros from a 16-byte file).
     raw = tmp_path / "raw.bin"
     raw.write_bytes(np.zeros(N1).tobytes())
     with h5py.File(valid, "r+") as f:
@@ -638,10 +639,10 @@ def test_dataset_read_failure_is_translated(valid: Path, tmp_path: Path) -> None
         f[FT].create_dataset(
             "depth_m", shape=(N1,), dtype="<f8", external=[(str(raw), 0, N1 * 8)]
         )
-    assert read_log(valid).trials["t1"].ft.depth_m.shape == (N1,)
+    err = _assert_rejected(valid, FT + "/depth_m", "external file")
+    assert "self-contained" in str(err) and "\n" not in str(err)
     raw.unlink()
-    err = _assert_rejected(valid, FT + "/depth_m", "unreadable")
-    assert "\n" not in str(err)
+    _assert_rejected(valid, FT + "/depth_m", "external file")
 
 
 def test_dangling_link_is_missing(valid: Path) -> None:
