@@ -25,7 +25,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["TEMP_MARK", "OutputError", "atomic_output", "ensure_room", "remove_stale_temp_files"]
+from needlefuse.model import ParameterError
+
+__all__ = [
+    "TEMP_MARK", "NotAFileError", "OutputError", "atomic_output", "check_replaceable", "ensure_room",
+    "remove_stale_temp_files",
+]
 
 #: Part of every temporary file's name, so that leftovers (a process killed
 #: mid-write) are recognisable: ``.<name>.needlefuse-<pid>-<hex>.tmp``.
@@ -60,6 +65,48 @@ class OutputError(OSError):
 
     def __str__(self) -> str:
         return f"{self.path}: cannot write output ({self.reason})"
+
+
+class NotAFileError(ParameterError):
+    """An output target that exists and is not a regular file (a FIFO, a device node, a socket).
+
+    Only a regular file may be replaced, also with ``--force``: renaming onto
+    ``/dev/null`` (as root) would replace the system's ``/dev/null`` with a
+    regular file.  A usage error (exit 2): the user named the wrong target.
+    """
+
+    def __init__(self, path: str | os.PathLike, kind: str) -> None:
+        self.path = os.fspath(path)
+        self.kind = kind
+        super().__init__(
+            f"{self.path}: is {kind}, not a regular file: only a regular file may be replaced "
+            "(name a file for the output)"
+        )
+
+
+def _kind(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_replaceable(path: str | os.PathLike) -> None:
+    """Raise :class:`NotAFileError` if ``path`` exists and is not a regular file.
+
+    A symbolic link is judged by what it points to (``/tmp/out -> /dev/null``
+    is refused); a path that does not exist, or cannot be examined, passes
+    (the write reports it).
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return
+    if not stat.S_ISREG(mode):
+        raise NotAFileError(path, _kind(mode))
 
 
 def _reason(exc: BaseException) -> tuple[str, int | None]:
@@ -199,7 +246,10 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
     """Yield a temporary path next to ``path``; on success rename it onto ``path``.
 
     On any error (or interruption) the temporary file is removed and ``path``
-    is left as it was.  A failure to write (an :class:`OSError`, or h5py's
+    is left as it was.  An existing ``path`` that is not a regular file (a
+    FIFO, a device node such as ``/dev/null``, a socket) is never replaced:
+    :class:`NotAFileError` (a usage error), before anything is written.
+    A failure to write (an :class:`OSError`, or h5py's
     :class:`RuntimeError` for a failed write, raised while creating, writing
     or renaming the file) becomes an :class:`OutputError` naming ``path``;
     any other exception passes unchanged.  Before the
@@ -216,6 +266,7 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
     'done'
     """
     path = Path(path)
+    check_replaceable(path)  # before any temporary file exists
     mode = _new_file_mode(path)
     remove_stale_temp_files(path.parent)
     while True:
@@ -231,6 +282,7 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
     try:
         yield tmp
         os.chmod(tmp, mode)
+        check_replaceable(path)  # again: it may have been made a FIFO meanwhile
         os.replace(tmp, path)
     except BaseException as exc:
         try:

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from needlefuse.model import DataError, Needle, ParameterError
 
-from ._import_sources import BagSource, MatSource, SourceError, TopicChannel, open_source
+from ._import_sources import BagSource, CsvSource, MatSource, SourceError, TopicChannel, open_source
 from ._types import (
     ExperimentLog,
     ForceTorqueStream,
@@ -78,7 +78,7 @@ _SECTIONS: dict[str, dict[str, tuple[str, bool]]] = {
         "deflection_x": ("length", False),
     },
 }
-_COMMON = ("source", "units", "delimiter")
+_COMMON = ("source", "units", "delimiter", "decimal", "units_row")
 _TRIAL_KEYS = ("name", "tissue", "description", "template_gap_m", "time_origin", "ft", "us", "reference")
 
 
@@ -151,20 +151,42 @@ class _Section:
         src = table.get("source")
         if not isinstance(src, str) or not src:
             raise ctx.fail(f"{section}.source", "missing: the recording's path, relative to the mapping file")
-        delimiter = table.get("delimiter", ",")
-        if not isinstance(delimiter, str) or len(delimiter) != 1:
-            raise ctx.fail(f"{section}.delimiter", f"must be one character, got {delimiter!r}")
+        delimiter = table.get("delimiter")  # None: detected from the header (CSV)
+        if delimiter is not None and (not isinstance(delimiter, str) or len(delimiter) != 1
+                                      or delimiter in "\r\n\"" or delimiter in "0123456789.+-eE"):
+            raise ctx.fail(f"{section}.delimiter",
+                           f"must be one character (not a digit, '.', a quote or a line break), "
+                           f"got {_short_repr(delimiter)}")
+        decimal = table.get("decimal", ".")
+        if decimal not in (".", ","):
+            raise ctx.fail(f"{section}.decimal", f"must be \".\" or \",\", got {_short_repr(decimal)}")
+        if decimal == "," and delimiter in (None, ","):
+            raise ctx.fail(f"{section}.decimal",
+                           "decimal = \",\" needs another delimiter: set delimiter = \";\" (or \"\\t\")")
+        units_row = table.get("units_row", False)
+        if not isinstance(units_row, bool):
+            raise ctx.fail(f"{section}.units_row", f"must be true or false, got {_short_repr(units_row)}")
         self.table = table
         self.units = _check_units(table.get("units"), ctx, section)
         path = (base / src) if not os.path.isabs(src) else Path(src)
-        key = (str(path), delimiter)
+        key = (str(path), delimiter, decimal, units_row)
+        # the columns this section names: a CSV parses them all in one pass
+        names: list[str] = []
+        for k in allowed:
+            spec = table.get(k)
+            names.extend([spec] if isinstance(spec, str) else
+                         [x for x in spec if isinstance(x, str)] if isinstance(spec, list) else [])
         try:
             if key not in sources:
-                sources[key] = open_source(path, delimiter)
+                # errors name the recording by its path as the mapping writes it
+                sources[key] = open_source(path, delimiter, label=src, decimal=decimal, units_row=units_row,
+                                           columns=names)
         except SourceError as err:
             raise ctx.fail(f"{section}.source", str(err)) from None
         self.src = sources[key]
         self.is_bag = isinstance(self.src, BagSource)
+        if isinstance(self.src, CsvSource):
+            self.src.want(names)  # a CSV another section opened: parsed together on first use
 
     def spec(self, key: str) -> Any:
         return self.table.get(key)
@@ -178,7 +200,7 @@ class _Section:
             if width is not None and len(spec) != width:
                 raise self.ctx.fail(label, f"needs {width} names, got {len(spec)}")
             return spec
-        raise self.ctx.fail(label, f"must be a name or a list of names, got {spec!r}")
+        raise self.ctx.fail(label, f"must be a name or a list of names, got {_short_repr(spec)}")
 
     def read(self, key: str, *, width: int | None = None, matrix: bool = False) -> Any:
         """The raw channel ``key``: (n,) or (n, k) float64, or a TopicChannel for a bag."""
@@ -221,7 +243,8 @@ class _Section:
 
 def _require_finite_origin(value: Any, ctx: _Ctx) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ctx.fail("time_origin", f"must be \"ft\", \"none\" or a number of seconds, got {value!r}")
+        raise ctx.fail("time_origin",
+                       f"must be \"ft\", \"none\" or a number of seconds, got {_short_repr(value)}")
     return float(value)
 
 
@@ -324,7 +347,7 @@ class _Trial:
         if gap is not None:
             if (isinstance(gap, bool) or not isinstance(gap, (int, float))
                     or not math.isfinite(gap) or gap < 0):
-                raise ctx.fail("template_gap_m", f"must be a finite number >= 0, got {gap!r}")
+                raise ctx.fail("template_gap_m", f"must be a finite number >= 0, got {_short_repr(gap)}")
             extra["template_gap_m"] = float(gap)
 
         ft = self.section(table["ft"], "ft")
@@ -455,18 +478,32 @@ def _load_toml(path: Path) -> dict[str, Any]:
         raise ImportMappingError(f"{path}: cannot read ({err.strerror or err})") from None
     except tomllib.TOMLDecodeError as err:
         raise ImportMappingError(f"{path}: not valid TOML: {err}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise ImportMappingError(f"{path}: not valid TOML for a mapping: arrays or tables nested too "
+                                 "deeply (a mapping needs 4 levels)") from None
     except UnicodeDecodeError as err:  # tomllib decodes UTF-8 itself and lets this through
         raise ImportMappingError(f"{path}: not valid TOML: not UTF-8 text ({err.reason} at byte "
                                  f"{err.start})") from None
     ctx = _Ctx(path)
     if doc.get("format") != MAPPING_FORMAT:
-        raise ctx.fail("format", f"must be {MAPPING_FORMAT!r}, got {doc.get('format')!r}")
-    if doc.get("version") != MAPPING_VERSION:
-        raise ctx.fail("version", f"must be {MAPPING_VERSION}, got {doc.get('version')!r}")
+        raise ctx.fail("format", f"must be {MAPPING_FORMAT!r}, got {_short_repr(doc.get('format'))}")
+    version = doc.get("version")
+    # an integer, not a bool (True == 1 in Python) nor a float (1.0)
+    if type(version) is not int or version != MAPPING_VERSION:
+        raise ctx.fail("version", f"must be the integer {MAPPING_VERSION}, got {_short_repr(version)}")
     for key in doc:
         if key not in ("format", "version", "needle", "trial"):
             raise ctx.fail(key, "unknown key (expected format, version, needle, trial)")
     return doc
+
+
+def _short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to one short line (a mapping's value may be nested deep)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        text = f"a deeply nested {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _needle(doc: dict[str, Any], ctx: _Ctx) -> tuple[Needle, dict[str, float] | None]:
@@ -478,7 +515,7 @@ def _needle(doc: dict[str, Any], ctx: _Ctx) -> tuple[Needle, dict[str, float] | 
         if key not in _NEEDLE_KEYS:
             raise ctx.fail(f"needle.{key}", f"unknown key (expected {', '.join(_NEEDLE_KEYS)})")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ctx.fail(f"needle.{key}", f"must be a finite number, got {value!r}")
+            raise ctx.fail(f"needle.{key}", f"must be a finite number, got {_short_repr(value)}")
         vals[key] = float(value)
     for key in ("length_m", "clamp_offset_m"):
         if key not in vals:
@@ -543,6 +580,16 @@ def import_mapping(mapping: str | os.PathLike) -> ExperimentLog:
         One line naming the mapping file, the trial and the key.
     """
     path = Path(mapping)
+    try:
+        return _import_mapping(path)
+    except RecursionError:
+        raise ImportMappingError(f"{path}: values nested too deeply") from None
+    except MemoryError:
+        # the one place that sees every reader: a CSV/MAT/bag reader names its file itself
+        raise ImportMappingError(f"{path}: input too large (out of memory while importing)") from None
+
+
+def _import_mapping(path: Path) -> ExperimentLog:
     doc = _load_toml(path)
     ctx = _Ctx(path)
     needle, geometry = _needle(doc, ctx)

@@ -30,57 +30,325 @@ class SourceError(Exception):
 
 
 # -- CSV --------------------------------------------------------------------------------------
+#: A data cell: a decimal number in ASCII (optional sign, digits with at most one
+#: decimal point, optional exponent), or nan / inf / infinity (any case, optional
+#: sign); surrounding blanks and double quotes are allowed.  No ``_`` digit
+#: separators, no hexadecimal, no non-ASCII digits (``float()`` takes them all).
+_CELL = re.compile(
+    r'[ \t]*"?[ \t]*(?:[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?i:nan|inf|infinity))'
+    r'[ \t]*"?[ \t]*'
+)
+_BLANK_CELL = re.compile(r'[ \t]*(?:""[ \t]*)?')
+#: Bytes read per parse step (whole lines); bounds the memory beyond the output.
+_CHUNK_BYTES = 1 << 23
+
+
 class CsvSource:
-    """A CSV file with one header row; columns by name; an empty cell is NaN."""
+    """A CSV file: a header row, an optional units row, then one sample per row.
+
+    Opening checks the file's structure (every row has the header's number of
+    cells) in one vectorised pass; the columns a mapping names are parsed on
+    first use, all at once, with numpy's C parser in chunks of whole lines into
+    column-major float64 arrays (1M rows x 8 columns: docs/performance.md).
+    Columns nobody names are never parsed (they may hold text).  A cell is a
+    decimal number in ASCII, ``nan``/``inf`` (any case), or blank (NaN); see
+    :data:`_CELL`.  ``decimal=","`` reads decimal commas (the delimiter must
+    then be another character, and a ``.`` in a number is an error).  When
+    ``delimiter`` is None and the header has no comma but a ``;`` or a tab,
+    that is the delimiter.  Messages name the file as ``label`` (its path as
+    the mapping writes it).
+    """
 
     kind = "csv"
 
-    def __init__(self, path: Path, delimiter: str = ",") -> None:
+    def __init__(self, path: Path, delimiter: str | None = ",", *, label: str | None = None,
+                 decimal: str = ".", units_row: bool = False, columns: list[str] | None = None) -> None:
         self.path = path
+        self.label = label if label is not None else path.name
+        self.decimal = decimal
+        self._cols: dict[int, NDArray] = {}
+        self._bad: dict[int, str] = {}
+        self._wanted: set[int] = set()
+        self._columns = list(columns or [])
         try:
-            with open(path, newline="", encoding="utf-8-sig") as fh:
-                rows = list(csv.reader(fh, delimiter=delimiter))
-        except (OSError, UnicodeDecodeError, csv.Error) as err:
-            raise SourceError(f"cannot read {path.name}: {err}") from None
-        # a trailing blank line (or several) is no sample
-        while rows and not any(cell.strip() for cell in rows[-1]):
-            rows.pop()
-        if not rows:
-            raise SourceError(f"{path.name} is empty (no header row)")
-        self.header = [h.strip() for h in rows[0]]
-        self.rows = rows[1:]
-        for i, row in enumerate(self.rows):
-            if len(row) != len(self.header):
-                raise SourceError(
-                    f"{path.name} line {i + 2}: {len(row)} cells, the header has {len(self.header)} "
-                    "(ragged row)"
-                )
-        self._cache: dict[str, NDArray] = {}
+            self._open(delimiter, units_row)
+        except MemoryError:
+            raise SourceError(f"{self.label}: input too large (out of memory while reading it)") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise SourceError(f"cannot read {self.label}: {err}") from None
 
+    # -- structure -----------------------------------------------------------------------
+    def _open(self, delimiter: str | None, units_row: bool) -> None:
+        with open(self.path, "rb") as fh:
+            head = fh.readline()
+            if head.startswith(b"\xef\xbb\xbf"):
+                head = head[3:]
+            text = head.decode("utf-8").rstrip("\r\n")
+            if not text.strip() and not fh.read(1 << 16).strip():
+                raise SourceError(f"{self.label} is empty (no header row)")
+            self.delimiter = self._pick_delimiter(text, delimiter)
+            if self.decimal == "," and self.delimiter == ",":
+                raise SourceError(f"{self.label}: decimal = \",\" needs another delimiter "
+                                  "(e.g. delimiter = \";\")")
+            cells = next(csv.reader([text], delimiter=self.delimiter)) if text else []
+            self.header = [h.strip() for h in cells]
+            fh.seek(len(head) + (3 if self._bom(fh) else 0))
+            self.first_line = 2
+            if units_row:
+                fh.readline()
+                self.first_line = 3
+            start = fh.tell()
+            end = self._data_end(fh, start)
+            self.want(self._columns)
+            cols = sorted(self._wanted)
+            # the named columns are parsed in the same pass as the structure is checked
+            n_rows = self._count_rows(fh, start, end)
+            out = np.empty((len(cols), n_rows), dtype=np.float64)
+            #: (byte offset, byte length, first line number, lines) of each chunk of whole lines
+            self._chunks: list[tuple[int, int, int, int]] = []
+            fh.seek(start)
+            pos, line = start, self.first_line
+            while pos < end:
+                chunk = fh.read(min(_CHUNK_BYTES, end - pos))
+                if pos + len(chunk) < end:  # whole lines only: the partial last line goes to the next
+                    cut = chunk.rfind(b"\n") + 1
+                    if cut == 0:
+                        chunk += fh.readline()
+                    else:
+                        chunk = chunk[:cut]
+                        fh.seek(pos + cut)
+                k = chunk.count(b"\n") + (0 if chunk.endswith(b"\n") else 1)
+                self._check_rows(chunk, line, k, precise=len(cols) < len(self.header))
+                self._fill(out, cols, chunk, line, k, line - self.first_line)
+                self._chunks.append((pos, len(chunk), line, k))
+                pos += len(chunk)
+                line += k
+        self.n_rows = line - self.first_line
+        assert self.n_rows == n_rows
+        for a, c in enumerate(cols):
+            self._cols[c] = out[a]
+
+    @staticmethod
+    def _count_rows(fh: Any, start: int, end: int) -> int:
+        fh.seek(start)
+        n, pos, last = 0, start, b"\n"
+        while pos < end:
+            buf = fh.read(min(_CHUNK_BYTES, end - pos))
+            if not buf:
+                break
+            pos += len(buf)
+            n += buf.count(b"\n")
+            last = buf[-1:]
+        return n + (0 if last == b"\n" else 1)
+
+    @staticmethod
+    def _bom(fh: Any) -> bool:
+        fh.seek(0)
+        return fh.read(3) == b"\xef\xbb\xbf"
+
+    def _pick_delimiter(self, header: str, delimiter: str | None) -> str:
+        if delimiter is not None:
+            return delimiter
+        if "," not in header:
+            for cand in (";", "\t"):
+                if cand in header:
+                    return cand
+        return ","
+
+    @staticmethod
+    def _data_end(fh: Any, start: int) -> int:
+        """The offset after the last line with any content (trailing blank lines are no samples)."""
+        fh.seek(0, 2)
+        end = fh.tell()
+        while end > start:
+            step = min(1 << 16, end - start)
+            fh.seek(end - step)
+            stripped = fh.read(step).rstrip(b" \t\r\n")
+            if stripped:
+                end = end - step + len(stripped)
+                fh.seek(end)
+                return end + len(fh.readline())  # the rest of that line, its line break included
+            end -= step
+        return start
+
+    def _check_rows(self, chunk: bytes, line: int, k: int = 0, *, precise: bool = True) -> None:
+        """Every row has the header's number of cells (vectorised unless a cell is quoted).
+
+        Not ``precise``: the chunk's delimiter count and its blank lines only; numpy's
+        parser, reading every column, then refuses a row of another length itself.
+        """
+        ncol = len(self.header)
+        if b'"' in chunk:
+            self._check_rows_slowly(chunk, line)
+            return
+        d = self.delimiter.encode("utf-8")
+        if (not precise and chunk.count(d) == k * (ncol - 1) and b"\n\n" not in chunk
+                and b"\n\r\n" not in chunk and not chunk.startswith((b"\n", b"\r\n"))):
+            return
+        buf = np.frombuffer(chunk, dtype=np.uint8)
+        breaks = np.flatnonzero(buf == 10)
+        starts = np.concatenate(([0], breaks + 1))
+        ends = np.concatenate((breaks, [buf.size]))
+        if starts[-1] == buf.size:  # nothing after the last line break
+            starts, ends = starts[:-1], ends[:-1]
+        delims = np.flatnonzero(buf == ord(self.delimiter)) if len(self.delimiter.encode()) == 1 else None
+        if delims is None:  # a multi-byte delimiter: rare, the csv module counts
+            self._check_rows_slowly(chunk, line)
+            return
+        counts = np.searchsorted(delims, ends) - np.searchsorted(delims, starts)
+        has_cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
+        blank = (ends - starts - has_cr) == 0
+        bad = np.flatnonzero((counts != ncol - 1) | blank)
+        if bad.size:
+            i = int(bad[0])
+            self._check_rows_slowly(chunk[starts[i]: ends[i] + 1], line + i)
+
+    def _check_rows_slowly(self, chunk: bytes, line: int) -> None:
+        ncol = len(self.header)
+        lines = chunk.split(b"\n")
+        if not lines[-1]:
+            lines.pop()
+        for i, raw in enumerate(lines):
+            text = raw.decode("utf-8", "replace").rstrip("\r")
+            cells = next(csv.reader([text], delimiter=self.delimiter)) if text else []
+            if len(cells) != ncol:
+                hint = " (a blank line)" if not text.strip() else ""
+                if len(cells) == 1 and ncol > 1:
+                    hint = _delimiter_hint(text) or hint
+                raise SourceError(f"{self.label} line {line + i}: {len(cells)} cells, the header has {ncol} "
+                                  f"(ragged row){hint}")
+
+    # -- values --------------------------------------------------------------------------
+    def want(self, names: list[str]) -> None:
+        """Columns that will be read: parsed together, in one pass, on the first :meth:`column`."""
+        for name in names:
+            if name in self.header:
+                self._wanted.add(self.header.index(name))
+
+    def _parse(self, cols: list[int]) -> None:
+        """A later pass for columns that were not named when the file was opened."""
+        out = np.empty((len(cols), self.n_rows), dtype=np.float64)
+        with open(self.path, "rb") as fh:
+            for pos, size, line, k in self._chunks:
+                fh.seek(pos)
+                self._fill(out, cols, fh.read(size), line, k, line - self.first_line)
+        for a, c in enumerate(cols):
+            self._cols[c] = out[a]
+
+    def _fill(self, out: NDArray, cols: list[int], chunk: bytes, line: int, k: int, row: int) -> None:
+        """Rows ``row`` .. ``row + k`` of ``out`` (one row per column of ``cols``) from ``chunk``."""
+        todo = [c for c in cols if c not in self._bad]
+        block = self._values(chunk, todo, k)
+        if block is not None:
+            for c in todo:
+                out[cols.index(c), row: row + k] = block[:, todo.index(c)]
+            return
+        self._check_rows(chunk, line)  # a ragged row is the file's problem, not a column's
+        for c in todo:  # some column has a bad cell: one at a time, each bad one diagnosed
+            one = self._values(chunk, [c], k)
+            if one is None:
+                self._bad[c] = self._diagnose(chunk, line, c)
+            else:
+                out[cols.index(c), row: row + k] = one[:, 0]
+
+    def _values(self, chunk: bytes, cols: list[int], k: int) -> NDArray | None:
+        """Columns ``cols`` of the ``k`` rows of ``chunk`` as (k, len(cols)), None if a cell is bad."""
+        if not cols:
+            return np.empty((k, 0))
+        body = chunk
+        if self.decimal == ",":
+            if b"." in body:
+                return None  # maybe in a named column: the diagnosis decides, cell by cell
+            body = body.replace(b",", b".")
+        for attempt in (body, None):
+            if attempt is None:
+                attempt = self._fill_blanks(body, self.delimiter.encode("utf-8"))
+            try:
+                block = self._loadtxt(attempt, cols)
+            except (ValueError, UnicodeDecodeError):
+                continue
+            if block.shape == (k, len(cols)):
+                return block
+        return None
+
+    def _loadtxt(self, body: bytes, cols: list[int]) -> NDArray:
+        import io
+        import warnings
+
+        text = body.decode("utf-8")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": handled here
+            block = np.loadtxt(io.StringIO(text), delimiter=self.delimiter, comments=None, quotechar='"',
+                               dtype=np.float64, ndmin=2, usecols=cols, encoding=None)
+        return block.reshape(-1, len(cols))
+
+    def _fill_blanks(self, body: bytes, d: bytes) -> bytes:
+        dd = re.escape(d)
+        blank = re.compile(rb"(^|" + dd + rb")[ \t]*(?:\"\"[ \t]*)?(?=" + dd + rb"|\r?$)", re.M)
+        # not after the last line break (no line there: "^" would match the end)
+        tail = b"\n" if body.endswith(b"\n") else b""
+        return blank.sub(rb"\1nan", body[: len(body) - len(tail)]) + tail
+
+    def _diagnose(self, chunk: bytes, line: int, col: int) -> str:
+        """The message of the first bad cell of column ``col`` in ``chunk`` (slow, exact)."""
+        lines = chunk.split(b"\n")
+        if not lines[-1]:
+            lines.pop()
+        name = self.header[col]
+        for i, raw in enumerate(lines):
+            n = line + i
+            text = raw.decode("utf-8", "replace").rstrip("\r")
+            cell = next(csv.reader([text], delimiter=self.delimiter))[col]
+            if _BLANK_CELL.fullmatch(cell):
+                continue
+            candidate = cell
+            if self.decimal == ",":
+                if "." in cell:
+                    return (f"column {name!r}, line {n} of {self.label}: cell {cell!r} has a '.' but "
+                            "decimal = \",\" (thousands separators are not read)")
+                candidate = cell.replace(",", ".")
+            if not _CELL.fullmatch(candidate):
+                return (f"column {name!r}, line {n} of {self.label}: non-numeric cell {cell!r}"
+                        f"{self._cell_hint(cell, n)}")
+        return f"column {name!r} of {self.label}: unreadable"  # pragma: no cover - numpy and _CELL agree
+
+    def _cell_hint(self, cell: str, line: int) -> str:
+        if re.fullmatch(r"[ \t]*[+-]?[0-9]+,[0-9]+(?:[eE][+-]?[0-9]+)?[ \t]*", cell) and self.decimal != ",":
+            return " (decimal commas? set decimal = \",\")"
+        if line == self.first_line == 2 and re.search(r"[^\W\d_]", cell):
+            return " (a units row under the header? set units_row = true)"
+        if "_" in cell or any(ch.isdigit() and not ch.isascii() for ch in cell):
+            return " (a number is ASCII digits, without '_' separators)"
+        return ""
+
+    # -- columns -----------------------------------------------------------------------
     def column(self, name: str) -> NDArray:
-        """Column ``name`` as float64 (``float()`` of each cell: 'nan' and '' are NaN)."""
-        if name in self._cache:
-            return self._cache[name]
+        """Column ``name`` as float64 (blank cells and 'nan' are NaN)."""
         try:
             j = self.header.index(name)
         except ValueError:
+            hint = _delimiter_hint(self.header[0]) if len(self.header) == 1 else ""
             raise SourceError(
-                f"column {name!r} not in {self.path.name} (columns: {', '.join(self.header)})"
+                f"column {name!r} not in {self.label} (columns: {', '.join(self.header)}){hint}"
             ) from None
-        out = np.empty(len(self.rows))
-        for i, row in enumerate(self.rows):
-            cell = row[j].strip()
-            if not cell:
-                out[i] = np.nan
-                continue
+        if j not in self._cols and j not in self._bad:
+            self._wanted.add(j)
             try:
-                out[i] = float(cell)
-            except ValueError:
-                raise SourceError(
-                    f"column {name!r}, line {i + 2} of {self.path.name}: non-numeric cell {cell!r}"
-                ) from None
-        self._cache[name] = out
-        return out
+                self._parse(sorted(c for c in self._wanted if c not in self._cols and c not in self._bad))
+            except MemoryError:
+                raise SourceError(f"{self.label}: input too large (out of memory while reading it)") from None
+            except OSError as err:
+                raise SourceError(f"cannot read {self.label}: {err}") from None
+        if j in self._bad:
+            raise SourceError(self._bad[j])
+        return self._cols[j]
+
+
+def _delimiter_hint(text: str) -> str:
+    for cand, shown in ((";", "';'"), ("\t", "'\\t'")):
+        if cand in text:
+            return f"; a {shown}-separated file? set delimiter = {shown}"
+    return ""
 
 
 # -- MATLAB -----------------------------------------------------------------------------------
@@ -316,15 +584,22 @@ def _field(msg: Any, path: str, topic: str, msgtype: str) -> float:
     return float(value)
 
 
-def open_source(path: Path, delimiter: str = ",") -> CsvSource | MatSource | BagSource:
-    """The reader for ``path`` by its suffix (a folder: a rosbag2 bag)."""
+def open_source(
+    path: Path, delimiter: str | None = ",", *, label: str | None = None, decimal: str = ".",
+    units_row: bool = False, columns: list[str] | None = None,
+) -> CsvSource | MatSource | BagSource:
+    """The reader for ``path`` by its suffix (a folder: a rosbag2 bag).
+
+    CSV only: ``delimiter`` None is detected; ``label`` is the path as the mapping
+    writes it; ``columns`` are parsed right away (others on first use).
+    """
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
     suffix = path.suffix.lower()
     if path.is_dir() or suffix in BAG_SUFFIXES:
         return BagSource(path)
     if suffix == ".csv":
-        return CsvSource(path, delimiter)
+        return CsvSource(path, delimiter, label=label, decimal=decimal, units_row=units_row, columns=columns)
     if suffix == ".mat":
         return MatSource(path)
     raise SourceError(f"{path.name}: unknown source kind {suffix!r} (expected .csv, .mat, .bag, .db3, .mcap "
