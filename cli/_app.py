@@ -500,17 +500,26 @@ def check(
     """Validate logs against format 1.x: exit 0 if all are valid, else 3 (one line per bad file).
 
     A valid log that cannot be evaluated (e.g. a trial whose force/torque
-    rows are all dropped) or holds physically implausible samples (docs/log-format.md)
-    gets a warning line on stderr; the exit code stays 0."""
+    rows are all dropped) or holds physically implausible samples (docs/log-format.md:
+    saturation, moments above what the needle carries before yielding) gets a warning
+    line on stderr; the exit code stays 0.  A log must be self-contained (no external
+    links, virtual datasets or external storage), and its detections must pass the
+    online estimator's rules (z on the needle, times within the force/torque span)."""
     from needlefuse.data import LogFormatError, plausibility_warnings, read_log
+    from needlefuse.data._plausibility import unit_warnings
 
     bad = 0
     for path in logs:
         try:
             log = read_log(path)
+            warnings = plausibility_warnings(log) + unit_warnings(log)
         except LogFormatError as e:
             bad += 1
             _err_line(f"invalid: {e}")
+            continue
+        except MemoryError:
+            bad += 1
+            _err_line(f"invalid: {path}: input too large (out of memory)")
             continue
         tissues = sorted({t.tissue for t in log.trials.values()})
         n_ft = sum(len(t.ft) for t in log.trials.values())
@@ -522,7 +531,7 @@ def check(
         for t in log.trials.values():
             if not t.ft.valid.any():
                 _warn(f"{path}: /trials/{t.name}: no usable force/torque sample (every wrench row is NaN)")
-        for w in plausibility_warnings(log):  # thresholds: docs/log-format.md
+        for w in warnings:  # thresholds: docs/log-format.md
             _warn(w)
     if bad:
         raise typer.Exit(EXIT_DATA)
@@ -884,16 +893,55 @@ def plot(
 # -- import and stream (issue 12) ---------------------------------------------------------------
 @app.command("import", cls=_Command)
 def import_(
-    mapping: Path = typer.Argument(..., metavar="MAPPING", help="The TOML mapping file (docs/import.md)."),
+    mapping: Path = typer.Argument(..., metavar="MAPPING", help="The TOML mapping file (an example above)."),
     out: Path = typer.Option(..., "--out", "-o", metavar="LOG.h5", help="The log to write (format 1.x)."),
-    force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing log (a regular file only)."),
+    strict: bool = typer.Option(
+        False, "--strict",
+        help="Refuse (exit 3) a recording the needle cannot have produced (e.g. moments in N·mm "
+        "declared as N·m), instead of a warning.",
+    ),
 ) -> None:
-    """CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says."""
+    r"""CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says.
+
+    A minimal mapping (paths relative to it; units SI unless given; every key in docs/import.md):
+
+    format = "needlefuse-import"
+    version = 1
+    \[needle]
+    length_m = 0.19
+    clamp_offset_m = 0.05275
+    flexural_rigidity_nm2 = 0.0207
+    \[\[trial]]
+    name = "t1"
+    tissue = "gelatin"
+      \[trial.ft]
+      source = "t1_ft.csv"     # header row: t,b,fx,fy,fz,mx,my,mz
+      time = "t"
+      depth = "b"
+      wrench = \["fx", "fy", "fz", "mx", "my", "mz"]
+      units = { time = "ms", depth = "mm", force = "N", moment = "N.mm" }
+      \[trial.us]               # optional: ultrasound detections
+      source = "t1_us.csv"
+      time = "t"
+      z = "z"
+      deflection = "y"
+      units = { time = "ms", length = "mm" }
+
+    CSV options per section: delimiter = ";" (detected from the header when absent),
+    decimal = "," (decimal commas), units_row = true (skip a units row under the header).
+    Cells are ASCII decimals; blank or nan is NaN. A recording above what the needle can
+    carry before yielding (a unit mistake?) is a warning, or an error with --strict."""
     _check_output(out, force, "log.h5")
     from needlefuse.data import import_to_file
+    from needlefuse.data._atomic import check_replaceable
 
     with _domain_errors():
-        log = import_to_file(mapping, out)
+        check_replaceable(out)  # --force replaces a regular file only (never a FIFO or /dev/null)
+        try:
+            log = import_to_file(mapping, out, strict=strict, warn=_warn)
+        except MemoryError:
+            raise _fail(f"{mapping}: input too large (out of memory)", EXIT_DATA) from None
     n_ft = sum(len(t.ft) for t in log.trials.values())
     _print_out(f"{out}  {len(log.trials)} trials  {n_ft} force/torque samples")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,10 @@ from ._types import (
     UltrasoundStream,
 )
 
-__all__ = ["IMPORT_UNITS", "ImportMappingError", "import_mapping", "import_to_file", "read_mapping_needle"]
+__all__ = [
+    "IMPORT_UNITS", "ImportMappingError", "import_mapping", "import_to_file", "import_warnings",
+    "read_mapping_needle",
+]
 
 MAPPING_FORMAT = "needlefuse-import"
 MAPPING_VERSION = 1
@@ -160,7 +164,7 @@ class _Section:
         decimal = table.get("decimal", ".")
         if decimal not in (".", ","):
             raise ctx.fail(f"{section}.decimal", f"must be \".\" or \",\", got {_short_repr(decimal)}")
-        if decimal == "," and delimiter in (None, ","):
+        if decimal == "," and delimiter == ",":
             raise ctx.fail(f"{section}.decimal",
                            "decimal = \",\" needs another delimiter: set delimiter = \";\" (or \"\\t\")")
         units_row = table.get("units_row", False)
@@ -639,7 +643,22 @@ def log_error_as_mapping_error(mapping: str | os.PathLike, err: LogFormatError) 
 
 
 
-def import_to_file(mapping: str | os.PathLike, out: str | os.PathLike) -> ExperimentLog:
+def import_warnings(mapping: str | os.PathLike, log: ExperimentLog) -> list[str]:
+    """Recordings the needle cannot have produced (a unit mistake?), named by mapping, trial and key.
+
+    See :func:`needlefuse.data._plausibility.unit_warnings` (the needle's yield
+    moment and force, times a documented factor; docs/import.md).
+    """
+    from ._plausibility import unit_findings
+
+    return [_Ctx(Path(mapping), name).fail(f"ft.{dataset}", problem).args[0]
+            for name, dataset, problem in unit_findings(log)]
+
+
+def import_to_file(
+    mapping: str | os.PathLike, out: str | os.PathLike, *, strict: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> ExperimentLog:
     """Import ``mapping`` and write the log to ``out`` (atomic, validated).
 
     Parameters
@@ -647,8 +666,13 @@ def import_to_file(mapping: str | os.PathLike, out: str | os.PathLike) -> Experi
     mapping : str or os.PathLike
         The TOML mapping file.
     out : str or os.PathLike
-        The log to write; an existing file is replaced (the caller decides
-        whether it may be).
+        The log to write; an existing regular file is replaced (the caller
+        decides whether it may be), anything else is refused.
+    strict : bool
+        Refuse (:class:`ImportMappingError`, nothing written) a recording that
+        :func:`import_warnings` finds implausible, instead of warning.
+    warn : callable, optional
+        Called with each such warning (one line) after the log is written.
 
     Returns
     -------
@@ -664,8 +688,15 @@ def import_to_file(mapping: str | os.PathLike, out: str | os.PathLike) -> Experi
     from ._logformat import write_log
 
     log = import_mapping(mapping)
+    problems = import_warnings(mapping, log)
+    if strict and problems:
+        raise ImportMappingError(f"{problems[0]} (refused: --strict)")
     try:
         write_log(log, out)
     except LogFormatError as err:
         raise log_error_as_mapping_error(mapping, err) from None
+    except MemoryError:
+        raise ImportMappingError(f"{mapping}: input too large (out of memory while writing {out})") from None
+    for problem in problems if warn is not None else ():
+        warn(problem)
     return log

@@ -36,9 +36,10 @@ class SourceError(Exception):
 #: separators, no hexadecimal, no non-ASCII digits (``float()`` takes them all).
 _CELL = re.compile(
     r'[ \t]*"?[ \t]*(?:[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?i:nan|inf|infinity))'
-    r'[ \t]*"?[ \t]*'
+    r'[ \t]*"?[ \t]*',
+    re.ASCII,
 )
-_BLANK_CELL = re.compile(r'[ \t]*(?:""[ \t]*)?')
+_BLANK_CELL = re.compile(r'[ \t]*(?:""[ \t]*)?', re.ASCII)
 #: Bytes read per parse step (whole lines); bounds the memory beyond the output.
 _CHUNK_BYTES = 1 << 23
 
@@ -242,6 +243,12 @@ class CsvSource:
         if block is not None:
             for c in todo:
                 out[cols.index(c), row: row + k] = block[:, todo.index(c)]
+            # numpy's parser takes Unicode blanks (a no-break space), and with decimal commas a
+            # '.' would pass: the named cells of those rows, and only those, go through the grammar
+            if not chunk.isascii():
+                self._check_lines(chunk, line, todo, np.frombuffer(chunk, dtype=np.uint8) >= 128)
+            if self.decimal == "," and b"." in chunk:
+                self._check_lines(chunk, line, todo, np.frombuffer(chunk, dtype=np.uint8) == ord("."))
             return
         self._check_rows(chunk, line)  # a ragged row is the file's problem, not a column's
         for c in todo:  # some column has a bad cell: one at a time, each bad one diagnosed
@@ -257,8 +264,6 @@ class CsvSource:
             return np.empty((k, 0))
         body = chunk
         if self.decimal == ",":
-            if b"." in body:
-                return None  # maybe in a named column: the diagnosis decides, cell by cell
             body = body.replace(b",", b".")
         for attempt in (body, None):
             if attempt is None:
@@ -289,28 +294,51 @@ class CsvSource:
         tail = b"\n" if body.endswith(b"\n") else b""
         return blank.sub(rb"\1nan", body[: len(body) - len(tail)]) + tail
 
+    def _check_lines(self, chunk: bytes, line: int, cols: list[int], flagged: NDArray) -> None:
+        """The grammar on the named cells of the lines holding a ``flagged`` byte."""
+        buf = np.frombuffer(chunk, dtype=np.uint8)
+        breaks = np.flatnonzero(buf == 10)
+        starts = np.concatenate(([0], breaks + 1))
+        for i in np.unique(np.searchsorted(breaks, np.flatnonzero(flagged))):
+            i = int(i)
+            stop = int(breaks[i]) if i < breaks.size else len(chunk)
+            text = chunk[int(starts[i]): stop].decode("utf-8", "replace").rstrip("\r")
+            cells = next(csv.reader([text], delimiter=self.delimiter))
+            for c in cols:
+                if c not in self._bad:
+                    problem = self._cell_problem(cells[c], c, line + i)
+                    if problem:
+                        self._bad[c] = problem
+
+    def _cell_problem(self, cell: str, col: int, n: int) -> str | None:
+        """The message for a cell of the grammar's, or None if it is a number or blank."""
+        if _BLANK_CELL.fullmatch(cell):
+            return None
+        name = self.header[col]
+        candidate = cell
+        if self.decimal == ",":
+            if "." in cell:
+                return (f"column {name!r}, line {n} of {self.label}: cell {cell!r} has a '.' but "
+                        "decimal = \",\" (thousands separators are not read)")
+            candidate = cell.replace(",", ".")
+        if _CELL.fullmatch(candidate):
+            return None
+        return (f"column {name!r}, line {n} of {self.label}: non-numeric cell {cell!r}"
+                f"{self._cell_hint(cell, n)}")
+
     def _diagnose(self, chunk: bytes, line: int, col: int) -> str:
         """The message of the first bad cell of column ``col`` in ``chunk`` (slow, exact)."""
         lines = chunk.split(b"\n")
         if not lines[-1]:
             lines.pop()
-        name = self.header[col]
         for i, raw in enumerate(lines):
-            n = line + i
             text = raw.decode("utf-8", "replace").rstrip("\r")
-            cell = next(csv.reader([text], delimiter=self.delimiter))[col]
-            if _BLANK_CELL.fullmatch(cell):
-                continue
-            candidate = cell
-            if self.decimal == ",":
-                if "." in cell:
-                    return (f"column {name!r}, line {n} of {self.label}: cell {cell!r} has a '.' but "
-                            "decimal = \",\" (thousands separators are not read)")
-                candidate = cell.replace(",", ".")
-            if not _CELL.fullmatch(candidate):
-                return (f"column {name!r}, line {n} of {self.label}: non-numeric cell {cell!r}"
-                        f"{self._cell_hint(cell, n)}")
-        return f"column {name!r} of {self.label}: unreadable"  # pragma: no cover - numpy and _CELL agree
+            cells = next(csv.reader([text], delimiter=self.delimiter))
+            problem = self._cell_problem(cells[col], col, line + i)
+            if problem:
+                return problem
+        # pragma: no cover - numpy's parser and _CELL agree (tests/data/test_import_round2.py)
+        return f"column {self.header[col]!r} of {self.label}: unreadable"
 
     def _cell_hint(self, cell: str, line: int) -> str:
         if re.fullmatch(r"[ \t]*[+-]?[0-9]+,[0-9]+(?:[eE][+-]?[0-9]+)?[ \t]*", cell) and self.decimal != ",":

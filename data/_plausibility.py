@@ -31,6 +31,7 @@ __all__ = [
     "NeedleLoadLimits",
     "needle_load_limits",
     "plausibility_warnings",
+    "unit_findings",
     "unit_warnings",
 ]
 
@@ -244,13 +245,18 @@ def unit_warnings(log: ExperimentLog) -> list[str]:
     <memory>: /trials/t/ft/wrench: |M| up to 48 N·m ... N·mm read as N·m (units.moment = "N.mm")?
     """
     file = str(log.path) if getattr(log, "path", None) else "<memory>"
+    return [f"{file}: /trials/{name}/ft/{dataset}: {problem}"
+            for name, dataset, problem in unit_findings(log)]
+
+
+def unit_findings(log: ExperimentLog) -> list[tuple[str, str, str]]:
+    """:func:`unit_warnings` as ``(trial, dataset, problem)`` (``needlefuse import`` names the mapping)."""
     limits = needle_load_limits(log.needle, log.needle_geometry)
     m_lim, f_lim = limits.moment_nm, limits.axial_force_n
     c = float(log.needle.clamp_offset_m)
-    out: list[str] = []
+    out: list[tuple[str, str, str]] = []
     for name, trial in log.trials.items():
         ft = trial.ft
-        base = f"{file}: /trials/{name}/ft/wrench"
         w = np.asarray(ft.wrench, dtype=np.float64)
         if w.shape[0] == 0:
             continue
@@ -266,23 +272,23 @@ def unit_warnings(log: ExperimentLog) -> list[str]:
         if peak > m_lim:
             cause = ('N·mm read as N·m (units.moment = "N.mm")?' if peak / 1000.0 <= m_lim
                      else "sensor saturation, or a unit mistake?")
-            out.append(f"{base}: |M| up to {peak:.3g} N·m (t = {t[i]:.6g} s), {yield_note}: {cause}")
+            out.append((name, "wrench",
+                        f"|M| up to {peak:.3g} N·m (t = {t[i]:.6g} s), {yield_note}: {cause}"))
         else:
             peak_b, j = _peak(clamp_m)
             if peak_b > m_lim:
                 cause = ('forces in mN read as N (units.force = "mN")?' if c > 0
                          else "a unit mistake?")
-                out.append(
-                    f"{base}: the bending moment at the clamp M + c F reaches {peak_b:.3g} N·m "
-                    f"(t = {t[j]:.6g} s) while the sensor moment stays below {m_lim:.3g} N·m, "
-                    f"{yield_note}: {cause}"
-                )
+                out.append((name, "wrench",
+                            f"the bending moment at the clamp M + c F reaches {peak_b:.3g} N·m "
+                            f"(t = {t[j]:.6g} s) while the sensor moment stays below {m_lim:.3g} N·m, "
+                            f"{yield_note}: {cause}"))
         peak_f, k = _peak(axial)
         if peak_f > f_lim:
             cause = ('mN read as N (units.force = "mN")?' if peak_f / 1000.0 <= f_lim
                      else "sensor saturation, or a unit mistake?")
-            out.append(
-                f"{base}: |Fz| up to {peak_f:.3g} N (t = {t[k]:.6g} s), above what the needle can "
-                f"carry before yielding ({f_lim:.3g} N = {LOAD_LIMIT_FACTOR:g} x axial yield force): {cause}"
-            )
+            out.append((name, "wrench",
+                        f"|Fz| up to {peak_f:.3g} N (t = {t[k]:.6g} s), above what the needle can carry "
+                        f"before yielding ({f_lim:.3g} N = {LOAD_LIMIT_FACTOR:g} x axial yield force): "
+                        f"{cause}"))
     return out
