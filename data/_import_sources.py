@@ -30,16 +30,14 @@ class SourceError(Exception):
 
 
 # -- CSV --------------------------------------------------------------------------------------
-#: A data cell: a decimal number in ASCII (optional sign, digits with at most one
-#: decimal point, optional exponent), or nan / inf / infinity (any case, optional
-#: sign); surrounding blanks and double quotes are allowed.  No ``_`` digit
-#: separators, no hexadecimal, no non-ASCII digits (``float()`` takes them all).
-_CELL = re.compile(
-    r'[ \t]*"?[ \t]*(?:[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?i:nan|inf|infinity))'
-    r'[ \t]*"?[ \t]*',
-    re.ASCII,
-)
-_BLANK_CELL = re.compile(r'[ \t]*(?:""[ \t]*)?', re.ASCII)
+#: A number: a decimal in ASCII (optional sign, digits with at most one decimal
+#: point, optional exponent), or nan / inf / infinity (any case, optional sign),
+#: blanks around it allowed.  No ``_`` digit separators, no hexadecimal, no
+#: non-ASCII digits or blanks (``float()`` takes them all).
+_NUMBER = r'[ \t]*(?:[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[+-]?(?i:nan|inf|infinity))[ \t]*'
+#: A data cell: the number, blanks around it, optionally the whole cell in double quotes.
+_CELL = re.compile(f'{_NUMBER}|"{_NUMBER}"', re.ASCII)
+_BLANK_CELL = re.compile(r'[ \t]*|""', re.ASCII)
 #: Bytes read per parse step (whole lines); bounds the memory beyond the output.
 _CHUNK_BYTES = 1 << 23
 
@@ -289,7 +287,8 @@ class CsvSource:
 
     def _fill_blanks(self, body: bytes, d: bytes) -> bytes:
         dd = re.escape(d)
-        blank = re.compile(rb"(^|" + dd + rb")[ \t]*(?:\"\"[ \t]*)?(?=" + dd + rb"|\r?$)", re.M)
+        # the blank cells of _BLANK_CELL: blanks only, or "" (nothing else may become NaN)
+        blank = re.compile(rb"(^|" + dd + rb")(?:[ \t]*|\"\")(?=" + dd + rb"|\r?$)", re.M)
         # not after the last line break (no line there: "^" would match the end)
         tail = b"\n" if body.endswith(b"\n") else b""
         return blank.sub(rb"\1nan", body[: len(body) - len(tail)]) + tail

@@ -29,6 +29,7 @@ touched", and then acceptance requires bit-for-bit equal arrays.
 from __future__ import annotations
 
 import faulthandler
+import re
 import shutil
 import time
 from collections import Counter
@@ -380,3 +381,304 @@ def test_structural_mutants_end_in_ok_or_log_format_error(original, tmp_path: Pa
     assert outcomes["huge: rejected"] == 6, outcomes
     assert outcomes["wrong-dtype: rejected"] >= 10, outcomes
     print(dict(sorted(outcomes.items())))
+
+
+# ---------------------------------------------------------------------------
+# issue 20: data from outside the file, dtypes
+# ---------------------------------------------------------------------------
+
+
+def _datasets(f: h5py.File) -> list[str]:
+    return [n for n in _objects(f, h5py.Dataset) if f[n].size]
+
+
+def _outside_external_link(f, rng, folder):
+    name = _pick(_datasets(f), rng)
+    data = f[name][()]
+    del f[name]
+    target = folder / f"src{int(rng.integers(0, 10**6))}.h5"
+    if rng.random() < 0.5:  # a live target with the very same values: still refused
+        with h5py.File(target, "w") as o:
+            o["d"] = data
+    f[name] = h5py.ExternalLink(str(target), "/d")
+    return name
+
+
+def _outside_virtual(f, rng, folder):
+    name = _pick(_datasets(f), rng)
+    data = f[name][()]
+    del f[name]
+    target = folder / f"vsrc{int(rng.integers(0, 10**6))}.h5"
+    if rng.random() < 0.5:
+        with h5py.File(target, "w") as o:
+            o["d"] = data
+    layout = h5py.VirtualLayout(shape=data.shape, dtype=data.dtype)
+    layout[...] = h5py.VirtualSource(str(target), "/d", shape=data.shape)
+    f.create_virtual_dataset(name, layout, fillvalue=0)
+    return name
+
+
+def _outside_external_storage(f, rng, folder):
+    name = _pick(_datasets(f), rng)
+    data = np.ascontiguousarray(f[name][()], dtype="<f8")
+    del f[name]
+    raw = folder / f"raw{int(rng.integers(0, 10**6))}.bin"
+    # the right bytes, or a 16-byte file (read as zeros before issue 20)
+    raw.write_bytes(data.tobytes() if rng.random() < 0.5 else bytes(16))
+    f.create_dataset(name, shape=data.shape, dtype="<f8", external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+    return name
+
+
+def _outside_extra_link(f, rng, folder):
+    groups = _objects(f, h5py.Group)
+    name = _pick(groups, rng) + f"/extra{int(rng.integers(0, 99))}"
+    f[name] = h5py.ExternalLink("elsewhere.h5", "/x")
+    return name
+
+
+OUTSIDE = [
+    ("external-link", _outside_external_link, 10),
+    ("virtual", _outside_virtual, 10),
+    ("external-storage", _outside_external_storage, 10),
+    ("extra-external-link", _outside_extra_link, 5),
+]
+
+_DTYPES = ["<f4", ">f8", ">f4", "<i8", "<i2", ">i4", "<u8", "<u2", "|u1", "<f2"]
+
+
+def test_data_from_outside_the_file_is_always_refused(original, tmp_path: Path) -> None:
+    path, _, _ = original
+    rng = np.random.default_rng(SEED + 2)
+    k = 0
+    for kind, mutate, count in OUTSIDE:
+        for _ in range(count):
+            target = tmp_path / f"o{k:03d}-{kind}.h5"
+            k += 1
+            shutil.copyfile(path, target)
+            with h5py.File(target, "r+") as f:
+                name = mutate(f, rng, tmp_path)
+            faulthandler.dump_traceback_later(HARD_LIMIT_S, exit=True)
+            try:
+                with pytest.raises(LogFormatError) as info:
+                    read_log(target)
+            finally:
+                faulthandler.cancel_dump_traceback_later()
+            msg = str(info.value)
+            assert "\n" not in msg and msg.startswith(f"{target}: /{name}: "), msg
+            assert "self-contained" in msg, msg
+
+
+def test_dtype_mutants_read_as_the_cast_values_or_are_refused(original, tmp_path: Path) -> None:
+    """Any numeric dtype is read as its float64 value (``item[()]`` cast), exactly."""
+    path, _, _ = original
+    rng = np.random.default_rng(SEED + 3)
+    outcomes: Counter[str] = Counter()
+    with h5py.File(path, "r") as f:
+        names = _datasets(f)
+    for k in range(30):
+        name = _pick(names, rng)
+        dtype = _DTYPES[int(rng.integers(0, len(_DTYPES)))]
+        target = tmp_path / f"d{k:03d}.h5"
+        shutil.copyfile(path, target)
+        with h5py.File(target, "r+") as f:
+            old = f[name]
+            attrs = dict(old.attrs)
+            with np.errstate(all="ignore"):
+                stored = np.asarray(old[()]).astype(dtype)
+            del f[name]
+            new = f.create_dataset(name, data=stored)
+            for a, v in attrs.items():
+                new.attrs[a] = v
+        got, _ = _read(target)
+        if got is None:
+            outcomes["rejected"] += 1
+            continue
+        outcomes["accepted"] += 1
+        parts = name.split("/")  # trials/<t>/<stream>/<dataset> or trials/<t>/reference/<x>/<dataset>
+        trial = got.trials[parts[1]]
+        obj = {"ft": trial.ft, "us": trial.us}.get(parts[2])
+        if parts[2] == "reference":
+            obj = getattr(trial.reference, parts[3])
+        value = getattr(obj, "wrench" if parts[-1] == "wrench" else parts[-1])
+        assert np.array_equal(value, stored.astype(np.float64), equal_nan=True), name
+    assert sum(outcomes.values()) == 30
+    print(dict(outcomes))
+
+
+# ---------------------------------------------------------------------------
+# issue 20: semantics (units, clocks, bounds)
+# ---------------------------------------------------------------------------
+
+L_FUZZ = 0.19  # simulate_log's needle
+
+
+def _admissible(log_path: Path, t_ft: np.ndarray, us: dict[str, np.ndarray]) -> bool:
+    """add_us's rules, written here from docs/log-format.md (Detections), one detection at a time."""
+    from needlefuse.model import DEPTH_TOLERANCE_M, US_SIGMA_MAX_M, US_TIME_MARGIN_S
+
+    lo, hi = t_ft[0] - US_TIME_MARGIN_S, t_ft[-1] + US_TIME_MARGIN_S
+    for i in range(us["time_s"].size):
+        if not 0.0 <= us["z_m"][i] <= L_FUZZ + DEPTH_TOLERANCE_M:
+            return False
+        if not lo <= us["time_s"][i] <= hi or not lo <= us["available_time_s"][i] <= hi:
+            return False
+        if not 0.0 < us["sigma_m"][i] <= US_SIGMA_MAX_M:
+            return False
+    return True
+
+
+_US_MUTATIONS = {
+    "z_m": [lambda z: z * 1e3, lambda z: -z, lambda z: z + 0.3, lambda z: np.minimum(z + 1e-13, 0.19)],
+    "time_s": [lambda t: t * 1e3, lambda t: t + 1.7e9, lambda t: t + 0.5],
+    "available_time_s": [lambda t: t * 1e3, lambda t: t + 1.7e9, lambda t: t + 0.5],
+    "sigma_m": [lambda s: s * 1e3, lambda s: s * 1e200, lambda s: s * 10.0, lambda s: s],
+}
+
+
+def test_semantic_mutants_follow_add_us_rules(original, tmp_path: Path) -> None:
+    path, log, _ = original
+    trial_name = next(iter(log.trials))
+    tr = log.trials[trial_name]
+    base_us = {k: np.array(getattr(tr.us, k)) for k in ("time_s", "z_m", "sigma_m", "available_time_s")}
+    rng = np.random.default_rng(SEED + 4)
+    outcomes: Counter[str] = Counter()
+    for k in range(40):
+        us = {key: v.copy() for key, v in base_us.items()}
+        field = _pick(list(_US_MUTATIONS), rng)
+        fn = _US_MUTATIONS[field][int(rng.integers(0, len(_US_MUTATIONS[field])))]
+        sel = rng.random(us[field].size) < 0.3
+        with np.errstate(over="ignore"):
+            us[field][sel] = fn(us[field])[sel]
+        if field == "time_s":  # keep the stream's own rules: increasing, available after acquired
+            us["time_s"] = np.sort(us["time_s"])
+            us["available_time_s"] = np.maximum(us["available_time_s"], us["time_s"])
+        if np.any(np.diff(us["time_s"]) <= 0) or np.any(us["available_time_s"] < us["time_s"]):
+            continue
+        target = tmp_path / f"u{k:03d}.h5"
+        shutil.copyfile(path, target)
+        with h5py.File(target, "r+") as f:
+            for key, v in us.items():
+                ds = f[f"trials/{trial_name}/us/{key}"]
+                del f[f"trials/{trial_name}/us/{key}"]
+                f[f"trials/{trial_name}/us/{key}"] = v
+                del ds
+        got, _ = _read(target)
+        expected = _admissible(target, np.asarray(tr.ft.time_s), us)
+        assert (got is not None) == expected, (field, k)
+        outcomes[f"{field}: {'accepted' if expected else 'rejected'}"] += 1
+    assert sum(v for key, v in outcomes.items() if key.endswith("rejected")) >= 10, outcomes
+    print(dict(sorted(outcomes.items())))
+
+
+def test_unit_attribute_mutants(original, tmp_path: Path) -> None:
+    """A wrong unit attribute is refused (the reader never converts), a spelling of SI is read."""
+    path, _, _ = original
+    rng = np.random.default_rng(SEED + 5)
+    spellings = {
+        "s": (["s", "sec", "seconds", "SI"], ["ms", "us", "min", "h"]),
+        "m": (["m", "metre", "meters"], ["mm", "cm", "in", "µm"]),
+    }
+    with h5py.File(path, "r") as f:
+        names = [n for n in _datasets(f) if n.endswith(("time_s", "depth_m", "z_m", "deflection_m"))]
+    for k in range(30):
+        name = _pick(names, rng)
+        unit = "s" if name.endswith("_s") else "m"
+        good = rng.random() < 0.5
+        choices = spellings[unit][0 if good else 1]
+        text = choices[int(rng.integers(0, len(choices)))]
+        target = tmp_path / f"a{k:03d}.h5"
+        shutil.copyfile(path, target)
+        with h5py.File(target, "r+") as f:
+            f[name].attrs["unit"] = text
+        got, _ = _read(target)
+        assert (got is not None) == good, (name, text)
+
+
+# ---------------------------------------------------------------------------
+# issue 20: mappings (TOML nesting, CSV grammar)
+# ---------------------------------------------------------------------------
+
+_MAPPING_HEAD = """format = "needlefuse-import"
+version = 1
+[needle]
+length_m = 0.19
+clamp_offset_m = 0.05
+flexural_rigidity_nm2 = 0.0207
+[[trial]]
+name = "t1"
+tissue = "gelatin"
+  [trial.ft]
+  source = "ft.csv"
+  time = "t"
+  depth = "b"
+  wrench = ["fx", "fy", "fz", "mx", "my", "mz"]
+"""
+
+#: The documented cell grammar (docs/import.md), written independently of the reader.
+_NUM = r'[ \t]*([+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(nan|inf|infinity))?[ \t]*'
+_GRAMMAR = re.compile(f'{_NUM}|"{_NUM}"', re.IGNORECASE | re.ASCII)
+
+
+def test_toml_nesting_mutants_are_one_line(tmp_path: Path) -> None:
+    from needlefuse.data import ImportMappingError, import_mapping
+
+    rng = np.random.default_rng(SEED + 6)
+    for k in range(12):
+        depth = int(rng.choice([50, 500, 1500, 5000, 20000]))
+        opener, closer = (("[", "]") if rng.random() < 0.5 else ("{a=", "}"))
+        nest = opener * depth + ("1" if opener != "[" else "") + closer * depth
+        where = int(rng.integers(0, 3))
+        text = [_MAPPING_HEAD.replace("version = 1", f"version = {nest}"),
+                _MAPPING_HEAD + f"  extra = {nest}\n",
+                f"x = {nest}\n" + _MAPPING_HEAD][where]
+        mapping = tmp_path / f"n{k:02d}.toml"
+        mapping.write_text(text)
+        with pytest.raises(ImportMappingError) as info:
+            import_mapping(mapping)
+        msg = str(info.value)
+        assert "\n" not in msg and msg.startswith(str(mapping)) and len(msg) < 400, msg
+
+
+def test_csv_grammar_mutants(tmp_path: Path) -> None:
+    """A cell in a named column is read iff the grammar says so, and then as float() reads it."""
+    from needlefuse.data import ImportMappingError, import_mapping
+
+    rng = np.random.default_rng(SEED + 7)
+    tokens = ["1", "0", "9", ".", "e", "E", "+", "-", "_", " ", "nan", "inf", "١", "٠", "１", "\u00a0",
+              "x", "d", "0x", "Infinity", "NaN", '"']
+    (tmp_path / "m.toml").write_text(_MAPPING_HEAD)
+    outcomes: Counter[str] = Counter()
+    for _ in range(80):
+        if rng.random() < 0.5:  # a number as a writer may print it, perhaps padded or quoted
+            value = float(rng.normal() * 10.0 ** int(rng.integers(-6, 6)))
+            forms = [repr(value), f"{value:.3e}", f"{value:.4f}", f"{value:g}".upper()]
+            text = forms[int(rng.integers(0, 4))]
+            pad = [" ", "", "\t"][int(rng.integers(0, 3))]
+            cell = f'{pad}"{text}"{pad}' if rng.random() < 0.2 else f"{pad}{text}{pad}"
+        else:
+            cell = "".join(rng.choice(tokens, size=int(rng.integers(1, 5))))
+        if cell.count('"') not in (0, 2) or (cell.count('"') == 2 and not (cell.strip(" ").startswith('"')
+                                                                          and cell.strip(" ").endswith('"'))):
+            cell = cell.replace('"', "")
+        rows = ["t,b,fx,fy,fz,mx,my,mz"] + [f"{0.01 * i!r},0.01,0,0.1,0,-0.02,0,0" for i in range(5)]
+        parts = rows[3].split(",")
+        col = int(rng.integers(2, 8))
+        parts[col] = cell
+        rows[3] = ",".join(parts)
+        (tmp_path / "ft.csv").write_text("\n".join(rows) + "\n", encoding="utf-8")
+        ok = _GRAMMAR.fullmatch(cell) is not None
+        try:
+            log = import_mapping(tmp_path / "m.toml")
+        except ImportMappingError as err:
+            assert not ok or "non-finite" in str(err) or "partly" in str(err), (cell, str(err))
+            assert "\n" not in str(err)
+            outcomes["rejected"] += 1
+            continue
+        assert ok, repr(cell)
+        body = cell.strip('"').strip(" \t")
+        expected = float(body) if body else float("nan")
+        got = log.trials["t1"].ft.wrench[2, col - 2]
+        assert got == expected or (np.isnan(got) and np.isnan(expected)), (cell, got)
+        outcomes["accepted"] += 1
+    assert outcomes["rejected"] >= 20 and outcomes["accepted"] >= 20, outcomes
+    print(dict(outcomes))

@@ -135,10 +135,8 @@ def _cell_accepted(folder: Path, cell: str) -> bool:
 
 
 #: The grammar as docs/import.md states it, written independently of the reader.
-_DOC_GRAMMAR = re.compile(
-    r'\s*"?\s*([+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity))?\s*"?\s*',
-    re.IGNORECASE | re.ASCII,
-)
+_NUM = r'\s*([+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity))?\s*'
+_DOC_GRAMMAR = re.compile(f'{_NUM}|"{_NUM}"', re.IGNORECASE | re.ASCII)
 
 
 def test_cell_grammar_matches_the_documented_one(folder: Path) -> None:
