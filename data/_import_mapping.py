@@ -471,9 +471,13 @@ def _make(cls: type, ctx: _Ctx, key: str, **kw: Any) -> Any:
 
 
 def _load_toml(path: Path) -> dict[str, Any]:
+    import stat
     import tomllib
 
     try:
+        if path.exists() and not stat.S_ISREG(path.stat().st_mode):
+            # a FIFO would block for ever, a directory is no mapping
+            raise ImportMappingError(f"{path}: not a regular file (a mapping is a TOML file)")
         with open(path, "rb") as fh:
             doc = tomllib.load(fh)
     except FileNotFoundError:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -622,6 +623,13 @@ def open_source(
     """
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
+    try:
+        mode = path.stat().st_mode
+    except OSError as err:
+        raise SourceError(f"cannot read {label or path}: {err.strerror or err}") from None
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        # a FIFO would block the import for ever, a device would never end
+        raise SourceError(f"{label or path}: not a regular file (a FIFO, device or socket)")
     suffix = path.suffix.lower()
     if path.is_dir() or suffix in BAG_SUFFIXES:
         return BagSource(path)

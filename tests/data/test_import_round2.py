@@ -392,3 +392,19 @@ def test_check_warns_of_moments_in_the_wrong_unit(folder: Path) -> None:
     res = CliRunner().invoke(app, ["check", str(folder / "out.h5")])
     assert res.exit_code == 0
     assert "N·mm read as N·m" in res.stderr
+
+
+# -- 8. every read error of an input is exit 3, and nothing blocks -----------------------------
+
+
+def test_fifo_or_device_as_a_recording_or_mapping_is_one_line(folder: Path) -> None:
+    os.mkfifo(folder / "ft.csv")  # open() of a FIFO would block for ever
+    (folder / "m.toml").write_text(_trial())
+    _fails(folder / "m.toml", folder / "out.h5", "ft.source", "not a regular file")
+    os.unlink(folder / "ft.csv")
+    os.symlink("/proc/self/mem", folder / "ft.csv")  # reading it fails (EIO)
+    _fails(folder / "m.toml", folder / "out.h5", "ft.source")
+    os.mkfifo(folder / "fifo.toml")
+    _fails(folder / "fifo.toml", folder / "out.h5", "not a regular file")
+    res = CliRunner().invoke(app, ["import", str(folder / "fifo.toml"), "--out", str(folder / "o.h5")])
+    assert res.exit_code == 3 and res.stderr.count("\n") == 1, res.output
