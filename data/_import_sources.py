@@ -426,11 +426,24 @@ class MatSource:
     def _variable(self, name: str) -> NDArray:
         parts = name.split(".")
         if self._h5 is not None:
+            import h5py
+
             node: Any = self._h5
             for p in parts:
                 if not hasattr(node, "keys") or p not in node:
                     raise SourceError(f"variable {name!r} not in {self.path.name}")
+                # as for logs: data from outside the file is refused, never followed
+                link = node.get(p, getlink=True)
+                if not isinstance(link, (h5py.HardLink, h5py.SoftLink)):
+                    raise SourceError(f"variable {name!r} in {self.path.name} is an external link: "
+                                      "the recording must hold its data itself")
                 node = node[p]
+            if isinstance(node, h5py.Dataset) and (
+                node.is_virtual or node.id.get_create_plist().get_external_count() > 0
+            ):
+                raise SourceError(f"variable {name!r} in {self.path.name} stores its values outside the "
+                                  "file (virtual or external storage): the recording must hold its data "
+                                  "itself")
             mclass = node.attrs.get("MATLAB_class", b"") if hasattr(node, "attrs") else b""
             mclass = mclass.decode() if isinstance(mclass, bytes) else str(mclass)
             # a char array is stored as uint16: numeric to HDF5, text to MATLAB

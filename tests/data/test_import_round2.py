@@ -408,3 +408,40 @@ def test_fifo_or_device_as_a_recording_or_mapping_is_one_line(folder: Path) -> N
     _fails(folder / "fifo.toml", folder / "out.h5", "not a regular file")
     res = CliRunner().invoke(app, ["import", str(folder / "fifo.toml"), "--out", str(folder / "o.h5")])
     assert res.exit_code == 3 and res.stderr.count("\n") == 1, res.output
+
+
+# -- 1. a MATLAB v7.3 recording (HDF5) must hold its data too -----------------------------------
+
+
+def _mat73(path: Path, make) -> None:
+    import h5py
+
+    with h5py.File(path, "w", userblock_size=512) as h5:
+        make(h5)
+    text = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Dec 14 09:00:00 2026 HDF5 schema 1.00 ."
+    with open(path, "r+b") as fh:
+        fh.write((text.ljust(116, b" ") + b"\x00" * 8 + b"\x00\x02" + b"IM").ljust(512, b"\x00"))
+
+
+@pytest.mark.parametrize("kind", ["external-link", "external-storage"])
+def test_mat73_data_from_outside_is_refused(folder: Path, kind: str) -> None:
+    import h5py
+
+    rows = np.array(_ft_rows())
+
+    def make(h5):
+        for j, key in enumerate(["t", "b", "fx", "fy", "fz", "mx", "my"]):
+            h5.create_dataset(key, data=rows[:, j][None, :]).attrs["MATLAB_class"] = np.bytes_("double")
+        if kind == "external-link":
+            with h5py.File(folder / "other.h5", "w") as o:
+                o["mz"] = rows[:, 7][None, :]
+            h5["mz"] = h5py.ExternalLink(str(folder / "other.h5"), "/mz")
+        else:
+            (folder / "raw.bin").write_bytes(np.ascontiguousarray(rows[:, 7]).tobytes())
+            ds = h5.create_dataset("mz", shape=(1, rows.shape[0]), dtype="<f8",
+                                   external=[(str(folder / "raw.bin"), 0, h5py.h5f.UNLIMITED)])
+            ds.attrs["MATLAB_class"] = np.bytes_("double")
+
+    _mat73(folder / "rec.mat", make)
+    (folder / "m.toml").write_text(_trial(ft="rec.mat"))
+    _fails(folder / "m.toml", folder / "out.h5", "ft.wrench", "variable 'mz'", "hold its data itself")
