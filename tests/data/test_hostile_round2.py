@@ -289,3 +289,18 @@ def test_unreadable_special_files_are_log_format_errors(tmp_path: Path) -> None:
     os.mkfifo(fifo)
     with pytest.raises(LogFormatError):
         read_log(fifo)
+
+
+# -- check: one line, exit 3 ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("z", [0.5, -0.1])
+def test_check_refuses_a_detection_off_the_needle(log: Path, z: float) -> None:
+    from typer.testing import CliRunner
+
+    from needlefuse.cli import app
+
+    _replace(log, f"{TR}/us/z_m", np.array([0.17, z, 0.18]))
+    res = CliRunner().invoke(app, ["check", str(log)])
+    assert res.exit_code == 3, res.output
+    assert res.stderr.count("\n") == 1 and f"{log}: {TR}/us/z_m: sample 1: z_m {z:g}" in res.stderr
