@@ -20,6 +20,15 @@ cycles).  Every mutant is read in-process with ``read_log``:
   e.g. a flipped bit of ``length_m`` or of the ``tissue`` string cannot be
   detected by any reader); those are counted, not failed.
 
+Issue 20 adds, seeded as well: data from outside the file (external links,
+virtual datasets, external raw storage: always refused, naming the object),
+dtypes (read as their float64 cast, exactly, or refused), semantics
+(detections mutated in unit, clock and bounds: accepted exactly when
+``add_us``'s rules, re-implemented here from the docs, accept them; unit
+attributes: a spelling of SI is read, another unit refused), and mappings
+(TOML nested up to 20000 deep: one line; CSV cells: read exactly when the
+documented grammar says so, and then as ``float()`` reads them).
+
 Decision rule in short: the mutated byte range is intersected with the byte
 ranges of all chunks (from ``get_chunk_info``) *before* the mutation; a
 non-empty intersection where the bytes really changed means "checksummed data
