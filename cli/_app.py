@@ -946,6 +946,90 @@ def stream(
     _err_line(summary.line())
 
 
+# -- the live view (issue 21) -------------------------------------------------------------------
+@app.command(cls=_Command)
+def view(
+    log: Path = typer.Argument(..., metavar="LOG", help="The log to replay (.h5)."),
+    trial_name: str | None = typer.Option(
+        None, "--trial", metavar="NAME", help="The trial to replay (default: the log's first)."
+    ),
+    variant: str = typer.Option("kf-us", "--variant", metavar="kf-us|kf", help="The online variant."),
+    config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
+    speed: float = typer.Option(1.0, "--speed", metavar="X", help="Replay at real time x X (> 0)."),
+    host: str = typer.Option(
+        "127.0.0.1", "--host", metavar="HOST",
+        help="Address to serve on (default: this machine only; the page has no authentication).",
+    ),
+    port: int = typer.Option(5006, "--port", min=0, max=65535, metavar="N", help="Port (0: a free one)."),
+) -> None:
+    """Replay a log through the online estimator and show it live in the browser (docs/view.md).
+
+    Needs needlefuse[view].  The URL is printed on stderr when the page is ready;
+    after the replay the page keeps the whole trace until Ctrl-C (exit 0)."""
+    import signal
+    import threading
+
+    if variant not in ("kf-us", "kf"):
+        raise _fail(f"--variant: expected kf-us or kf, got {variant!r}", EXIT_USAGE)
+    if not (math.isfinite(speed) and speed > 0):
+        raise _fail(f"--speed: must be a finite factor > 0, got {speed:g}", EXIT_USAGE)
+    from ._view import ReplaySummary, attach_stream_view, replay_log
+
+    configs = _read_configs(config, [variant])
+    (lg,) = _load_logs([log])
+    if not lg.trials:
+        raise _fail(f"{log}: the log has no trial", EXIT_DATA)
+    name = trial_name if trial_name is not None else next(iter(lg.trials))
+    if name not in lg.trials:
+        raise _fail(f"--trial: {log} has no trial {name!r} (it has {', '.join(lg.trials)})", EXIT_USAGE)
+    trial = lg.trials[name]
+    from needlefuse.fusion import OnlineEstimator
+
+    # as the evaluation's filters: both planes for format 1.1 content, planar (bit-identical) for 1.0
+    planes = 2 if trial.is_format_1_1 else 1
+    with _domain_errors():
+        est = OnlineEstimator(lg.needle, variant, config=configs.get(variant), planes=planes,
+                              template_gap_m=trial.template_gap_m)
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            _warn(f"--host {host}: the view has no authentication: anyone who can reach "
+                  f"{host}:{port} can watch this insertion")
+        page = attach_stream_view(host=host, port=port, needle=lg.needle, variant=variant, planes=planes,
+                                  template_gap_m=trial.template_gap_m,
+                                  _replay={"log": str(log), "trial": name, "speed": speed})
+    stop = threading.Event()
+    summary = ReplaySummary(total=len(trial.ft))
+    failed: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            replay_log(trial, est, page, speed=speed, stop=stop, summary=summary)
+        except BaseException as err:  # noqa: BLE001 - reported by the main thread
+            failed.append(err)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        _err_line(f"view: ready at {page.url} ({log}, trial {name!r}, {variant}, x{speed:g}; Ctrl-C stops)")
+        worker = threading.Thread(target=run, name="needlefuse-view-replay", daemon=True)
+        worker.start()
+        while worker.is_alive() and not stop.wait(0.2):
+            pass
+        worker.join()
+        if failed:
+            raise failed[0]
+        if not stop.is_set():
+            _err_line(f"view: replay finished ({summary.samples} samples); the page keeps the trace "
+                      "until Ctrl-C")
+            while not stop.wait(0.5):
+                pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        page.close()
+    _err_line(summary.line(page.url))
+
 
 @app.command(cls=_Command)
 def tune(
