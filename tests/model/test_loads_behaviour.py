@@ -1,0 +1,48 @@
+"""Load density on and off the inserted part (issue 24, gap 6).
+
+Mutation testing found that ``PolynomialLoad.density`` could return 1 instead
+of 0 on the part of the needle outside the tissue unnoticed: the existing test
+sampled only the loaded part.  The expected values are the paper's eq. 1,
+``q_d(z) = sum_i q_i (<z - a> / b)**i`` with ``a = L - b``, by hand.
+"""
+
+import numpy as np
+import pytest
+
+from needlefuse.model import LoadModel, Needle, PointLoad, PolynomialLoad
+
+NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
+L = NEEDLE.length_m
+
+
+def test_density_is_zero_outside_the_tissue_and_eq1_inside():
+    b = 0.08  # inserted length; the tissue starts at a = L - b = 0.11 m
+    a = L - b
+    q0, q1, q2 = 3.0, -5.0, 7.0
+    model = LoadModel.polynomial(2)
+    z_out = np.array([0.0, 0.03, 0.1, a - 1e-6])  # clamp side of the entry point
+    z_in = np.array([a + 0.02, a + 0.05, L])  # <z - a> / b = 0.25, 0.625, 1
+    got = model.load_density([q0, q1, q2], NEEDLE, b, np.concatenate([z_out, z_in]))
+    r = (z_in - a) / b
+    expected_in = q0 + q1 * r + q2 * r**2  # eq. 1 by hand
+    np.testing.assert_array_equal(got[: z_out.size], 0.0)
+    np.testing.assert_allclose(got[z_out.size:], expected_in, rtol=1e-12)
+    # r = 0.25 -> 3 - 1.25 + 0.4375; at the tip (r = 1) the sum of the magnitudes
+    assert got[z_out.size] == pytest.approx(2.1875, rel=1e-12)
+    assert got[-1] == pytest.approx(q0 + q1 + q2, rel=1e-12)
+
+
+@pytest.mark.parametrize("power", [0, 1, 3])
+def test_each_component_is_zero_off_the_tissue_per_depth(power):
+    """One unit component, several depths at once (broadcast): 0 before the
+    entry point, ``(<z - a>/b)**i`` after it; a needle not inserted carries none."""
+    comp = PolynomialLoad(power)
+    depths = np.array([0.0, 0.05, 0.15])
+    z = np.array([0.02, 0.1, 0.17, L])
+    got = comp.density(L, depths[:, None], z[None, :])
+    for row, b in zip(got, depths):
+        a = L - b
+        expected = [((zz - a) / b) ** power if b > 0 and zz > a else 0.0 for zz in z]
+        np.testing.assert_allclose(row, expected, rtol=1e-12, atol=0.0)
+    # a point load has no density anywhere
+    assert not PointLoad("tip").density(L, depths[:, None], z[None, :]).any()
