@@ -68,12 +68,14 @@ TESTS: dict[str, list[str]] = {
                              "tests/model/test_frames.py", "tests/model/test_template.py"],
     "model/_needle.py": ["tests/model/test_needle.py", "tests/model/test_loads.py"],
     "model/_template.py": ["tests/model/test_template.py"],
-    "data/_logformat.py": ["tests/data/test_logformat.py", "tests/data/test_logformat_behaviour.py",
+    "data/_logformat.py": ["tests/data/test_logformat_behaviour.py", "tests/data/test_logformat.py",
                            "tests/data/test_format11.py", "tests/data/test_robustness.py"],
-    "fusion/_kernels.py": ["tests/fusion/test_filter.py", "tests/fusion/test_robust.py",
-                           "tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_3d.py"],
-    "fusion/_online.py": ["tests/fusion/test_robust.py", "tests/fusion/test_online_behaviour.py",
-                          "tests/fusion/test_filter.py", "tests/fusion/test_3d.py"],
+    # (fast and sharp first: with -x a killed mutant stops at its first failure)
+    "fusion/_kernels.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_robust.py",
+                           "tests/fusion/test_filter.py", "tests/fusion/test_3d.py"],
+    "fusion/_online.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_online_behaviour.py",
+                          "tests/fusion/test_robust.py", "tests/fusion/test_filter.py",
+                          "tests/fusion/test_3d.py"],
 }
 
 #: modules whose code numba compiles: their mutants run as pure Python
@@ -359,6 +361,7 @@ class Outcome:
     status: str  # "killed", "timeout", "survived" (or, for the baseline, "passed"/"failed")
     seconds: float
     detail: str = ""
+    number: int = 0  # the mutant's place in the sample (1-based)
 
 
 def run_tests(overlay: Path, module: str, tests: Sequence[str], timeout_s: float) -> tuple[str, float, str]:
@@ -381,11 +384,18 @@ def run_tests(overlay: Path, module: str, tests: Sequence[str], timeout_s: float
 
 
 def run(module: str, n: int, seed: int, tests: Sequence[str], jobs: int = 1,
-        timeout_s: float | None = None, root: Path = ROOT) -> tuple[Outcome, list[Outcome], int]:
-    """Baseline then the sampled mutants; ``(baseline, outcomes, number of sites)``."""
+        timeout_s: float | None = None, root: Path = ROOT,
+        pick: Sequence[int] | None = None) -> tuple[Outcome, list[Outcome], int]:
+    """Baseline then the sampled mutants; ``(baseline, outcomes, number of sites)``.
+
+    ``pick``: only these mutants of the sample (1-based, as the report numbers
+    them), e.g. to rerun the survivors after adding tests.
+    """
     source = (root / module).read_text()
     sites = find_sites(source)
-    picked = sample(sites, n, seed)
+    numbered = list(enumerate(sample(sites, n, seed), start=1))
+    if pick:
+        numbered = [numbered[i - 1] for i in pick]
     base_dir = Path(tempfile.gettempdir()) / f"needlefuse-mutation-{os.getuid()}"
     tag = module.replace("/", "_").removesuffix(".py")
     first = build_overlay(root, base_dir / f"{tag}-0", module, ast.unparse(ast.parse(source)) + "\n")
@@ -396,24 +406,24 @@ def run(module: str, n: int, seed: int, tests: Sequence[str], jobs: int = 1,
         raise SystemExit(f"mutation: the unmutated module fails the selected tests:\n{tail}")
     limit = timeout_s if timeout_s is not None else max(60.0, 3.0 * dt)
 
-    def one(job_site: tuple[int, Site]) -> Outcome:
-        i, site = job_site
-        slot = base_dir / f"{tag}-{i % jobs}"
+    def one(pos: int) -> Outcome:
+        number, site = numbered[pos]
+        slot = base_dir / f"{tag}-{pos % jobs}"
         text = mutate(source, site)
         build_overlay(root, slot, module, text)
         st, sec, tl = run_tests(slot, module, tests, limit)
         verdict = {"failed": "killed", "timeout": "timeout", "passed": "survived"}[st]
-        print(f"  [{i + 1}/{len(picked)}] {verdict:8s} {sec:6.1f} s  {diff_line(site)}", flush=True)
-        return Outcome(site, verdict, sec, tl)
+        print(f"  [{number}/{n}] {verdict:8s} {sec:6.1f} s  {diff_line(site)}", flush=True)
+        return Outcome(site, verdict, sec, tl, number)
 
     if jobs <= 1:
-        outcomes = [one(js) for js in enumerate(picked)]
+        outcomes = [one(pos) for pos in range(len(numbered))]
     else:
         # one overlay per worker thread: mutants i, i + jobs, ... share slot i % jobs in turn
         outcomes = []
-        for start in range(0, len(picked), jobs):
+        for start in range(0, len(numbered), jobs):
             with ThreadPoolExecutor(max_workers=jobs) as ex:
-                outcomes.extend(ex.map(one, list(enumerate(picked))[start:start + jobs]))
+                outcomes.extend(ex.map(one, range(start, min(start + jobs, len(numbered)))))
     for i in range(jobs):
         shutil.rmtree(base_dir / f"{tag}-{i}", ignore_errors=True)
     return baseline, outcomes, len(sites)
@@ -436,7 +446,7 @@ def report(module: str, seed: int, n_sites: int, baseline: Outcome, outcomes: Se
     ]
     if survived:
         lines.append("Survivors:")
-        lines.extend(f"- `{diff_line(o.site)}`" for o in survived if o.site is not None)
+        lines.extend(f"- [{o.number}] `{diff_line(o.site)}`" for o in survived if o.site is not None)
     return "\n".join(lines)
 
 
@@ -451,6 +461,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=None,
                     help="seconds per mutant (default: 3 x the baseline, at least 60)")
     ap.add_argument("--list", action="store_true", help="list the sampled sites and stop")
+    ap.add_argument("--pick", type=lambda v: [int(i) for i in v.split(",")],
+                    help="run only these of the sample, 1-based, comma-separated (e.g. survivors: 1,5,10)")
     args = ap.parse_args(argv)
     module = args.module.replace(os.sep, "/")
     if not (ROOT / module).is_file():
@@ -461,12 +473,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     tests = [t for t in tests if (ROOT / t.split("::")[0]).exists()]
     if args.list:
         sites = find_sites((ROOT / module).read_text())
-        for s in sample(sites, args.n, args.seed):
-            print(diff_line(s))
+        for i, s in enumerate(sample(sites, args.n, args.seed), start=1):
+            print(f"[{i}] {diff_line(s)}")
         print(f"{len(sites)} sites")
         return 0
     print(f"mutation: {module}, seed {args.seed}, n {args.n}, tests {' '.join(tests)}", flush=True)
-    baseline, outcomes, n_sites = run(module, args.n, args.seed, tests, max(1, args.jobs), args.timeout)
+    baseline, outcomes, n_sites = run(module, args.n, args.seed, tests, max(1, args.jobs), args.timeout,
+                                      pick=args.pick)
     print()
     print(report(module, args.seed, n_sites, baseline, outcomes))
     return 0

@@ -31,15 +31,20 @@ SHAPE_LIMIT = 10**8
 
 
 def _write(path: Path, *, available=None, source: object = "camera", shape=None,
-           z_m_data=None) -> Path:
+           z_m_data=None, clamp_m: float = C, geometry: tuple[float, float, float] | None = None,
+           sparse_deflection: bool = False) -> Path:
     """A small valid format 1.0 log; keywords change one thing."""
     with h5py.File(path, "w") as f:
         f.attrs["format"] = "needlefuse-log"
         f.attrs["format_version"] = "1.0"
         ng = f.create_group("needle")
         ng.attrs["length_m"] = L
-        ng.attrs["clamp_offset_m"] = C
-        ng.attrs["flexural_rigidity_nm2"] = 0.0207
+        ng.attrs["clamp_offset_m"] = clamp_m
+        if geometry is None:
+            ng.attrs["flexural_rigidity_nm2"] = 0.0207
+        else:  # the tube instead: Young's modulus, outer and inner diameter
+            for name, v in zip(("youngs_modulus_pa", "outer_diameter_m", "inner_diameter_m"), geometry):
+                ng.attrs[name] = v
         tr = f.create_group("trials/t1")
         tr.attrs["tissue"] = "gelatin"
         n = 12
@@ -56,7 +61,12 @@ def _write(path: Path, *, available=None, source: object = "camera", shape=None,
             us.create_dataset("z_m", data=np.full(US_T.size, 0.15))
         else:
             us.create_dataset("z_m", data=z_m_data)
-        us.create_dataset("deflection_m", data=np.array([0.0, 1e-4, 2e-4, 3e-4]))
+        if sparse_deflection:
+            # chunked, chunk 0 never written: it reads as the fill value 0.0
+            ds = us.create_dataset("deflection_m", shape=(US_T.size,), chunks=(1,), dtype="f8", fillvalue=0.0)
+            ds[1:] = [1e-4, 2e-4, 3e-4]
+        else:
+            us.create_dataset("deflection_m", data=np.array([0.0, 1e-4, 2e-4, 3e-4]))
         if available is not None:
             us.create_dataset("available_time_s", data=available)
         ref = tr.create_group("reference")
@@ -159,3 +169,58 @@ def test_a_shape_reference_of_exactly_1e8_values_is_within_the_limit(tmp_path):
     path = _write(tmp_path / "edge.h5", shape=(1000, SHAPE_LIMIT // 1000))
     err = _refused(path, "/trials/t1/reference/shape/z_m")
     assert "limit" not in err.problem and "stores no data" in err.problem
+
+
+# -- survivors of the seeded sample (docs/testing.md) ---------------------------------------
+
+
+def test_a_clamp_offset_of_zero_is_valid_and_a_negative_one_is_not(tmp_path):
+    """docs/log-format.md: ``clamp_offset_m`` >= 0 (the sensor centre at the clamp tip)."""
+    log = read_log(_write(tmp_path / "c0.h5", clamp_m=0.0))
+    assert log.needle.clamp_offset_m == 0.0
+    err = _refused(_write(tmp_path / "cneg.h5", clamp_m=-1e-9), "/needle")
+    assert "'clamp_offset_m' must be >= 0" in err.problem
+
+
+def test_an_hdf5_file_that_will_not_open_is_refused_with_the_reason(tmp_path):
+    """The HDF5 signature is there but the superblock is not readable (its version
+    byte, right after the 8-byte signature, made 9): one line that says so."""
+    path = _write(tmp_path / "sb.h5")
+    raw = bytearray(path.read_bytes())
+    assert raw[:8] == b"\x89HDF\r\n\x1a\n" and raw[8] in (0, 1, 2, 3)
+    raw[8] = 9
+    path.write_bytes(bytes(raw))
+    err = _refused(path, "")
+    assert err.problem.startswith("cannot open as HDF5 (corrupt?): "), err.problem
+    assert "superblock version" in err.problem
+
+
+def test_a_small_chunked_dataset_with_an_unwritten_chunk_reads_its_fill_value(tmp_path):
+    """docs/log-format.md refuses sparse chunked datasets only above 2^20 values
+    (what could not be held in memory); a small one reads as HDF5 gives it."""
+    path = _write(tmp_path / "sparse.h5", sparse_deflection=True)
+    with h5py.File(path, "r") as f:
+        assert f["trials/t1/us/deflection_m"].id.get_num_chunks() == 3  # of 4
+    log = read_log(path)
+    np.testing.assert_array_equal(log.trials["t1"].us.deflection_m, [0.0, 1e-4, 2e-4, 3e-4])
+
+
+@pytest.mark.parametrize(
+    ("geometry", "fragment"),
+    [((0.0, 1.27e-3, 0.838e-3), "'youngs_modulus_pa' must be > 0"),
+     ((-200e9, 1.27e-3, 0.838e-3), "'youngs_modulus_pa' must be > 0"),
+     ((200e9, 0.0, 0.0), "'outer_diameter_m' must be > 0"),
+     ((200e9, 1.27e-3, -1e-4), "'inner_diameter_m' must be >= 0")],
+    ids=["E-zero", "E-negative", "OD-zero", "ID-negative"],
+)
+def test_a_tube_geometry_that_is_not_positive_is_refused_by_name(tmp_path, geometry, fragment):
+    """(The sign check, not only the physical range: the message says what is wrong.)"""
+    err = _refused(_write(tmp_path / "g.h5", geometry=geometry), "/needle")
+    assert fragment in err.problem, err.problem
+
+
+def test_a_valid_tube_geometry_gives_the_rigidity_e_times_i(tmp_path):
+    e, od, idm = 200e9, 1.27e-3, 0.838e-3
+    log = read_log(_write(tmp_path / "tube.h5", geometry=(e, od, idm)))
+    i_m4 = np.pi / 64 * (od**4 - idm**4)  # second moment of area of a tube
+    assert log.needle.flexural_rigidity_nm2 == pytest.approx(e * i_m4, rel=1e-12)

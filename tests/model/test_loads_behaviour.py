@@ -9,7 +9,7 @@ sampled only the loaded part.  The expected values are the paper's eq. 1,
 import numpy as np
 import pytest
 
-from needlefuse.model import LoadModel, Needle, PointLoad, PolynomialLoad
+from needlefuse.model import LoadComponent, LoadModel, Needle, PointLoad, PolynomialLoad, point_load_response
 
 NEEDLE = Needle(length_m=0.19, clamp_offset_m=0.05275, flexural_rigidity_nm2=0.0207)
 L = NEEDLE.length_m
@@ -46,3 +46,47 @@ def test_each_component_is_zero_off_the_tissue_per_depth(power):
         np.testing.assert_allclose(row, expected, rtol=1e-12, atol=0.0)
     # a point load has no density anywhere
     assert not PointLoad("tip").density(L, depths[:, None], z[None, :]).any()
+
+
+# -- survivors of the seeded sample (docs/testing.md) ---------------------------------------
+
+
+class _PointAt(LoadComponent):
+    """A user's component: a point load at a fixed position, only response and base
+    written (the base class supplies density and tip_response)."""
+
+    name, unit = "at_n", "N"
+
+    def __init__(self, position_m):
+        self.position_m = position_m
+
+    def response(self, quantity, length_m, depth_m, z_m):
+        p = np.broadcast_to(self.position_m, np.broadcast_shapes(np.shape(depth_m), np.shape(z_m)))
+        return point_load_response(quantity, p, z_m)
+
+    def base(self, length_m, depth_m):
+        p = np.full(np.shape(depth_m), self.position_m)
+        return np.ones_like(p), -p
+
+
+def test_a_custom_component_gets_its_tip_response_from_the_base_class():
+    """LoadComponent.tip_response defaults to the deflection at z = L: for a point
+    load P at p, P p^2 (3L - p) / (6 EI) (textbook cantilever)."""
+    pos = 0.12
+    model = LoadModel((_PointAt(pos), PolynomialLoad(0)))
+    g = model.tip_map(NEEDLE, np.array([0.05, 0.1]))
+    ei = NEEDLE.flexural_rigidity_nm2
+    np.testing.assert_allclose(g[:, 0], pos**2 * (3 * L - pos) / (6 * ei), rtol=1e-12)
+    assert not model.load_density([1.0, 0.0], NEEDLE, 0.1, [0.05, 0.15]).any()  # no density
+
+
+def test_parameter_names_units_and_description_of_the_paper_models():
+    """The names say the units (the log/CSV columns use them); describe() names the loads."""
+    m1 = LoadModel((PointLoad("centroid"), PointLoad("tip")))
+    assert m1.parameter_names == ("centroid_n", "tip_n")
+    assert m1.parameter_units == ("N", "N")
+    assert m1.describe() == "point load at centroid + tip load"
+    m = LoadModel.polynomial(3, tip_load=True)
+    assert m.parameter_names == ("q0_n_per_m", "q1_n_per_m", "q2_n_per_m", "q3_n_per_m", "tip_n")
+    assert m.parameter_units == ("N/m",) * 4 + ("N",)
+    assert m.describe() == "uniform + triangular + parabolic + order-3 + tip load"
