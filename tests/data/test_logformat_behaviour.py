@@ -1,0 +1,226 @@
+"""Reader behaviours that mutation testing found untested (issue 24, gaps 4, 5 and 7).
+
+* zero-latency detections (``available_time_s == time_s``) are valid
+  (docs/log-format.md: ``>= time_s``), one earlier is not;
+* a dataset with an empty dataspace (``h5py.Empty``) is refused with one
+  clear line (exit 3 from ``needlefuse check``), not a ``TypeError``;
+* the reference's ``source`` attribute: default ``"unknown"``, surrounding
+  whitespace stripped;
+* the shape reference's limit of 10^8 values (S·P, docs/log-format.md).
+
+The valid log is built here (h5py directly), the expected values come from
+the format spec, not from the reader.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from needlefuse.cli import app
+from needlefuse.data import LogFormatError, read_log
+
+L, C = 0.19, 0.05275
+US_T = np.array([0.0, 0.03, 0.06, 0.09])
+#: docs/log-format.md, "Limits": S·P at most 10^8 values
+SHAPE_LIMIT = 10**8
+
+
+def _write(path: Path, *, available=None, source: object = "camera", shape=None,
+           z_m_data=None, clamp_m: float = C, geometry: tuple[float, float, float] | None = None,
+           sparse_deflection: bool = False) -> Path:
+    """A small valid format 1.0 log; keywords change one thing."""
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = "needlefuse-log"
+        f.attrs["format_version"] = "1.0"
+        ng = f.create_group("needle")
+        ng.attrs["length_m"] = L
+        ng.attrs["clamp_offset_m"] = clamp_m
+        if geometry is None:
+            ng.attrs["flexural_rigidity_nm2"] = 0.0207
+        else:  # the tube instead: Young's modulus, outer and inner diameter
+            for name, v in zip(("youngs_modulus_pa", "outer_diameter_m", "inner_diameter_m"), geometry):
+                ng.attrs[name] = v
+        tr = f.create_group("trials/t1")
+        tr.attrs["tissue"] = "gelatin"
+        n = 12
+        ft = tr.create_group("ft")
+        ft.create_dataset("time_s", data=0.01 * np.arange(n))
+        ft.create_dataset("depth_m", data=np.linspace(0.0, 0.1, n))
+        w = np.zeros((n, 6))
+        w[:, 1] = np.linspace(0.0, 0.5, n)
+        w[:, 3] = -w[:, 1] * (L + C)
+        ft.create_dataset("wrench", data=w)
+        us = tr.create_group("us")
+        us.create_dataset("time_s", data=US_T)
+        if z_m_data is None:
+            us.create_dataset("z_m", data=np.full(US_T.size, 0.15))
+        else:
+            us.create_dataset("z_m", data=z_m_data)
+        if sparse_deflection:
+            # chunked, chunk 0 never written: it reads as the fill value 0.0
+            ds = us.create_dataset("deflection_m", shape=(US_T.size,), chunks=(1,), dtype="f8", fillvalue=0.0)
+            ds[1:] = [1e-4, 2e-4, 3e-4]
+        else:
+            us.create_dataset("deflection_m", data=np.array([0.0, 1e-4, 2e-4, 3e-4]))
+        if available is not None:
+            us.create_dataset("available_time_s", data=available)
+        ref = tr.create_group("reference")
+        if source is not None:
+            ref.attrs["source"] = source
+        tip = ref.create_group("tip")
+        tip.create_dataset("time_s", data=np.array([0.0, 0.05, 0.1]))
+        tip.create_dataset("deflection_m", data=np.array([0.0, 2e-4, 4e-4]))
+        if shape is not None:
+            s, p = shape
+            sg = ref.create_group("shape")
+            sg.create_dataset("time_s", data=0.01 * np.arange(s))
+            # declared only (no data written: HDF5 allocates contiguous storage late)
+            sg.create_dataset("z_m", shape=(s, p), dtype="f8")
+            sg.create_dataset("deflection_m", shape=(s, p), dtype="f8")
+    return path
+
+
+def _refused(path: Path, obj: str) -> LogFormatError:
+    before = path.read_bytes()
+    with pytest.raises(LogFormatError) as info:
+        read_log(path)
+    err = info.value
+    assert err.object == obj, str(err)
+    assert "\n" not in str(err)
+    assert path.read_bytes() == before
+    return err
+
+
+# -- gap 4: zero latency --------------------------------------------------------------------
+
+
+def test_zero_latency_detections_are_valid(tmp_path):
+    log = read_log(_write(tmp_path / "z.h5", available=US_T.copy()))
+    np.testing.assert_array_equal(log.trials["t1"].us.available_time_s, US_T)
+
+
+def test_one_detection_available_before_its_acquisition_is_refused(tmp_path):
+    avail = US_T.copy()
+    avail[2] = np.nextafter(US_T[2], -np.inf)  # the smallest step before
+    err = _refused(_write(tmp_path / "e.h5", available=avail), "/trials/t1/us/available_time_s")
+    assert "index 2" in err.problem and "before time_s" in err.problem
+
+
+# -- gap 5: an empty dataspace ---------------------------------------------------------------
+
+
+def test_an_empty_dataspace_is_refused_by_name_not_a_type_error(tmp_path):
+    path = _write(tmp_path / "empty.h5", z_m_data=h5py.Empty("f8"))
+    with h5py.File(path, "r") as f:
+        assert f["trials/t1/us/z_m"].shape is None  # what h5py gives for a null dataspace
+    err = _refused(path, "/trials/t1/us/z_m")
+    # the format's message ("expected shape (N,), got ..."), not a translated TypeError
+    assert err.problem.startswith("expected shape (N,)"), err.problem
+    assert "empty dataspace" in err.problem
+    assert "NoneType" not in err.problem
+
+
+def test_check_exits_3_with_one_line_on_an_empty_dataspace(tmp_path):
+    path = _write(tmp_path / "empty.h5", z_m_data=h5py.Empty("f8"))
+    res = CliRunner().invoke(app, ["check", str(path)])
+    assert res.exit_code == 3, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert str(path) in lines[0] and "/trials/t1/us/z_m" in lines[0] and "empty dataspace" in lines[0]
+    assert "Traceback" not in res.output
+
+
+# -- gap 7: the reference's source -----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("attr", "expected"),
+    [(None, "unknown"), ("  camera \n", "camera"), ("   ", "unknown"),
+     (np.bytes_(b"ultrasound "), "ultrasound")],
+    ids=["missing", "padded", "blank", "bytes"],
+)
+def test_reference_source_default_and_stripping(tmp_path, attr, expected):
+    log = read_log(_write(tmp_path / "s.h5", source=attr))
+    assert log.trials["t1"].reference.source == expected
+
+
+def test_reference_source_that_is_not_a_string_is_refused(tmp_path):
+    err = _refused(_write(tmp_path / "n.h5", source=3.0), "/trials/t1/reference")
+    assert "'source'" in err.problem and "not a string" in err.problem
+
+
+# -- gap 7: the shape limit ------------------------------------------------------------------
+
+
+def test_a_shape_reference_of_more_than_1e8_values_is_refused_before_reading(tmp_path):
+    s, p = 1000, SHAPE_LIMIT // 1000 + 1  # S·P = 10^8 + 1000, S far below its own limit
+    err = _refused(_write(tmp_path / "big.h5", shape=(s, p)), "/trials/t1/reference/shape/z_m")
+    assert f"declares {s * p} values" in err.problem and "limit" in err.problem
+
+
+def test_a_shape_reference_of_exactly_1e8_values_is_within_the_limit(tmp_path):
+    # at the limit the declared size is allowed: the file is refused for what it
+    # really lacks (no data stored), not for the limit
+    path = _write(tmp_path / "edge.h5", shape=(1000, SHAPE_LIMIT // 1000))
+    err = _refused(path, "/trials/t1/reference/shape/z_m")
+    assert "limit" not in err.problem and "stores no data" in err.problem
+
+
+# -- survivors of the seeded sample (docs/testing.md) ---------------------------------------
+
+
+def test_a_clamp_offset_of_zero_is_valid_and_a_negative_one_is_not(tmp_path):
+    """docs/log-format.md: ``clamp_offset_m`` >= 0 (the sensor centre at the clamp tip)."""
+    log = read_log(_write(tmp_path / "c0.h5", clamp_m=0.0))
+    assert log.needle.clamp_offset_m == 0.0
+    err = _refused(_write(tmp_path / "cneg.h5", clamp_m=-1e-9), "/needle")
+    assert "'clamp_offset_m' must be >= 0" in err.problem
+
+
+def test_an_hdf5_file_that_will_not_open_is_refused_with_the_reason(tmp_path):
+    """The HDF5 signature is there but the superblock is not readable (its version
+    byte, right after the 8-byte signature, made 9): one line that says so."""
+    path = _write(tmp_path / "sb.h5")
+    raw = bytearray(path.read_bytes())
+    assert raw[:8] == b"\x89HDF\r\n\x1a\n" and raw[8] in (0, 1, 2, 3)
+    raw[8] = 9
+    path.write_bytes(bytes(raw))
+    err = _refused(path, "")
+    assert err.problem.startswith("cannot open as HDF5 (corrupt?): "), err.problem
+    assert "superblock version" in err.problem
+
+
+def test_a_small_chunked_dataset_with_an_unwritten_chunk_reads_its_fill_value(tmp_path):
+    """docs/log-format.md refuses sparse chunked datasets only above 2^20 values
+    (what could not be held in memory); a small one reads as HDF5 gives it."""
+    path = _write(tmp_path / "sparse.h5", sparse_deflection=True)
+    with h5py.File(path, "r") as f:
+        assert f["trials/t1/us/deflection_m"].id.get_num_chunks() == 3  # of 4
+    log = read_log(path)
+    np.testing.assert_array_equal(log.trials["t1"].us.deflection_m, [0.0, 1e-4, 2e-4, 3e-4])
+
+
+@pytest.mark.parametrize(
+    ("geometry", "fragment"),
+    [((0.0, 1.27e-3, 0.838e-3), "'youngs_modulus_pa' must be > 0"),
+     ((-200e9, 1.27e-3, 0.838e-3), "'youngs_modulus_pa' must be > 0"),
+     ((200e9, 0.0, 0.0), "'outer_diameter_m' must be > 0"),
+     ((200e9, 1.27e-3, -1e-4), "'inner_diameter_m' must be >= 0")],
+    ids=["E-zero", "E-negative", "OD-zero", "ID-negative"],
+)
+def test_a_tube_geometry_that_is_not_positive_is_refused_by_name(tmp_path, geometry, fragment):
+    """(The sign check, not only the physical range: the message says what is wrong.)"""
+    err = _refused(_write(tmp_path / "g.h5", geometry=geometry), "/needle")
+    assert fragment in err.problem, err.problem
+
+
+def test_a_valid_tube_geometry_gives_the_rigidity_e_times_i(tmp_path):
+    e, od, idm = 200e9, 1.27e-3, 0.838e-3
+    log = read_log(_write(tmp_path / "tube.h5", geometry=(e, od, idm)))
+    i_m4 = np.pi / 64 * (od**4 - idm**4)  # second moment of area of a tube
+    assert log.needle.flexural_rigidity_nm2 == pytest.approx(e * i_m4, rel=1e-12)
