@@ -910,41 +910,73 @@ def stream(
         "-", "--in", metavar="IN", help="udp://HOST:PORT to listen on, or - (stdin; the default)."
     ),
     sink: str = typer.Option("-", "--out", metavar="OUT", help="udp://HOST:PORT to send to, or - (stdout)."),
-    planes: int = typer.Option(
-        2, "--planes", min=1, max=2, metavar="1|2",
-        help="2: both planes, messages' roll honoured, tip_x_m estimated; 1: the planar filter.",
+    planes: int | None = typer.Option(
+        None, "--planes", min=1, max=2, metavar="1|2",
+        help="1: the planar filter (default, as OnlineEstimator); 2: both planes, messages' roll "
+        "honoured, tip_x_m estimated (default when --needle is a log with roll or x detections, "
+        "or with --template-gap-mm).",
     ),
     config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
     template_gap_mm: float | None = typer.Option(
         None, "--template-gap-mm", min=0.0, metavar="MM",
         help="A grid template this far in front of the tissue (ft messages may carry template_force).",
     ),
+    ft_horizon_s: float = typer.Option(
+        60.0, "--ft-horizon-s", metavar="S",
+        help="Refuse an ft message more than S seconds after the previous one (a wrong clock); "
+        'a new trial or a long pause starts with {"type": "reset"}.',
+    ),
+    view: bool = typer.Option(False, "--view", help="Serve a live view in the browser (needlefuse\\[view])."),
+    view_host: str = typer.Option("127.0.0.1", "--view-host", metavar="HOST",
+                                  help="The live view's address."),
+    view_port: int = typer.Option(5006, "--view-port", min=0, max=65535, metavar="N",
+                                  help="The live view's port."),
 ) -> None:
-    """Live estimates: newline JSON samples in, one estimate per force/torque sample out (docs/stream.md).
+    """Live estimates: JSON messages in, one reply per message out (docs/stream.md, protocol 1).
 
     Ends at EOF (stdin) or on SIGINT/SIGTERM with a one-line summary on stderr."""
-    from ._streaming import open_endpoints, serve, stream_needle
+    from ._streaming import open_endpoints, read_stream_needle, serve
 
     # typer's min=0.0 lets inf through (nan fails it); inf is a bad option, not bad data
     if template_gap_mm is not None and not math.isfinite(template_gap_mm):
         raise _fail(f"--template-gap-mm: must be a finite distance >= 0 mm, got {template_gap_mm:g}",
                     EXIT_USAGE)
+    if not (math.isfinite(ft_horizon_s) and ft_horizon_s > 0):
+        raise _fail(f"--ft-horizon-s: must be a finite time > 0 s, got {ft_horizon_s:g}", EXIT_USAGE)
+    if planes == 1 and template_gap_mm is not None:
+        raise _fail("--template-gap-mm needs both planes: drop --planes 1 (or give --planes 2)", EXIT_USAGE)
     configs = _read_configs(config, [variant])
     with _domain_errors():
-        needle_obj = stream_needle(needle)
+        needle_obj, two_planes = read_stream_needle(needle)
+        if planes is None:
+            planes = 2 if two_planes or template_gap_mm is not None else 1
+        gap_m = None if template_gap_mm is None else template_gap_mm / 1e3
+        tap = None
+        if view:
+            try:
+                from ._view import attach_stream_view
+            except ImportError:
+                raise _fail("needlefuse view needs the view extra: pip install 'needlefuse[view]'",
+                            EXIT_USAGE) from None
+            tap = attach_stream_view(host=view_host, port=view_port, needle=needle_obj, variant=variant,
+                                     planes=planes, template_gap_m=gap_m)
         try:
-            endpoints = open_endpoints(source, sink)
-        except OSError as err:  # e.g. the port is taken
-            raise _fail(f"{source} -> {sink}: {err.strerror or err}", EXIT_USAGE) from None
-        try:
-            gap_m = None if template_gap_mm is None else template_gap_mm / 1e3
-            summary = serve(needle_obj, variant, *endpoints, planes=planes, config=configs.get(variant),
-                            template_gap_m=gap_m,
-                            on_ready=lambda: _err_line(f"stream: ready ({variant}), in {source}, out {sink}"))
-        except OSError as err:  # stdout closed or full
-            raise _stdout_failed(err) from None
+            try:
+                endpoints = open_endpoints(source, sink)
+            except OSError as err:  # e.g. the port is taken
+                raise _fail(f"{source} -> {sink}: {err.strerror or err}", EXIT_USAGE) from None
+            view_note = "" if tap is None else f", view {tap.url}"
+            ready = f"stream: ready ({variant}, planes {planes}), in {source}, out {sink}{view_note}"
+            try:
+                summary = serve(needle_obj, variant, *endpoints, planes=planes, config=configs.get(variant),
+                                template_gap_m=gap_m, ft_horizon_s=ft_horizon_s, tap=tap,
+                                on_ready=lambda: _err_line(ready))
+            except OSError as err:  # stdout closed or full
+                raise _stdout_failed(err) from None
+        finally:
+            if tap is not None:
+                tap.close()
     _err_line(summary.line())
-
 
 
 @app.command(cls=_Command)

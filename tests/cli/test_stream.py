@@ -1,6 +1,8 @@
 """``needlefuse stream``: every estimate equals OnlineEstimator fed the same samples in the
-same order (1e-12 m); bad messages are answered, counted and skipped; UDP loopback and
-stdin/stdout as subprocesses; the summary line at EOF and on SIGTERM/SIGINT."""
+same order (1e-12 m); every message gets one reply (protocol 1: detections too); bad messages
+are answered, counted and skipped; UDP loopback and stdin/stdout as subprocesses; the summary
+line at EOF and on SIGTERM/SIGINT.  The hostile-transport, hello/reset/seq and tap cases are in
+test_stream_contract.py."""
 
 from __future__ import annotations
 
@@ -52,7 +54,9 @@ def events(trial):
 
 def reference_estimates(needle, msgs, variant="kf-us"):
     """OnlineEstimator fed directly, in the same order (the bad messages left out)."""
-    est = OnlineEstimator(needle, variant, planes=2)  # as `stream` (default --planes 2)
+    # as `stream`: planar by default since protocol 1, like OnlineEstimator (issue 22; it was
+    # --planes 2, which differed from the library by up to 10 um on the same planar data)
+    est = OnlineEstimator(needle, variant)
     out = []
     for m in msgs:
         if m["type"] == "ft":
@@ -79,8 +83,14 @@ class _Lines:
         pass
 
 
+def _estimates(replies):
+    """The estimate replies (since protocol 1 a detection gets a reply of its own too)."""
+    out = [json.loads(r) for r in replies]
+    return [r for r in out if r["type"] == "estimate"]
+
+
 def _check_equal(replies, ref):
-    est = [json.loads(r) for r in replies]
+    est = _estimates(replies)
     assert len(est) == len(ref)
     for got, want in zip(est, ref):
         assert got["type"] == "estimate"
@@ -97,21 +107,28 @@ def test_stream_equals_online_estimator(needle, trial):
     summary = serve(needle, "kf-us", io, io, handle_signals=False)
     ref, est = reference_estimates(needle, msgs)
     _check_equal(io.sent, ref)
+    # one reply per message, in order: the detections' replies echo their time_s
+    assert len(io.sent) == len(msgs)
+    for m, r in zip(msgs, map(json.loads, io.sent)):
+        assert r["type"] == ("estimate" if m["type"] == "ft" else "detection")
+        assert r["time_s"] == m["time_s"]
     assert summary.messages_in == len(msgs) and summary.estimates_out == len(trial.ft) and summary.bad == 0
     assert summary.us == est.ultrasound_summary() and summary.us["used"] > 0
-    assert len(summary.latency_ns) == len(trial.ft)
+    assert summary.latency.count == len(trial.ft)
     assert "estimates out" in summary.line() and "p99" in summary.line()
 
 
+# times 30 s: within the ft horizon (60 s) of the good samples around them, so each is refused
+# for the reason named, not as a wrong clock
 BAD = [
     (b"{not json", "not JSON"),
     (b"[1, 2]", "JSON object"),
     (b'{"type": "force"}', "unknown message type"),
-    (b'{"type": "ft", "time_s": 99.0, "wrench": [0, 0, 0, 0, 0, 0]}', "depth_m"),
-    (b'{"type": "ft", "time_s": 99.0, "depth_m": 0.01, "wrench": [0, 0, 0]}', "6 components"),
-    (b'{"type": "ft", "time_s": 99.0, "depth_m": "x", "wrench": [0, 0, 0, 0, 0, 0]}', "depth_m"),
+    (b'{"type": "ft", "time_s": 30.0, "wrench": [0, 0, 0, 0, 0, 0]}', "depth_m"),
+    (b'{"type": "ft", "time_s": 30.0, "depth_m": 0.01, "wrench": [0, 0, 0]}', "6 components"),
+    (b'{"type": "ft", "time_s": 30.0, "depth_m": "x", "wrench": [0, 0, 0, 0, 0, 0]}', "depth_m"),
     (b'{"type": "ft", "time_s": 0.0, "depth_m": 0.01, "wrench": [0, 0, 0, 0, 0, 0]}', "increase"),
-    (b'{"type": "ft", "time_s": 99.0, "depth_m": 5.0, "wrench": [0, 0, 0, 0, 0, 0]}', "within [0, L]"),
+    (b'{"type": "ft", "time_s": 30.0, "depth_m": 5.0, "wrench": [0, 0, 0, 0, 0, 0]}', "within [0, L]"),
     (b'{"type": "us", "time_s": 0.1, "z_m": 0.18}', "deflection_m"),
     (b'{"type": "us", "time_s": 0.1, "z_m": 7.0, "deflection_m": 0.0}', "z_m"),
 ]
@@ -131,6 +148,7 @@ def test_bad_messages_are_answered_counted_and_skipped(needle, trial):
         assert text in err["message"], (text, err)
     ref, _ = reference_estimates(needle, msgs)
     _check_equal([json.dumps(r) for r in replies if r["type"] == "estimate"], ref)
+    assert len(replies) == len(stream)
 
 
 def test_roll_needs_the_two_plane_estimator(needle):
@@ -140,7 +158,8 @@ def test_roll_needs_the_two_plane_estimator(needle):
     planar = StreamBridge(OnlineEstimator(needle, "kf"))
     assert json.loads(planar.handle(json.dumps(msg0)))["type"] == "estimate"
     r = json.loads(planar.handle(json.dumps(msg1)))
-    assert r["type"] == "error" and "planes=2" in r["message"]
+    # the hint names the stream's option now (it was the library's planes=2)
+    assert r["type"] == "error" and "--planes 2" in r["message"]
     both = StreamBridge(OnlineEstimator(needle, "kf", planes=2))
     assert json.loads(both.handle(json.dumps(msg0)))["type"] == "estimate"
     r = json.loads(both.handle(json.dumps(msg1)))
@@ -169,6 +188,7 @@ def test_stdin_stdout_subprocess(needle, trial, log_path):
     assert replies[-1]["type"] == "error"
     ref, est = reference_estimates(needle, msgs)
     _check_equal([json.dumps(r) for r in replies[:-1]], ref)
+    assert len(replies) == len(msgs) + 1
     last = proc.stderr.strip().splitlines()[-1]
     n_ft = sum(m["type"] == "ft" for m in msgs)
     assert last.startswith(f"stream: {len(msgs) + 1} messages in, {n_ft} estimates out, 1 bad")
@@ -225,7 +245,7 @@ def test_udp_loopback_small_trial_at_1khz(needle, tmp_path):
 
         def receive():
             try:
-                while len(got) < n_ft:
+                while len(got) < len(msgs):  # one reply per message
                     got.append(rx.recv(65507))
             except TimeoutError:
                 pass
@@ -252,7 +272,7 @@ def test_udp_loopback_small_trial_at_1khz(needle, tmp_path):
         rx.close()
     assert proc.returncode == 0, err
     ref, _ = reference_estimates(needle, msgs)
-    assert len(got) == n_ft  # none lost
+    assert len(got) == len(msgs)  # none lost
     _check_equal(got, ref)
     last = err.strip().splitlines()[-1]
     assert last.startswith(f"stream: {len(msgs)} messages in, {n_ft} estimates out, 0 bad"), last
