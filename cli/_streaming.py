@@ -107,6 +107,8 @@ class LatencyHistogram:
         if n == 0:
             return math.nan
         rank = min(max(math.ceil(q / 100.0 * n), 1), n)
+        if rank == n:
+            return float(self.max_ns)  # exact (and the last bin, beyond 2^44 ns, has no width)
         seen = 0
         k = -1
         while seen < rank:
