@@ -4,9 +4,19 @@ at a steady 1 kHz (detections when they become available) and receives the estim
 Target (issue 12): latency from receiving an ft datagram to sending its estimate (measured by
 the server, its summary line) p99 <= 1 ms over 60 s, no message lost.  The client also
 reports its own round trip (send to the kernel's receive stamp of the reply) and how late
-its sends were, and checks every estimate against ``OnlineEstimator`` fed the same samples.
+its sends were, and checks every estimate against ``OnlineEstimator`` fed the same samples
+(its default, planar, as the stream's since protocol 1).
 
-Run: ``python benchmarks/bench_stream.py [--duration 60]``
+``--inprocess``: the in-process handling of one ft message (parse, step, serialise:
+``StreamBridge.handle``) side by side with a bare ``OnlineEstimator.add_ft`` on the same
+samples, and the parts that are not the step (issue 19: handle <= 15 us median).
+
+``--flood N``: N messages (10^6 for issue 20) through ``serve`` in process, a third of them
+hostile (malformed, nested, oversized, epoch-stamped); every estimate compared with
+``OnlineEstimator`` fed the valid ones, RSS (/proc/self/statm) sampled as it runs (target: flat
+within 10 MB).
+
+Run: ``python benchmarks/bench_stream.py [--duration 60] [--inprocess] [--flood 1000000]``
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import re
 import signal
@@ -106,12 +117,13 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
                     sec, nsec = struct.unpack("qq", payload[:16])
                     now = sec * 1_000_000_000 + nsec
-            if data.startswith(b'{"type": "estimate"'):
+            # one reply per message (protocol 1): estimates, detections' statuses, errors
+            if data.startswith(b'{"type":"estimate"'):
                 if got < n_ft:
                     recv_ns[got] = now
                     replies.append(data)
                 got += 1
-            else:
+            elif data.startswith(b'{"type":"error"'):
                 errors += 1
 
     period_ns = round(1e9 / rate_hz)
@@ -143,7 +155,7 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
     # every estimate against OnlineEstimator fed the same samples in the same order, in process
     from needlefuse.fusion import OnlineEstimator
 
-    est = OnlineEstimator(needle, variant)
+    est = OnlineEstimator(needle, variant)  # planar, the default of both
     mismatched = 0
     j = 0
     for is_ft, data in msgs:
@@ -180,11 +192,171 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
     return result
 
 
+def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
+    """Median µs per ft message: handle (parse + step + serialise) vs a bare add_ft, side by side."""
+    import orjson
+
+    from needlefuse.cli._streaming import StreamBridge
+    from needlefuse.data import paper_needle
+    from needlefuse.fusion import OnlineEstimator
+
+    trial = simulate_trial("gelatin-160", rng=np.random.default_rng(1), name="t1")
+    needle = paper_needle()
+    ft = trial.ft
+    n = min(n, ft.time_s.size)
+    raws = []
+    for i in range(n):
+        w = [None if math.isnan(v) else float(v) for v in ft.wrench[i]]
+        raws.append(json.dumps({"type": "ft", "time_s": float(ft.time_s[i]), "depth_m": float(ft.depth_m[i]),
+                                "wrench": w}).encode())
+    args = [(float(ft.time_s[i]), float(ft.depth_m[i]), ft.wrench[i].tolist()) for i in range(n)]
+    clock = time.perf_counter_ns
+    rows: dict[str, list[float]] = {"handle": [], "add_ft": [], "orjson.loads": [], "orjson.dumps": [],
+                                    "json.loads (stdlib)": [], "json.dumps (stdlib)": []}
+    reply = {"type": "estimate", "time_s": 1.25, "depth_m": 0.0325, "tip_m": 0.0012345678901234567,
+             "tip_sigma_m": 0.00031234567890123456, "tip_x_m": math.nan, "tip_x_sigma_m": math.nan,
+             "skipped": False}
+    opt = orjson.OPT_APPEND_NEWLINE | orjson.OPT_SERIALIZE_NUMPY
+    for _ in range(repeat):
+        d = np.empty(n)
+        handle = StreamBridge(OnlineEstimator(needle, variant)).handle
+        for i, r in enumerate(raws):
+            t0 = clock()
+            handle(r)
+            d[i] = clock() - t0
+        rows["handle"].append(float(np.median(d)) / 1e3)
+        add = OnlineEstimator(needle, variant).add_ft
+        for i, (t, b, w) in enumerate(args):
+            t0 = clock()
+            add(t, b, w)
+            d[i] = clock() - t0
+        rows["add_ft"].append(float(np.median(d)) / 1e3)
+        for name, fn in (("orjson.loads", orjson.loads), ("json.loads (stdlib)", json.loads)):
+            for i, r in enumerate(raws):
+                t0 = clock()
+                fn(r)
+                d[i] = clock() - t0
+            rows[name].append(float(np.median(d)) / 1e3)
+        for name, fn in (("orjson.dumps", lambda o: orjson.dumps(o, option=opt)),
+                         ("json.dumps (stdlib)", lambda o: (json.dumps(o) + "\n").encode())):
+            for i in range(n):
+                t0 = clock()
+                fn(reply)
+                d[i] = clock() - t0
+            rows[name].append(float(np.median(d)) / 1e3)
+    out = {f"{k} median us (median of {repeat})": round(float(np.median(v)), 2) for k, v in rows.items()}
+    handle_us = float(np.median(rows["handle"]))
+    step_us = float(np.median(rows["add_ft"]))
+    out["handle - add_ft (the bridge's own part) us"] = round(handle_us - step_us, 2)
+    out["target (handle <= 15 us)"] = "met" if handle_us <= 15 else "NOT met"
+    return out
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def flood(n_messages: int = 1_000_000, variant: str = "kf-us", samples: int = 10) -> dict:
+    """N messages through serve() in process, a third hostile; estimates checked, RSS sampled."""
+    from needlefuse.cli._streaming import MAX_MESSAGE_BYTES, serve
+    from needlefuse.data import paper_needle
+    from needlefuse.fusion import OnlineEstimator
+
+    needle = paper_needle()
+    trial = simulate_trial("gelatin-160", rng=np.random.default_rng(3), name="t1",
+                           protocol=InsertionProtocol(final_depth_m=0.08))
+    cycle = [json.loads(d) for _, d in _messages(trial)]
+    period = float(trial.ft.time_s[-1]) + 1e-3
+    hostile = [b"[" * 1000, b"{" * 3000, bytes(range(256)) * 3, b"x" * (MAX_MESSAGE_BYTES + 500),
+               b'{"type": "ft", "time_s": 1.7e9, "depth_m": 0.05, "wrench": [0, 0, 0, 0, 0, 0]}',
+               b'{"type": "ft", "time_s": ' + b"[" * 900 + b"]" * 900 + b"}",
+               b'{"type": "us", "time_s": 1.7e9, "z_m": 0.1, "deflection_m": 0}', b"{not json",
+               b'{"type": "ft", "time_s": 1.0, "depth_m": 0.01, "wrench": [NaN, 0, 0, 0, 0, 0]}']
+    good: list[dict] = []  # the valid messages in order, as the checker feeds them
+
+    def source_messages():
+        k = 0
+        c = 0
+        while True:
+            for m in cycle:
+                if k >= n_messages:
+                    return
+                m = dict(m, time_s=m["time_s"] + c * period)
+                good.append(m)
+                yield json.dumps(m).encode()
+                k += 1
+                if k % 2 == 0 and k < n_messages:  # one hostile message per two valid ones
+                    yield hostile[(k // 2) % len(hostile)]
+                    k += 1
+            c += 1
+
+    ref = OnlineEstimator(needle, variant)
+    state = {"mismatched": 0, "estimates": 0, "errors": 0, "seen": 0, "rss": []}
+    every = max(n_messages // samples, 1)
+
+    class Pipe:
+        def messages(self):
+            return source_messages()
+
+        def send(self, data: bytes) -> None:
+            state["seen"] += 1
+            if state["seen"] % every == 0:
+                state["rss"].append(round(_rss_mb(), 2))
+            if data.startswith(b'{"type":"error"'):
+                state["errors"] += 1
+                return
+            # the reply answers the newest valid message: feed it to the reference
+            m = good.pop()
+            if m["type"] == "us":
+                ref.add_us(m["time_s"], m["z_m"], m["deflection_m"], m.get("sigma_m"))
+                return
+            w = [math.nan if v is None else v for v in m["wrench"]]
+            e = ref.add_ft(m["time_s"], m["depth_m"], w)
+            r = json.loads(data)
+            state["estimates"] += 1
+            if (r["time_s"] != e.time_s or not _close(r["tip_m"], e.tip_m)
+                    or not _close(r["tip_sigma_m"], e.tip_sigma_m)):
+                state["mismatched"] += 1
+
+        def close(self) -> None:
+            pass
+
+    pipe = Pipe()
+    rss0 = _rss_mb()
+    t0 = time.perf_counter()
+    summary = serve(needle, variant, pipe, pipe, handle_signals=False)
+    wall = time.perf_counter() - t0
+    rss = state["rss"]
+    growth = max(rss) - min(rss) if rss else math.nan
+    return {
+        "messages": summary.messages_in, "estimates": summary.estimates_out, "bad": summary.bad,
+        "estimates_off_by_more_than_1e-12_m": state["mismatched"], "wall_s": round(wall, 1),
+        "us_per_message": round(wall / max(summary.messages_in, 1) * 1e6, 2),
+        "rss_mb_before": round(rss0, 1), "rss_mb_samples": rss, "rss_growth_mb": round(growth, 2),
+        "target (all equal, RSS flat within 10 MB)": "met" if state["mismatched"] == 0 and growth <= 10
+        else "NOT met",
+    }
+
+
+def _close(a: float | None, b: float) -> bool:
+    if a is None:
+        return not math.isfinite(b)
+    return abs(a - b) <= 1e-12
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="seconds of 1 kHz F/T (default 60)")
     ap.add_argument("--variant", default="kf-us")
+    ap.add_argument("--inprocess", action="store_true", help="only the in-process cost of one ft message")
+    ap.add_argument("--flood", type=int, default=0, metavar="N", help="only the flood of N messages")
     args = ap.parse_args()
+    if args.inprocess or args.flood:
+        res = inprocess(variant=args.variant) if args.inprocess else flood(args.flood, args.variant)
+        for key, value in res.items():
+            print(f"{key:>45}: {value}")
+        raise SystemExit(0)
     res = main(args.duration, variant=args.variant)
     for key, value in res.items():
         print(f"{key:>26}: {value}")

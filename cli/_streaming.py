@@ -26,6 +26,7 @@ from typing import IO, Any
 import orjson
 
 __all__ = [
+    "MAX_CONTAINERS",
     "MAX_MESSAGE_BYTES",
     "PROTOCOL",
     "FT_HORIZON_S",
@@ -44,6 +45,9 @@ __all__ = [
 PROTOCOL = 1
 #: Largest message read (an ft message is ~250 bytes); a longer one is one bad message.
 MAX_MESSAGE_BYTES = 4096
+#: Most arrays and objects in one message (an ft message has 2 or 3): more is refused before
+#: parsing, whose cost grows steeply with nesting (1.5 ms for 900 levels: a cheap flood).
+MAX_CONTAINERS = 16
 #: Default largest step of ft time from the previous accepted sample (s): further is a wrong
 #: clock (an epoch stamp), refused rather than adopted (which would brick the stream).
 FT_HORIZON_S = 60.0
@@ -186,16 +190,8 @@ def _number(msg: dict, key: str, kind: str) -> float:
     raise _Bad(f"{kind} message: {key} must be a number, got {_kind_of(v)}")
 
 
-def _us_status(before: dict[str, int], after: dict[str, int]) -> str:
-    """What one detection's arrival did, from the estimator's summary before and after it."""
-    for key in ("pending", "dropped", "used", "rejected"):
-        if after.get(key, 0) > before.get(key, 0):
-            return key
-    return "used"  # a replay moved another detection across the gate: this one counted
-
-
 #: the live view's words for a detection's status (cli/_view.py)
-_TAP_US_STATUS = {"pending": "used", "used": "late", "rejected": "rejected", "dropped": "rejected",
+_TAP_US_STATUS = {"pending": "used", "applied": "late", "rejected": "rejected", "dropped": "rejected",
                   "ignored": "ignored"}
 
 
@@ -242,6 +238,10 @@ class StreamBridge:
         self.estimate: Any = None
         self.us_status = ""
         self.error = ""
+        #: Find the gate's verdict on a late detection (``gated``), for the live view: two
+        #: ``ultrasound_summary`` calls a detection.
+        self.gate_verdicts = False
+        self.gated = False
         self._us_before: dict[str, int] = {}
 
     def _start(self) -> None:
@@ -249,14 +249,19 @@ class StreamBridge:
         self._limit_t = math.inf  # accepted ft times stay below this (the horizon)
         self._two = self.est.planes == 2
 
-    def handle(self, raw: bytes) -> bytes:
+    def handle(self, raw: bytes | str) -> bytes:
         """The reply to one message (a JSON line, newline included)."""
         self.summary.messages_in += 1
         self.msg = msg = None
+        if type(raw) is str:
+            raw = raw.encode()
         try:
             if len(raw) > MAX_MESSAGE_BYTES:
                 raise _Bad(f"message longer than {MAX_MESSAGE_BYTES} bytes (the limit of protocol "
                            f"{PROTOCOL}): skipped")
+            if raw.count(b"[") + raw.count(b"{") > MAX_CONTAINERS:
+                raise _Bad(f"more than {MAX_CONTAINERS} arrays and objects in one message (the limit of "
+                           f"protocol {PROTOCOL}): skipped")
             try:
                 msg = _loads(raw)
             except _JSONError as err:
@@ -364,13 +369,24 @@ class StreamBridge:
             raise _Bad("us message: an x detection (deflection_x_m) needs both planes: start the stream "
                        "with --planes 2 (or with a format-1.1 log as --needle)")
         est = self.est
+        # what the arrival did, from cheap signals (ultrasound_summary costs ~0.1 ms: it would
+        # delay the next ft message); the gate's verdicts are in the summary line
+        dropped = getattr(est, "n_us_dropped", 0)
+        late = t <= self._last_t
+        self.gated = False
+        before = est.ultrasound_summary() if self.gate_verdicts and late else None
+        est.add_us(t, z, y, sigma, deflection_x_m=x)
         if not est.config.use_ultrasound:
-            est.add_us(t, z, y, sigma, deflection_x_m=x)  # validated all the same
             status = "ignored"
+        elif getattr(est, "n_us_dropped", 0) > dropped:
+            status = "dropped"
+        elif late:
+            status = "applied"
+            if before is not None:  # for the live view: did the gate take it?
+                after = est.ultrasound_summary()
+                self.gated = after["rejected"] > before["rejected"] and after["used"] <= before["used"]
         else:
-            before = est.ultrasound_summary()
-            est.add_us(t, z, y, sigma, deflection_x_m=x)
-            status = _us_status(before, est.ultrasound_summary())
+            status = "pending"
         out["status"] = status
         self.outcome = _US
         self.us_status = status
@@ -630,7 +646,8 @@ def _offer_tap(tap: Any, bridge: StreamBridge, outcome: int, prev_latency_ns: in
         if tap.wants_shape():
             tap.offer_shape(bridge.est)
     elif outcome == _US:
-        tap.offer("us", _us_record(bridge.msg or {}, _TAP_US_STATUS[bridge.us_status]))
+        status = "rejected" if bridge.us_status == "applied" and bridge.gated else bridge.us_status
+        tap.offer("us", _us_record(bridge.msg or {}, _TAP_US_STATUS[status]))
     elif outcome == _BAD:
         msg = bridge.msg
         if type(msg) is dict and msg.get("type") == "us":
@@ -703,6 +720,7 @@ def serve(
     if est is None:
         est = OnlineEstimator(needle, variant, config=config, planes=planes, template_gap_m=template_gap_m)
     bridge = StreamBridge(est, ft_horizon_s=ft_horizon_s, describe={"needlefuse": __version__})
+    bridge.gate_verdicts = tap is not None
     summary = bridge.summary
     add_latency = summary.latency.add
     state = {"stop": False, "waiting": False}

@@ -105,11 +105,12 @@ def _assert_same(estimates, ref):
 
 # -- hostile transport ------------------------------------------------------------------------
 HOSTILE = [
-    (b"[" * 1000, "not JSON"),                       # issue 20: was RecursionError, exit 1
-    (b'{"type": "ft", "time_s": ' + b"[" * 1500 + b"]" * 1500 + b"}", "not JSON"),
+    (b"[" * 1000, "arrays and objects"),             # issue 20: was RecursionError, exit 1
+    (b'{"type": "ft", "time_s": ' + b"[" * 1500 + b"]" * 1500 + b"}", "arrays and objects"),
     (b'{"type": "ft", "time_s": 1.0, "depth_m": 0.01, "wrench": ' + b"[" * 300 + b"]" * 300 + b"}",
-     "wrench"),
-    (b"{" * 2000, "not JSON"),
+     "arrays and objects"),
+    (b"{" * 2000, "arrays and objects"),
+    (b'{"type": "ft", "time_s": 1.0, "depth_m": 0.01, "wrench": [[[[[[[[[[[[[0]]]]]]]]]]]]]}', "wrench"),
     (b"\x00\xff\xfe\n\x80garbage\n\n{\n", "not JSON"),  # binary, with newlines: ONE bad message
     (b'{"type": "ft", "pad": "' + b"x" * MAX_MESSAGE_BYTES + b'"}', "longer than"),
     (b'{"type": "ft", "time_s": 1.7e9, "depth_m": 0.01, "wrench": [0, 0, 0, 0, 0, 0]}', "horizon"),
@@ -162,7 +163,8 @@ def test_a_nested_line_on_stdin_is_one_error_and_the_stream_goes_on(needle, tmp_
     path.write_text('format = "needlefuse-import"\nversion = 1\n[needle]\nlength_m = 0.19\n'
                     "clamp_offset_m = 0.05275\nflexural_rigidity_nm2 = 0.0207\n")
     ft = {"type": "ft", "time_s": 0.0, "depth_m": 0.05, "wrench": [0, 0.05, 0, -0.0121375, 0, 0]}
-    text = "[" * 1000 + "\n" + json.dumps(ft) + "\n" + "{" * 100000 + "\n" + json.dumps(dict(ft, time_s=0.001))
+    text = ("[" * 1000 + "\n" + json.dumps(ft) + "\n" + "{" * 100000 + "\n"
+            + json.dumps(dict(ft, time_s=0.001)))
     proc = subprocess.run([sys.executable, "-m", "needlefuse.cli", "stream", "--needle", str(path)],
                           input=text + "\n", capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -274,10 +276,12 @@ def test_detection_replies_say_what_happened(needle):
         return json.loads(bridge.handle(json.dumps({"type": "us", "time_s": t, "z_m": 0.185,
                                                     "deflection_m": y}).encode()))["status"]
 
-    assert us(0.3, tip) == "used"          # acquired before the newest sample: applied now (replayed)
-    assert us(0.4, tip) == "pending"       # after it: applied at the next sample
-    assert us(0.35, tip + 0.05) == "rejected"  # 50 mm off: the gate
-    assert us(0.35 - 10.0, tip) == "dropped"   # older than the replay history
+    assert us(0.3, tip) == "applied"          # acquired before the newest sample: applied now (replayed)
+    assert us(0.4, tip) == "pending"          # after it: applied at the next sample
+    assert us(0.35, tip + 0.05) == "applied"  # 50 mm off: applied, and the gate rejects it
+    assert us(0.35 - 10.0, tip) == "dropped"  # older than the replay history
+    u = bridge.est.ultrasound_summary()
+    assert (u["used"], u["rejected"], u["dropped"], u["pending"]) == (1, 1, 1, 1)
     kf = StreamBridge(OnlineEstimator(needle, "kf"))
     kf.handle(b'{"type": "ft", "time_s": 0, "depth_m": 0.05, "wrench": [0, 0, 0, 0, 0, 0]}')
     r = json.loads(kf.handle(b'{"type": "us", "time_s": 0, "z_m": 0.1, "deflection_m": 0}'))
@@ -419,14 +423,17 @@ def test_the_tap_sees_every_message(needle):
     msgs[2] = json.dumps(dict(ft, time_s=2e-3, wrench=[None] * 6)).encode()
     msgs.insert(4, b'{"type": "us", "time_s": 0.001, "z_m": 0.185, "deflection_m": 0.0053}')
     msgs.insert(5, b'{"type": "us", "time_s": 0.001, "z_m": 9.0, "deflection_m": 0.0053}')
-    msgs.insert(6, b"[[[")
+    msgs.insert(6, b'{"type": "us", "time_s": 0.002, "z_m": 0.185, "deflection_m": 0.08}')  # gated
+    msgs.insert(7, b'{"type": "us", "time_s": 0.5, "z_m": 0.185, "deflection_m": 0.0053}')  # pending
+    msgs.insert(8, b"[[[")
     tap = RecordingTap()
     pipe = _Pipe(msgs)
     est = OnlineEstimator(needle, "kf-us")
     serve(needle, "kf-us", pipe, pipe, handle_signals=False, estimator=est, tap=tap,
           clock=iter(range(0, 10**6, 1000)).__next__)
     kinds = [c[0] for c in tap.calls]
-    assert kinds == ["ft", "ft", "ft", "shape", "ft", "us", "us", "bad", "bad", "ft", "ft", "shape"]
+    assert kinds == ["ft", "ft", "ft", "shape", "ft", "us", "us", "bad", "us", "us", "bad", "ft", "ft",
+                     "shape"]
     fts = [rec for kind, rec in tap.calls if kind == "ft"]
     replies = [r for r in _replies(pipe) if r["type"] == "estimate"]
     assert len(fts) == len(replies) == 6
@@ -445,5 +452,7 @@ def test_the_tap_sees_every_message(needle):
     assert us[0] == {"time_s": 0.001, "z_m": 0.185, "deflection_m": 0.0053, "deflection_x_m": None,
                      "status": "late"}
     assert us[1]["status"] == "invalid" and us[1]["z_m"] == 9.0
+    assert us[2]["status"] == "rejected" and us[3]["status"] == "used"
+    assert est.ultrasound_summary()["rejected"] == 1
     bad = [rec for kind, rec in tap.calls if kind == "bad"]
     assert "z_m" in bad[0]["message"] and "not JSON" in bad[1]["message"]
