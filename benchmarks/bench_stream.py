@@ -211,7 +211,8 @@ def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
                                 "wrench": w}).encode())
     args = [(float(ft.time_s[i]), float(ft.depth_m[i]), ft.wrench[i].tolist()) for i in range(n)]
     clock = time.perf_counter_ns
-    rows: dict[str, list[float]] = {"handle": [], "add_ft": [], "orjson.loads": [], "orjson.dumps": [],
+    rows: dict[str, list[float]] = {"handle": [], "add_ft": [], "handle, stub estimator": [],
+                                    "orjson.loads": [], "orjson.dumps": [],
                                     "json.loads (stdlib)": [], "json.dumps (stdlib)": []}
     reply = {"type": "estimate", "time_s": 1.25, "depth_m": 0.0325, "tip_m": 0.0012345678901234567,
              "tip_sigma_m": 0.00031234567890123456, "tip_x_m": math.nan, "tip_x_sigma_m": math.nan,
@@ -231,6 +232,13 @@ def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
             add(t, b, w)
             d[i] = clock() - t0
         rows["add_ft"].append(float(np.median(d)) / 1e3)
+        # the bridge alone: the same messages to an estimator whose add_ft returns a stored estimate
+        handle = StreamBridge(_StubEstimator(needle, variant)).handle
+        for i, r in enumerate(raws):
+            t0 = clock()
+            handle(r)
+            d[i] = clock() - t0
+        rows["handle, stub estimator"].append(float(np.median(d)) / 1e3)
         for name, fn in (("orjson.loads", orjson.loads), ("json.loads (stdlib)", json.loads)):
             for i, r in enumerate(raws):
                 t0 = clock()
@@ -247,9 +255,24 @@ def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
     out = {f"{k} median us (median of {repeat})": round(float(np.median(v)), 2) for k, v in rows.items()}
     handle_us = float(np.median(rows["handle"]))
     step_us = float(np.median(rows["add_ft"]))
-    out["handle - add_ft (the bridge's own part) us"] = round(handle_us - step_us, 2)
+    out["handle - add_ft us"] = round(handle_us - step_us, 2)
     out["target (handle <= 15 us)"] = "met" if handle_us <= 15 else "NOT met"
     return out
+
+
+class _StubEstimator:
+    """An estimator whose add_ft costs nothing: what is left of handle is the bridge's own work."""
+
+    def __init__(self, needle, variant: str) -> None:
+        from needlefuse.fusion import Estimate, OnlineEstimator
+
+        real = OnlineEstimator(needle, variant)
+        self.planes, self.config, self.needle, self.variant = real.planes, real.config, needle, variant
+        self.template_gap_m = None
+        self._e = Estimate(0.0, 0.05, 1.2345678901234567e-3, 3.1234567890123456e-4, False)
+
+    def add_ft(self, t, depth, w, roll=0.0, template_force=None):
+        return self._e._replace(time_s=t)
 
 
 def _rss_mb() -> float:

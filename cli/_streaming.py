@@ -45,9 +45,12 @@ __all__ = [
 PROTOCOL = 1
 #: Largest message read (an ft message is ~250 bytes); a longer one is one bad message.
 MAX_MESSAGE_BYTES = 4096
-#: Most arrays and objects in one message (an ft message has 2 or 3): more is refused before
-#: parsing, whose cost grows steeply with nesting (1.5 ms for 900 levels: a cheap flood).
+#: Most arrays and objects in a message longer than _NEST_CHECK_BYTES (an ft message has 2 or
+#: 3): more is refused before parsing, whose cost grows steeply with nesting (1.5 ms for 900
+#: levels: a cheap flood).  A shorter message cannot nest deep enough to cost much (~15 us at
+#: 256 levels), and counting brackets in every message would cost more than that saves.
 MAX_CONTAINERS = 16
+_NEST_CHECK_BYTES = 512
 #: Default largest step of ft time from the previous accepted sample (s): further is a wrong
 #: clock (an epoch stamp), refused rather than adopted (which would brick the stream).
 FT_HORIZON_S = 60.0
@@ -253,19 +256,18 @@ class StreamBridge:
         """The reply to one message (a JSON line, newline included)."""
         self.summary.messages_in += 1
         self.msg = msg = None
-        if type(raw) is str:
-            raw = raw.encode()
+        data = raw.encode() if isinstance(raw, str) else raw
         try:
-            if len(raw) > MAX_MESSAGE_BYTES:
+            if len(data) > MAX_MESSAGE_BYTES:
                 raise _Bad(f"message longer than {MAX_MESSAGE_BYTES} bytes (the limit of protocol "
                            f"{PROTOCOL}): skipped")
-            if raw.count(b"[") + raw.count(b"{") > MAX_CONTAINERS:
-                raise _Bad(f"more than {MAX_CONTAINERS} arrays and objects in one message (the limit of "
-                           f"protocol {PROTOCOL}): skipped")
+            if len(data) > _NEST_CHECK_BYTES and data.count(b"[") + data.count(b"{") > MAX_CONTAINERS:
+                raise _Bad(f"more than {MAX_CONTAINERS} arrays and objects in a message of more than "
+                           f"{_NEST_CHECK_BYTES} bytes (the limit of protocol {PROTOCOL}): skipped")
             try:
-                msg = _loads(raw)
+                msg = _loads(data)
             except _JSONError as err:
-                hint = " (NaN is not JSON: send null for a dropped value)" if b"NaN" in raw else ""
+                hint = " (NaN is not JSON: send null for a dropped value)" if b"NaN" in data else ""
                 raise _Bad(f"not JSON: {err}{hint}") from None
             if type(msg) is not dict:
                 raise _Bad("a message must be a JSON object")
@@ -326,36 +328,34 @@ class StreamBridge:
         if type(w) is list and None in w:
             # a dropped sample may come as nulls (JSON has no NaN)
             w = [math.nan if v is None else v for v in w]
-        out: dict[str, Any] = {"type": "estimate"}
-        if "seq" in msg or "protocol" in msg:
-            self._tags(msg, out)
+        tags = self._tags(msg, {}) if "seq" in msg or "protocol" in msg else None
         roll = get("roll_rad")
-        template = get("template_force")
-        if roll is not None and not self._two and type(roll) in (float, int) and roll != 0:
+        if roll is None:
+            roll = 0.0
+        elif not self._two and type(roll) in (float, int) and roll != 0:
             raise _Bad("ft message: a non-zero roll_rad needs both planes: start the stream with "
                        "--planes 2 (or with a format-1.1 log as --needle)")
-        if "depth_m" not in msg:
-            raise _Bad("ft message: missing 'depth_m'")
-        if w is None:
-            raise _Bad("ft message: missing 'wrench'")
+        depth = get("depth_m")
+        if depth is None or w is None:
+            raise _Bad(f"ft message: missing {'depth_m' if depth is None else 'wrench'!r}")
+        template = get("template_force")
         if template is None:
-            e = self.est.add_ft(t, msg["depth_m"], w, 0.0 if roll is None else roll)
+            e = self.est.add_ft(t, depth, w, roll)
         else:
-            e = self.est.add_ft(t, msg["depth_m"], w, 0.0 if roll is None else roll, template_force=template)
-        self._last_t = e.time_s
-        self._limit_t = e.time_s + self.horizon
+            e = self.est.add_ft(t, depth, w, roll, template_force=template)
+        t = e.time_s
+        self._last_t = t
+        self._limit_t = t + self.horizon
         self.summary.estimates_out += 1
         self.outcome = _FT
         self.wrench = w
         self.estimate = e
         # NaN (no out-of-plane state, a sigma not finite) is written as null
-        out["time_s"] = e.time_s
-        out["depth_m"] = e.depth_m
-        out["tip_m"] = e.tip_m
-        out["tip_sigma_m"] = e.tip_sigma_m
-        out["tip_x_m"] = e.tip_x_m
-        out["tip_x_sigma_m"] = e.tip_x_sigma_m
-        out["skipped"] = bool(e.skipped)
+        out = {"type": "estimate", "time_s": t, "depth_m": e.depth_m, "tip_m": e.tip_m,
+               "tip_sigma_m": e.tip_sigma_m, "tip_x_m": e.tip_x_m, "tip_x_sigma_m": e.tip_x_sigma_m,
+               "skipped": bool(e.skipped)}
+        if tags:
+            out = {"type": "estimate", **tags, **out}
         return _dumps(out, option=_OPT)
 
     def _us(self, msg: dict) -> bytes:
@@ -638,7 +638,7 @@ def _offer_tap(tap: Any, bridge: StreamBridge, outcome: int, prev_latency_ns: in
         roll = msg.get("roll_rad")
         tap.offer("ft", {
             "time_s": e.time_s, "depth_m": e.depth_m, "wrench": bridge.wrench,
-            "roll_rad": float(roll) if type(roll) in (float, int) else None,
+            "roll_rad": float(roll) if isinstance(roll, (float, int)) else None,
             "tip_m": e.tip_m, "tip_sigma_m": e.tip_sigma_m,
             "tip_x_m": e.tip_x_m, "tip_x_sigma_m": e.tip_x_sigma_m, "skipped": bool(e.skipped),
             "latency_ns": prev_latency_ns, "seq": msg.get("seq"),
@@ -649,16 +649,16 @@ def _offer_tap(tap: Any, bridge: StreamBridge, outcome: int, prev_latency_ns: in
         status = "rejected" if bridge.us_status == "applied" and bridge.gated else bridge.us_status
         tap.offer("us", _us_record(bridge.msg or {}, _TAP_US_STATUS[status]))
     elif outcome == _BAD:
-        msg = bridge.msg
-        if type(msg) is dict and msg.get("type") == "us":
-            tap.offer("us", _us_record(msg, "invalid"))
+        bad = bridge.msg
+        if type(bad) is dict and bad.get("type") == "us":
+            tap.offer("us", _us_record(bad, "invalid"))
         tap.offer("bad", {"message": bridge.error})
 
 
 def _us_record(msg: dict, status: str) -> dict[str, Any]:
     def num(key: str) -> float | None:
         v = msg.get(key)
-        return float(v) if type(v) in (float, int) else None
+        return float(v) if isinstance(v, (float, int)) and not isinstance(v, bool) else None
 
     return {"time_s": num("time_s"), "z_m": num("z_m"), "deflection_m": num("deflection_m"),
             "deflection_x_m": num("deflection_x_m"), "status": status}
