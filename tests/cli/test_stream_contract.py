@@ -456,3 +456,50 @@ def test_the_tap_sees_every_message(needle):
     assert est.ultrasound_summary()["rejected"] == 1
     bad = [rec for kind, rec in tap.calls if kind == "bad"]
     assert "z_m" in bad[0]["message"] and "not JSON" in bad[1]["message"]
+
+
+# -- --view: the live view is attached lazily; without its extra one line, exit 2 -------------
+def _run_cli(args, stdin=""):
+    from typer.testing import CliRunner
+
+    from needlefuse.cli._app import app
+
+    return CliRunner().invoke(app, args, input=stdin)
+
+
+def test_view_without_its_extra_is_one_line_and_exit_2(monkeypatch, short_log_path):
+    monkeypatch.setitem(sys.modules, "needlefuse.cli._view", None)  # import fails: ImportError
+    r = _run_cli(["stream", "--needle", str(short_log_path), "--view"])
+    assert r.exit_code == 2
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1  # the project's "error: " prefix, then the message
+    assert lines[0].endswith("needlefuse view needs the view extra: pip install 'needlefuse[view]'")
+
+
+def test_view_gets_the_tap_the_options_and_is_closed(monkeypatch, short_log_path, short_log):
+    import types
+
+    seen = {}
+
+    class Tap(RecordingTap):
+        url = "http://127.0.0.1:5999/"
+
+        def close(self):
+            seen["closed"] = True
+
+    tap = Tap()
+
+    def attach_stream_view(**kw):
+        seen.update(kw)
+        return tap
+
+    monkeypatch.setitem(sys.modules, "needlefuse.cli._view",
+                        types.SimpleNamespace(attach_stream_view=attach_stream_view))
+    ft = {"type": "ft", "time_s": 0.0, "depth_m": 0.02, "wrench": [0, 0.01, 0, -0.002, 0, 0]}
+    r = _run_cli(["stream", "--needle", str(short_log_path), "--view", "--view-port", "5999",
+                  "--variant", "kf"], stdin=json.dumps(ft) + "\n")
+    assert r.exit_code == 0, r.output
+    assert seen == {"host": "127.0.0.1", "port": 5999, "needle": short_log.needle, "variant": "kf",
+                    "planes": 1, "template_gap_m": None, "closed": True}
+    assert [c[0] for c in tap.calls] == ["ft"]
+    assert "view http://127.0.0.1:5999/" in r.output
