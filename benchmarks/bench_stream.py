@@ -203,7 +203,7 @@ def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
     trial = simulate_trial("gelatin-160", rng=np.random.default_rng(1), name="t1")
     needle = paper_needle()
     ft = trial.ft
-    n = min(n, ft.time_s.size)
+    n = min(n, ft.time_s.size, 50_000)  # within the ft horizon of the stub's time 0
     raws = []
     for i in range(n):
         w = [None if math.isnan(v) else float(v) for v in ft.wrench[i]]
@@ -272,7 +272,7 @@ class _StubEstimator:
         self._e = Estimate(0.0, 0.05, 1.2345678901234567e-3, 3.1234567890123456e-4, False)
 
     def add_ft(self, t, depth, w, roll=0.0, template_force=None):
-        return self._e._replace(time_s=t)
+        return self._e  # (time 0: the bridge's clock checks stay satisfied within the horizon)
 
 
 def _rss_mb() -> float:
