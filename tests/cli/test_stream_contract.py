@@ -503,3 +503,65 @@ def test_view_gets_the_tap_the_options_and_is_closed(monkeypatch, short_log_path
                     "planes": 1, "template_gap_m": None, "closed": True}
     assert [c[0] for c in tap.calls] == ["ft"]
     assert "view http://127.0.0.1:5999/" in r.output
+
+
+# -- seeded transport fuzz (issue 20: nesting, size, stamps, garbage) -------------------------
+def _mutate(rng, raw: bytes) -> bytes:
+    k = int(rng.integers(0, 9))
+    n = len(raw)
+    if k == 0:  # flip a byte
+        i = int(rng.integers(0, n))
+        return raw[:i] + bytes([int(rng.integers(0, 256))]) + raw[i + 1:]
+    if k == 1:  # cut
+        return raw[: int(rng.integers(0, n))]
+    if k == 2:  # brackets somewhere
+        i = int(rng.integers(0, n))
+        return raw[:i] + b"[" * int(rng.integers(1, 3000)) + raw[i:]
+    if k == 3:  # a stamp 100 s to 3e10 s ahead (beyond the horizon: an epoch clock)
+        m = json.loads(raw)
+        m["time_s"] += 10.0 ** int(rng.integers(2, 11)) * (1 + rng.random())
+        return json.dumps(m).encode()
+    if k == 4:  # random bytes
+        return rng.bytes(int(rng.integers(0, 6000)))
+    if k == 5:  # a duplicate key with another value
+        return raw[:-1] + b', "depth_m": ' + repr(float(rng.normal(0.05, 0.2))).encode() + b"}"
+    if k == 6:  # an odd seq or protocol
+        extra = [b'"seq": -1', b'"seq": 1.5', b'"protocol": 99', b'"protocol": null',
+                 b'"seq": 18446744073709551615']
+        return raw[:-1] + b", " + extra[int(rng.integers(0, len(extra)))] + b"}"
+    if k == 7:  # padded past the size limit
+        return raw[:-1] + b', "pad": "' + b" " * int(rng.integers(3800, 5000)) + b'"}'
+    return raw.replace(b"[", b"{", 1)  # a wrench that is an object (not JSON)
+
+
+def test_seeded_transport_fuzz_one_reply_each_and_the_library_s_numbers(needle, log):
+    import orjson
+
+    rng = np.random.default_rng(2026)
+    msgs = events(log.trials["t1"], 2500)
+    stream = []
+    for m in msgs:
+        raw = json.dumps(m).encode()
+        stream.append(raw)
+        if rng.random() < 0.4:
+            stream.append(_mutate(rng, raw))
+    pipe = _Pipe(stream)
+    summary = serve(needle, "kf-us", pipe, pipe, handle_signals=False)
+    replies = _replies(pipe)
+    assert len(replies) == len(stream) == summary.messages_in
+    ref = OnlineEstimator(needle, "kf-us")
+    for raw, r in zip(stream, replies):
+        assert r["type"] in ("estimate", "detection", "error")
+        assert "time_s" in r
+        if r["type"] == "error":
+            assert 0 < len(r["message"]) <= 300
+            continue
+        m = orjson.loads(raw)  # what the bridge accepted, fed to the library directly
+        assert r["time_s"] == m["time_s"]
+        if r["type"] == "estimate":
+            w = [math.nan if v is None else v for v in m["wrench"]]
+            e = ref.add_ft(m["time_s"], m["depth_m"], w)
+            assert abs(r["tip_m"] - e.tip_m) <= 1e-12 and abs(r["tip_sigma_m"] - e.tip_sigma_m) <= 1e-12
+        else:
+            ref.add_us(m["time_s"], m["z_m"], m["deflection_m"], m.get("sigma_m"))
+    assert summary.bad == sum(r["type"] == "error" for r in replies) > 100
