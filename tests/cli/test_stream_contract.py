@@ -158,6 +158,7 @@ def test_a_flood_of_hostile_messages_never_changes_the_estimates(needle, log):
     _assert_same([r for r in replies if r["type"] == "estimate"], direct(needle, msgs))
 
 
+@pytest.mark.slow  # interpreter start-ups
 def test_a_nested_line_on_stdin_is_one_error_and_the_stream_goes_on(needle, tmp_path):
     path = tmp_path / "needle.toml"
     path.write_text('format = "needlefuse-import"\nversion = 1\n[needle]\nlength_m = 0.19\n'
@@ -325,6 +326,7 @@ def test_a_newer_protocol_or_none_gets_one_documented_answer(needle, msg, kind, 
 
 
 # -- the planar default (issue 22) -------------------------------------------------------------
+@pytest.mark.slow  # four stream commands in process, a log written
 def test_planes_default_follows_the_needle_source(tmp_path, short_log_path):
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1]))
     from _rotation import hand_trial, write_hand_log
@@ -338,11 +340,11 @@ def test_planes_default_follows_the_needle_source(tmp_path, short_log_path):
     assert read_stream_needle(toml)[1] is False
 
     def planes(*args):
-        proc = subprocess.run([sys.executable, "-m", "needlefuse.cli", "stream", *args],
-                              input='{"type": "hello", "protocol": 1}\n', capture_output=True, text=True,
-                              timeout=120)
-        assert proc.returncode == 0, proc.stderr
-        return json.loads(proc.stdout)["planes"]
+        # in process (CliRunner): the command's own choice, without four interpreter start-ups
+        r = _run_cli(["stream", *args], stdin='{"type": "hello", "protocol": 1}\n')
+        assert r.exit_code == 0, r.output
+        hello = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+        return json.loads(hello[0])["planes"]
 
     assert planes("--needle", str(toml)) == 1
     assert planes("--needle", str(roll_log)) == 2
@@ -358,6 +360,7 @@ def test_stream_on_planar_data_equals_the_default_online_estimator(needle, log):
     _assert_same([r for r in _replies(pipe) if r["type"] == "estimate"], direct(needle, msgs))
 
 
+@pytest.mark.slow  # interpreter start-ups
 def test_a_toml_nested_5000_deep_is_bad_input(tmp_path):
     path = tmp_path / "deep.toml"
     path.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
@@ -368,6 +371,7 @@ def test_a_toml_nested_5000_deep_is_bad_input(tmp_path):
     assert len(lines) == 1 and str(path) in lines[0] and "nested too deeply" in lines[0]
 
 
+@pytest.mark.slow  # interpreter start-ups
 def test_bad_horizon_and_view_options(short_log_path):
     for args, text in ((["--ft-horizon-s", "0"], "--ft-horizon-s"), (["--ft-horizon-s", "inf"], "finite"),
                        (["--planes", "1", "--template-gap-mm", "5"], "both planes")):
