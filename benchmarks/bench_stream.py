@@ -218,6 +218,9 @@ def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
              "tip_sigma_m": 0.00031234567890123456, "tip_x_m": math.nan, "tip_x_sigma_m": math.nan,
              "skipped": False}
     opt = orjson.OPT_APPEND_NEWLINE | orjson.OPT_SERIALIZE_NUMPY
+    import gc
+
+    gc.disable()  # as in the stream's loop (serve): no collector pauses in the figures
     for _ in range(repeat):
         d = np.empty(n)
         handle = StreamBridge(OnlineEstimator(needle, variant)).handle
@@ -252,6 +255,7 @@ def inprocess(n: int = 20000, repeat: int = 5, variant: str = "kf-us") -> dict:
                 fn(reply)
                 d[i] = clock() - t0
             rows[name].append(float(np.median(d)) / 1e3)
+    gc.enable()
     out = {f"{k} median us (median of {repeat})": round(float(np.median(v)), 2) for k, v in rows.items()}
     handle_us = float(np.median(rows["handle"]))
     step_us = float(np.median(rows["add_ft"]))
