@@ -11,8 +11,10 @@ A manifest (``manifest.json``: each log's size and SHA-256, written last) is
 checked on every use.  A cache whose manifest is missing or does not match,
 or whose files cannot be read, is rebuilt (the ``notify`` callback of
 :func:`benchmark_logs` says why), so one damaged file never makes every later
-``evaluate`` fail.  A cache built before manifests existed is adopted when
-every log reads as valid.
+``evaluate`` fail.  A folder without a manifest is rebuilt too, whatever its
+logs hold: a valid log there need not be the benchmark (another seed, other
+trials, a file copied in), and only simulating tells (the report's
+provenance would otherwise claim a seed and trials the logs do not have).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from filelock import FileLock
 from platformdirs import user_cache_dir
@@ -29,10 +32,7 @@ from platformdirs import user_cache_dir
 from needlefuse.data import (
     SIMULATOR_VERSION,
     TISSUES,
-    LogFormatError,
     atomic_output,
-    read_log,
-    simulate_benchmark,
     write_log,
 )
 from needlefuse.data._atomic import ensure_room
@@ -56,6 +56,15 @@ BENCHMARK_SEED = 2016
 TRIALS_PER_TISSUE = 6
 #: Trials of the built-in benchmark in all (the progress total while simulating it).
 BENCHMARK_TRIALS = TRIALS_PER_TISSUE * len(TISSUES)
+
+
+def simulate_benchmark(seed: int, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """:func:`needlefuse.data.simulate_benchmark`, imported only when the cache is (re)built.
+
+    A command that finds the cache intact never loads the simulator (and its scipy)."""
+    from needlefuse.data import simulate_benchmark as simulate
+
+    return simulate(seed=seed, progress=progress)
 
 
 def benchmark_provenance() -> dict[str, object]:
@@ -118,20 +127,6 @@ def _write_manifest(folder: Path, paths: list[Path]) -> None:
         tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
 
-def _adopt(folder: Path, paths: list[Path]) -> str | None:
-    """A cache without a manifest (older needlefuse): adopt it if every log reads as valid."""
-    for p in paths:
-        try:
-            read_log(p)
-        except LogFormatError:
-            return f"{p.name} is not a valid log"
-    try:
-        _write_manifest(folder, paths)
-    except OSError:
-        pass  # a read-only cache is used as it is (checked again next time)
-    return None
-
-
 def benchmark_problem() -> str | None:
     """Why the cached benchmark cannot be used as it is, or None if it can.
 
@@ -141,8 +136,8 @@ def benchmark_problem() -> str | None:
         None: every log is there and matches the manifest; ``"missing"``:
         nothing (or not every log) is cached; otherwise the problem found
         (e.g. ``"gelatin-160.h5 does not match the manifest"``;
-        :data:`NO_MANIFEST` for a cache of an older needlefuse, which
-        :func:`benchmark_logs` adopts if its logs are valid).
+        :data:`NO_MANIFEST` for a folder without one, which
+        :func:`benchmark_logs` rebuilds).
     """
     folder, paths = benchmark_dir(), _paths()
     if not all(p.is_file() for p in paths):
@@ -212,8 +207,6 @@ def benchmark_logs(
         return paths
     with benchmark_lock():
         problem = benchmark_problem()  # another process may have built it while we waited
-        if problem == NO_MANIFEST:
-            problem = _adopt(benchmark_dir(), paths)
         if problem is None:
             return paths
         if notify is not None:

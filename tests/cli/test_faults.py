@@ -25,7 +25,7 @@ from typer.testing import CliRunner
 import needlefuse.data._atomic as atomic
 from needlefuse.cli import EXIT_CODES, app
 from needlefuse.cli.evaluation import _benchmark as bm
-from needlefuse.data import InsertionProtocol, simulate_log, write_log
+from needlefuse.data import InsertionProtocol, read_log, simulate_log, write_log
 from needlefuse.data._atomic import TEMP_MARK
 
 _TINY = InsertionProtocol(final_depth_m=0.02, rest_before_s=0.0, rest_after_s=0.0)
@@ -233,16 +233,21 @@ def test_corrupt_cached_benchmark_is_rebuilt_saying_so(runner, tmp_path, monkeyp
     assert third.exit_code == 0 and "rebuilding" not in third.stderr and len(calls) == 2
 
 
-def test_cache_without_manifest_is_adopted_when_valid(tmp_path, monkeypatch):
+def test_cache_without_manifest_is_rebuilt_not_adopted(tmp_path, monkeypatch):
+    """Issue 20: valid logs in the cache folder but no manifest (here: 1 trial each, not the
+    benchmark's) were adopted as the benchmark; only simulating can tell, so it is rebuilt."""
     monkeypatch.setenv("NEEDLEFUSE_CACHE_DIR", str(tmp_path / "cache"))
     calls: list[int] = []
     monkeypatch.setattr(bm, "simulate_benchmark", _fake_benchmark(calls))
-    bm.benchmark_logs()
-    (bm.benchmark_dir() / bm.MANIFEST).unlink()  # a cache of an older needlefuse
+    folder = bm.benchmark_dir()
+    folder.mkdir(parents=True)
+    for t in bm.TISSUES:  # valid logs, but not what the benchmark simulates
+        write_log(simulate_log(t, n_trials=1, seed=7, protocol=_TINY), folder / f"{t}.h5")
     assert bm.benchmark_problem() == bm.NO_MANIFEST
     notes: list[str | None] = []
-    bm.benchmark_logs(notify=notes.append)
-    assert notes == [] and calls == [bm.BENCHMARK_SEED] and bm.benchmark_cached()
+    paths = bm.benchmark_logs(notify=notes.append)
+    assert notes == [bm.NO_MANIFEST] and calls == [bm.BENCHMARK_SEED] and bm.benchmark_cached()
+    assert all(len(read_log(p).trials) == 2 for p in paths)  # the (fake) simulator's 2 trials each
 
 
 def test_unreadable_cached_log_is_rebuilt(tmp_path, monkeypatch):
