@@ -243,16 +243,22 @@ def _domain_errors() -> Iterator[None]:
     and every other :class:`~needlefuse.model.NeedlefuseError` is bad input data.
     With ``--debug`` the traceback comes first; the exit code stays the same.
     """
-    from needlefuse.data._atomic import OutputError
-    from needlefuse.model import NeedlefuseError, ParameterError
-
     try:
         yield
-    except OutputError as err:  # any failed write: disk full, read-only, no permission, ...
-        if _state["debug"]:
-            traceback.print_exc(file=sys.stderr)
-        raise _fail(str(err), EXIT_WRITE) from None
-    except NeedlefuseError as err:
+    except typer.Exit:  # an error already reported (one line)
+        raise
+    except Exception as err:
+        # imported here, on the error path: a command that fails early (a usage error)
+        # never pays for loading the layers
+        from needlefuse.data._atomic import OutputError
+        from needlefuse.model import NeedlefuseError, ParameterError
+
+        if isinstance(err, OutputError):  # any failed write: disk full, read-only, no permission, ...
+            if _state["debug"]:
+                traceback.print_exc(file=sys.stderr)
+            raise _fail(str(err), EXIT_WRITE) from None
+        if not isinstance(err, NeedlefuseError):
+            raise
         if _state["debug"]:
             traceback.print_exc(file=sys.stderr)
         code = EXIT_USAGE if isinstance(err, ParameterError) else EXIT_DATA
@@ -570,12 +576,13 @@ def _emit(report: Any, as_json: bool, tables: list[Any], *, timing: bool = True)
 
 
 def _resolve_models(models: list[str] | None, default: list[str]) -> list[str]:
-    from .evaluation import VARIANTS
+    # the light list of names: a typo is rejected before numpy, scipy or numba load
+    from .evaluation._names import VARIANT_NAMES
 
     names = _split_csv(models) or default
     for n in names:
-        if n not in VARIANTS:
-            raise _fail(f"unknown model {n!r}; known: {', '.join(VARIANTS)}", EXIT_USAGE)
+        if n not in VARIANT_NAMES:
+            raise _fail(f"unknown model {n!r}; known: {', '.join(VARIANT_NAMES)}", EXIT_USAGE)
     return list(dict.fromkeys(names))
 
 
@@ -611,6 +618,8 @@ def _read_configs(paths: list[Path] | None, allowed: Sequence[str]) -> dict[str,
     """``--config`` files by the variant they are for (kf-us's also serves kf-us-smoothed).
 
     A bad file is a usage error (exit 2) naming the file and the key."""
+    if not paths:  # nothing to read: the filter layer stays unloaded
+        return {}
     from needlefuse.fusion import read_config
 
     configs: dict[str, Any] = {}
@@ -640,7 +649,7 @@ _CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, o
 
 
 def _cross_validated(
-    paths: list[Path], names: list[str], depths_mm: Sequence[float], configs: dict[str, Any],
+    paths: list[Path], names: list[str], depths_mm: Sequence[float] | None, configs: dict[str, Any],
     jobs: int, scheduler: str | None, max_evaluations: int,
 ) -> Any:
     """``evaluate --cv``: tune per held-out trial, then evaluate each trial with its own configuration."""
@@ -664,6 +673,12 @@ def _cross_validated(
     report.provenance["cross_validation"] = {
         "scheme": "leave-one-trial-out per tissue", "tuned": tuned, "folds": cvr.folds,
     }
+    # the figures of the tuned variants are held-out ones: say so in the table and the JSON
+    held = [n for n in names if get_variant(n).tuned_as in tuned]
+    report.held_out = {"scheme": "leave-one-trial-out per tissue", "variants": held}
+    for row in report.results:
+        if row["model"] in held:
+            row["held_out"] = True
     return report
 
 
@@ -679,7 +694,8 @@ def evaluate(
     as_json: bool = typer.Option(False, "--json", help=_JSON_HELP),
     depths: str | None = typer.Option(
         None, "--depths", metavar="LIST",
-        help="Comma-separated t-test depths in mm (default 34.5,69,103.5,138).",
+        help="Comma-separated t-test depths in mm (default: 1/4, 1/2, 3/4 and all of each tissue's "
+        "common final depth, the paper's fractions).",
     ),
     jobs: int = typer.Option(
         1, "--jobs", "-j", min=1, metavar="N", help="Files in parallel (worker processes)."
@@ -707,19 +723,20 @@ def evaluate(
     filter, force/torque only), kf-us (with ultrasound, online replay),
     kf-us-smoothed (offline RTS smoother).  The metrics and the JSON report
     are defined in docs/evaluation.md."""
-    from ._render import evaluation_tables
-    from .evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
-
+    # the options first, before the layers load: a usage error is instant
     names = _resolve_models(models, ["model1", "model2", "model3"])
-    depths_mm: tuple[float, ...] = DEFAULT_TTEST_DEPTHS_MM
+    depths_mm: tuple[float, ...] | None = None  # the paper's fractions of each tissue's final depth
     if depths:
         try:
             depths_mm = tuple(float(x) for x in depths.split(",") if x.strip())
         except ValueError:
             raise _fail(f"--depths: not a comma-separated list of numbers: {depths!r}", EXIT_USAGE) from None
-    configs = _read_configs(config, names)
     if scheduler and not cv:
         raise _fail("--scheduler: only used with --cv (the tuning runs there)", EXIT_USAGE)
+    configs = _read_configs(config, names)
+    from ._render import evaluation_tables
+    from .evaluation import evaluate_logs
+
     paths = list(logs) if logs else _default_logs()
     if cv:
         report = _cross_validated(paths, names, depths_mm, configs, jobs, scheduler, cv_evaluations)
@@ -792,14 +809,14 @@ def estimate(
     config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
+    (name,) = _resolve_models([model], [])
+    _check_output(out, force)
+    configs = _read_configs(config, [name])
     from needlefuse.model import UnidentifiableError
 
     from .evaluation import get_variant, write_results
 
-    (name,) = _resolve_models([model], [])
     variant = get_variant(name)
-    configs = _read_configs(config, [name])
-    _check_output(out, force)
     loaded = _load_logs(list(logs))
     runs = []
     total = sum(len(lg.trials) for lg in loaded)
@@ -839,7 +856,8 @@ def plot(
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
-    from needlefuse.model import UnidentifiableError
+    names = _resolve_models(models, ["model1", "model2", "model3"])
+    from needlefuse.model import ParameterError, UnidentifiableError
 
     from ._plots import check_plot_options, plot_stems, plot_tissue
     from .evaluation import get_variant
@@ -852,9 +870,11 @@ def plot(
                   + " ".join(str(err).split()))
             return None
 
-    with _domain_errors():  # before any estimate runs: a bad option fails at once
+    try:  # before any estimate runs: a bad option fails at once, naming the option
         fmt, dpi = check_plot_options(fmt, dpi)
-    names = _resolve_models(models, ["model1", "model2", "model3"])
+    except ParameterError as err:
+        option = "--dpi" if str(err).startswith("dpi") else "--format"
+        raise _fail(f"{option}: {err}", EXIT_USAGE) from None
     configs = _read_configs(config, names)
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
@@ -947,6 +967,12 @@ def stream(
 
 
 
+#: ``tune --variant`` and ``--objective`` values, checked before the layers load
+#: (copies of ``cli/evaluation/_tune.py``'s TUNABLE and OBJECTIVES; ``tune`` asserts they agree).
+_TUNABLE = ("kf", "kf-us")
+_OBJECTIVES = ("innovations", "mae")
+
+
 @app.command(cls=_Command)
 def tune(
     logs: list[Path] = typer.Argument(..., metavar="LOG...", help="Logs to tune on."),
@@ -976,19 +1002,21 @@ def tune(
 
     The tuned fields, the objectives and the file are described in docs/tuning.md.
     Use the file with --config on evaluate, estimate, plot and stream."""
+    # the options first, before the layers load: a usage error is instant
+    if variant not in _TUNABLE:
+        raise _fail(f"--variant: expected one of {', '.join(_TUNABLE)}, got {variant!r}", EXIT_USAGE)
+    if objective not in _OBJECTIVES:
+        raise _fail(f"--objective: expected one of {', '.join(_OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
+    if out.suffix.lower() != ".toml":
+        raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
+    _check_output(out, force, "tuned.toml")
     from needlefuse.data._atomic import atomic_output
     from needlefuse.fusion import VARIANT_CONFIGS, config_to_toml
 
     from .evaluation import evaluate_logs
     from .evaluation._tune import OBJECTIVES, TUNABLE, tune_logs
 
-    if variant not in TUNABLE:
-        raise _fail(f"--variant: expected one of {', '.join(TUNABLE)}, got {variant!r}", EXIT_USAGE)
-    if objective not in OBJECTIVES:
-        raise _fail(f"--objective: expected one of {', '.join(OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
-    if out.suffix.lower() != ".toml":
-        raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
-    _check_output(out, force, "tuned.toml")
+    assert tuple(TUNABLE) == _TUNABLE and tuple(OBJECTIVES) == _OBJECTIVES  # the light copies below
     loaded = _load_logs(list(logs))
     with _domain_errors(), _progress("tuning", max_evaluations) as progress:
         cap = max_evaluations

@@ -15,11 +15,23 @@ if _sys.argv and _os.path.basename(_sys.argv[0] or "") in ("needlefuse", "needle
 
     _startup.install()
 
-from importlib.metadata import PackageNotFoundError, version  # noqa: E402
-
-try:
-    __version__: str = version("needlefuse")
-except PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
-    __version__ = "unknown"
+from typing import Any as _Any  # noqa: E402
 
 __all__ = ["__version__"]
+
+#: The installed version (read from the package metadata on first access).
+__version__: str
+
+
+def __getattr__(name: str) -> _Any:
+    # looked up on first use: importlib.metadata costs ~0.1 s of every command's start-up
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            value = version("needlefuse")
+        except PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
+            value = "unknown"
+        globals()["__version__"] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -24,12 +24,13 @@ from scipy import stats
 
 from needlefuse.data import ExperimentLog, Trial, read_log
 from needlefuse.fusion import FilterConfig
-from needlefuse.model import ParameterError, TrialEstimate, UnidentifiableError
+from needlefuse.model import DataError, ParameterError, TrialEstimate, UnidentifiableError
 
 from ._variants import Variant, get_variant, prediction_nis
 
 __all__ = [
     "DEFAULT_TTEST_DEPTHS_MM",
+    "DEFAULT_TTEST_FRACTIONS",
     "EvaluationReport",
     "TrialErrors",
     "evaluate_logs",
@@ -42,7 +43,22 @@ __all__ = [
 #: A log to evaluate: an in-memory log, or the path of one (read where it is evaluated).
 LogSource = ExperimentLog | str | os.PathLike
 
+#: The paper's t-test depths, mm: 1/4, 1/2, 3/4 and all of its 138 mm final depth.  Give them
+#: explicitly (``depths_mm=``, ``--depths``) to test there whatever the data.
 DEFAULT_TTEST_DEPTHS_MM = (34.5, 69.0, 103.5, 138.0)
+#: The default t-test depths, as fractions of each tissue's common final depth (the deepest
+#: depth every one of its trials reaches): the paper's 34.5-138 mm of 138 mm, for any log.
+DEFAULT_TTEST_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+#: A t-test depth may lie this far beyond the deepest sample (a final depth rounded to 0.1 mm
+#: is then still reached): far below any depth encoder's resolution.
+_DEPTH_MATCH_M = 1e-9
+#: Two trials hold the same data when their force/torque samples agree to this fraction of
+#: each channel's range (a log and its re-import agree to ~1e-9; two recordings differ at the
+#: sensor noise, ~1e-3).
+_SAME_DATA_RTOL = 1e-6
+#: Rows of the force/torque stream compared for duplicates (evenly spaced, first and last kept).
+_FINGERPRINT_ROWS = 512
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,7 +196,7 @@ def _at_depth(errs: TrialErrors, depth_m: float) -> tuple[float, float] | None:
         return None
     first = first_reach(d)
     d, meas, est = d[first], errs.measured_m[first], errs.estimated_m[first]
-    if depth_m < d[0] or depth_m > d[-1]:
+    if depth_m < d[0] - _DEPTH_MATCH_M or depth_m > d[-1] + _DEPTH_MATCH_M:
         return None
     return float(np.interp(depth_m, d, meas)), float(np.interp(depth_m, d, est))
 
@@ -208,6 +224,13 @@ class EvaluationReport:
         (``sha256`` is None for an in-memory log without a file); for the
         built-in benchmark the command adds ``benchmark`` (simulator version,
         seed).
+    held_out : dict or None
+        Set by cross-validation (``evaluate --cv``): ``{"scheme", "variants"}``;
+        the rows of those variants carry ``held_out: true`` (each trial was
+        evaluated with a configuration tuned without it).
+    duplicates : int
+        Trials left out because they hold the same data as an earlier trial
+        (the same log passed twice, or a log and its re-import).
     """
 
     results: list[dict[str, Any]] = field(default_factory=list)
@@ -216,6 +239,8 @@ class EvaluationReport:
     files: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     provenance: dict[str, Any] = field(default_factory=dict)
+    held_out: dict[str, Any] | None = None
+    duplicates: int = 0
 
     def to_json(self, *, timing: bool = True) -> dict[str, Any]:
         """The JSON report (``report: needlefuse-evaluation``, version 1; docs/evaluation.md).
@@ -228,6 +253,10 @@ class EvaluationReport:
             "version": 1,
             "provenance": self.provenance,
             "files": self.files,
+        }
+        if self.held_out is not None:
+            doc["held_out"] = self.held_out
+        doc |= {
             "results": self.results,
             "ttests": self.ttests,
         }
@@ -296,11 +325,30 @@ def result_row(
     return row
 
 
+def common_final_depth_mm(errors: Iterable[TrialErrors]) -> float | None:
+    """The deepest depth every trial reaches, mm, rounded to 0.1 mm (None: no depth).
+
+    Rounded to the nearest 0.1 mm when that is still reached (to within 1 nm),
+    else down: a t-test there has every trial.
+    """
+    deepest = [float(np.max(e.depth_m)) for e in errors if e.depth_m.size]
+    if not deepest:
+        return None
+    common_m = min(deepest)
+    mm = round(common_m * 1e3, 1)
+    if mm / 1e3 > common_m + _DEPTH_MATCH_M:
+        mm = math.floor(common_m * 1e4) / 10
+    return mm
+
+
 def _ttests(
-    tissue: str, model: str, errors: Sequence[TrialErrors], depths_mm: Sequence[float]
+    tissue: str, model: str, errors: Sequence[TrialErrors], depths_mm: Sequence[float],
+    final_depth_mm: float | None = None,
 ) -> list[dict[str, Any]]:
+    """Table II rows at ``depths_mm``; ``final_depth_mm`` given: the depths are
+    :data:`DEFAULT_TTEST_FRACTIONS` of it, and each row says so."""
     rows = []
-    for d_mm in depths_mm:
+    for k, d_mm in enumerate(depths_mm):
         pairs = [p for p in (_at_depth(x, d_mm / 1e3) for x in errors) if p is not None]
         meas = np.array([p[0] for p in pairs])
         est = np.array([p[1] for p in pairs])
@@ -320,6 +368,9 @@ def _ttests(
                 "estimated_mean_mm": float(est.mean() * 1e3) if pairs else None,
             }
         )
+        if final_depth_mm is not None:
+            rows[-1]["depth_fraction"] = DEFAULT_TTEST_FRACTIONS[k]
+            rows[-1]["final_depth_mm"] = final_depth_mm
     return rows
 
 
@@ -338,6 +389,7 @@ class _Row:
     unidentifiable: str = ""  # the variant's reason, when it could not estimate the trial
     x_missing: bool = False  # the trial has x references but the variant gave no x estimate
     has_x_ref: bool = False  # the trial has reference/tip/deflection_x_m
+    tuned: bool = False  # the variant ran with a given configuration (not its default)
 
 
 def _safeguard_note(est: TrialEstimate) -> str:
@@ -371,21 +423,55 @@ def _has_ultrasound(log: ExperimentLog) -> bool:
     return any(t.us is not None and len(t.us) > 0 for t in log.trials.values())
 
 
+def _fingerprint(trial: Trial) -> NDArray:
+    """Up to :data:`_FINGERPRINT_ROWS` evenly spaced force/torque rows: time, depth, wrench."""
+    ft = trial.ft
+    n = len(ft.time_s)
+    idx = np.unique(np.linspace(0, max(n - 1, 0), min(n, _FINGERPRINT_ROWS)).astype(np.int64))
+    if n == 0:
+        return np.zeros((0, 8))
+    return np.column_stack([ft.time_s[idx], ft.depth_m[idx], np.asarray(ft.wrench)[idx]]).astype(float)
+
+
+def same_data(a: NDArray, b: NDArray) -> bool:
+    """Whether two fingerprints hold the same samples (to :data:`_SAME_DATA_RTOL` of each channel's range).
+
+    Examples
+    --------
+    >>> a = np.array([[0.0, 1.0], [1.0, 2.0]])
+    >>> same_data(a, a + 1e-9), same_data(a, a + 1e-3)
+    (True, False)
+    """
+    if a.shape != b.shape:
+        return False
+    if a.size == 0:
+        return True
+    with np.errstate(invalid="ignore"):
+        span = np.nanmax(np.abs(np.concatenate([a, b])), axis=0)
+    tol = _SAME_DATA_RTOL * np.where(np.isfinite(span), span, 0.0) + 1e-300
+    close = np.abs(a - b) <= tol
+    both_nan = np.isnan(a) & np.isnan(b)
+    return bool(np.all(close | both_nan))
+
+
 def _run_log(
     source: LogSource,
     models: Sequence[str],
     configs: Mapping[str, FilterConfig] | None = None,
     trial_configs: Mapping[tuple[str, str], Mapping[str, FilterConfig]] | None = None,
-) -> tuple[list[_Row], bool]:
+) -> tuple[list[_Row], bool, dict[str, tuple[int, NDArray]]]:
     """Every variant on every trial of one log.
 
     Returns rows of ``(tissue, trial name, variant, TrialErrors | None,
-    seconds, n_samples, skip reason)`` and whether the log has ultrasound
-    detections.  A path is read here, so a worker process reads its own log."""
+    seconds, n_samples, skip reason)``, whether the log has ultrasound
+    detections and each trial's data fingerprint (to find duplicates).  A
+    path is read here, so a worker process reads its own log."""
     log = source if isinstance(source, ExperimentLog) else read_log(source)
     variants = [get_variant(m) for m in models]
     rows = []
+    prints = {}
     for trial in log.trials.values():
+        prints[trial.name] = (len(trial.ft.time_s), _fingerprint(trial))
         ref_tip = trial.reference.tip if trial.reference is not None else None
         has_x_ref = ref_tip is not None and ref_tip.deflection_x_m is not None
         for v in variants:
@@ -407,8 +493,8 @@ def _run_log(
             reason = "" if errs is not None else _skip_reason(trial)
             rows.append(_Row(trial.tissue, trial.name, v.name, errs, seconds, len(trial.ft), reason,
                              _safeguard_note(est), x_missing=has_x_ref and est.tip_x_m is None,
-                             has_x_ref=has_x_ref))
-    return rows, _has_ultrasound(log)
+                             has_x_ref=has_x_ref, tuned=cfg is not None))
+    return rows, _has_ultrasound(log), prints
 
 
 def _config_for(
@@ -437,9 +523,12 @@ def _sha256(source: LogSource) -> str | None:
     if path is None or not os.path.isfile(path):
         return None
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as err:  # e.g. a link to /proc/self/mem: bad input, not a crash
+        raise DataError(f"{os.fspath(path)}: cannot read ({err.strerror or err})") from None
     return h.hexdigest()
 
 
@@ -450,20 +539,22 @@ def _version() -> str:
 
 
 def _depth_warnings(
-    report: EvaluationReport, per: dict[tuple[str, str], list[TrialErrors]], depths_mm: Sequence[float]
+    report: EvaluationReport, per: dict[tuple[str, str], list[TrialErrors]],
+    depths_mm: Sequence[float] | None,
 ) -> None:
-    """Warn about t-test depths no trial reaches and tissues with one trial."""
+    """Warn about t-test depths no trial reaches and tissues with one trial
+    (``depths_mm`` None: the default fractions, reached by every trial)."""
     if not per:
         return
     deepest_mm = max(float(np.max(e.depth_m)) * 1e3 for errs in per.values() for e in errs if e.depth_m.size)
-    for d_mm in depths_mm:
+    for d_mm in depths_mm or ():
         rows = [r for r in report.ttests if r["depth_mm"] == float(d_mm)]
         if rows and all(r["n_trials"] == 0 for r in rows):
             report.warnings.append(
                 f"t-test depth {d_mm:g} mm is outside every trial's depth range "
                 f"(deepest {deepest_mm:.1f} mm): no t-test there"
             )
-    if not depths_mm:
+    if depths_mm is not None and not depths_mm:
         return
     seen = set()
     for (tissue, _model), errs in per.items():
@@ -474,11 +565,35 @@ def _depth_warnings(
         seen.add(tissue)
 
 
+def _duplicates(
+    report: EvaluationReport, names: Sequence[str], prints: Sequence[Mapping[str, tuple[int, NDArray]]]
+) -> set[tuple[int, str]]:
+    """Trials whose data an earlier trial already holds, as ``(input index, trial name)``.
+
+    Each is warned about once and left out of every figure (the t-tests would
+    otherwise count one insertion as several)."""
+    kept: dict[int, list[tuple[tuple[int, str], NDArray]]] = {}  # by number of samples
+    found: set[tuple[int, str]] = set()
+    for i, by_trial in enumerate(prints):
+        for trial, (n, fp) in by_trial.items():
+            same = next((first for first, other in kept.get(n, []) if same_data(fp, other)), None)
+            if same is None:
+                kept.setdefault(n, []).append(((i, trial), fp))
+                continue
+            found.add((i, trial))
+            report.warnings.append(
+                f"{names[i]}: /trials/{trial}: the same data as {names[same[0]]}: /trials/{same[1]} "
+                "(the same log twice, or a log and its re-import?): counted once"
+            )
+    report.duplicates = len(found)
+    return found
+
+
 def evaluate_logs(
     logs: Iterable[LogSource],
     models: Sequence[str],
     *,
-    depths_mm: Sequence[float] = DEFAULT_TTEST_DEPTHS_MM,
+    depths_mm: Sequence[float] | None = None,
     progress: Callable[[int, int], None] | None = None,
     jobs: int = 1,
     configs: Mapping[str, FilterConfig] | None = None,
@@ -494,8 +609,11 @@ def evaluate_logs(
         so only the path travels to it).
     models : sequence of str
         Variant names, e.g. ``["model1", "model2", "model3"]``.
-    depths_mm : sequence of float
-        T-test depths (Table II).
+    depths_mm : sequence of float, optional
+        T-test depths in mm (Table II).  None (the default): the paper's
+        fractions :data:`DEFAULT_TTEST_FRACTIONS` of each tissue's common
+        final depth (:func:`common_final_depth_mm`); its rows then carry
+        ``depth_fraction`` and ``final_depth_mm``.  ``()``: no t-tests.
     progress : callable, optional
         Called as ``progress(done, total)`` as files complete.
     jobs : int
@@ -511,6 +629,12 @@ def evaluate_logs(
     Returns
     -------
     EvaluationReport
+        Trials holding the same data as an earlier one (the same log twice,
+        or a log and its re-import: compared by their samples, not by file)
+        are counted once, with a warning.  Rows of variants that report a
+        sigma say whether it is the default's conservative bound
+        (``sigma: "default bound"``) or from a given configuration
+        (``"tuned"``).
 
     Raises
     ------
@@ -539,7 +663,9 @@ def evaluate_logs(
         "needlefuse_version": _version(),
         "files": [{"path": n, "sha256": _sha256(s)} for n, s in zip(names, sources)],
     }
-    per_file: list[tuple[list[_Row], bool]] = [([], True) for _ in sources]
+    per_file: list[tuple[list[_Row], bool, dict[str, tuple[int, NDArray]]]] = [
+        ([], True, {}) for _ in sources
+    ]
     if jobs == 1 or len(sources) == 1:
         for i, src in enumerate(sources):
             per_file[i] = _run_log(src, models, configs, trial_configs)
@@ -568,15 +694,20 @@ def evaluate_logs(
     seconds = {m: 0.0 for m in models}
     samples = {m: 0 for m in models}
     us_models = [m for m in models if get_variant(m).uses_ultrasound]
-    for name, (rows, has_us) in zip(names, per_file):
+    duplicate = _duplicates(report, names, [prints for _, _, prints in per_file])
+    tuned: dict[tuple[str, str], list[bool]] = {}
+    for i, (name, (rows, has_us, _)) in enumerate(zip(names, per_file)):
         if us_models and not has_us:
             report.warnings.append(
                 f"{name}: no ultrasound detections: {', '.join(us_models)} "
                 "ran on force/torque only (the same as kf)"
             )
         for row in rows:
+            if (i, row.trial) in duplicate:  # counted once: with its first occurrence
+                continue
             tissue, trial_name, model, errs = row.tissue, row.trial, row.model, row.errors
             sec, n, reason, note = row.seconds, row.n_samples, row.reason, row.note
+            tuned.setdefault((tissue, model), []).append(row.tuned)
             if tissue not in tissues:
                 tissues.append(tissue)
             n_trials.setdefault(tissue, set()).add((name, trial_name))
@@ -611,6 +742,11 @@ def evaluate_logs(
             f"{'it' if len(missing) == 1 else 'them'}"
         )
     for tissue in tissues:
+        final_mm = None
+        if depths_mm is None:  # the paper's fractions of the depth every trial of the tissue reaches
+            final_mm = common_final_depth_mm(e for m in models for e in per.get((tissue, m), ()))
+        tissue_depths = (() if final_mm is None else tuple(f * final_mm for f in DEFAULT_TTEST_FRACTIONS)) \
+            if depths_mm is None else depths_mm
         for m in models:
             errors = per.get((tissue, m))
             if (tissue, m) in unident:
@@ -624,8 +760,13 @@ def evaluate_logs(
                 continue
             if not errors:
                 continue
-            report.results.append(result_row(tissue, m, errors))
-            report.ttests.extend(_ttests(tissue, m, errors, depths_mm))
+            row = result_row(tissue, m, errors)
+            if get_variant(m).reports_uncertainty:
+                ran_tuned = tuned.get((tissue, m), [])
+                row["sigma"] = ("tuned" if ran_tuned and all(ran_tuned)
+                                else "partly tuned" if any(ran_tuned) else "default bound")
+            report.results.append(row)
+            report.ttests.extend(_ttests(tissue, m, errors, tissue_depths, final_mm))
     _depth_warnings(report, per, depths_mm)
     for m in models:
         n = samples[m]

@@ -30,6 +30,8 @@ from needlefuse.model import (
     template_reaction,
 )
 
+from ._names import VARIANT_NAMES
+
 __all__ = ["VARIANTS", "Variant", "get_variant", "run_variant", "variant_names"]
 
 
@@ -130,6 +132,10 @@ VARIANTS.update(
         ),
     }
 )
+
+
+# the command line validates names against the light list before importing this module
+assert tuple(VARIANTS) == VARIANT_NAMES, "cli/evaluation/_names.py is out of date"
 
 
 def series(est: TrialEstimate) -> tuple[NDArray, NDArray]:

@@ -191,6 +191,7 @@ def test_no_reference_means_nothing_to_evaluate(runner, tmp_path, simulated_log)
     assert res.exit_code == 3 and "reference" in res.stderr
 
 
+@pytest.mark.slow
 def test_real_subprocess_console_script(good_log, tmp_path):
     """One real process: the installed entry point, exit code and streams."""
     exe = Path(sys.executable).with_name("needlefuse")
@@ -206,6 +207,7 @@ def test_real_subprocess_console_script(good_log, tmp_path):
     assert res.stdout == "" and "bad.h5" in res.stderr and "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_quick_start_main_job_evaluates_the_builtin_benchmark(runner, tmp_path, monkeypatch):
     """`needlefuse evaluate` with no log: the built-in benchmark, simulated once, then cached."""
     monkeypatch.setenv("NEEDLEFUSE_CACHE_DIR", str(tmp_path / "cache"))
@@ -332,4 +334,5 @@ def test_evaluate_with_jobs_sends_paths_to_workers(good_log, monkeypatch):
     report = ev.evaluate_logs([good_log, str(good_log)], ["model2"], jobs=2)
     assert sent == [good_log, str(good_log)]
     assert report.files == [str(good_log)] * 2
-    assert report.results[0]["n_trials"] == 4
+    # the same log twice: its trials count once (issue 22: duplicates never inflate n)
+    assert report.results[0]["n_trials"] == 2 and report.duplicates == 2
