@@ -70,6 +70,7 @@ _KILLED_WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_leftover_of_a_writer_killed_mid_write_is_removed_on_the_next_write(tmp_path):
     """The reproduction: SIGKILL during a write left the hidden temporary file forever."""
     target = tmp_path / "log.h5"

@@ -57,6 +57,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow
 def test_installed_package_is_namespaced(tmp_path):
     """Only ``needlefuse.*`` is importable, whatever the clone folder is called.
 
@@ -71,6 +72,7 @@ def test_installed_package_is_namespaced(tmp_path):
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
 
 
+@pytest.mark.slow
 def test_wheel_holds_only_the_needlefuse_package(tmp_path):
     pytest.importorskip("setuptools")
     pytest.importorskip("wheel")

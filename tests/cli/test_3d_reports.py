@@ -122,12 +122,14 @@ def test_human_table_has_x_and_3d_columns_only_for_x_data(log11):
     assert "MAE x" not in r0.stdout and "3D" not in r0.stdout
 
 
+@pytest.mark.slow
 def test_1_0_rows_have_status_ok_and_no_x_keys():
     doc, _ = _evaluate_json("tests/pins/fixture-v1.0.h5", ("model2", "kf"))
     for r in doc["results"]:
         assert r["status"] == "ok" and "mae_x_mm" not in r and "mae_3d_mm" not in r
 
 
+@pytest.mark.slow
 def test_filters_use_world_frame_loads(log11, tmp_path):
     """The filters de-rotate: kf on the rolled log estimates what it estimates on
     the same loads already in the world frame, and every filter row has x metrics.
@@ -221,6 +223,7 @@ def test_unidentifiable_row(log11, monkeypatch):
     assert "n/a" in out and "F/T alone cannot tell" in out
 
 
+@pytest.mark.slow
 def test_check_summary_and_rejections(log11, tmp_path):
     r = CliRunner().invoke(app, ["check", str(log11)])
     assert r.exit_code == 0, r.stderr

@@ -258,6 +258,7 @@ def test_final_shape_numbers(log):
     assert np.all(q[fs.z_m < fs.entry_m - 1e-9] == 0.0)
 
 
+@pytest.mark.slow
 def test_drawing_does_not_touch_pyplot_or_the_backend():
     import subprocess
     import sys
@@ -288,6 +289,7 @@ def test_drawing_does_not_touch_pyplot_or_the_backend():
 # -- formats, resolution, styles -----------------------------------------------
 
 
+@pytest.mark.slow
 def test_pdf_and_svg_are_valid_and_byte_stable(runs, tmp_path):
     one = runs[:1]
     pdfs = plot_tissue("gelatin-160", one, tmp_path / "a", fmt="pdf")

@@ -91,6 +91,7 @@ def _check_equal(replies, ref):
         assert got["tip_x_m"] is None or isinstance(got["tip_x_m"], float)
 
 
+@pytest.mark.slow
 def test_stream_equals_online_estimator(needle, trial):
     msgs = events(trial)
     io = _Lines([json.dumps(m).encode() + b"\n" for m in msgs])
@@ -258,6 +259,7 @@ def test_udp_loopback_small_trial_at_1khz(needle, tmp_path):
     assert last.startswith(f"stream: {len(msgs)} messages in, {n_ft} estimates out, 0 bad"), last
 
 
+@pytest.mark.slow
 def test_sigint_while_waiting_on_stdin_prints_the_summary(log_path):
     proc = subprocess.Popen(_cli("stream", "--needle", str(log_path)), stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -275,6 +277,7 @@ def test_sigint_while_waiting_on_stdin_prints_the_summary(log_path):
     assert err.strip().splitlines()[-1].startswith("stream: 1 messages in, 1 estimates out, 0 bad")
 
 
+@pytest.mark.slow
 def test_bad_options(log_path, tmp_path):
     r = subprocess.run(_cli("stream", "--needle", str(log_path), "--in", "tcp://x:1"), capture_output=True,
                        text=True, timeout=60, stdin=subprocess.DEVNULL)
@@ -288,6 +291,7 @@ def test_bad_options(log_path, tmp_path):
     assert r.returncode == 2, r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(os.name != "posix", reason="signals")
 def test_sigterm_on_udp_without_messages(log_path):
     port = _free_port()

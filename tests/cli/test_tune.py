@@ -183,6 +183,7 @@ def test_bad_config_files_are_usage_errors(log_path, tmp_path, body, needle):
     assert len(lines) == 1 and "bad.toml" in lines[0] and needle in lines[0]
 
 
+@pytest.mark.slow
 def test_tune_usage_errors_write_nothing(log_path, tmp_path):
     out = tmp_path / "t.toml"
     for args, code, needle in [

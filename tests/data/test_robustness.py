@@ -95,6 +95,7 @@ except LogFormatError as err:
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", [16, 0], ids=["heap-objects", "heap-header"])
 def test_zeroed_global_heap_ends_in_log_format_error(small: Path, where: int) -> None:
     # 1 KiB of zeros inside the collection that holds the root 'format' string:

@@ -118,6 +118,7 @@ def filterpy_reference_3d(d, cfg):
     return np.array(xs), kf.P.copy(), (np.array(post_x), np.array(post_p), np.array(qs))
 
 
+@pytest.mark.slow
 def test_equal_to_filterpy_kalman_filter_in_both_planes_with_a_flip():
     mid = 0.02 + 0.01 * (SMALL * 1e-3) * 0.4  # 10 mm/s: a flip 40 % into the insertion
     d = synthetic3d(n=SMALL, roll0=0.3, flips_at_m=(mid,), flip_s=0.2, latency=0.0)
@@ -142,6 +143,7 @@ def test_equal_to_filterpy_kalman_filter_in_both_planes_with_a_flip():
     np.testing.assert_allclose(res.tip_x_m[ok], tx[ok], rtol=1e-8, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_rts_smoother_equal_to_filterpy_in_both_planes():
     d = synthetic3d(n=SMALL // 2, roll0=-0.4, flips_at_m=(0.02 + 0.01 * (SMALL // 2 * 1e-3) * 0.3,),
                     flip_s=0.15)

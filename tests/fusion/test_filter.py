@@ -561,6 +561,7 @@ print(sum(len(k.signatures) for k in two_plane), len(K.run_trial.signatures))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(PURE_PYTHON, reason="compilation exists only with the JIT")
 def test_a_planar_run_compiles_no_two_plane_kernel():
     """The ``two`` flag (None) prunes the two-plane branches before typing: a fresh

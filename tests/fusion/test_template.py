@@ -363,6 +363,7 @@ def sim_template_logs(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(PURE_PYTHON, reason="12 simulated 140 mm insertions: minutes without the JIT "
                     "(the kernels equal their pure-Python reference in the other tests)")
 def test_on_simulated_template_logs(sim_template_logs):
