@@ -53,7 +53,7 @@ EXIT_CODES = {
 _EXIT_HELP = "Exit codes: " + "; ".join(f"{k} {v.split(' (')[0]}" for k, v in EXIT_CODES.items()) + "."
 
 #: Where the metrics, the JSON reports and their fields are defined.
-_EVALUATION_DOC = "docs/evaluation.md"
+_EVALUATION_DOC = "'needlefuse docs evaluation'"  # the docs ship with the package
 
 #: File suffixes that name a file, refused where a folder is expected.
 _FILE_SUFFIXES = (".h5", ".hdf5", ".png", ".pdf", ".svg", ".json")
@@ -395,7 +395,7 @@ def simulate(
 
     With --3d, --flip-at or --roll-offset-deg the needle rolls about its axis
     and both lateral planes are simulated; with --template-gap the needle
-    passes through a grid template (format 1.1 logs, docs/simulator.md)."""
+    passes through a grid template (format 1.1 logs, 'needlefuse docs simulator')."""
     import math
 
     from needlefuse.data import (
@@ -707,7 +707,7 @@ def evaluate(
     cv: bool = typer.Option(
         False, "--cv",
         help="Leave-one-trial-out per tissue: tune the kf variants on the other trials, evaluate on "
-        "the held-out one (docs/tuning.md).",
+        "the held-out one ('needlefuse docs tuning').",
     ),
     scheduler: str | None = typer.Option(
         None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse\\[dask])."
@@ -722,7 +722,7 @@ def evaluate(
     Variants: model1, model2, model3 (the paper's closed forms), kf (Kalman
     filter, force/torque only), kf-us (with ultrasound, online replay),
     kf-us-smoothed (offline RTS smoother).  The metrics and the JSON report
-    are defined in docs/evaluation.md."""
+    are defined in 'needlefuse docs evaluation'."""
     # the options first, before the layers load: a usage error is instant
     names = _resolve_models(models, ["model1", "model2", "model3"])
     depths_mm: tuple[float, ...] | None = None  # the paper's fractions of each tissue's final depth
@@ -771,7 +771,7 @@ def identify(
 ) -> None:
     """Load-shape identification on the final shape (the paper's Table I).
 
-    The fit and its JSON report are defined in docs/evaluation.md."""
+    The fit and its JSON report are defined in 'needlefuse docs evaluation'."""
     from ._render import identification_table
     from .evaluation import identify_logs
 
@@ -803,7 +803,7 @@ def estimate(
         help="The variant (model1, model2, model3, kf, kf-us, kf-us-smoothed).",
     ),
     out: Path = typer.Option(
-        ..., "--out", "-o", metavar="FILE", help="Results file (HDF5, layout in docs/cli.md)."
+        ..., "--out", "-o", metavar="FILE", help="Results file (HDF5, layout in 'needlefuse docs cli')."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
     config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
@@ -904,11 +904,15 @@ def plot(
 # -- import and stream (issue 12) ---------------------------------------------------------------
 @app.command("import", cls=_Command)
 def import_(
-    mapping: Path = typer.Argument(..., metavar="MAPPING", help="The TOML mapping file (docs/import.md)."),
+    mapping: Path = typer.Argument(
+        ..., metavar="MAPPING", help="The TOML mapping file (its keys: 'needlefuse docs import')."
+    ),
     out: Path = typer.Option(..., "--out", "-o", metavar="LOG.h5", help="The log to write (format 1.x)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing log."),
 ) -> None:
-    """CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says."""
+    """CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says.
+
+    The mapping's keys, with examples: 'needlefuse docs import'."""
     _check_output(out, force, "log.h5")
     from needlefuse.data import import_to_file
 
@@ -940,7 +944,9 @@ def stream(
         help="A grid template this far in front of the tissue (ft messages may carry template_force).",
     ),
 ) -> None:
-    """Live estimates: newline JSON samples in, one estimate per force/torque sample out (docs/stream.md).
+    """Live estimates: newline JSON samples in, one estimate per force/torque sample out.
+
+    The messages are described in 'needlefuse docs stream'.
 
     Ends at EOF (stdin) or on SIGINT/SIGTERM with a one-line summary on stderr."""
     from ._streaming import open_endpoints, serve, stream_needle
@@ -1000,7 +1006,7 @@ def tune(
 ) -> None:
     """Tune the filter's noise parameters on a lab's own logs; write them as TOML.
 
-    The tuned fields, the objectives and the file are described in docs/tuning.md.
+    The tuned fields, the objectives and the file are described in 'needlefuse docs tuning'.
     Use the file with --config on evaluate, estimate, plot and stream."""
     # the options first, before the layers load: a usage error is instant
     if variant not in _TUNABLE:
@@ -1047,6 +1053,30 @@ def tune(
     _print_out(tuning_table(result, before, after), plain=False)
     _print_out(f"{out}  {variant}  {result.evaluations} evaluations"
                + ("" if result.converged else f" (optimiser: {result.message})"))
+
+
+@app.command("docs", cls=_Command)
+def docs_(
+    topic: str | None = typer.Argument(
+        None, metavar="[TOPIC]", help="A page, e.g. stream, import, tutorial (none: list them)."
+    ),
+) -> None:
+    """The documentation, shipped with the package: list the topics, or print one (Markdown).
+
+    Every page the help texts point at is here, e.g. 'needlefuse docs stream'."""
+    from ._docs import read_topic, topics
+
+    if topic is None:
+        known = topics()
+        width = max(map(len, known))
+        _print_out(*(f"{name:<{width}}  {title}" for name, title in known.items()),
+                   "", "needlefuse docs TOPIC prints one.")
+        return
+    try:
+        text = read_topic(topic)
+    except KeyError as err:
+        raise _fail(str(err.args[0]), EXIT_USAGE) from None
+    _write_out(text if text.endswith("\n") else text + "\n")
 
 
 def main() -> None:

@@ -6,6 +6,12 @@
   shared by the document, and must exit 0 (or the code named by a trailing
   ``# exit N``, optionally followed by a comment).  ``needlefuse`` is the installed console script; the
   benchmark cache is a per-session temporary folder.
+
+The examples of :data:`SLOW_DOCS` (whole documents: their examples share a
+folder and build on each other) are in the ``slow`` tier, which the default
+run leaves out (``python -m pytest -m slow`` runs it; CI runs both).  The
+tutorial stays in the default tier: ``python -m pytest docs/tutorial.md``
+runs it.
 """
 
 from __future__ import annotations
@@ -84,3 +90,20 @@ _sybil = Sybil(
 )
 
 pytest_collect_file = _sybil.pytest()
+
+#: Documents whose examples take minutes in all (simulations, tuning runs, imports of whole
+#: recordings; ``--durations`` of a full run): the ``slow`` tier.
+SLOW_DOCS = frozenset({"README.md", "docs/cli.md", "docs/import.md", "docs/simulator.md", "docs/tuning.md"})
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Mark the examples of :data:`SLOW_DOCS` ``slow``."""
+    import pytest
+
+    for item in items:
+        try:
+            rel = Path(str(item.path)).resolve().relative_to(ROOT).as_posix()
+        except ValueError:
+            continue
+        if rel in SLOW_DOCS:
+            item.add_marker(pytest.mark.slow)

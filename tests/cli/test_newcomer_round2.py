@@ -300,3 +300,87 @@ def test_cv_says_held_out_in_table_and_json(runner, short_log_path):
     res = runner.invoke(app, base)
     assert res.exit_code == 0 and "(held-out: leave-one-trial-out)" in " ".join(res.stdout.split())
 
+
+
+# -- the docs ship with the package: needlefuse docs [TOPIC] ------------------------------------
+
+_ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_docs_lists_every_page_and_prints_one(runner):
+    res = runner.invoke(app, ["docs"])
+    assert res.exit_code == 0, res.output
+    listed = [ln.split()[0] for ln in res.stdout.splitlines()
+              if ln.strip() and not ln.startswith("needlefuse")]
+    assert listed == sorted(p.stem for p in (_ROOT / "docs").glob("*.md"))
+    for topic in ("stream", "stream.md", "docs/stream.md"):
+        res = runner.invoke(app, ["docs", topic])
+        assert res.exit_code == 0 and res.stdout == (_ROOT / "docs" / "stream.md").read_text(encoding="utf-8")
+
+
+def test_docs_unknown_topic_is_one_line_exit_2(runner):
+    res = runner.invoke(app, ["docs", "streaming"])
+    assert res.exit_code == 2
+    line = _one_error_line(res)
+    assert "'streaming'" in line and "stream" in line and "import" in line
+
+
+@pytest.mark.parametrize("command, topic", [("stream", "stream"), ("import", "import"),
+                                            ("evaluate", "evaluation"), ("tune", "tuning")])
+def test_help_points_at_a_page_the_user_has(runner, command, topic):
+    res = runner.invoke(app, [command, "--help"], env={"COLUMNS": "200"})
+    assert res.exit_code == 0
+    assert f"needlefuse docs {topic}" in " ".join(res.stdout.split())
+    assert runner.invoke(app, ["docs", topic]).exit_code == 0
+
+
+@pytest.mark.slow
+def test_docs_ship_in_the_wheel_and_print_from_the_installed_package(tmp_path):
+    pytest.importorskip("setuptools")
+    pytest.importorskip("wheel")
+    import shutil
+    import zipfile
+
+    src = tmp_path / "src"
+    shutil.copytree(_ROOT, src, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__"))
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps",
+                           "--no-build-isolation", "-w", str(tmp_path / "whl"), "-q"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (wheel,) = (tmp_path / "whl").glob("needlefuse-*.whl")
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    pages = sorted(p.name for p in (_ROOT / "docs").glob("*.md"))
+    assert sorted(p.name for p in (site / "needlefuse" / "docs").glob("*.md")) == pages
+    assert (site / "needlefuse" / "docs" / "figures" / "fusion-flip-recovery.png").is_file()
+    # the installed package (not the source tree) answers: -P and PYTHONPATH = the unpacked wheel
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    probe = "from needlefuse.cli._docs import docs_folder; print(docs_folder())"
+    where = subprocess.run([sys.executable, "-P", "-c", probe], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120)
+    assert str(site) in where.stdout, where.stdout + where.stderr
+    shown = subprocess.run([sys.executable, "-P", "-m", "needlefuse.cli", "docs", "import"], cwd=tmp_path,
+                           env=env, capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0, shown.stderr
+    assert shown.stdout == (_ROOT / "docs" / "import.md").read_text(encoding="utf-8")
+
+
+# -- the test tiers: the README's command is the quick tier, CI runs every tier -----------------
+
+
+def test_the_default_run_leaves_out_the_slow_tier_and_ci_runs_both():
+    import shlex
+    import tomllib
+
+    ini = tomllib.loads((_ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    addopts = shlex.split(ini["addopts"])
+    assert addopts[addopts.index("-m") + 1] == "not slow"
+    assert any(m.startswith("slow:") for m in ini["markers"])
+    readme = (_ROOT / "README.md").read_text()
+    quick = readme.split("## Quick start", 1)[1].split("```bash", 1)[1].split("```", 1)[0]
+    commands = [ln for ln in quick.strip().splitlines() if ln.strip()]
+    assert len(commands) == 2 and commands[1] == 'pip install ".[test]" && python -m pytest'
+    assert "python -m pytest -m slow" in readme
+    ci = (_ROOT / ".ci" / "run").read_text()
+    default_at = ci.index(commands[1])  # verbatim
+    assert ci.index("python -m pytest -m slow") > default_at
