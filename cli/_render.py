@@ -67,9 +67,9 @@ def evaluation_tables(report: EvaluationReport) -> list[Table]:
         + ("; n/a: the variant cannot estimate this data (reason given)" if has_status else "")
         + ("; held-out: each trial evaluated with the filter tuned on the other trials of its tissue "
            "(" + ", ".join(report.held_out.get("variants", [])) + ")" if report.held_out is not None else "")
-        + ("; *: σ from the filter's default noises, set as a conservative bound on the built-in "
-           "simulator: not calibrated for your sensors until tuned with your detections (needlefuse "
-           "tune)" if bound else "")
+        + ("; *: kf's σ from its default noises, a conservative bound (its 1σ band covers nearly "
+           "every sample on the built-in simulator), not calibrated for your sensors until tuned with "
+           "your detections (needlefuse tune)" if bound else "")
         + (f"; {report.duplicates} duplicate trial(s) counted once (see the warnings)"
            if report.duplicates else ""),
     )

@@ -632,9 +632,10 @@ def evaluate_logs(
         Trials holding the same data as an earlier one (the same log twice,
         or a log and its re-import: compared by their samples, not by file)
         are counted once, with a warning.  Rows of variants that report a
-        sigma say whether it is the default's conservative bound
-        (``sigma: "default bound"``) or from a given configuration
-        (``"tuned"``).
+        sigma say where it comes from: ``sigma: "default bound"`` for ``kf``
+        with its default noises (a conservative bound), ``"default"`` for the
+        ``kf-us`` variants with theirs (scaled from the detections'
+        innovations), ``"tuned"`` with a given configuration for every trial.
 
     Raises
     ------
@@ -761,10 +762,15 @@ def evaluate_logs(
             if not errors:
                 continue
             row = result_row(tissue, m, errors)
-            if get_variant(m).reports_uncertainty:
+            v = get_variant(m)
+            if v.reports_uncertainty:
+                # kf's default sigma is a conservative bound (coverage ~0.99 on the simulator:
+                # its error model's tip load and bias drift are wide); the kf-us variants
+                # scale theirs from their detections' innovations
                 ran_tuned = tuned.get((tissue, m), [])
+                default = "default" if v.uses_ultrasound else "default bound"
                 row["sigma"] = ("tuned" if ran_tuned and all(ran_tuned)
-                                else "partly tuned" if any(ran_tuned) else "default bound")
+                                else "partly tuned" if any(ran_tuned) else default)
             report.results.append(row)
             report.ttests.extend(_ttests(tissue, m, errors, tissue_depths, final_mm))
     _depth_warnings(report, per, depths_mm)

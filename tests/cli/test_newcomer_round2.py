@@ -243,6 +243,8 @@ def test_sigma_is_flagged_default_bound_then_tuned(runner, short_log_path, tmp_p
     args = ["evaluate", str(short_log_path), "-m", "model3,kf", "--json", "--depths", "30"]
     rows = {r["model"]: r for r in _json(runner.invoke(app, args))["results"]}
     assert rows["kf"]["sigma"] == "default bound" and "sigma" not in rows["model3"]
+    # the bound is wide: on these trials kf's 1-sigma band covers nearly every sample
+    assert rows["kf"]["coverage_1sigma"] > 0.9
     cfg = tmp_path / "kf.toml"
     cfg.write_text(config_to_toml(VARIANT_CONFIGS["kf"], "kf"), encoding="utf-8")
     rows = {r["model"]: r for r in _json(runner.invoke(app, args + ["--config", str(cfg)]))["results"]}
@@ -250,8 +252,13 @@ def test_sigma_is_flagged_default_bound_then_tuned(runner, short_log_path, tmp_p
 
 
 def test_table_three_footnotes_the_default_sigma(short_log):
-    text = _render_text(evaluation_tables(evaluate_logs([short_log], ["kf"], depths_mm=())))
-    assert "*" in text and "conservative bound" in text and "needlefuse tune" in text
+    report = evaluate_logs([short_log], ["kf", "kf-us"], depths_mm=())
+    rows = {r["model"]: r for r in report.results}
+    assert (rows["kf"]["sigma"], rows["kf-us"]["sigma"]) == ("default bound", "default")
+    text = _render_text(evaluation_tables(report))
+    assert "conservative bound" in text and "needlefuse tune" in text
+    cov = {r["model"]: f"{r['coverage_1sigma']:.2f}" for r in report.results}
+    assert f"{cov['kf']}*" in text and f"{cov['kf-us']}*" not in text  # only kf's is starred
 
 
 # -- every read error of an input is exit 3 -------------------------------------------------------
