@@ -761,7 +761,7 @@ def evaluate_logs(
                 continue
             if not errors:
                 continue
-            row = result_row(tissue, m, errors)
+            result = result_row(tissue, m, errors)
             v = get_variant(m)
             if v.reports_uncertainty:
                 # kf's default sigma is a conservative bound (coverage ~0.99 on the simulator:
@@ -769,9 +769,9 @@ def evaluate_logs(
                 # scale theirs from their detections' innovations
                 ran_tuned = tuned.get((tissue, m), [])
                 default = "default" if v.uses_ultrasound else "default bound"
-                row["sigma"] = ("tuned" if ran_tuned and all(ran_tuned)
-                                else "partly tuned" if any(ran_tuned) else default)
-            report.results.append(row)
+                result["sigma"] = ("tuned" if ran_tuned and all(ran_tuned)
+                                   else "partly tuned" if any(ran_tuned) else default)
+            report.results.append(result)
             report.ttests.extend(_ttests(tissue, m, errors, tissue_depths, final_mm))
     _depth_warnings(report, per, depths_mm)
     for m in models:
