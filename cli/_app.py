@@ -677,8 +677,8 @@ def _cross_validated(
     held = [n for n in names if get_variant(n).tuned_as in tuned]
     report.held_out = {"scheme": "leave-one-trial-out per tissue", "variants": held}
     for row in report.results:
-        if row["model"] in held:
-            row["held_out"] = True
+        if row["model"] in held:  # false for a tissue with nothing to tune on (one trial: defaults)
+            row["held_out"] = row.get("sigma") == "tuned"
     return report
 
 
