@@ -53,7 +53,7 @@ EXIT_CODES = {
 _EXIT_HELP = "Exit codes: " + "; ".join(f"{k} {v.split(' (')[0]}" for k, v in EXIT_CODES.items()) + "."
 
 #: Where the metrics, the JSON reports and their fields are defined.
-_EVALUATION_DOC = "docs/evaluation.md"
+_EVALUATION_DOC = "'needlefuse docs evaluation'"  # the docs ship with the package
 
 #: File suffixes that name a file, refused where a folder is expected.
 _FILE_SUFFIXES = (".h5", ".hdf5", ".png", ".pdf", ".svg", ".json")
@@ -243,16 +243,22 @@ def _domain_errors() -> Iterator[None]:
     and every other :class:`~needlefuse.model.NeedlefuseError` is bad input data.
     With ``--debug`` the traceback comes first; the exit code stays the same.
     """
-    from needlefuse.data._atomic import OutputError
-    from needlefuse.model import NeedlefuseError, ParameterError
-
     try:
         yield
-    except OutputError as err:  # any failed write: disk full, read-only, no permission, ...
-        if _state["debug"]:
-            traceback.print_exc(file=sys.stderr)
-        raise _fail(str(err), EXIT_WRITE) from None
-    except NeedlefuseError as err:
+    except typer.Exit:  # an error already reported (one line)
+        raise
+    except Exception as err:
+        # imported here, on the error path: a command that fails early (a usage error)
+        # never pays for loading the layers
+        from needlefuse.data._atomic import OutputError
+        from needlefuse.model import NeedlefuseError, ParameterError
+
+        if isinstance(err, OutputError):  # any failed write: disk full, read-only, no permission, ...
+            if _state["debug"]:
+                traceback.print_exc(file=sys.stderr)
+            raise _fail(str(err), EXIT_WRITE) from None
+        if not isinstance(err, NeedlefuseError):
+            raise
         if _state["debug"]:
             traceback.print_exc(file=sys.stderr)
         code = EXIT_USAGE if isinstance(err, ParameterError) else EXIT_DATA
@@ -389,7 +395,7 @@ def simulate(
 
     With --3d, --flip-at or --roll-offset-deg the needle rolls about its axis
     and both lateral planes are simulated; with --template-gap the needle
-    passes through a grid template (format 1.1 logs, docs/simulator.md)."""
+    passes through a grid template (format 1.1 logs, 'needlefuse docs simulator')."""
     import math
 
     from needlefuse.data import (
@@ -579,12 +585,13 @@ def _emit(report: Any, as_json: bool, tables: list[Any], *, timing: bool = True)
 
 
 def _resolve_models(models: list[str] | None, default: list[str]) -> list[str]:
-    from .evaluation import VARIANTS
+    # the light list of names: a typo is rejected before numpy, scipy or numba load
+    from .evaluation._names import VARIANT_NAMES
 
     names = _split_csv(models) or default
     for n in names:
-        if n not in VARIANTS:
-            raise _fail(f"unknown model {n!r}; known: {', '.join(VARIANTS)}", EXIT_USAGE)
+        if n not in VARIANT_NAMES:
+            raise _fail(f"unknown model {n!r}; known: {', '.join(VARIANT_NAMES)}", EXIT_USAGE)
     return list(dict.fromkeys(names))
 
 
@@ -620,6 +627,8 @@ def _read_configs(paths: list[Path] | None, allowed: Sequence[str]) -> dict[str,
     """``--config`` files by the variant they are for (kf-us's also serves kf-us-smoothed).
 
     A bad file is a usage error (exit 2) naming the file and the key."""
+    if not paths:  # nothing to read: the filter layer stays unloaded
+        return {}
     from needlefuse.fusion import read_config
 
     configs: dict[str, Any] = {}
@@ -649,7 +658,7 @@ _CONFIG_HELP = "Filter configuration from 'needlefuse tune' (TOML; repeatable, o
 
 
 def _cross_validated(
-    paths: list[Path], names: list[str], depths_mm: Sequence[float], configs: dict[str, Any],
+    paths: list[Path], names: list[str], depths_mm: Sequence[float] | None, configs: dict[str, Any],
     jobs: int, scheduler: str | None, max_evaluations: int,
 ) -> Any:
     """``evaluate --cv``: tune per held-out trial, then evaluate each trial with its own configuration."""
@@ -673,6 +682,12 @@ def _cross_validated(
     report.provenance["cross_validation"] = {
         "scheme": "leave-one-trial-out per tissue", "tuned": tuned, "folds": cvr.folds,
     }
+    # the figures of the tuned variants are held-out ones: say so in the table and the JSON
+    held = [n for n in names if get_variant(n).tuned_as in tuned]
+    report.held_out = {"scheme": "leave-one-trial-out per tissue", "variants": held}
+    for row in report.results:
+        if row["model"] in held:  # false for a tissue with nothing to tune on (one trial: defaults)
+            row["held_out"] = row.get("sigma") == "tuned"
     return report
 
 
@@ -688,7 +703,8 @@ def evaluate(
     as_json: bool = typer.Option(False, "--json", help=_JSON_HELP),
     depths: str | None = typer.Option(
         None, "--depths", metavar="LIST",
-        help="Comma-separated t-test depths in mm (default 34.5,69,103.5,138).",
+        help="Comma-separated t-test depths in mm (default: 1/4, 1/2, 3/4 and all of each tissue's "
+        "common final depth, the paper's fractions).",
     ),
     jobs: int = typer.Option(
         1, "--jobs", "-j", min=1, metavar="N", help="Files in parallel (worker processes)."
@@ -700,7 +716,7 @@ def evaluate(
     cv: bool = typer.Option(
         False, "--cv",
         help="Leave-one-trial-out per tissue: tune the kf variants on the other trials, evaluate on "
-        "the held-out one (docs/tuning.md).",
+        "the held-out one ('needlefuse docs tuning').",
     ),
     scheduler: str | None = typer.Option(
         None, "--scheduler", metavar="ADDRESS", help="With --cv: tune on a Dask cluster (needlefuse\\[dask])."
@@ -715,20 +731,21 @@ def evaluate(
     Variants: model1, model2, model3 (the paper's closed forms), kf (Kalman
     filter, force/torque only), kf-us (with ultrasound, online replay),
     kf-us-smoothed (offline RTS smoother).  The metrics and the JSON report
-    are defined in docs/evaluation.md."""
-    from ._render import evaluation_tables
-    from .evaluation import DEFAULT_TTEST_DEPTHS_MM, evaluate_logs
-
+    are defined in 'needlefuse docs evaluation'."""
+    # the options first, before the layers load: a usage error is instant
     names = _resolve_models(models, ["model1", "model2", "model3"])
-    depths_mm: tuple[float, ...] = DEFAULT_TTEST_DEPTHS_MM
+    depths_mm: tuple[float, ...] | None = None  # the paper's fractions of each tissue's final depth
     if depths:
         try:
             depths_mm = tuple(float(x) for x in depths.split(",") if x.strip())
         except ValueError:
             raise _fail(f"--depths: not a comma-separated list of numbers: {depths!r}", EXIT_USAGE) from None
-    configs = _read_configs(config, names)
     if scheduler and not cv:
         raise _fail("--scheduler: only used with --cv (the tuning runs there)", EXIT_USAGE)
+    configs = _read_configs(config, names)
+    from ._render import evaluation_tables
+    from .evaluation import evaluate_logs
+
     paths = list(logs) if logs else _default_logs()
     if cv:
         report = _cross_validated(paths, names, depths_mm, configs, jobs, scheduler, cv_evaluations)
@@ -763,7 +780,7 @@ def identify(
 ) -> None:
     """Load-shape identification on the final shape (the paper's Table I).
 
-    The fit and its JSON report are defined in docs/evaluation.md."""
+    The fit and its JSON report are defined in 'needlefuse docs evaluation'."""
     from ._render import identification_table
     from .evaluation import identify_logs
 
@@ -795,20 +812,20 @@ def estimate(
         help="The variant (model1, model2, model3, kf, kf-us, kf-us-smoothed).",
     ),
     out: Path = typer.Option(
-        ..., "--out", "-o", metavar="FILE", help="Results file (HDF5, layout in docs/cli.md)."
+        ..., "--out", "-o", metavar="FILE", help="Results file (HDF5, layout in 'needlefuse docs cli')."
     ),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing results file."),
     config: list[Path] | None = typer.Option(None, "--config", metavar="TUNED.toml", help=_CONFIG_HELP),
 ) -> None:
     """Per-trial estimates (tip, sigma, loads, final shape) into one HDF5 results file."""
+    (name,) = _resolve_models([model], [])
+    _check_output(out, force)
+    configs = _read_configs(config, [name])
     from needlefuse.model import UnidentifiableError
 
     from .evaluation import get_variant, write_results
 
-    (name,) = _resolve_models([model], [])
     variant = get_variant(name)
-    configs = _read_configs(config, [name])
-    _check_output(out, force)
     loaded = _load_logs(list(logs))
     runs = []
     total = sum(len(lg.trials) for lg in loaded)
@@ -848,7 +865,8 @@ def plot(
 ) -> None:
     """Per tissue: tip path (Fig. 7) and final shape with loads (Fig. 8), as PNG, PDF or SVG."""
     _require_folder(out)
-    from needlefuse.model import UnidentifiableError
+    names = _resolve_models(models, ["model1", "model2", "model3"])
+    from needlefuse.model import ParameterError, UnidentifiableError
 
     from ._plots import check_plot_options, plot_stems, plot_tissue
     from .evaluation import get_variant
@@ -861,9 +879,11 @@ def plot(
                   + " ".join(str(err).split()))
             return None
 
-    with _domain_errors():  # before any estimate runs: a bad option fails at once
+    try:  # before any estimate runs: a bad option fails at once, naming the option
         fmt, dpi = check_plot_options(fmt, dpi)
-    names = _resolve_models(models, ["model1", "model2", "model3"])
+    except ParameterError as err:
+        option = "--dpi" if str(err).startswith("dpi") else "--format"
+        raise _fail(f"{option}: {err}", EXIT_USAGE) from None
     configs = _read_configs(config, names)
     paths = list(logs) if logs else _default_logs()
     loaded = _load_logs(paths)
@@ -893,7 +913,9 @@ def plot(
 # -- import and stream (issue 12) ---------------------------------------------------------------
 @app.command("import", cls=_Command)
 def import_(
-    mapping: Path = typer.Argument(..., metavar="MAPPING", help="The TOML mapping file (an example above)."),
+    mapping: Path = typer.Argument(
+        ..., metavar="MAPPING", help="The TOML mapping (an example above; every key: 'needlefuse docs import')."
+    ),
     out: Path = typer.Option(..., "--out", "-o", metavar="LOG.h5", help="The log to write (format 1.x)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing log (a regular file only)."),
     strict: bool = typer.Option(
@@ -904,7 +926,7 @@ def import_(
 ) -> None:
     r"""CSV, MATLAB (v5, v7.3) or ROS bag recordings -> one validated log, as a TOML mapping says.
 
-    A minimal mapping (paths relative to it; units SI unless given; every key in docs/import.md):
+    A minimal mapping (paths relative to it; units SI unless given; every key: 'needlefuse docs import'):
 
     format = "needlefuse-import"
     version = 1
@@ -980,7 +1002,9 @@ def stream(
     view_port: int = typer.Option(5006, "--view-port", min=0, max=65535, metavar="N",
                                   help="The live view's port."),
 ) -> None:
-    """Live estimates: JSON messages in, one reply per message out (docs/stream.md, protocol 1).
+    """Live estimates: JSON messages in, one reply per message out (protocol 1).
+
+    The messages are described in 'needlefuse docs stream'.
 
     Ends at EOF (stdin) or on SIGINT/SIGTERM with a one-line summary on stderr."""
     from ._streaming import open_endpoints, read_stream_needle, serve
@@ -1112,6 +1136,12 @@ def view(
     _err_line(summary.line(page.url))
 
 
+#: ``tune --variant`` and ``--objective`` values, checked before the layers load
+#: (copies of ``cli/evaluation/_tune.py``'s TUNABLE and OBJECTIVES; ``tune`` asserts they agree).
+_TUNABLE = ("kf", "kf-us")
+_OBJECTIVES = ("innovations", "mae")
+
+
 @app.command(cls=_Command)
 def tune(
     logs: list[Path] = typer.Argument(..., metavar="LOG...", help="Logs to tune on."),
@@ -1139,21 +1169,23 @@ def tune(
 ) -> None:
     """Tune the filter's noise parameters on a lab's own logs; write them as TOML.
 
-    The tuned fields, the objectives and the file are described in docs/tuning.md.
+    The tuned fields, the objectives and the file are described in 'needlefuse docs tuning'.
     Use the file with --config on evaluate, estimate, plot and stream."""
+    # the options first, before the layers load: a usage error is instant
+    if variant not in _TUNABLE:
+        raise _fail(f"--variant: expected one of {', '.join(_TUNABLE)}, got {variant!r}", EXIT_USAGE)
+    if objective not in _OBJECTIVES:
+        raise _fail(f"--objective: expected one of {', '.join(_OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
+    if out.suffix.lower() != ".toml":
+        raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
+    _check_output(out, force, "tuned.toml")
     from needlefuse.data._atomic import atomic_output
     from needlefuse.fusion import VARIANT_CONFIGS, config_to_toml
 
     from .evaluation import evaluate_logs
     from .evaluation._tune import OBJECTIVES, TUNABLE, tune_logs
 
-    if variant not in TUNABLE:
-        raise _fail(f"--variant: expected one of {', '.join(TUNABLE)}, got {variant!r}", EXIT_USAGE)
-    if objective not in OBJECTIVES:
-        raise _fail(f"--objective: expected one of {', '.join(OBJECTIVES)}, got {objective!r}", EXIT_USAGE)
-    if out.suffix.lower() != ".toml":
-        raise _fail(f"{out}: --out takes a .toml file name", EXIT_USAGE)
-    _check_output(out, force, "tuned.toml")
+    assert tuple(TUNABLE) == _TUNABLE and tuple(OBJECTIVES) == _OBJECTIVES  # the light copies below
     loaded = _load_logs(list(logs))
     with _domain_errors(), _progress("tuning", max_evaluations) as progress:
         cap = max_evaluations
@@ -1184,6 +1216,30 @@ def tune(
     _print_out(tuning_table(result, before, after), plain=False)
     _print_out(f"{out}  {variant}  {result.evaluations} evaluations"
                + ("" if result.converged else f" (optimiser: {result.message})"))
+
+
+@app.command("docs", cls=_Command)
+def docs_(
+    topic: str | None = typer.Argument(
+        None, metavar="[TOPIC]", help="A page, e.g. stream, import, tutorial (none: list them)."
+    ),
+) -> None:
+    """The documentation, shipped with the package: list the topics, or print one (Markdown).
+
+    Every page the help texts point at is here, e.g. 'needlefuse docs stream'."""
+    from ._docs import read_topic, topics
+
+    if topic is None:
+        known = topics()
+        width = max(map(len, known))
+        _print_out(*(f"{name:<{width}}  {title}" for name, title in known.items()),
+                   "", "needlefuse docs TOPIC prints one.")
+        return
+    try:
+        text = read_topic(topic)
+    except KeyError as err:
+        raise _fail(str(err.args[0]), EXIT_USAGE) from None
+    _write_out(text if text.endswith("\n") else text + "\n")
 
 
 def main() -> None:
