@@ -914,7 +914,7 @@ def plot(
 @app.command("import", cls=_Command)
 def import_(
     mapping: Path = typer.Argument(
-        ..., metavar="MAPPING", help="The TOML mapping (an example above; every key: 'needlefuse docs import')."
+        ..., metavar="MAPPING", help="The TOML mapping (example above; keys: 'needlefuse docs import')."
     ),
     out: Path = typer.Option(..., "--out", "-o", metavar="LOG.h5", help="The log to write (format 1.x)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing log (a regular file only)."),
