@@ -98,7 +98,7 @@ class CsvSource:
                 fh.readline()
                 self.first_line = 3
             start = fh.tell()
-            end = self._data_end(fh, start)
+            end = self._data_end(fh, start, self.delimiter.encode("utf-8"))
             self.want(self._columns)
             cols = sorted(self._wanted)
             # the named columns are parsed in the same pass as the structure is checked
@@ -156,14 +156,17 @@ class CsvSource:
         return ","
 
     @staticmethod
-    def _data_end(fh: Any, start: int) -> int:
-        """The offset after the last line with any content (trailing blank lines are no samples)."""
+    def _data_end(fh: Any, start: int, delimiter: bytes = b",") -> int:
+        """The offset after the last line with a cell that is not blank.
+
+        Trailing lines of blanks and delimiters only (``,,,``) are no samples, as before.
+        """
         fh.seek(0, 2)
         end = fh.tell()
         while end > start:
             step = min(1 << 16, end - start)
             fh.seek(end - step)
-            stripped = fh.read(step).rstrip(b" \t\r\n")
+            stripped = fh.read(step).rstrip(b" \t\r\n" + delimiter)
             if stripped:
                 end = end - step + len(stripped)
                 fh.seek(end)

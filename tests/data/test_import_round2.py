@@ -445,3 +445,49 @@ def test_mat73_data_from_outside_is_refused(folder: Path, kind: str) -> None:
     _mat73(folder / "rec.mat", make)
     (folder / "m.toml").write_text(_trial(ft="rec.mat"))
     _fails(folder / "m.toml", folder / "out.h5", "ft.wrench", "variable 'mz'", "hold its data itself")
+
+
+# -- 5. the vectorised reader reads what the csv module reads -----------------------------------
+
+
+def _csv_module_columns(path: Path) -> list[list[float]]:
+    """The reader before issue 20 (csv module, float() per cell, trailing blank rows dropped)."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        rows = list(csv.reader(fh))
+    while rows and not any(c.strip() for c in rows[-1]):
+        rows.pop()
+    body = rows[1:]
+    return [[float(r[j]) if r[j].strip() else math.nan for r in body] for j in range(len(rows[0]))]
+
+
+_EDGE_FILES = [
+    b"t,x\r\n1,2\r\n3,4\r\n", b"\xef\xbb\xbft,x\n1,2\n", b"t,x\n", b"t,x\n1,2\n\n\n  \n",
+    b"t,x\n1,2\n3,4", b'"t","x"\n1,2\n', b"t\n1\n2\n", b"t\n1\n \n2\n", b"t,x\n1,2\n,\n , \n",
+    b"t,x\n1,\n", b"t,x\n1,2\n,\n3,4\n", b't,x\n"1.5", 2 \n-1e-3,+.5\nnan,NaN\n',
+    b"t,x\n" + b"".join(b"%d,%r\n" % (i, i * 0.1) for i in range(3000)),
+]
+
+
+@pytest.mark.parametrize("data", _EDGE_FILES)
+def test_vectorised_reader_agrees_with_the_csv_module(folder: Path, data: bytes) -> None:
+    path = folder / "f.csv"
+    path.write_bytes(data)
+    expected = _csv_module_columns(path)
+    src = CsvSource(path)
+    got = [src.column(h).tolist() for h in src.header]
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(e))
+
+
+def test_chunks_split_lines_anywhere(folder: Path, monkeypatch) -> None:
+    # chunks of a few bytes: every line boundary case of the chunked reader
+    import needlefuse.data._import_sources as sources
+
+    monkeypatch.setattr(sources, "_CHUNK_BYTES", 7)
+    path = folder / "f.csv"
+    path.write_bytes(b"t,x\n" + b"".join(b"%d,%r\n" % (i, i * 0.37) for i in range(200)) + b"1,\n")
+    src = CsvSource(path)
+    np.testing.assert_array_equal(src.column("x"), np.asarray(_csv_module_columns(path)[1]))
