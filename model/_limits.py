@@ -2,7 +2,7 @@
 
 One value each, so that a log that passes ``needlefuse check`` is one the
 filters and :class:`~needlefuse.fusion.OnlineEstimator` accept, and the other
-way round (docs/log-format.md, "Bounds").  SI units.
+way round (docs/log-format.md, "Detections").  SI units.
 """
 
 from __future__ import annotations
