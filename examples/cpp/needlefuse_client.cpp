@@ -218,9 +218,11 @@ int main(int argc, char** argv) {
     std::string hello_msg = nf::Writer().str("type", "hello").integer("protocol", kProtocol)
                                 .integer("seq", 0).done();
     int64_t give_up = now_ns() + 10'000'000'000LL;
+    int hellos = 0;
     while (n_replies.load() == 0 && now_ns() < give_up) {
         send(hello_msg);
-        for (int k = 0; k < 50 && n_replies.load() == 0; ++k) usleep(2000);
+        ++hellos;
+        for (int k = 0; k < 250 && n_replies.load() == 0; ++k) usleep(2000);  // 0.5 s
     }
     if (n_replies.load() == 0) {
         done = true;
@@ -229,10 +231,11 @@ int main(int argc, char** argv) {
         return 2;
     }
     int protocol = static_cast<int>(nf::number(hello, "protocol"));
-    std::printf("server: protocol %d, needlefuse %s, variant %s, planes %g, needle L = %.17g m, EI = %.17g N m^2\n",
+    std::printf("server: protocol %d, needlefuse %s, variant %s, planes %g, needle L = %.17g m, EI = %.17g N m^2"
+                " (hellos sent %d)\n",
                 protocol, nf::text(hello, "needlefuse").c_str(), nf::text(hello, "variant").c_str(),
                 nf::number(hello, "planes"), nf::number(hello, "needle.length_m"),
-                nf::number(hello, "needle.flexural_rigidity_nm2"));
+                nf::number(hello, "needle.flexural_rigidity_nm2"), hellos);
     if (protocol != kProtocol) {
         std::fprintf(stderr, "needlefuse_client: the server speaks protocol %d, this client %d\n", protocol,
                      kProtocol);
@@ -257,8 +260,8 @@ int main(int argc, char** argv) {
         sent_ns[k + 1] = now_ns();
         send(m);
     }
-    // the last replies: up to 2 s
-    int64_t end = now_ns() + 2'000'000'000LL;
+    // the last replies: up to 5 s (a loaded machine may hold the server back)
+    int64_t end = now_ns() + 5'000'000'000LL;
     while (n_replies.load() < static_cast<long>(n + 1) && now_ns() < end) usleep(1000);
     done = true;
     receiver.join();

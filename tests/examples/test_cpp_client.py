@@ -139,7 +139,8 @@ def test_cpp_client_gets_every_estimate_equal_to_online_estimator(tmp_path):
     assert any(int(g[7]) for g in got) == any(e.skipped for e in ref)
     last = server_err.strip().splitlines()[-1]
     n_msgs = len(trial_file.read_text().splitlines())
-    assert last.startswith(f"stream: {n_msgs + 1} messages in, {n_ft} estimates out, 0 bad"), last
+    hellos = int(re.search(r"\(hellos sent (\d+)\)", proc.stdout).group(1))
+    assert last.startswith(f"stream: {n_msgs + hellos} messages in, {n_ft} estimates out, 0 bad"), last
 
 
 def test_nf_json_reader_reads_what_the_server_writes(tmp_path):
