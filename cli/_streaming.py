@@ -637,7 +637,7 @@ def _offer_tap(tap: Any, bridge: StreamBridge, outcome: int, prev_latency_ns: in
         e = bridge.estimate
         roll = msg.get("roll_rad")
         tap.offer("ft", {
-            "time_s": e.time_s, "depth_m": e.depth_m, "wrench": bridge.wrench,
+            "time_s": e.time_s, "depth_m": e.depth_m, "wrench": [float(v) for v in bridge.wrench or ()],
             "roll_rad": float(roll) if isinstance(roll, (float, int)) else None,
             "tip_m": e.tip_m, "tip_sigma_m": e.tip_sigma_m,
             "tip_x_m": e.tip_x_m, "tip_x_sigma_m": e.tip_x_sigma_m, "skipped": bool(e.skipped),
