@@ -455,7 +455,10 @@ class StreamBridge:
             seq = msg.get("seq")
             if type(seq) is int:
                 out["seq"] = seq
-        return _dumps(out, option=_OPT)
+        try:
+            return _dumps(out, option=_OPT)
+        except Exception:  # noqa: BLE001 - never: the values are orjson's own; but never die either
+            return b'{"type":"error","message":"unusable message","time_s":null}\n'
 
 
 def _echo_time(msg: dict) -> float | int | None:
@@ -594,8 +597,10 @@ class _UdpOut:
     def send(self, data: bytes) -> None:
         try:
             self.sock.sendto(data, self.target)
-        except (ConnectionRefusedError, BlockingIOError):
-            pass  # nobody listening (yet), or a full buffer: UDP drops, the stream goes on
+        except OSError:
+            # nobody listening (yet), a full buffer, no route for a moment: UDP drops the
+            # reply, the stream goes on (the client matches replies by seq)
+            pass
 
     def close(self) -> None:
         self.sock.close()
