@@ -591,8 +591,10 @@ class _LinesIn:
 class _UdpOut:
     def __init__(self, host: str, port: int) -> None:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        # resolved once, here: a name that does not resolve is a bad --out at the start
+        # (OSError), not a silent drop of every reply
+        self.target = socket.getaddrinfo(host, port, family, socket.SOCK_DGRAM)[0][4]
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.target = (host, port)
 
     def send(self, data: bytes) -> None:
         try:
