@@ -455,7 +455,10 @@ class StreamBridge:
             seq = msg.get("seq")
             if type(seq) is int:
                 out["seq"] = seq
-        return _dumps(out, option=_OPT)
+        try:
+            return _dumps(out, option=_OPT)
+        except Exception:  # noqa: BLE001 - never: the values are orjson's own; but never die either
+            return b'{"type":"error","message":"unusable message","time_s":null}\n'
 
 
 def _echo_time(msg: dict) -> float | int | None:
@@ -588,14 +591,18 @@ class _LinesIn:
 class _UdpOut:
     def __init__(self, host: str, port: int) -> None:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        # resolved once, here: a name that does not resolve is a bad --out at the start
+        # (OSError), not a silent drop of every reply
+        self.target = socket.getaddrinfo(host, port, family, socket.SOCK_DGRAM)[0][4]
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.target = (host, port)
 
     def send(self, data: bytes) -> None:
         try:
             self.sock.sendto(data, self.target)
-        except (ConnectionRefusedError, BlockingIOError):
-            pass  # nobody listening (yet), or a full buffer: UDP drops, the stream goes on
+        except OSError:
+            # nobody listening (yet), a full buffer, no route for a moment: UDP drops the
+            # reply, the stream goes on (the client matches replies by seq)
+            pass
 
     def close(self) -> None:
         self.sock.close()
@@ -637,7 +644,7 @@ def _offer_tap(tap: Any, bridge: StreamBridge, outcome: int, prev_latency_ns: in
         e = bridge.estimate
         roll = msg.get("roll_rad")
         tap.offer("ft", {
-            "time_s": e.time_s, "depth_m": e.depth_m, "wrench": bridge.wrench,
+            "time_s": e.time_s, "depth_m": e.depth_m, "wrench": [float(v) for v in bridge.wrench or ()],
             "roll_rad": float(roll) if isinstance(roll, (float, int)) else None,
             "tip_m": e.tip_m, "tip_sigma_m": e.tip_sigma_m,
             "tip_x_m": e.tip_x_m, "tip_x_sigma_m": e.tip_x_sigma_m, "skipped": bool(e.skipped),
