@@ -232,10 +232,10 @@ def _short(tmp_path: Path) -> Path:
     [
         ("simulate", ["OUT_DIR"]),
         ("check", ["LOG"]),
-        ("evaluate", ["[LOG]...", "LIST", "docs/evaluation.md", "--no-timing"]),
+        ("evaluate", ["[LOG]...", "LIST", "needlefuse docs evaluation", "--no-timing"]),
         ("estimate", ["LOG", "FILE", "VARIANT"]),
         ("plot", ["OUT_DIR", "LIST"]),
-        ("identify", ["docs/evaluation.md"]),
+        ("identify", ["needlefuse docs evaluation"]),
     ],
 )
 def test_help_metavars_and_no_bool_types(runner, command, expected):
