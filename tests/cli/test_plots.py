@@ -440,9 +440,9 @@ def test_plot_cli_format_and_dpi(short_log_path, tmp_path):
 
 
 @pytest.mark.parametrize(("args", "match"), [
-    (["--dpi", "20"], "error: dpi must be within 50-1200, got 20"),
-    (["--dpi", "5000"], "error: dpi must be within 50-1200, got 5000"),
-    (["--format", "jpeg"], "error: unknown figure format 'jpeg'"),
+    (["--dpi", "20"], "error: --dpi: dpi must be within 50-1200, got 20"),
+    (["--dpi", "5000"], "error: --dpi: dpi must be within 50-1200, got 5000"),
+    (["--format", "jpeg"], "error: --format: unknown figure format 'jpeg'"),
 ])
 def test_plot_cli_bad_format_or_dpi_is_one_line_exit_2(short_log_path, tmp_path, args, match):
     out = tmp_path / "figs"
