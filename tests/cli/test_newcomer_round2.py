@@ -391,3 +391,29 @@ def test_the_default_run_leaves_out_the_slow_tier_and_ci_runs_both():
     ci = (_ROOT / ".ci" / "run").read_text()
     default_at = ci.index(commands[1])  # verbatim
     assert ci.index("python -m pytest -m slow") > default_at
+
+
+# -- docs/cli.md documents every option; README and stream.md agree on Ctrl-C -------------------
+
+
+def test_cli_md_documents_every_option_of_every_command():
+    import re
+
+    import typer
+
+    doc = (_ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
+    # each option as a whole word (not a prefix of a longer one: --template-gap vs --template-gap-mm)
+    written = set(re.findall(r"(?<![\w-])(--[a-z0-9][a-z0-9-]*)(?![\w-])", doc))
+    group = typer.main.get_command(app)
+    missing = [f"{name} {opt}" for name, command in group.commands.items() for p in command.params
+               for opt in [*getattr(p, "opts", []), *getattr(p, "secondary_opts", [])]
+               if opt.startswith("--") and opt not in written and opt != "--help"]
+    assert not missing, missing
+
+
+def test_readme_says_stream_ends_on_ctrl_c_with_exit_0_as_stream_md_does():
+    readme = " ".join((_ROOT / "README.md").read_text(encoding="utf-8").split())
+    stream_md = " ".join((_ROOT / "docs" / "stream.md").read_text(encoding="utf-8").split())
+    assert "on SIGINT/SIGTERM (exit 0)" in stream_md
+    assert "130 interrupted (Ctrl-C; `stream`, once it has said `stream: ready`, ends on Ctrl-C" in readme
+    assert "summary line and exit 0" in readme
