@@ -459,6 +459,8 @@ def simulate(
     existing = [p for p in targets if p.exists()]
     if existing and not force:
         raise _fail(f"{existing[0]}: exists (use --force to overwrite)", EXIT_USAGE)
+    for target in existing:
+        _check_output(target, force)  # --force replaces regular files only
     with _writing(out_dir):
         out_dir.mkdir(parents=True, exist_ok=True)
     from .evaluation._space import ensure_room_for_log
@@ -798,6 +800,13 @@ def _check_output(path: Path, force: bool, example: str = "results.h5") -> None:
         raise _fail(f"{path}: is a directory; --out takes a file name (e.g. {example})", EXIT_USAGE)
     if path.exists() and not force:
         raise _fail(f"{path}: exists (use --force to overwrite)", EXIT_USAGE)
+    if path.exists():  # --force replaces a regular file only (never a FIFO or /dev/null)
+        from needlefuse.data._atomic import NotAFileError, check_replaceable
+
+        try:
+            check_replaceable(path)
+        except NotAFileError as err:
+            raise _fail(str(err), EXIT_USAGE) from None
     if path.parent.exists() and not path.parent.is_dir():
         raise _fail(f"{path}: cannot write output ({path.parent} is a file, not a folder)", EXIT_WRITE)
     if not path.parent.is_dir():

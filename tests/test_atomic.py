@@ -129,3 +129,30 @@ def test_other_errors_pass_unchanged(tmp_path):
             raise RuntimeError("a bug")
     assert not isinstance(info.value, OSError)
     assert _temps(tmp_path) == [] and not (tmp_path / "x.txt").exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["estimate", "{log}", "--model", "model3", "--out", "{fifo}", "--force"],
+        ["tune", "{log}", "--variant", "kf", "--out", "{fifo}", "--force", "--max-evaluations", "1"],
+    ],
+)
+def test_force_onto_a_fifo_is_a_usage_error_and_the_fifo_stays(tmp_path, argv):
+    """--force replaces a regular file only: a FIFO (or /dev/null) is exit 2, one line, left as it was."""
+    import os
+    import stat
+
+    from typer.testing import CliRunner
+
+    from needlefuse.cli._app import app
+
+    fifo = tmp_path / ("out.toml" if argv[0] == "tune" else "out.h5")
+    os.mkfifo(fifo)
+    log = tmp_path / "missing-is-fine.h5"  # the output is checked before any input is read
+    args = [a.format(log=log, fifo=fifo) for a in argv]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln]
+    assert len(lines) == 1 and "not a regular file" in lines[0] and str(fifo) in lines[0]
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
