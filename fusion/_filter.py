@@ -735,6 +735,7 @@ def run_filter(
     template_gap_m: float | None = None,
     _internals: dict | None = None,
     _every_step: bool = False,
+    _reported_sigma: bool = True,
 ) -> FilterRun:
     """:func:`filter_insertion` with what the protections did per sample.
 
@@ -848,15 +849,20 @@ def run_filter(
     reset = flags[:, K.F_RESET]
     if smooth:
         qd = consts.qdiag
-        dspan, tspan = samples.f[:, K.S_DSPAN_M], samples.f[:, K.S_TSPAN_S]
-        qs = qd[0][None, :] * dspan[:, None] + qd[1][None, :] * tspan[:, None]
-        if two:
-            qs = qs + qd[2][None, :] * samples.f[:, K.S_RSPAN_RAD][:, None]
+        sf = samples.f
+
+        def q_rows(lo: int, hi: int) -> NDArray:
+            """The process noise going into steps lo..hi-1 (built per smoother block)."""
+            qs = qd[0][None, :] * sf[lo:hi, K.S_DSPAN_M, None] + qd[1][None, :] * sf[lo:hi, K.S_TSPAN_S, None]
+            if two:
+                qs = qs + qd[2][None, :] * sf[lo:hi, K.S_RSPAN_RAD, None]
+            return qs
+
         # a restart from the prior cuts the chain: each stretch is smoothed alone
         cuts = [0, *np.flatnonzero(reset).tolist(), n_samples]
         for a, z in zip(cuts[:-1], cuts[1:]):
             if z > a:
-                K.rts_identity_inplace(out_x[a:z], out.p[a:z], qs[a:z])
+                K.rts_identity_inplace(out_x[a:z], out.p[a:z], lambda lo, hi, a=a: q_rows(a + lo, a + hi))
         out_p = out.p
         if two:
             gy, gx = tip_rows2(needle, cfg, b, samples.f[:, K.S_ROLL_RAD], gap)
@@ -872,7 +878,8 @@ def run_filter(
         final_cov = out_p[-1].copy()
     else:
         final_cov = work.p.copy()
-    err = error_model_of(needle, cfg, planes, gap)
+    # (_reported_sigma=False: detection_predictions, which steps the error model itself)
+    err = error_model_of(needle, cfg, planes, gap) if _reported_sigma else None
     if err is not None:
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)

@@ -157,7 +157,7 @@ def detection_predictions(
     if planes is None:
         planes = 2 if template_gap_m is not None else _planes(ft, us)
     run_filter(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m,
-               _internals=inner, _every_step=not cfg.has_error_model)
+               _internals=inner, _every_step=not cfg.has_error_model, _reported_sigma=False)
     samples, out_x, pl, gap = inner["samples"], inner["out_x"], inner["planes"], inner["template_gap_m"]
     t = np.asarray(ft.time_s, dtype=float)
     sf, flags = samples.f, samples.flags

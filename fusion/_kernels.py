@@ -1274,20 +1274,23 @@ def rts_identity(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray) -> tuple[np.nda
 RTS_BLOCK = 4096
 
 
-def rts_identity_inplace(xs: np.ndarray, ps: np.ndarray, qs: np.ndarray, block: int = RTS_BLOCK) -> None:
+def rts_identity_inplace(xs: np.ndarray, ps: np.ndarray, qs, block: int = RTS_BLOCK) -> None:
     """:func:`rts_identity` with bounded memory: ``xs``, ``ps`` are overwritten with the
     smoothed states, block by block from the end (gains of one block at a time, not
     ``N x n x n`` of each of ``P^-``, ``C``, the smoothed ``P`` and the solve's temporaries).
+    ``qs``: the ``(N, n)`` process noise, or a function ``qs(lo, hi)`` giving its rows
+    ``lo:hi`` (so that not even ``N x n`` of it need exist at once).
     The same operations on the same numbers in the same order: bitwise equal to
     :func:`rts_identity` (each block's batched solve factors the same matrices).
     """
+    q_rows = qs if callable(qs) else (lambda lo, hi: qs[lo:hi])
     n_s, n = xs.shape
     idx = np.arange(n)
     z = n_s - 1  # steps k < z are still filtered; xs[z], ps[z] are smoothed (the last: both)
     while z > 0:
         a = max(z - block, 0)
         pp = ps[a:z].copy()
-        pp[:, idx, idx] += qs[a + 1 : z + 1]
+        pp[:, idx, idx] += q_rows(a + 1, z + 1)
         cs = np.ascontiguousarray(np.linalg.solve(pp, ps[a:z]).transpose(0, 2, 1))
         sx = xs[a : z + 1].copy()
         sp = ps[a : z + 1].copy()
