@@ -733,9 +733,6 @@ def run_filter(
     smooth: bool = False,
     planes: int | None = None,
     template_gap_m: float | None = None,
-    _internals: dict | None = None,
-    _every_step: bool = False,
-    _reported_sigma: bool = True,
 ) -> FilterRun:
     """:func:`filter_insertion` with what the protections did per sample.
 
@@ -759,6 +756,67 @@ def run_filter(
     DataError
         As :func:`filter_insertion`.
     """
+    prep = prepare(needle, ft, us, config=config, smooth=smooth, planes=planes,
+                   template_gap_m=template_gap_m)
+    return report(execute(prep), ft)
+
+
+def filter_trace(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream | None = None, *,
+    config: FilterConfig | None = None, planes: int | None = None, template_gap_m: float | None = None,
+    every_step: bool = False, reported_sigma: bool = True,
+) -> tuple[FilterRun, Trace]:
+    """:func:`run_filter` (causal) and its :class:`Trace` (for
+    :func:`~needlefuse.fusion.detection_predictions`).  ``every_step``: keep every
+    step's pre-detection state (a filter without detections reads them all);
+    ``reported_sigma=False``: skip the world-model error pass of the reported sigma
+    (a caller that steps the error model itself)."""
+    prep = prepare(needle, ft, us, config=config, planes=planes, template_gap_m=template_gap_m)
+    trace = execute(prep, every_step=every_step)
+    return report(trace, ft, reported_sigma=reported_sigma), trace
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A trial in the kernels' form (:func:`prepare`): checked inputs, the sample rows,
+    the constants and the admissible detections (rows sorted by acquisition time;
+    ``order[r]`` is row r's index in the input, ``n_us`` the input's length)."""
+
+    needle: Needle
+    config: FilterConfig
+    planes: int
+    gap: float | None
+    smooth: bool
+    time_s: NDArray
+    depth_m: NDArray
+    samples: K.Samples
+    consts: K.Consts
+    dets: K.Dets
+    order: NDArray
+    n_us: int
+
+
+@dataclass(frozen=True, eq=False)
+class Trace:
+    """What one run of the kernels leaves (:func:`execute`): the filter state and its
+    stored pre-detection states (``work``; a ring unless ``every_step``), the
+    per-sample means ``x`` and tip readout ``tip`` (``(N, 4)``: tip, variance, y then
+    x), both smoothed with ``prep.smooth``, and the final covariance."""
+
+    prep: Prepared
+    work: K.Work
+    x: NDArray
+    tip: NDArray
+    final_cov: NDArray
+
+
+def prepare(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream | None = None, *,
+    config: FilterConfig | None = None, smooth: bool = False, planes: int | None = None,
+    template_gap_m: float | None = None,
+) -> Prepared:
+    """Check the inputs (DataError / ParameterError / UnidentifiableError as
+    :func:`run_filter`) and put them in the kernels' form."""
     cfg = config or FilterConfig()
     if smooth and cfg.has_error_model:
         raise ParameterError(
@@ -782,12 +840,19 @@ def run_filter(
         roll = np.zeros(t.size)
     samples = _ft_samples(t, b, w, cfg, roll if two else None,
                           None if gap is None else (tpl_force,))
-    n_samples = t.size
     consts = consts_of(needle, cfg, planes, gap)
-    n = consts.x0.size
+    dets, order, n_us = _prepare_dets(needle, cfg, t, us if has_us else None, smooth, two, consts.x0.size)
+    return Prepared(needle, cfg, int(planes), gap, bool(smooth), t, b, samples, consts, dets, order, n_us)
 
+
+def _prepare_dets(
+    needle: Needle, cfg: FilterConfig, t: NDArray, us: UltrasoundStream | None, smooth: bool, two: bool,
+    n: int,
+) -> tuple[K.Dets, NDArray, int]:
+    """The admissible detections as the kernels' rows (sorted by acquisition time, with
+    the snapshot columns ``K.D_PRE``...), their input indices, the input's length."""
     ux = None
-    if has_us:
+    if us is not None:
         ut, uz, uy, us_sig, ua, ux = _check_us(us)
         if us_sig is None:
             us_sig = np.full(ut.shape, cfg.us_sigma_m)
@@ -812,7 +877,7 @@ def run_filter(
     order = idx[np.argsort(ut[idx], kind="stable")]
     det_t = f64(ut[order])
     det_slot = i64(np.searchsorted(t, det_t, side="right"))
-    slots = np.arange(n_samples + 1)
+    slots = np.arange(t.size + 1)
     avail = ua[order]
     m = det_t.size
     # (the snapshot columns K.D_PRE...: each detection's pre-detection state)
@@ -829,120 +894,138 @@ def run_filter(
     di[:, K.I_STATE] = K.DET_NOT_ARRIVED
     di[:, K.I_AVAIL_STEP] = np.searchsorted(t, avail, side="left")
     di[:, K.I_BY_AVAIL] = np.lexsort((det_t, avail))
-    slot_ranges = np.zeros((n_samples + 1, 2), dtype=np.int64)
+    slot_ranges = np.zeros((t.size + 1, 2), dtype=np.int64)
     slot_ranges[:, 0] = np.searchsorted(det_slot, slots, side="left")
     slot_ranges[:, 1] = np.searchsorted(det_slot, slots, side="right")
-    dets = K.Dets(df, di, slot_ranges, new_counts())
+    return K.Dets(df, di, slot_ranges, new_counts()), order, int(ut.size)
+
+
+def execute(prep: Prepared, *, every_step: bool = False) -> Trace:
+    """Run the kernels over the prepared trial (and the smoother with ``prep.smooth``)."""
+    consts, samples, n_samples = prep.consts, prep.samples, prep.time_s.size
+    n = consts.x0.size
     # the stored pre-detection states: only the replay window (a ring), not N x n x n
-    # (``_every_step``: all of them, for detection_predictions of a filter without detections)
-    work = work_of(consts, n_samples, None if _every_step else replay_window(t, cfg.history_s))
+    ring = None if every_step else replay_window(prep.time_s, prep.config.history_s)
+    work = work_of(consts, n_samples, ring)
     out = K.Out(
         x=np.empty((n_samples, n)),
         tip=np.empty((n_samples, 4)),
-        p=np.empty((n_samples if smooth else 1, n, n)),
-        store_p=bool(smooth),
+        p=np.empty((n_samples if prep.smooth else 1, n, n)),
+        store_p=prep.smooth,
     )
-    K.run_trial(consts, samples, dets, work, out, K.two_flag(consts.planes))
-    out_x, out_tip, out_var = out.x, out.tip[:, 0], out.tip[:, 1]
-    out_tip_x, out_var_x = out.tip[:, 2], out.tip[:, 3]
-    flags = samples.flags
-    reset = flags[:, K.F_RESET]
-    if smooth:
-        qd = consts.qdiag
-        sf = samples.f
+    K.run_trial(consts, samples, prep.dets, work, out, K.two_flag(consts.planes))
+    if not prep.smooth:
+        return Trace(prep, work, out.x, out.tip, work.p.copy())
+    _smooth(prep, out)
+    return Trace(prep, work, out.x, out.tip, out.p[-1].copy())
 
-        def q_rows(lo: int, hi: int) -> NDArray:
-            """The process noise going into steps lo..hi-1 (built per smoother block)."""
-            qs = qd[0][None, :] * sf[lo:hi, K.S_DSPAN_M, None] + qd[1][None, :] * sf[lo:hi, K.S_TSPAN_S, None]
-            if two:
-                qs = qs + qd[2][None, :] * sf[lo:hi, K.S_RSPAN_RAD, None]
-            return qs
 
-        # a restart from the prior cuts the chain: each stretch is smoothed alone
-        cuts = [0, *np.flatnonzero(reset).tolist(), n_samples]
-        for a, z in zip(cuts[:-1], cuts[1:]):
-            if z > a:
-                K.rts_identity_inplace(out_x[a:z], out.p[a:z], lambda lo, hi, a=a: q_rows(a + lo, a + hi))
-        out_p = out.p
+def _smooth(prep: Prepared, out: K.Out) -> None:
+    """The RTS smoother over ``out`` in place: means, posteriors and the tip readout."""
+    qd, sf, two = prep.consts.qdiag, prep.samples.f, prep.planes == 2
+    out_x, out_p = out.x, out.p
+
+    def q_rows(lo: int, hi: int) -> NDArray:
+        """The process noise going into steps lo..hi-1 (built per smoother block)."""
+        qs = qd[0][None, :] * sf[lo:hi, K.S_DSPAN_M, None] + qd[1][None, :] * sf[lo:hi, K.S_TSPAN_S, None]
         if two:
-            gy, gx = tip_rows2(needle, cfg, b, samples.f[:, K.S_ROLL_RAD], gap)
-            out_tip = np.einsum("nk,nk->n", gy, out_x)
-            out_var = np.einsum("nk,nkl,nl->n", gy, out_p, gy)
-            out_tip_x = np.einsum("nk,nk->n", gx, out_x)
-            out_var_x = np.einsum("nk,nkl,nl->n", gx, out_p, gx)
-        else:
-            g = load_model_of(cfg).tip_map(needle, b)
-            nl = g.shape[1]
-            out_tip = np.einsum("nk,nk->n", g, out_x[:, :nl])
-            out_var = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
-        final_cov = out_p[-1].copy()
+            qs = qs + qd[2][None, :] * sf[lo:hi, K.S_RSPAN_RAD, None]
+        return qs
+
+    # a restart from the prior cuts the chain: each stretch is smoothed alone
+    cuts = [0, *np.flatnonzero(prep.samples.flags[:, K.F_RESET]).tolist(), out_x.shape[0]]
+    for a, z in zip(cuts[:-1], cuts[1:]):
+        if z > a:
+            K.rts_identity_inplace(out_x[a:z], out_p[a:z], lambda lo, hi, a=a: q_rows(a + lo, a + hi))
+    needle, cfg, b = prep.needle, prep.config, prep.depth_m
+    # the readout of the smoothed states, into the same (N, 4) array
+    if two:
+        gy, gx = tip_rows2(needle, cfg, b, sf[:, K.S_ROLL_RAD], prep.gap)
+        out.tip[:, 0] = np.einsum("nk,nk->n", gy, out_x)
+        out.tip[:, 1] = np.einsum("nk,nkl,nl->n", gy, out_p, gy)
+        out.tip[:, 2] = np.einsum("nk,nk->n", gx, out_x)
+        out.tip[:, 3] = np.einsum("nk,nkl,nl->n", gx, out_p, gx)
     else:
-        final_cov = work.p.copy()
-    # (_reported_sigma=False: detection_predictions, which steps the error model itself)
-    err = error_model_of(needle, cfg, planes, gap) if _reported_sigma else None
+        g = load_model_of(cfg).tip_map(needle, b)
+        nl = g.shape[1]
+        out.tip[:, 0] = np.einsum("nk,nk->n", g, out_x[:, :nl])
+        out.tip[:, 1] = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
+
+
+def report(trace: Trace, ft: ForceTorqueStream, *, reported_sigma: bool = True) -> FilterRun:
+    """The :class:`FilterRun` of an executed trial: estimates, sigmas (the world-model
+    error of ``kf``, the detections' variance scale of ``kf-us``), counts."""
+    prep = trace.prep
+    cfg, flags, n_samples, two = prep.config, prep.samples.flags, prep.time_s.size, prep.planes == 2
+    out_var, out_var_x = trace.tip[:, 1], trace.tip[:, 3]
+    # (reported_sigma=False: detection_predictions, which steps the error model itself)
+    err = error_model_of(prep.needle, cfg, prep.planes, prep.gap) if reported_sigma else None
     if err is not None:
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)
         out_var_x = np.empty(n_samples if two else 1)
-        E.error_steps(err[0], samples, err[1], 0, n_samples, out_var, out_var_x, K.two_flag(planes))
+        E.error_steps(err[0], prep.samples, err[1], 0, n_samples, out_var, out_var_x,
+                      K.two_flag(prep.planes))
     lam = np.ones(n_samples)
-    if sigma_scaled(cfg) and m:
-        lam = sigma_scale_series(consts, cfg, t, dets, work, smooth=smooth)
+    if sigma_scaled(cfg) and prep.dets.f.shape[0]:
+        lam = sigma_scale_series(prep.consts, cfg, prep.time_s, prep.dets, trace.work, smooth=prep.smooth)
+    reset = flags[:, K.F_RESET]
     # a sample whose state was restarted has no estimate (like a dropped row)
     valid = flags[:, K.F_VALID] & ~reset
-    tip = np.where(valid, out_tip, np.nan)
     sigma = np.where(valid, np.sqrt(np.maximum(out_var, 0.0) * lam), np.nan)
-    used = np.zeros(ut.size, dtype=bool)
-    nis = np.full(ut.size, np.nan)
-    gate = cfg.gate_chi2
-    det_nis = df[:, K.D_NIS]
-    ok = (di[:, K.I_STATE] == K.DET_ATTACHED) & ((gate <= 0) | (det_nis <= gate))
-    used[order] = ok
-    nis[order] = det_nis
-    model = load_model_of(cfg)
     x_fields = {}
-    params = out_x[:, : model.n_params]
     if two:
-        params, params_x = world_params(cfg, out_x, samples.f[:, K.S_ROLL_RAD])
-        x_fields = dict(
-            tip_x_m=np.where(valid, out_tip_x, np.nan),
-            tip_x_sigma_m=np.where(valid, np.sqrt(np.maximum(out_var_x, 0.0) * lam), np.nan),
-            params_x=params_x,
-        )
-    if gap is not None:
-        # the filter's estimate of the reaction, [R_x, R_y] = m / z_g in W, where it acts
-        zg = template_position_m(needle.length_m, b, gap)
-        act = valid & np.isfinite(zg)
-        r = np.where(act[:, None], out_x[:, [n - 1, n - 2]] * _per_zg(np.nan_to_num(zg))[:, None], np.nan)
-        x_fields["template"] = TemplateReaction(gap_m=gap, position_m=zg, force_n=r)
-    estimate = TrialEstimate(
-        tip_m=tip,
-        params=params,
-        load_model=model,
-        time_s=np.asarray(ft.time_s),
-        depth_m=np.asarray(ft.depth_m),
-        tip_sigma_m=sigma,
-        final_cov=final_cov,
-        state=out_x,
-        state_names=cfg.state_names(planes, gap is not None),
-        us_used=used,
-        us_nis=nis,
-        **x_fields,
-    )
-    held = np.zeros(ut.size, dtype=bool)
-    held[order] = di[:, K.I_STATE] == K.DET_HELD
-    if _internals is not None:
-        # for detection_predictions (fusion/_innovations.py): the states the
-        # detections were compared with, and where each detection went
-        _internals.update(samples=samples, work=work, out_x=out_x, df=df, di=di, order=order,
-                          planes=planes, config=cfg, template_gap_m=gap)
+        x_fields = dict(tip_x_m=np.where(valid, trace.tip[:, 2], np.nan),
+                        tip_x_sigma_m=np.where(valid, np.sqrt(np.maximum(out_var_x, 0.0) * lam), np.nan))
+    estimate = _estimate(trace, ft, valid, sigma, x_fields)
+    held = np.zeros(prep.n_us, dtype=bool)
+    held[prep.order] = prep.dets.i[:, K.I_STATE] == K.DET_HELD
     return FilterRun(
         estimate=estimate,
         ft_rejected=flags[:, K.F_REJECTED].copy(),
         ft_implausible=flags[:, K.F_IMPLAUSIBLE] & ~reset,
         reset=reset.copy(),
-        ft_nis=samples.f[:, K.S_FT_NIS].copy(),
+        ft_nis=prep.samples.f[:, K.S_FT_NIS].copy(),
         counts=ft_counts(flags),
         us_held=held,
         sigma_scale=lam,
+    )
+
+
+def _estimate(
+    trace: Trace, ft: ForceTorqueStream, valid: NDArray, sigma: NDArray, x_fields: dict
+) -> TrialEstimate:
+    """The :class:`TrialEstimate` of a trace (parameters per plane, the template's reaction)."""
+    prep = trace.prep
+    cfg, out_x, n = prep.config, trace.x, trace.x.shape[1]
+    df, di, order = prep.dets.f, prep.dets.i, prep.order
+    used = np.zeros(prep.n_us, dtype=bool)
+    nis = np.full(prep.n_us, np.nan)
+    gate = cfg.gate_chi2
+    det_nis = df[:, K.D_NIS]
+    used[order] = (di[:, K.I_STATE] == K.DET_ATTACHED) & ((gate <= 0) | (det_nis <= gate))
+    nis[order] = det_nis
+    model = load_model_of(cfg)
+    params = out_x[:, : model.n_params]
+    if prep.planes == 2:
+        params, x_fields["params_x"] = world_params(cfg, out_x, prep.samples.f[:, K.S_ROLL_RAD])
+    if prep.gap is not None:
+        # the filter's estimate of the reaction, [R_x, R_y] = m / z_g in W, where it acts
+        zg = template_position_m(prep.needle.length_m, prep.depth_m, prep.gap)
+        act = valid & np.isfinite(zg)
+        r = np.where(act[:, None], out_x[:, [n - 1, n - 2]] * _per_zg(np.nan_to_num(zg))[:, None], np.nan)
+        x_fields["template"] = TemplateReaction(gap_m=prep.gap, position_m=zg, force_n=r)
+    return TrialEstimate(
+        tip_m=np.where(valid, trace.tip[:, 0], np.nan),
+        params=params,
+        load_model=model,
+        time_s=np.asarray(ft.time_s),
+        depth_m=np.asarray(ft.depth_m),
+        tip_sigma_m=sigma,
+        final_cov=trace.final_cov,
+        state=out_x,
+        state_names=cfg.state_names(prep.planes, prep.gap is not None),
+        us_used=used,
+        us_nis=nis,
+        **x_fields,
     )

@@ -39,9 +39,9 @@ from ._filter import (
     _per_zg,
     _rows2,
     error_model_of,
+    filter_trace,
     load_model_of,
     pre_state,
-    run_filter,
     shape_rows2,
     template_zg,
     within_needle,
@@ -130,11 +130,10 @@ def detection_predictions(
     var_x = np.full(k_us, np.nan)
     ux_all = getattr(us, "deflection_x_m", None)
     if cfg.use_ultrasound:
-        inner: dict = {}
-        run_filter(needle, ft, us, config=cfg, planes=planes, template_gap_m=template_gap_m,
-                   _internals=inner)
-        df, di, order, work = inner["df"], inner["di"], inner["order"], inner["work"]
-        pl, n, gap = inner["planes"], work.x.size, inner["template_gap_m"]
+        _, trace = filter_trace(needle, ft, us, config=cfg, planes=planes, template_gap_m=template_gap_m)
+        prep = trace.prep
+        df, di, order = prep.dets.f, prep.dets.i, prep.order
+        pl, n, gap = prep.planes, trace.x.shape[1], prep.gap
         for r in range(df.shape[0]):
             if di[r, K.I_STATE] != K.DET_ATTACHED:
                 continue
@@ -153,12 +152,11 @@ def detection_predictions(
         return DetectionPredictions(res, var, res_x, var_x)
 
     # kf: the estimate at the acquisition sample and its world-model error there
-    inner = {}
     if planes is None:
         planes = 2 if template_gap_m is not None else _planes(ft, us)
-    run_filter(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m,
-               _internals=inner, _every_step=not cfg.has_error_model, _reported_sigma=False)
-    samples, out_x, pl, gap = inner["samples"], inner["out_x"], inner["planes"], inner["template_gap_m"]
+    _, trace = filter_trace(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m,
+                            every_step=not cfg.has_error_model, reported_sigma=False)
+    samples, out_x, pl, gap = trace.prep.samples, trace.x, trace.prep.planes, trace.prep.gap
     t = np.asarray(ft.time_s, dtype=float)
     sf, flags = samples.f, samples.flags
     ut = np.asarray(us.time_s, dtype=float)
@@ -192,7 +190,7 @@ def detection_predictions(
         xs = np.isfinite(ux[sel])
         res_x[sel[xs]] = ux[sel[xs]] - np.einsum("mk,mk->m", gfx[xs], xk[xs])
     if err is None:
-        p = inner["work"].pre_p[ks]  # no detections: the posterior of each sample k
+        p = trace.work.pre_p[ks]  # no detections: the posterior of each sample k
         vy = np.einsum("mk,mkl,ml->m", gfy, p, gfy)
         vx = np.einsum("mk,mkl,ml->m", gfx, p, gfx) if has_x else None
     else:

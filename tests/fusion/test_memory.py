@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, run_filter
-from needlefuse.fusion._filter import replay_window
+from needlefuse.fusion._filter import execute, filter_trace, prepare, replay_window, report
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 from tests._synthetic import NEEDLE, synthetic, synthetic3d
 
@@ -36,7 +36,8 @@ def test_a_ring_of_stored_states_gives_the_results_of_storing_every_step(planes,
     assert replay_window(np.asarray(ft.time_s), cfg.history_s) < len(ft) / 10
     for variant_cfg in (cfg, VARIANT_CONFIGS["kf-us"].with_(history_s=0.3)):
         ring = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
-        full = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth, _every_step=True)
+        prep = prepare(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
+        full = report(execute(prep, every_step=True), ft)
         for name in ("tip_m", "tip_sigma_m", "us_nis", "us_used", "state"):
             np.testing.assert_array_equal(getattr(ring.estimate, name), getattr(full.estimate, name))
         np.testing.assert_array_equal(ring.sigma_scale, full.sigma_scale)
@@ -52,9 +53,8 @@ def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
     t, depth, w, u, _ = synthetic(n=4000, latency=0.15)
     us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
                           u["us_available_time_s"])
-    inner: dict = {}
-    run_filter(NEEDLE, ForceTorqueStream(t, depth, w), us, _internals=inner, _every_step=True)
-    df, di, work = inner["df"], inner["di"], inner["work"]
+    _, trace = filter_trace(NEEDLE, ForceTorqueStream(t, depth, w), us, every_step=True)
+    df, di, work = trace.prep.dets.f, trace.prep.dets.i, trace.work
     n = work.x.size
     attached = np.flatnonzero(di[:, K.I_STATE] == K.DET_ATTACHED)
     assert attached.size > 50
