@@ -124,33 +124,51 @@ def detection_predictions(
     """
     cfg = config or FilterConfig()
     k_us = len(us)
-    res = np.full(k_us, np.nan)
-    var = np.full(k_us, np.nan)
-    res_x = np.full(k_us, np.nan)
-    var_x = np.full(k_us, np.nan)
-    ux_all = getattr(us, "deflection_x_m", None)
+    out = DetectionPredictions(*(np.full(k_us, np.nan) for _ in range(4)))
     if cfg.use_ultrasound:
-        _, trace = filter_trace(needle, ft, us, config=cfg, planes=planes, template_gap_m=template_gap_m)
-        prep = trace.prep
-        df, di, order = prep.dets.f, prep.dets.i, prep.order
-        pl, n, gap = prep.planes, trace.x.shape[1], prep.gap
-        for r in range(df.shape[0]):
-            if di[r, K.I_STATE] != K.DET_ATTACHED:
-                continue
-            k = int(di[r, K.I_SLOT]) - 1
-            if k < 0:
-                continue
-            x, p = pre_state(df, r, n)
-            roll = df[r, K.D_ROLL_RAD] if pl == 2 else 0.0
-            gy, gx = _rows(needle, cfg, pl, df[r, K.D_DEPTH_M], roll, df[r, K.D_Z_M], n, gap)
-            j = order[r]
-            res[j] = df[r, K.D_Y_M] - gy @ x
-            var[j] = gy @ p @ gy + df[r, K.D_R_M2]
-            if gx is not None and np.isfinite(df[r, K.D_X_M]):
-                res_x[j] = df[r, K.D_X_M] - gx @ x
-                var_x[j] = gx @ p @ gx + df[r, K.D_R_M2]
-        return DetectionPredictions(res, var, res_x, var_x)
+        _fused_predictions(needle, ft, us, cfg, planes, template_gap_m, out)
+    else:
+        _kf_predictions(needle, ft, us, cfg, planes, template_gap_m, out)
+    return out
 
+
+def _fused_predictions(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, cfg: FilterConfig, planes: int | None,
+    template_gap_m: float | None, out: DetectionPredictions,
+) -> None:
+    """A filter that fuses detections: each one's innovation against its step's stored
+    pre-detection state (the snapshot the kernels keep per detection)."""
+    res, var, res_x, var_x = out.residual_m, out.variance_m2, out.residual_x_m, out.variance_x_m2
+    _, trace = filter_trace(needle, ft, us, config=cfg, planes=planes, template_gap_m=template_gap_m)
+    prep = trace.prep
+    df, di, order = prep.dets.f, prep.dets.i, prep.order
+    pl, n, gap = prep.planes, trace.x.shape[1], prep.gap
+    for r in range(df.shape[0]):
+        if di[r, K.I_STATE] != K.DET_ATTACHED:
+            continue
+        k = int(di[r, K.I_SLOT]) - 1
+        if k < 0:
+            continue
+        x, p = pre_state(df, r, n)
+        roll = df[r, K.D_ROLL_RAD] if pl == 2 else 0.0
+        gy, gx = _rows(needle, cfg, pl, df[r, K.D_DEPTH_M], roll, df[r, K.D_Z_M], n, gap)
+        j = order[r]
+        res[j] = df[r, K.D_Y_M] - gy @ x
+        var[j] = gy @ p @ gy + df[r, K.D_R_M2]
+        if gx is not None and np.isfinite(df[r, K.D_X_M]):
+            res_x[j] = df[r, K.D_X_M] - gx @ x
+            var_x[j] = gx @ p @ gx + df[r, K.D_R_M2]
+
+
+def _kf_predictions(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, cfg: FilterConfig, planes: int | None,
+    template_gap_m: float | None, out: DetectionPredictions,
+) -> None:
+    """A filter without detections: its estimate at each detection's acquisition sample,
+    the variance its world-model error there (or its own covariance) plus ``R``."""
+    res, var, res_x, var_x = out.residual_m, out.variance_m2, out.residual_x_m, out.variance_x_m2
+    k_us = len(us)
+    ux_all = getattr(us, "deflection_x_m", None)
     # kf: the estimate at the acquisition sample and its world-model error there
     if planes is None:
         planes = 2 if template_gap_m is not None else _planes(ft, us)
@@ -217,7 +235,8 @@ def detection_predictions(
     var[sel] = vy + r_all[sel]
     if has_x:
         var_x[sel[xs]] = vx[xs] + r_all[sel[xs]]
-    return DetectionPredictions(res, var, res_x, var_x)
+
+
 
 
 def _planes(ft: ForceTorqueStream, us: UltrasoundStream) -> int:
