@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from needlefuse.model import MIN_DEPTH_M, ParameterError
+
+if TYPE_CHECKING:
+    from ._layout import Layout
 
 __all__ = ["FilterConfig", "VARIANT_CONFIGS", "FT_GATE_CHI2", "MAX_GATE_RUN_S"]
 
@@ -340,62 +343,30 @@ class FilterConfig:
     def n_states_of(self, planes: int = 1, template: bool = False) -> int:
         """State size of the planar (1) or the two-plane (2) layout (``template``:
         with the template reaction of both planes, two planes only)."""
-        return self.n_states if planes == 1 else 2 * self.n_states + 2 * int(template)
+        return self.layout(planes, template).n
 
     def state_names(self, planes: int = 1, template: bool = False) -> tuple[str, ...]:
         """Names of the state columns; with two planes the loads of y (``*_y``),
         of x (``*_x``), then the sensor-frame biases of Fy, Mx, Fx, My."""
-        loads = [f"q{i}_n_per_m" for i in range(self.order + 1)]
-        if self.tip_load:
-            loads.append("tip_n")
-        if planes == 1:
-            names = loads + (["bias_fy_n", "bias_mx_nm"] if self.bias_states else [])
-            return tuple(names)
-        names = [f"{v}_y" for v in loads] + [f"{v}_x" for v in loads]
-        if self.bias_states:
-            names += ["bias_fy_n", "bias_mx_nm", "bias_fx_n", "bias_my_nm"]
-        if template:
-            names += ["template_nm_y", "template_nm_x"]
-        return tuple(names)
+        return self.layout(planes, template).names
 
     def prior(self, planes: int = 1, template: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Prior mean and covariance (the same for both planes; biases by
         channel: the x pair of a sensor as its y pair; ``template``: the
         template reactions of y and x last, two planes only)."""
-        sig = [self.prior_sigma_q_n_per_m] * (self.order + 1)
-        if self.tip_load:
-            sig.append(self.prior_sigma_tip_n)
-        bias = [self.prior_sigma_bias_fy_n, self.prior_sigma_bias_mx_nm] if self.bias_states else []
-        sig = sig + bias if planes == 1 else sig + sig + bias + bias
-        if template and planes == 2:
-            sig = sig + [self.prior_sigma_template_nm] * 2
-        return np.zeros(len(sig)), np.diag(np.square(sig))
+        return self.layout(planes, template).prior()
 
     def process_noise(self, planes: int = 1, template: bool = False) -> np.ndarray:
         """``(2, n)``: variance per metre of insertion, and per second; with two
         planes ``(3, n)``, the third row per radian of roll (loads and tip loads)."""
-        per_m = [self.rw_q_n_per_m_per_sqrt_m**2] * (self.order + 1)
-        if self.tip_load:
-            per_m.append(self.rw_tip_n_per_sqrt_m**2)
-        per_s = [v * self.rw_time_fraction for v in per_m]
-        per_rad = [self.rw_q_n_per_m_per_sqrt_rad**2] * (self.order + 1) + (
-            [self.rw_tip_n_per_sqrt_rad**2] if self.tip_load else [])
-        bias_m, bias_s = [], []
-        if self.bias_states:
-            bias_m = [0.0, 0.0]
-            bias_s = [self.rw_bias_fy_n_per_sqrt_s**2, self.rw_bias_mx_nm_per_sqrt_s**2]
-        if planes == 1:
-            return np.array([per_m + bias_m, per_s + bias_s], dtype=float)
-        tm, ts, tr = [], [], []
-        if template:
-            tm = [self.rw_template_nm_per_sqrt_m**2] * 2
-            ts = [v * self.rw_time_fraction for v in tm]
-            tr = [0.0, 0.0]
-        return np.array([
-            per_m + per_m + bias_m + bias_m + tm,
-            per_s + per_s + bias_s + bias_s + ts,
-            per_rad + per_rad + [0.0] * (2 * len(bias_m)) + tr,
-        ], dtype=float)
+        return self.layout(planes, template).process_noise()
+
+    def layout(self, planes: int = 1, template: bool = False) -> Layout:
+        """The state layout of this tuning (``fusion/_layout.py``, its one owner); a
+        template is in the state with two planes only."""
+        from ._layout import layout_of  # (numba's kernels: not at the import of a config)
+
+        return layout_of(self, planes, bool(template) and planes == 2)
 
 
 #: The variants' configurations.  ``kf-us`` carries the tip load and the sensor

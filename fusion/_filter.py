@@ -189,37 +189,17 @@ def load_model_of(config: FilterConfig) -> LoadModel:
 
 
 def columns_of(config: FilterConfig, planes: int = 1, template: bool = False) -> NDArray:
-    """The state layout ``(3, n)``: kind (``K.COL_*``), power, plane.
+    """The state layout ``(3, n)``: kind (``K.COL_*``), power, plane
+    (:meth:`FilterConfig.layout`, ``fusion/_layout.py``: its one owner).
 
     Two planes: the loads of y, the loads of x (same kinds; the tip load in
     the needle frame when ``config.tip_in_needle_frame``), then the
     sensor-frame biases of Fy, Mx, Fx, My, then (``template``) the grid
     template's reaction in W, y and x.
     """
-    kinds = [K.COL_POLY] * (config.order + 1)
-    powers = list(range(config.order + 1))
-    if config.tip_load:
-        kinds.append(K.COL_TIP_NEEDLE if planes == 2 and config.tip_in_needle_frame else K.COL_TIP)
-        powers.append(0)
-    nl = len(kinds)
-    plane = [K.PLANE_Y] * nl
-    if planes == 2:
-        kinds, powers, plane = kinds * 2, powers * 2, plane + [K.PLANE_X] * nl
-    if config.bias_states:
-        kinds += [K.COL_BIAS_FY, K.COL_BIAS_MX]
-        powers += [0, 0]
-        plane += [K.PLANE_Y, K.PLANE_Y]
-        if planes == 2:
-            kinds += [K.COL_BIAS_FX, K.COL_BIAS_MY]
-            powers += [0, 0]
-            plane += [K.PLANE_X, K.PLANE_X]
-    if template:
-        if planes != 2:
-            raise ParameterError("the grid template needs the two-plane filter (planes=2)")
-        kinds += [K.COL_TEMPLATE, K.COL_TEMPLATE]
-        powers += [0, 0]
-        plane += [K.PLANE_Y, K.PLANE_X]
-    return i64([kinds, powers, plane])
+    if template and planes != 2:
+        raise ParameterError("the grid template needs the two-plane filter (planes=2)")
+    return config.layout(planes, template).cols()
 
 
 def consts_of(
