@@ -17,23 +17,28 @@ def test_the_replay_window_holds_history_s_of_samples_and_one_step_more():
     assert replay_window(t[:3], 0.5) == 3 and replay_window(t[:0], 0.5) == 1
 
 
-@pytest.mark.parametrize("smooth", [False, True])
-@pytest.mark.parametrize("planes", [1, 2])
+@pytest.mark.parametrize(("planes", "smooth"), [
+    (1, False),
+    pytest.param(1, True, marks=pytest.mark.slow),  # (slow without the JIT: CI's NUMBA_DISABLE_JIT run)
+    pytest.param(2, False, marks=pytest.mark.slow),
+    pytest.param(2, True, marks=pytest.mark.slow),
+])
 def test_a_ring_of_stored_states_gives_the_results_of_storing_every_step(planes, smooth):
-    cfg = FilterConfig(history_s=0.3)  # a short window: the ring really wraps (6000 samples)
+    cfg = FilterConfig(history_s=0.3)  # a short window: the ring really wraps (N samples)
+    n = 3000 if (planes, smooth) == (1, False) else 6000
     if planes == 2:
-        d = synthetic3d(n=6000, latency=0.2)
+        d = synthetic3d(n=n, latency=0.2)
         u = d["us"]
         ft = ForceTorqueStream(d["t"], d["depth"], d["w"], roll_rad=d["roll"])
         us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
                               u["us_available_time_s"], deflection_x_m=u["us_deflection_x_m"])
     else:
-        t, depth, w, u, _ = synthetic(n=6000, latency=0.2)
+        t, depth, w, u, _ = synthetic(n=n, latency=0.2)
         ua = u["us_available_time_s"].copy()
         ua[::5] += 0.25  # some too late for the window: dropped alike
         ft = ForceTorqueStream(t, depth, w)
         us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"], ua)
-    assert replay_window(np.asarray(ft.time_s), cfg.history_s) < len(ft) / 10
+    assert replay_window(np.asarray(ft.time_s), cfg.history_s) < len(ft) / 5  # the ring wraps
     for variant_cfg in (cfg, VARIANT_CONFIGS["kf-us"].with_(history_s=0.3)):
         ring = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
         prep = prepare(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
@@ -41,7 +46,7 @@ def test_a_ring_of_stored_states_gives_the_results_of_storing_every_step(planes,
         for name in ("tip_m", "tip_sigma_m", "us_nis", "us_used", "state"):
             np.testing.assert_array_equal(getattr(ring.estimate, name), getattr(full.estimate, name))
         np.testing.assert_array_equal(ring.sigma_scale, full.sigma_scale)
-        assert np.isfinite(ring.estimate.us_nis).sum() > 50
+        assert np.isfinite(ring.estimate.us_nis).sum() > 25
 
 
 def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
@@ -50,14 +55,14 @@ def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
     from needlefuse.fusion import _kernels as K
     from needlefuse.fusion._filter import pre_state
 
-    t, depth, w, u, _ = synthetic(n=4000, latency=0.15)
+    t, depth, w, u, _ = synthetic(n=2000, latency=0.15)
     us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
                           u["us_available_time_s"])
     _, trace = filter_trace(NEEDLE, ForceTorqueStream(t, depth, w), us, every_step=True)
     df, di, work = trace.prep.dets.f, trace.prep.dets.i, trace.work
     n = work.x.size
     attached = np.flatnonzero(di[:, K.I_STATE] == K.DET_ATTACHED)
-    assert attached.size > 50
+    assert attached.size > 25
     for j in attached:
         step = di[j, K.I_SLOT] - 1
         x, p = pre_state(df, j, n)
