@@ -355,6 +355,13 @@ def _carry_finite(a: NDArray) -> NDArray:
     return out
 
 
+#: Rows of the sample array filled at a time by :func:`_ft_samples`: a block
+#: (~0.3 MiB) stays in cache while its ~20 columns are written (column by column
+#: over the whole array, each column was a full memory pass: 3.6 s of 2 million
+#: samples on the 2-core test machine).
+_FILL_BLOCK = 2048
+
+
 def _ft_samples(
     t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, roll: NDArray | None = None,
     template: tuple[NDArray | None] | None = None,
@@ -365,52 +372,32 @@ def _ft_samples(
     valid = np.isfinite(w).all(axis=1)
     if roll is not None:
         valid &= np.isfinite(roll)
-    sf = np.zeros((t.size, K.N_S_FIELDS))
-    sf[:, K.S_TIME_S] = t
-    sf[:, K.S_DEPTH_M] = b
-    sf[:, K.S_FY_N] = fy = w[:, 1]
-    sf[:, K.S_MX_NM] = mx = w[:, 3]
     vi = np.flatnonzero(valid)
-    sf[vi[1:], K.S_DSPAN_M] = np.abs(b[vi[1:]] - b[vi[:-1]])
-    sf[vi[1:], K.S_TSPAN_S] = t[vi[1:]] - t[vi[:-1]]
-    sf[:, K.S_R_FY] = config.ft_sigma_fy_n**2
-    sf[:, K.S_R_MX] = config.ft_sigma_mx_nm**2
     w_n = config.noise_window
+    noise = None
     if w_n and vi.size > w_n:
         first = vi[:w_n]
-        rf, rm = measure_ft_noise(fy[first], mx[first], config)
-        sf[vi[w_n:], K.S_R_FY] = rf
-        sf[vi[w_n:], K.S_R_MX] = rm
+        if roll is None:
+            noise = measure_ft_noise(w[first, 1], w[first, 3], config)
+        else:  # both planes: one pooled force and one moment noise (measure_ft_noise_pairs)
+            noise = measure_ft_noise_pairs(w[first, 0], w[first, 1], w[first, 3], w[first, 4], config)
+    # a dropped sample (NaN wrench) still has the needle's roll: detections
+    # interpolate the roll at their acquisition time between neighbouring
+    # samples, so it must be the real angle, not a placeholder 0 (which
+    # would make the result depend on the absolute roll); a non-finite
+    # roll is carried from the last finite one
+    carried = None if roll is None else _carry_finite(roll)
+    sf = np.zeros((t.size, K.N_S_FIELDS))
+    for a in range(0, t.size, _FILL_BLOCK):
+        z = min(a + _FILL_BLOCK, t.size)
+        _fill_rows(sf[a:z], a, z, t, b, w, config, vi, noise, roll, carried, template)
+    if roll is not None:
+        K.fill_trig(sf)
+    fy, mx = w[:, 1], w[:, 3]
     plausible = (np.abs(fy) <= config.ft_max_fy_n) & (np.abs(mx) <= config.ft_max_mx_nm)
     if roll is not None:
-        sf[:, K.S_FX_N] = fx = w[:, 0]
-        sf[:, K.S_MY_NM] = my = w[:, 4]
-        # a dropped sample (NaN wrench) still has the needle's roll: detections
-        # interpolate the roll at their acquisition time between neighbouring
-        # samples, so it must be the real angle, not a placeholder 0 (which
-        # would make the result depend on the absolute roll); a non-finite
-        # roll is carried from the last finite one
-        sf[:, K.S_ROLL_RAD] = _carry_finite(roll)
-        K.fill_trig(sf)
-        sf[vi[1:], K.S_RSPAN_RAD] = np.abs(roll[vi[1:]] - roll[vi[:-1]])
-        sf[:, K.S_R_FX] = config.ft_sigma_fy_n**2
-        sf[:, K.S_R_MY] = config.ft_sigma_mx_nm**2
-        if w_n and vi.size > w_n:
-            first = vi[:w_n]
-            rf, rm = measure_ft_noise_pairs(fx[first], fy[first], w[first, 3], my[first], config)
-            for col, r in ((K.S_R_FY, rf), (K.S_R_FX, rf), (K.S_R_MX, rm), (K.S_R_MY, rm)):
-                sf[vi[w_n:], col] = r
         # the bound applies to each sensor channel, the x pair as the y pair
-        plausible &= (np.abs(fx) <= config.ft_max_fy_n) & (np.abs(my) <= config.ft_max_mx_nm)
-    if template is not None:
-        sf[:, K.S_TPL_Y_N] = sf[:, K.S_TPL_X_N] = np.nan
-        force = template[0]
-        if force is not None:  # sensed: the reading per sample (NaN rows: dropped)
-            sf[:, K.S_TPL_X_N] = force[:, 0]
-            sf[:, K.S_TPL_Y_N] = force[:, 1]
-            sf[:, K.S_R_TPL] = config.template_force_sigma_n**2
-        else:  # unsensed: the hole constraint, one reading's worth per interval
-            sf[vi[1:], K.S_R_HOLE] = hole_variance(config, t[vi[1:]] - t[vi[:-1]])
+        plausible &= (np.abs(w[:, 0]) <= config.ft_max_fy_n) & (np.abs(w[:, 4]) <= config.ft_max_mx_nm)
     flags = np.zeros((t.size, K.N_F_FIELDS), dtype=np.bool_)
     deep = valid & (b >= config.min_depth_m)
     implausible = deep & ~plausible
@@ -418,6 +405,48 @@ def _ft_samples(
     flags[:, K.F_UPDATE] = deep & ~implausible
     flags[:, K.F_IMPLAUSIBLE] = implausible
     return K.Samples(sf, flags)
+
+
+def _fill_rows(
+    s: NDArray, a: int, z: int, t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, vi: NDArray,
+    noise: tuple[float, float] | None, roll: NDArray | None, carried: NDArray | None,
+    template: tuple[NDArray | None] | None,
+) -> None:
+    """Rows ``a:z`` of the sample array (``s`` is ``sf[a:z]``): the values, the spans
+    since the previous valid sample (``vi``: the valid rows), the noise (measured
+    from the ``noise_window``-th valid sample on)."""
+    s[:, K.S_TIME_S] = t[a:z]
+    s[:, K.S_DEPTH_M] = b[a:z]
+    s[:, K.S_FY_N] = w[a:z, 1]
+    s[:, K.S_MX_NM] = w[a:z, 3]
+    j0, j1 = (int(v) for v in np.searchsorted(vi, [a, z]))
+    js = np.arange(max(j0, 1), j1)
+    cur, prv = vi[js], vi[js - 1]
+    rows = cur - a
+    s[rows, K.S_DSPAN_M] = np.abs(b[cur] - b[prv])
+    s[rows, K.S_TSPAN_S] = t[cur] - t[prv]
+    channels = [(K.S_R_FY, 0), (K.S_R_MX, 1)]
+    if roll is not None:
+        s[:, K.S_FX_N] = w[a:z, 0]
+        s[:, K.S_MY_NM] = w[a:z, 4]
+        s[:, K.S_ROLL_RAD] = carried[a:z]
+        s[rows, K.S_RSPAN_RAD] = np.abs(roll[cur] - roll[prv])
+        channels += [(K.S_R_FX, 0), (K.S_R_MY, 1)]  # the x pair as the y pair
+    defaults = (config.ft_sigma_fy_n**2, config.ft_sigma_mx_nm**2)
+    measured = vi[max(j0, config.noise_window):j1] - a if noise is not None else None
+    for col, which in channels:
+        s[:, col] = defaults[which]
+        if measured is not None:
+            s[measured, col] = noise[which]
+    if template is not None:
+        s[:, K.S_TPL_Y_N] = s[:, K.S_TPL_X_N] = np.nan
+        force = template[0]
+        if force is not None:  # sensed: the reading per sample (NaN rows: dropped)
+            s[:, K.S_TPL_X_N] = force[a:z, 0]
+            s[:, K.S_TPL_Y_N] = force[a:z, 1]
+            s[:, K.S_R_TPL] = config.template_force_sigma_n**2
+        else:  # unsensed: the hole constraint, one reading's worth per interval
+            s[rows, K.S_R_HOLE] = hole_variance(config, t[cur] - t[prv])
 
 
 def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray, NDArray]:

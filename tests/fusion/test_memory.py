@@ -68,3 +68,25 @@ def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
         x, p = pre_state(df, j, n)
         np.testing.assert_array_equal(x, work.pre_x[step])
         np.testing.assert_array_equal(p, work.pre_p[step])
+
+
+@pytest.mark.parametrize("two", [False, True])
+def test_the_sample_rows_do_not_depend_on_the_fill_block(monkeypatch, two):
+    """The sample array is filled in row blocks (cache-sized): block boundaries (a span
+    across them, the noise window starting inside one) change nothing."""
+    from needlefuse.fusion import _filter as F
+
+    rng = np.random.default_rng(3)
+    n = 1000
+    t, b, w = np.arange(n) * 1e-3, np.linspace(0.0, 0.15, n), rng.normal(size=(n, 6)) * 0.01
+    w[[0, 3, 7, 500, 999]] = np.nan
+    roll = rng.normal(size=n) if two else None
+    tf = (rng.normal(size=(n, 2)),) if two else None
+    cfg = FilterConfig(noise_window=16)
+    whole = F._ft_samples(t, b, w, cfg, roll, tf)
+    monkeypatch.setattr(F, "_FILL_BLOCK", 7)
+    blocks = F._ft_samples(t, b, w, cfg, roll, tf)
+    np.testing.assert_array_equal(blocks.f, whole.f)
+    np.testing.assert_array_equal(blocks.flags, whole.flags)
+    # (the spans are since the previous valid sample, across a dropped one)
+    assert blocks.f[8, F.K.S_TSPAN_S] == pytest.approx(2e-3)
