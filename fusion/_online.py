@@ -207,15 +207,7 @@ class OnlineEstimator:
 
     Examples
     --------
-    >>> from needlefuse.model import (
-    DEPTH_TOLERANCE_M,
-    ROLL_MAX_ABS_RAD,
-    US_SIGMA_MAX_M,
-    DataError,
-    Needle,
-    NeedlefuseError,
-    ParameterError,
-)
+    >>> from needlefuse.model import DataError, Needle, ParameterError
     >>> from needlefuse.fusion import OnlineEstimator
     >>> needle = Needle(length_m=0.19, flexural_rigidity_nm2=0.0207, clamp_offset_m=0.05275)
     >>> est = OnlineEstimator(needle, variant="kf-us")
