@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, run_filter
-from needlefuse.fusion._filter import replay_window
+from needlefuse.fusion._filter import execute, filter_trace, prepare, replay_window, report
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 from tests._synthetic import NEEDLE, synthetic, synthetic3d
 
@@ -17,30 +17,36 @@ def test_the_replay_window_holds_history_s_of_samples_and_one_step_more():
     assert replay_window(t[:3], 0.5) == 3 and replay_window(t[:0], 0.5) == 1
 
 
-@pytest.mark.parametrize("smooth", [False, True])
-@pytest.mark.parametrize("planes", [1, 2])
+@pytest.mark.parametrize(("planes", "smooth"), [
+    (1, False),
+    pytest.param(1, True, marks=pytest.mark.slow),  # (slow without the JIT: CI's NUMBA_DISABLE_JIT run)
+    pytest.param(2, False, marks=pytest.mark.slow),
+    pytest.param(2, True, marks=pytest.mark.slow),
+])
 def test_a_ring_of_stored_states_gives_the_results_of_storing_every_step(planes, smooth):
-    cfg = FilterConfig(history_s=0.3)  # a short window: the ring really wraps (6000 samples)
+    cfg = FilterConfig(history_s=0.3)  # a short window: the ring really wraps (N samples)
+    n = 3000 if (planes, smooth) == (1, False) else 6000
     if planes == 2:
-        d = synthetic3d(n=6000, latency=0.2)
+        d = synthetic3d(n=n, latency=0.2)
         u = d["us"]
         ft = ForceTorqueStream(d["t"], d["depth"], d["w"], roll_rad=d["roll"])
         us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
                               u["us_available_time_s"], deflection_x_m=u["us_deflection_x_m"])
     else:
-        t, depth, w, u, _ = synthetic(n=6000, latency=0.2)
+        t, depth, w, u, _ = synthetic(n=n, latency=0.2)
         ua = u["us_available_time_s"].copy()
         ua[::5] += 0.25  # some too late for the window: dropped alike
         ft = ForceTorqueStream(t, depth, w)
         us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"], ua)
-    assert replay_window(np.asarray(ft.time_s), cfg.history_s) < len(ft) / 10
+    assert replay_window(np.asarray(ft.time_s), cfg.history_s) < len(ft) / 5  # the ring wraps
     for variant_cfg in (cfg, VARIANT_CONFIGS["kf-us"].with_(history_s=0.3)):
         ring = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
-        full = run_filter(NEEDLE, ft, us, config=variant_cfg, smooth=smooth, _every_step=True)
+        prep = prepare(NEEDLE, ft, us, config=variant_cfg, smooth=smooth)
+        full = report(execute(prep, every_step=True), ft)
         for name in ("tip_m", "tip_sigma_m", "us_nis", "us_used", "state"):
             np.testing.assert_array_equal(getattr(ring.estimate, name), getattr(full.estimate, name))
         np.testing.assert_array_equal(ring.sigma_scale, full.sigma_scale)
-        assert np.isfinite(ring.estimate.us_nis).sum() > 50
+        assert np.isfinite(ring.estimate.us_nis).sum() > 25
 
 
 def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
@@ -49,17 +55,38 @@ def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
     from needlefuse.fusion import _kernels as K
     from needlefuse.fusion._filter import pre_state
 
-    t, depth, w, u, _ = synthetic(n=4000, latency=0.15)
+    t, depth, w, u, _ = synthetic(n=2000, latency=0.15)
     us = UltrasoundStream(u["us_time_s"], u["us_z_m"], u["us_deflection_m"], u["us_sigma_m"],
                           u["us_available_time_s"])
-    inner: dict = {}
-    run_filter(NEEDLE, ForceTorqueStream(t, depth, w), us, _internals=inner, _every_step=True)
-    df, di, work = inner["df"], inner["di"], inner["work"]
+    _, trace = filter_trace(NEEDLE, ForceTorqueStream(t, depth, w), us, every_step=True)
+    df, di, work = trace.prep.dets.f, trace.prep.dets.i, trace.work
     n = work.x.size
     attached = np.flatnonzero(di[:, K.I_STATE] == K.DET_ATTACHED)
-    assert attached.size > 50
+    assert attached.size > 25
     for j in attached:
         step = di[j, K.I_SLOT] - 1
         x, p = pre_state(df, j, n)
         np.testing.assert_array_equal(x, work.pre_x[step])
         np.testing.assert_array_equal(p, work.pre_p[step])
+
+
+@pytest.mark.parametrize("two", [False, True])
+def test_the_sample_rows_do_not_depend_on_the_fill_block(monkeypatch, two):
+    """The sample array is filled in row blocks (cache-sized): block boundaries (a span
+    across them, the noise window starting inside one) change nothing."""
+    from needlefuse.fusion import _filter as F
+
+    rng = np.random.default_rng(3)
+    n = 1000
+    t, b, w = np.arange(n) * 1e-3, np.linspace(0.0, 0.15, n), rng.normal(size=(n, 6)) * 0.01
+    w[[0, 3, 7, 500, 999]] = np.nan
+    roll = rng.normal(size=n) if two else None
+    tf = (rng.normal(size=(n, 2)),) if two else None
+    cfg = FilterConfig(noise_window=16)
+    whole = F._ft_samples(t, b, w, cfg, roll, tf)
+    monkeypatch.setattr(F, "_FILL_BLOCK", 7)
+    blocks = F._ft_samples(t, b, w, cfg, roll, tf)
+    np.testing.assert_array_equal(blocks.f, whole.f)
+    np.testing.assert_array_equal(blocks.flags, whole.flags)
+    # (the spans are since the previous valid sample, across a dropped one)
+    assert blocks.f[8, F.K.S_TSPAN_S] == pytest.approx(2e-3)
