@@ -961,6 +961,10 @@ def view(
         help="Address to serve on (default: this machine only; the page has no authentication).",
     ),
     port: int = typer.Option(5006, "--port", min=0, max=65535, metavar="N", help="Port (0: a free one)."),
+    refresh_hz: float = typer.Option(
+        10.0, "--refresh-hz", min=1.0, max=50.0, metavar="HZ",
+        help="Page redraws per second (lower it for a slow browser machine).",
+    ),
 ) -> None:
     """Replay a log through the online estimator and show it live in the browser (docs/view.md).
 
@@ -995,7 +999,8 @@ def view(
                   f"{host}:{port} can watch this insertion")
         page = attach_stream_view(host=host, port=port, needle=lg.needle, variant=variant, planes=planes,
                                   template_gap_m=trial.template_gap_m,
-                                  _replay={"log": str(log), "trial": name, "speed": speed})
+                                  _replay={"log": str(log), "trial": name, "speed": speed},
+                                  _refresh_hz=refresh_hz)
     stop = threading.Event()
     summary = ReplaySummary(total=len(trial.ft))
     failed: list[BaseException] = []
@@ -1011,7 +1016,8 @@ def view(
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        _err_line(f"view: ready at {page.url} ({log}, trial {name!r}, {variant}, x{speed:g}; Ctrl-C stops)")
+        _err_line(f"view: ready at {page.url} ({log}, trial {name!r}, {variant}, x{speed:g}; the replay "
+                  "starts when a browser shows the page; Ctrl-C stops)")
         worker = threading.Thread(target=run, name="needlefuse-view-replay", daemon=True)
         worker.start()
         while worker.is_alive() and not stop.wait(0.2):

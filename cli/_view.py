@@ -114,6 +114,10 @@ class StreamView:
         self._tpl_checked = False
         self.offered = 0
         self.dead: str | None = None
+        #: Set once a browser has rendered the page (a replay waits for it).
+        self.page_opened = threading.Event()
+        self._watch = threading.Thread(target=self._watch_child, name="needlefuse-view-watch", daemon=True)
+        self._watch.start()
         self._closed = threading.Event()
         self._lock = threading.Lock()  # the pipe: forwarding thread and close()
         self._thread = threading.Thread(target=self._forward, name="needlefuse-view-forward", daemon=True)
@@ -164,6 +168,15 @@ class StreamView:
             if "template_nm_y" in names and "template_nm_x" in names:
                 self._tpl = (names.index("template_nm_y"), names.index("template_nm_x"))
         return self._tpl
+
+    def _watch_child(self) -> None:
+        # the child's stdout after "ready": one "session" line per page opened
+        out = self._proc.stdout
+        if out is None:
+            return
+        for line in out:
+            if line.startswith(b"session"):
+                self.page_opened.set()
 
     # -- the forwarding thread -------------------------------------------------------------
     def _forward(self) -> None:
@@ -258,7 +271,8 @@ def _start_child(config: dict[str, Any]) -> tuple[subprocess.Popen, int]:
 
 
 def attach_stream_view(*, host: str, port: int, needle: Any, variant: str, planes: int,
-                       template_gap_m: float | None, _replay: dict[str, Any] | None = None) -> StreamView:
+                       template_gap_m: float | None, _replay: dict[str, Any] | None = None,
+                       _refresh_hz: float = 10.0) -> StreamView:
     """Serve the live page on ``host:port`` and return the :class:`StreamView` that feeds it.
 
     Returns once the page is served (its URL is :attr:`StreamView.url`).
@@ -286,7 +300,7 @@ def attach_stream_view(*, host: str, port: int, needle: Any, variant: str, plane
         port = _free_port(host)
     config = {
         "host": host, "port": int(port), "needle": needle, "variant": variant, "planes": int(planes),
-        "template_gap_m": template_gap_m, "replay": _replay,
+        "template_gap_m": template_gap_m, "replay": _replay, "refresh_hz": float(_refresh_hz),
     }
     proc, bound = _start_child(config)
     return StreamView(proc, _url(host, bound), planes=planes, length_m=needle.length_m,
@@ -354,6 +368,9 @@ def replay_log(trial: Any, estimator: Any, view: StreamView, *, speed: float,
                clock: Callable[[], float] = time.monotonic) -> ReplaySummary:
     """Feed ``trial`` through ``estimator`` at real time x ``speed``, offering every record to ``view``.
 
+    It starts once a browser has rendered the page (``view.page_opened``), so
+    that the insertion is seen from its start.
+
     The order is :func:`replay_events`'.  A detection's status comes from the
     estimator's counters (:meth:`~needlefuse.fusion.OnlineEstimator.ultrasound_summary`):
     used or rejected by the gate when it is attached, ``late`` when it came too
@@ -365,6 +382,10 @@ def replay_log(trial: Any, estimator: Any, view: StreamView, *, speed: float,
 
     ft, us = trial.ft, trial.us
     events = replay_events(trial)
+    opened = getattr(view, "page_opened", None)
+    while opened is not None and not opened.is_set():  # seen from its start
+        if stop.wait(0.05):
+            return summary
     summary.total = len(ft)
     roll = ft.roll_rad
     fuses = bool(getattr(estimator.config, "use_ultrasound", True))

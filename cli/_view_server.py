@@ -35,14 +35,17 @@ from typing import Any
 
 import numpy as np
 
-#: Display points of the time series: at most one per this many seconds of sample time.
-DISPLAY_STEP_S = 0.01
+#: Display points of the time series: at most one per this many seconds of sample time
+#: (every sample still counts in the status line).
+DISPLAY_STEP_S = 0.02
 
-#: Points kept per series (the page's rollover): 10 min at 100 points/s.
+#: Points kept per series (the page's rollover): 20 min at 50 points/s.
 ROLLOVER = 60_000
 
-#: The page's redraw period (ms): 25 Hz.
-UPDATE_MS = 40
+#: The page's redraw period (ms): 10 Hz by default (``view --refresh-hz``).  Each redraw
+#: re-renders the four panels in the browser (software canvas without a GPU): faster gains
+#: nothing the eye sees and costs a slow machine's browser its responsiveness.
+UPDATE_MS = 100
 
 #: Latencies kept for the status line's percentiles (the most recent ones).
 _LATENCIES_KEPT = 5000
@@ -60,6 +63,15 @@ DETECTION_STYLES = {
     "ignored": ("circle", "#BBBBBB"),
 }
 
+#: Width of each of the four panels (px): the page fits a 1400 px wide window.
+PANEL_W = 680
+
+#: The detections' legend entries.
+DETECTION_LEGEND = {
+    "used": "detection used", "rejected": "detection rejected (gate)", "late": "detection late (dropped)",
+    "invalid": "detection invalid", "pending": "detection pending", "ignored": "detection (not fused: kf)",
+}
+
 #: Time-series columns (display units: s, mm, N, N·mm).
 SERIES = ("t", "tip", "lo", "hi", "tipx", "lox", "hix", "m3", "m3x",
           "fx", "fy", "fz", "mx", "my", "mz")
@@ -69,6 +81,21 @@ REFERENCE = ("t", "y", "x")
 
 def _nan(x: Any) -> float:
     return math.nan if x is None else float(x)
+
+
+def _row_depth(rec: dict) -> float:
+    try:
+        return float(rec["depth_m"])
+    except (KeyError, TypeError, ValueError):
+        return math.nan
+
+
+def _row_wrench(rec: dict) -> list[float]:
+    try:
+        w = [_nan(v) for v in rec["wrench"]]
+    except (KeyError, TypeError, ValueError):
+        return [math.nan] * 6
+    return w if len(w) == 6 else [math.nan] * 6
 
 
 class _Columns:
@@ -118,6 +145,9 @@ class Hub:
         self.planes = int(config["planes"])
         self.gap = config.get("template_gap_m")
         self.replay = config.get("replay")
+        self.update_ms = max(10, round(1000.0 / float(config.get("refresh_hz") or 1000.0 / UPDATE_MS)))
+        # the status line is rewritten at 2 Hz (at most at every update)
+        self.status_every = max(1, round(500 / self.update_ms))
         self.series = _Columns(SERIES, ROLLOVER)
         self.detections = _Columns(DETECTIONS, ROLLOVER)
         self.reference = _Columns(REFERENCE, ROLLOVER)
@@ -161,8 +191,8 @@ class Hub:
             for kind, rec in batch:
                 try:
                     if kind == "ft":
-                        self._ft(rec, m3[0][j], m3[1][j])
                         j += 1
+                        self._ft(rec, m3[0][j - 1], m3[1][j - 1])
                     elif kind == "us":
                         self._us(rec)
                     elif kind == "shape":
@@ -191,28 +221,37 @@ class Hub:
         nan = [math.nan] * n
         if not n or self._model3 is None:
             return nan, nan
+        from needlefuse.model import UnidentifiableError
+
         try:
-            depth = np.array([r["depth_m"] for r in fts], dtype=float)
-            wrench = np.array([[_nan(v) for v in r["wrench"]] for r in fts], dtype=float)
+            depth = np.array([_row_depth(r) for r in fts], dtype=float)
+            wrench = np.array([_row_wrench(r) for r in fts], dtype=float)
             rolls = [r.get("roll_rad") for r in fts]
             roll = None if all(v is None for v in rolls) else np.array([_nan(v) for v in rolls])
             e = self._model3.estimate_wrench(depth, wrench, None, roll, template_gap_m=self.gap)
             tx = e.tip_x_m if e.tip_x_m is not None else np.full(n, math.nan)
             return (e.tip_m * 1e3).tolist(), (np.asarray(tx) * 1e3).tolist()
-        except Exception as err:  # noqa: BLE001 - e.g. an unsensed template: no closed form
+        except UnidentifiableError as err:  # an unsensed template: no closed form at all
             self.model3_note = " ".join(str(err).split())[:160]
             self._model3 = None
-            return nan, nan
+        except (TypeError, ValueError, AttributeError):  # unreadable records: none for this batch
+            pass
+        return nan, nan
 
     def _ft(self, rec: dict, m3: float, m3x: float) -> None:
+        # the fields first: a record the page cannot read is counted bad, not as a sample
+        t = float(rec["time_s"])
+        depth = float(rec["depth_m"])
+        w = [_nan(v) for v in rec["wrench"]]
+        if len(w) != 6:
+            raise ValueError("wrench")
+        roll = rec.get("roll_rad")
+        lat = rec.get("latency_ns")
         self.n_ft += 1
         self.n_skipped += bool(rec.get("skipped"))
-        lat = rec.get("latency_ns")
         if lat is not None:
             self.latencies.append(float(lat))
-        t = float(rec["time_s"])
-        self.depth_m = float(rec["depth_m"])
-        roll = rec.get("roll_rad")
+        self.depth_m = depth
         self.roll_rad = None if roll is None else float(roll)
         self._flip(t, self.roll_rad)
         self.last = rec
@@ -221,7 +260,6 @@ class Hub:
         self._last_display_t = t
         tip, s = _nan(rec.get("tip_m")), _nan(rec.get("tip_sigma_m"))
         tx, sx = _nan(rec.get("tip_x_m")), _nan(rec.get("tip_x_sigma_m"))
-        w = [_nan(v) for v in rec["wrench"]]
         self.series.append({
             "t": t, "tip": tip * 1e3, "lo": (tip - s) * 1e3, "hi": (tip + s) * 1e3,
             "tipx": tx * 1e3, "lox": (tx - sx) * 1e3, "hix": (tx + sx) * 1e3, "m3": m3, "m3x": m3x,
@@ -304,6 +342,12 @@ class Hub:
         }
 
 
+def title_text(s: dict[str, Any]) -> str:
+    """The page's title: ``needlefuse view · N samples · tip X.XXX mm`` (tests read it)."""
+    tip = "–" if s["tip_mm"] is None or not math.isfinite(s["tip_mm"]) else f"{s['tip_mm']:.3f}"
+    return f"needlefuse view · {s['samples']} samples · tip {tip} mm" + (" · ended" if s["ended"] else "")
+
+
 def status_html(s: dict[str, Any], *, replay: bool, variant: str) -> str:
     """The status line: stable ids/classes for the sample count and the tip (tests read them)."""
     def num(v: Any, fmt: str) -> str:
@@ -358,8 +402,9 @@ def _dash(style: Any) -> list[int] | str:
 
 def make_document(doc: Any, hub: Hub) -> None:
     """Build one session's page and its periodic update."""
+    from bokeh.events import DocumentReady
     from bokeh.layouts import column, row
-    from bokeh.models import BoxAnnotation, ColumnDataSource, Div, Label, Span
+    from bokeh.models import BoxAnnotation, CDSView, ColumnDataSource, Div, GroupFilter, Label, Span
     from bokeh.plotting import figure
     from bokeh.transform import factor_cmap, factor_mark
 
@@ -383,7 +428,7 @@ def make_document(doc: Any, hub: Hub) -> None:
     tools = "pan,wheel_zoom,box_zoom,reset,save"
     # -- the needle's shape --------------------------------------------------------------------
     fs = figure(title="Needle shape (estimate ± 1σ)", x_axis_label="position along the needle z [mm]",
-                y_axis_label="deflection [mm]", height=400, sizing_mode="stretch_width",
+                y_axis_label="deflection [mm]", height=420, width=PANEL_W,
                 x_range=(0.0, L_mm), tools=tools, name="shape")
     tissue = BoxAnnotation(left=L_mm, right=L_mm, fill_color="#F2E3C6", fill_alpha=0.55, level="underlay")
     fs.add_layout(tissue)
@@ -412,7 +457,7 @@ def make_document(doc: Any, hub: Hub) -> None:
 
     # -- tip deflection over time ----------------------------------------------------------------
     ft_ = figure(title="Tip deflection", x_axis_label="time [s]", y_axis_label="tip deflection [mm]",
-                 height=400, sizing_mode="stretch_width", tools=tools, name="tip")
+                 height=420, width=PANEL_W, tools=tools, name="tip")
     ft_.varea(x="t", y1="lo", y2="hi", source=src, fill_color=st.color, fill_alpha=0.2,
               legend_label=f"{label} ± 1σ", name="tip-band")
     ft_.line(x="t", y="tip", source=src, line_color=st.color, line_width=2.0, line_dash=_dash(st),
@@ -424,13 +469,18 @@ def make_document(doc: Any, hub: Hub) -> None:
              legend_label=variant_label("model3"))
     ft_.line(x="t", y="y", source=ref, line_color=refst.color, line_width=1.6,
              legend_label="reference")
-    ft_.scatter(x="t", y="y", source=det, marker=markers, color=colors, size=7, line_width=1.5,
-                fill_alpha=0.5, legend_field="status")
+    # one renderer per status, each with a fixed legend entry: a legend grouped by the data
+    # ("legend_field") is rebuilt, and the page laid out again, whenever detections arrive
+    for name in DETECTION_LEGEND:
+        marker, color = DETECTION_STYLES[name]
+        only = CDSView(filter=GroupFilter(column_name="status", group=name))
+        ft_.scatter(x="t", y="y", source=det, view=only, marker=marker, color=color, size=7,
+                    line_width=1.5, fill_alpha=0.5, legend_label=DETECTION_LEGEND[name])
     # -- force/torque channels ----------------------------------------------------------------------
     ff = figure(title="Forces (sensor frame)", x_axis_label="time [s]", y_axis_label="force [N]",
-                height=230, sizing_mode="stretch_width", tools=tools, x_range=ft_.x_range, name="forces")
+                height=240, width=PANEL_W, tools=tools, x_range=ft_.x_range, name="forces")
     fm = figure(title="Moments (sensor frame)", x_axis_label="time [s]", y_axis_label="moment [N·mm]",
-                height=230, sizing_mode="stretch_width", tools=tools, x_range=ft_.x_range, name="moments")
+                height=240, width=PANEL_W, tools=tools, x_range=ft_.x_range, name="moments")
     channel = (("#332288", "solid"), ("#AA4499", "dashed"), ("#888888", "dotted"))
     for fig, names in ((ff, ("fx", "fy", "fz")), (fm, ("mx", "my", "mz"))):
         for n, (c, dash) in zip(names, channel):
@@ -446,13 +496,13 @@ def make_document(doc: Any, hub: Hub) -> None:
     ft_.legend.location = "top_left"
     ft_.legend.label_text_font_size = "10px"
 
+    # fixed sizes everywhere: a new status text does not make the browser lay the page out again
     status = Div(text=status_html(hub.status(), replay=hub.replay is not None, variant=label),
-                 css_classes=["nf-status"], sizing_mode="stretch_width", name="status")
-    doc.add_root(column(status, row(fs, ft_, sizing_mode="stretch_width"),
-                        row(ff, fm, sizing_mode="stretch_width"), sizing_mode="stretch_width"))
+                 css_classes=["nf-status"], width=2 * PANEL_W, height=44, name="status")
+    doc.add_root(column(status, row(fs, ft_), row(ff, fm)))
     doc.title = "needlefuse view"
 
-    cursor = {"series": 0, "det": 0, "ref": 0, "flips": 0, "shape": -1, "version": -1}
+    cursor = {"series": 0, "det": 0, "ref": 0, "flips": 0, "shape": -1, "version": -1, "ticks": -1}
 
     def push(cds: Any, cols: _Columns, key: str) -> None:
         start = cursor[key]
@@ -466,6 +516,14 @@ def make_document(doc: Any, hub: Hub) -> None:
         cursor[key] = cols.end
 
     def update() -> None:
+        # one message to the browser per redraw, not one per changed property
+        doc.hold("combine")
+        try:
+            _update()
+        finally:
+            doc.unhold()
+
+    def _update() -> None:
         with hub.lock:
             if hub.version == cursor["version"]:
                 return
@@ -480,7 +538,14 @@ def make_document(doc: Any, hub: Hub) -> None:
             if sh is not None:
                 t_now = (hub.last or {}).get("time_s", 0.0)
                 _, dets = hub.detections.since(hub.detections.end - 40)
-        status.text = status_html(s, replay=hub.replay is not None, variant=label)
+        # the count and the tip in the page's title at every update (no layout: cheap); the
+        # status line, whose new text makes the browser lay the whole page out again, at 2 Hz
+        doc.title = title_text(s)
+        cursor["ticks"] += 1
+        if cursor["ticks"] % hub.status_every == 0 or s["ended"]:
+            text = status_html(s, replay=hub.replay is not None, variant=label)
+            if text != status.text:
+                status.text = text
         if sh is not None:
             shape.data = dict(sh["data"])
             tissue.left = L_mm - sh["depth_m"] * 1e3
@@ -500,7 +565,9 @@ def make_document(doc: Any, hub: Hub) -> None:
                            for n, v in dets.items()}
 
     update()
-    doc.add_periodic_callback(update, UPDATE_MS)
+    doc.add_periodic_callback(update, hub.update_ms)
+    # a replay starts once a browser has rendered the page: the insertion is seen from its start
+    doc.on_event(DocumentReady, lambda event: _say("session"))
 
 
 def _read_frame(stream: Any) -> Any:

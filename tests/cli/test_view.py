@@ -280,10 +280,17 @@ def test_other_host_warns_and_ctrl_c_exits_0_with_a_summary(log_path):
 @pytest.mark.slow
 @needs_bokeh
 def test_ctrl_c_during_the_replay_exits_0(log_path):
-    proc = _start([str(log_path), "--port", str(_free_port()), "--speed", "0.5"])
+    port = _free_port()
+    proc = _start([str(log_path), "--port", str(port), "--speed", "0.5"])
     try:
         _read_until(proc, "view: ready at")
         time.sleep(1.0)
+        import urllib.request
+
+        # the replay waits for the page to be opened
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30) as r:
+            assert r.status == 200
+        time.sleep(1.5)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
