@@ -502,7 +502,8 @@ def make_document(doc: Any, hub: Hub) -> None:
     doc.add_root(column(status, row(fs, ft_), row(ff, fm)))
     doc.title = "needlefuse view"
 
-    cursor = {"series": 0, "det": 0, "ref": 0, "flips": 0, "shape": -1, "version": -1, "ticks": -1}
+    cursor = {"series": 0, "det": 0, "ref": 0, "flips": 0, "shape": -1, "version": -1, "ticks": -1,
+              "status_version": -1}
 
     def push(cds: Any, cols: _Columns, key: str) -> None:
         start = cursor[key]
@@ -523,9 +524,17 @@ def make_document(doc: Any, hub: Hub) -> None:
         finally:
             doc.unhold()
 
+    def _write_status(s: dict[str, Any], version: int) -> None:
+        cursor["status_version"] = version
+        text = status_html(s, replay=hub.replay is not None, variant=label)
+        if text != status.text:
+            status.text = text
+
     def _update() -> None:
         with hub.lock:
             if hub.version == cursor["version"]:
+                if cursor["status_version"] != hub.version:  # the newest state, once things rest
+                    _write_status(hub.status(), hub.version)
                 return
             cursor["version"] = hub.version
             push(src, hub.series, "series")
@@ -543,9 +552,7 @@ def make_document(doc: Any, hub: Hub) -> None:
         doc.title = title_text(s)
         cursor["ticks"] += 1
         if cursor["ticks"] % hub.status_every == 0 or s["ended"]:
-            text = status_html(s, replay=hub.replay is not None, variant=label)
-            if text != status.text:
-                status.text = text
+            _write_status(s, cursor["version"])
         if sh is not None:
             shape.data = dict(sh["data"])
             tissue.left = L_mm - sh["depth_m"] * 1e3
