@@ -471,11 +471,12 @@ def make_document(doc: Any, hub: Hub) -> None:
              legend_label="reference")
     # one renderer per status, each with a fixed legend entry: a legend grouped by the data
     # ("legend_field") is rebuilt, and the page laid out again, whenever detections arrive
-    for name in DETECTION_LEGEND:
+    shown = ("ignored", "invalid") if hub.variant == "kf" else ("used", "rejected", "late", "invalid")
+    for name in shown:
         marker, color = DETECTION_STYLES[name]
         only = CDSView(filter=GroupFilter(column_name="status", group=name))
-        ft_.scatter(x="t", y="y", source=det, view=only, marker=marker, color=color, size=7,
-                    line_width=1.5, fill_alpha=0.5, legend_label=DETECTION_LEGEND[name])
+        ft_.scatter(x="t", y="y", source=det, view=only, marker=marker, color=color, size=5,
+                    line_width=1.2, fill_alpha=0.35, line_alpha=0.8, legend_label=DETECTION_LEGEND[name])
     # -- force/torque channels ----------------------------------------------------------------------
     ff = figure(title="Forces (sensor frame)", x_axis_label="time [s]", y_axis_label="force [N]",
                 height=240, width=PANEL_W, tools=tools, x_range=ft_.x_range, name="forces")
