@@ -404,7 +404,10 @@ def make_document(doc: Any, hub: Hub) -> None:
     """Build one session's page and its periodic update."""
     from bokeh.events import DocumentReady
     from bokeh.layouts import column, row
-    from bokeh.models import BoxAnnotation, CDSView, ColumnDataSource, Div, GroupFilter, Label, Span
+    from bokeh.models import CDSView, ColumnDataSource, GroupFilter
+    from bokeh.models.annotations import BoxAnnotation, Label, Span
+    from bokeh.models.ranges import Range1d
+    from bokeh.models.widgets.markups import Div
     from bokeh.plotting import figure
     from bokeh.transform import factor_cmap, factor_mark
 
@@ -429,7 +432,7 @@ def make_document(doc: Any, hub: Hub) -> None:
     # -- the needle's shape --------------------------------------------------------------------
     fs = figure(title="Needle shape (estimate ± 1σ)", x_axis_label="position along the needle z [mm]",
                 y_axis_label="deflection [mm]", height=420, width=PANEL_W,
-                x_range=(0.0, L_mm), tools=tools, name="shape")
+                x_range=Range1d(start=0.0, end=L_mm), tools=tools, name="shape")
     tissue = BoxAnnotation(left=L_mm, right=L_mm, fill_color="#F2E3C6", fill_alpha=0.55, level="underlay")
     fs.add_layout(tissue)
     fs.varea(x="z", y1="lo", y2="hi", source=shape, fill_color=st.color, fill_alpha=0.2,
