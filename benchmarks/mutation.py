@@ -40,6 +40,7 @@ import dataclasses
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -72,7 +73,8 @@ TESTS: dict[str, list[str]] = {
                            "tests/data/test_format11.py", "tests/data/test_robustness.py"],
     # (fast and sharp first: with -x a killed mutant stops at its first failure)
     "fusion/_kernels.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_robust.py",
-                           "tests/fusion/test_filter.py", "tests/fusion/test_3d.py"],
+                           "tests/fusion/test_filter.py", "tests/fusion/test_3d.py",
+                           "tests/fusion/test_template.py"],
     "fusion/_online.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_online_behaviour.py",
                           "tests/fusion/test_robust.py", "tests/fusion/test_filter.py",
                           "tests/fusion/test_3d.py"],
@@ -376,6 +378,10 @@ def run_tests(overlay: Path, module: str, tests: Sequence[str], timeout_s: float
         os.killpg(proc.pid, 9)  # the test run's own process group (started above)
         proc.communicate()
         return "timeout", time.perf_counter() - t0, ""
+    except BaseException:
+        # stopped (Ctrl-C, SIGTERM): take the test run down with us
+        os.killpg(proc.pid, 9)
+        raise
     dt = time.perf_counter() - t0
     tail = "\n".join(out.strip().splitlines()[-3:])
     if proc.returncode == 5:
@@ -450,7 +456,12 @@ def report(module: str, seed: int, n_sites: int, baseline: Outcome, outcomes: Se
     return "\n".join(lines)
 
 
+def _stop(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    signal.signal(signal.SIGTERM, _stop)  # so that a stopped run also stops its test process
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--module", required=True,
                     help="path relative to the repository, e.g. fusion/_kernels.py")

@@ -1,0 +1,112 @@
+"""The online estimator across its buffer's trims, and at its input bounds (issue 24).
+
+The online estimator keeps ``history_s`` of samples and forgets older ones
+(``_make_room``, once 4096 samples are buffered); its summaries are totals
+since the start.  The other online/batch comparisons run 4000 samples without
+the JIT, below the first trim, so a trim's bookkeeping went untested in the
+pure-Python pass (the one mutation testing uses).  The truth here is the batch
+path (:func:`run_filter`), which keeps every sample, and counts by
+construction (how many detections were fed, how many were too late).
+"""
+
+import numpy as np
+import pytest
+from _synthetic import NEEDLE, L, synthetic
+
+from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, run_filter
+from needlefuse.model import ForceTorqueStream, UltrasoundStream
+
+N = 9000  # two trims of the 4096-sample buffer
+SPIKES = (1000, 4500, 8200)  # F/T glitches: rejected by the gate, before and after trims
+
+
+def _world():
+    t, depth, w, us, _ = synthetic(n=N, nan_rows=(7, 5000), outlier=30)
+    for r in SPIKES:
+        w[r, 1] += 10.0
+        w[r, 3] -= 1.0
+    ut, uz, uy, sg, ua = (np.asarray(us[k], dtype=float).copy() for k in (
+        "us_time_s", "us_z_m", "us_deflection_m", "us_sigma_m", "us_available_time_s"))
+    # two detections that arrive too late (more than history_s = 2 s after acquisition)
+    for i in (40, 120):
+        ua[i] = ut[i] + 2.5
+    return t, depth, w, (ut, uz, uy, sg, ua)
+
+
+def _feed(est, t, depth, w, us):
+    ut, uz, uy, sg, ua = us
+    order = np.lexsort((ut, ua))
+    j, out = 0, []
+    for k in range(t.size):
+        while j < order.size and ua[order[j]] <= t[k]:
+            d = order[j]
+            est.add_us(ut[d], uz[d], uy[d], sg[d])
+            j += 1
+        out.append(est.add_ft(t[k], depth[k], w[k]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs():
+    t, depth, w, us = _world()
+    run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w), UltrasoundStream(*us),
+                     config=VARIANT_CONFIGS["kf-us"])
+    est = OnlineEstimator(NEEDLE, "kf-us")
+    out = _feed(est, t, depth, w, us)
+    return t, us, run, est, out
+
+
+def test_online_equals_batch_across_buffer_trims(runs):
+    t, us, run, est, out = runs
+    assert est.n_samples == N
+    tip = np.array([e.tip_m for e in out])
+    ok = ~np.array([e.skipped for e in out])
+    np.testing.assert_array_equal(ok, np.isfinite(run.estimate.tip_m))
+    np.testing.assert_allclose(tip[ok], run.estimate.tip_m[ok], rtol=1e-9, atol=1e-12)
+    sig = np.array([e.tip_sigma_m for e in out])
+    np.testing.assert_allclose(sig[ok], run.estimate.tip_sigma_m[ok], rtol=1e-9, atol=1e-12)
+
+
+def test_summaries_are_totals_since_the_start_across_trims(runs):
+    t, us, run, est, out = runs
+    ft = est.ft_summary()
+    assert ft == run.ft_summary()
+    assert sum(ft.values()) == N
+    assert ft["nonfinite"] == 2 and ft["rejected"] == len(SPIKES)
+    s = est.ultrasound_summary()
+    n_fed = us[0].size
+    assert s["used"] + s["rejected"] + s["dropped"] + s["pending"] == n_fed
+    assert s["dropped"] == 2  # the two that came 2.5 s late
+    assert s["pending"] == 0
+    assert s["used"] == int(run.estimate.us_used.sum())
+    assert s["rejected"] >= 1  # the 3 mm outlier
+
+
+def test_a_sample_exactly_at_the_plausibility_bound_is_plausible_online_and_batch():
+    """``ft_max_fy_n`` is an inclusive bound (|Fy| <= 50 N is plausible): a sample at
+    exactly 50 N is judged by the gate, one a step beyond is implausible."""
+    cfg = VARIANT_CONFIGS["kf"]
+    t = 1e-3 * np.arange(40)
+    depth = np.full(t.size, 0.05)
+    w = np.zeros((t.size, 6))
+    w[20, 1] = cfg.ft_max_fy_n
+    w[30, 1] = np.nextafter(cfg.ft_max_fy_n, np.inf)
+    est = OnlineEstimator(NEEDLE, "kf", warm_up=False)
+    for k in range(t.size):
+        est.add_ft(t[k], depth[k], w[k])
+    run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w), config=cfg)
+    for summary in (est.ft_summary(), run.ft_summary()):
+        assert summary["implausible"] == 1 and summary["rejected"] == 1, summary
+    assert run.ft_implausible[30] and not run.ft_implausible[20] and run.ft_rejected[20]
+
+
+def test_a_detection_exactly_at_the_future_horizon_waits_and_one_beyond_is_refused():
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf-us", warm_up=False)
+    est.add_ft(0.25, 0.05, [0.0, 0.01, 0.0, -0.002, 0.0, 0.0])
+    horizon = est.config.us_future_horizon_s
+    est.add_us(0.25 + horizon, L - 0.004, 0.0)  # at the horizon: pending
+    assert est.ultrasound_summary()["pending"] == 1
+    with pytest.raises(DataError, match="us_future_horizon_s"):
+        est.add_us(np.nextafter(0.25 + horizon, np.inf), L - 0.004, 0.0)
