@@ -17,9 +17,9 @@ import math
 import numba
 import numpy as np
 import pytest
-from _synthetic import NEEDLE, synthetic
+from _synthetic import NEEDLE, sensor_wrench, synthetic, world_loads
 
-from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, run_filter
+from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, filter_insertion, load_model_of, run_filter
 from needlefuse.fusion import _kernels as K
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 
@@ -257,3 +257,71 @@ def test_attach_takes_the_newest_known_sample_never_a_row_beyond_it(monkeypatch)
     assert attach(s, between, 0, 0, 2) == 0
     assert between.f[0, K.D_DEPTH_M] == pytest.approx(0.050 + 0.25 * 0.002, rel=1e-12)
     assert between.f[0, K.D_ROLL_RAD] == pytest.approx(0.10 + 0.25 * 0.20, rel=1e-12)
+
+
+# -- survivors of the seeded sample (docs/testing.md) ---------------------------------------
+
+
+def _filterpy_reference():
+    """tests/fusion/test_filter.py's filterpy implementation of the same filter (a second
+    implementation, written against filterpy and the model layer, not the kernels)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).with_name("test_filter.py")
+    spec = importlib.util.spec_from_file_location("nf_test_filter_reference", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(spec.name, mod)
+    spec.loader.exec_module(mod)
+    return mod.filterpy_reference
+
+
+def test_smoothed_posterior_of_step_0_includes_a_detection_before_sample_1():
+    """A detection acquired between samples 0 and 1 belongs to step 0: the
+    smoother's stored posterior of step 0 must include it (the replay from step 0
+    rewrites it).  Against the filterpy RTS smoother on the same filter."""
+    from filterpy.kalman import rts_smoother
+
+    cfg = VARIANT_CONFIGS["kf-us"].with_(noise_window=0, gate_chi2=0.0, sigma_from_innovations=False)
+    t, depth, w, us, _ = synthetic(n=300, nan_rows=())
+    us = {k: np.concatenate([[v[0]], v]) for k, v in us.items()}
+    us["us_time_s"][0] = 0.4e-3  # between samples 0 and 1
+    us["us_available_time_s"][0] = 0.1
+    res = filter_insertion(NEEDLE, ForceTorqueStream(t, depth, w),
+                           UltrasoundStream(us["us_time_s"], us["us_z_m"], us["us_deflection_m"],
+                                            us["us_sigma_m"], us["us_available_time_s"]),
+                           config=cfg, smooth=True)
+    _, _, ref_x, ref_p = _filterpy_reference()(t, depth, w, us, cfg)
+    n = ref_x.shape[1]
+    q = cfg.process_noise()
+    dspan = np.concatenate([[0.0], np.abs(np.diff(depth))])
+    tspan = np.concatenate([[0.0], np.diff(t)])
+    qs = [np.diag(q[0] * a + q[1] * b) for a, b in zip(dspan, tspan)]
+    sx, sp, _, _ = rts_smoother(ref_x[:, :, None], ref_p, Fs=[np.eye(n)] * t.size, Qs=qs[1:] + [qs[0]])
+    model = load_model_of(cfg)
+    g = model.tip_map(NEEDLE, depth)
+    nl = model.n_params
+    ref_tip = np.einsum("nk,nk->n", g, sx[:, :nl, 0])
+    np.testing.assert_allclose(res.tip_m, ref_tip, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize(("channel", "size"), [(0, 10.0), (1, 10.0), (3, 1.0), (4, 1.0)],
+                         ids=["Fx", "Fy", "Mx", "My"])
+def test_two_planes_a_glitch_on_any_one_sensor_channel_is_rejected(channel, size):
+    """Two planes (a rolled needle): the gate judges each of the four sensor
+    channels (Fx, Fy, Mx, My) by its own innovation; a spike on one alone is
+    rejected, and only that sample."""
+    n = 300
+    rng = np.random.default_rng(4)
+    t = 1e-3 * np.arange(n)
+    depth = 0.03 + 0.005 * t
+    roll = np.full(n, 0.3)
+    py, px = world_loads(t, depth, roll)
+    w = sensor_wrench(depth, roll, py, px)
+    w[:, [0, 1]] += rng.normal(0, 0.01, (n, 2))
+    w[:, [3, 4]] += rng.normal(0, 5e-4, (n, 2))
+    w[200, channel] += size
+    cfg = VARIANT_CONFIGS["kf"].with_(noise_window=0)
+    run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w, roll_rad=roll), config=cfg)
+    assert np.flatnonzero(run.ft_rejected).tolist() == [200]
