@@ -9,6 +9,7 @@ path (:func:`run_filter`), which keeps every sample, and counts by
 construction (how many detections were fed, how many were too late).
 """
 
+import numba
 import numpy as np
 import pytest
 from _synthetic import NEEDLE, L, synthetic
@@ -16,19 +17,22 @@ from _synthetic import NEEDLE, L, synthetic
 from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, run_filter
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 
-N = 9000  # two trims of the 4096-sample buffer
-SPIKES = (1000, 4500, 8200)  # F/T glitches: rejected by the gate, before and after trims
+# past the first trim of the 4096-sample buffer (the JIT run: past two)
+N = 5000 if numba.config.DISABLE_JIT else 9000
+#: F/T glitches, rejected by the gate before and after trims; two dropped rows
+SPIKES = tuple(r for r in (1000, 4500, 8200) if r < N)
+NAN_ROWS = (7, N - 300)
 
 
 def _world():
-    t, depth, w, us, _ = synthetic(n=N, nan_rows=(7, 5000), outlier=30)
+    t, depth, w, us, _ = synthetic(n=N, nan_rows=NAN_ROWS, outlier=30)
     for r in SPIKES:
         w[r, 1] += 10.0
         w[r, 3] -= 1.0
     ut, uz, uy, sg, ua = (np.asarray(us[k], dtype=float).copy() for k in (
         "us_time_s", "us_z_m", "us_deflection_m", "us_sigma_m", "us_available_time_s"))
     # two detections that arrive too late (more than history_s = 2 s after acquisition)
-    for i in (40, 120):
+    for i in (10, 40):
         ua[i] = ut[i] + 2.5
     return t, depth, w, (ut, uz, uy, sg, ua)
 
@@ -72,9 +76,9 @@ def test_summaries_are_totals_since_the_start_across_trims(runs):
     ft = est.ft_summary()
     assert ft == run.ft_summary()
     assert sum(ft.values()) == N
-    assert ft["nonfinite"] == 2 and ft["rejected"] == len(SPIKES)
+    assert ft["nonfinite"] == len(NAN_ROWS) and ft["rejected"] == len(SPIKES)
     s = est.ultrasound_summary()
-    n_fed = us[0].size
+    n_fed = int((us[4] <= t[-1]).sum())  # those that arrived before the last sample
     assert s["used"] + s["rejected"] + s["dropped"] + s["pending"] == n_fed
     assert s["dropped"] == 2  # the two that came 2.5 s late
     assert s["pending"] == 0
