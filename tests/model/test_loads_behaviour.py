@@ -90,3 +90,28 @@ def test_parameter_names_units_and_description_of_the_paper_models():
     assert m.parameter_names == ("q0_n_per_m", "q1_n_per_m", "q2_n_per_m", "q3_n_per_m", "tip_n")
     assert m.parameter_units == ("N/m",) * 4 + ("N",)
     assert m.describe() == "uniform + triangular + parabolic + order-3 + tip load"
+
+
+# -- the survivors of the fresh sample (seed 2412, after the merge; docs/testing.md) ------------
+
+
+def test_an_unknown_quantity_is_refused_not_none():
+    """point_load_response with a quantity it does not know raises (it returned None unnoticed)."""
+    with pytest.raises(ValueError, match="unknown quantity 'curvature'"):
+        point_load_response("curvature", np.array([0.1]), np.array([0.05]))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("power", [1.5, -1, -2.0])
+def test_a_polynomial_power_must_be_a_whole_number_at_least_0(power):
+    with pytest.raises(ValueError, match="integer >= 0"):
+        PolynomialLoad(power=power)
+
+
+def test_a_load_model_holds_its_components_as_a_tuple():
+    """Given a list, the (frozen) model keeps an immutable tuple: a later change to the list
+    cannot change the model, and the model stays hashable."""
+    comps = [PolynomialLoad(power=0), PolynomialLoad(power=1)]
+    model = LoadModel(components=comps)
+    comps.append(PolynomialLoad(power=2))
+    assert isinstance(model.components, tuple) and len(model.components) == 2
+    assert hash(model) == hash(LoadModel(components=tuple(comps[:2])))
