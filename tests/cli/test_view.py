@@ -14,7 +14,6 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -263,15 +262,14 @@ def test_other_host_warns_and_ctrl_c_exits_0_with_a_summary(log_path):
 
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30) as r:
             assert r.status == 200 and b"bokeh" in r.read().lower()
-        _read_until(proc, "replay finished", timeout=60)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT)  # (no browser rendered the page: the replay has not started)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     last = [ln for ln in err.splitlines() if ln.strip()][-1]
-    assert last.startswith("view: replayed the whole log") and "samples" in last
+    assert last.startswith("view: replayed 0 of ") and f"served http://0.0.0.0:{port}/" in last
     # the port is free again: the server's process has gone
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
@@ -279,18 +277,11 @@ def test_other_host_warns_and_ctrl_c_exits_0_with_a_summary(log_path):
 
 @pytest.mark.slow
 @needs_bokeh
-def test_ctrl_c_during_the_replay_exits_0(log_path):
-    port = _free_port()
-    proc = _start([str(log_path), "--port", str(port), "--speed", "0.5"])
+def test_ctrl_c_before_a_browser_came_exits_0(log_path):
+    proc = _start([str(log_path), "--port", str(_free_port()), "--speed", "0.5"])
     try:
         _read_until(proc, "view: ready at")
-        time.sleep(1.0)
-        import urllib.request
-
-        # the replay waits for the page to be opened
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30) as r:
-            assert r.status == 200
-        time.sleep(1.5)
+        time.sleep(1.0)  # the replay waits for a browser to render the page
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -298,7 +289,4 @@ def test_ctrl_c_during_the_replay_exits_0(log_path):
             proc.kill()
     assert proc.returncode == 0, err
     last = [ln for ln in err.splitlines() if ln.strip()][-1]
-    assert last.startswith("view: replayed ") and " of " in last, last
-    n = int(last.split("replayed ")[1].split(" of ")[0])
-    assert 0 < n < 8000
-    assert np.isfinite(n)
+    assert last.startswith("view: replayed 0 of "), last
