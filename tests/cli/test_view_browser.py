@@ -281,7 +281,7 @@ def test_view_replay_in_chromium(browser, log_path):
 
 
 def test_stream_view_driven_at_1khz_from_a_thread(browser, log_path):
-    """As the stream's control thread: add_ft, offer, a shape when wanted, 1 kHz for 4 s."""
+    """As the stream's control thread: add_ft, offer, a shape when wanted, 1 kHz for 12 s."""
     from needlefuse.cli._view import attach_stream_view
 
     lg = read_log(log_path)
@@ -291,7 +291,7 @@ def test_stream_view_driven_at_1khz_from_a_thread(browser, log_path):
     try:
         browser.get(view.url)
         el = status_element(browser)
-        n = 4000
+        n = 12000
         ft = trial.ft
         est = OnlineEstimator(lg.needle, "kf-us", planes=2)
         offer_ns: list[int] = []
@@ -349,5 +349,7 @@ def test_stream_view_driven_at_1khz_from_a_thread(browser, log_path):
         assert severe_console_entries(browser) == []
     finally:
         view.close()
-    with socket.socket() as s:  # the server has gone: its port is free
+    with socket.socket() as s:  # the server has gone: its port is free (the browser's TIME_WAIT aside)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", int(view.url.rsplit(":", 1)[1].strip("/"))))
+        s.listen()
