@@ -1,6 +1,7 @@
 """``needlefuse stream`` under a flood (issue 20): RSS flat over a long flood of valid and
-hostile messages; a UDP burst at full rate leaves the server answering.  The 10^6-message run
-with every estimate checked against OnlineEstimator is ``benchmarks/bench_stream.py --flood 1000000`` (docs/performance.md); this is its short form."""
+hostile messages; a UDP burst at full rate leaves the server answering.  The 10^6-message
+run with every estimate checked against OnlineEstimator is
+``benchmarks/bench_stream.py --flood 1000000`` (docs/performance.md); this is its short form."""
 
 from __future__ import annotations
 
