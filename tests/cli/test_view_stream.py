@@ -15,6 +15,7 @@ import os
 import re
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -106,6 +107,10 @@ def test_stream_view_counts_every_sample_and_changes_no_estimate(browser, tmp_pa
                 break
         assert url.startswith(f"http://127.0.0.1:{port}")
         browser.get(url)
+        # the replies are read while the messages go in: a full stdout pipe would block the stream
+        out_lines: list[str] = []
+        reader = threading.Thread(target=lambda: out_lines.extend(proc.stdout), daemon=True)
+        reader.start()
         for m in msgs:
             proc.stdin.write(json.dumps(m) + "\n")
         proc.stdin.flush()
@@ -118,14 +123,18 @@ def test_stream_view_counts_every_sample_and_changes_no_estimate(browser, tmp_pa
             time.sleep(0.3)
         severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
         proc.stdin.close()
-        out, err = proc.communicate(timeout=60)
+        err = proc.stderr.read()
+        proc.wait(timeout=60)
+        reader.join(timeout=60)
+        out = "".join(out_lines)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     assert severe == []
-    replies = [json.loads(x) for x in out.splitlines() if x.strip()]
-    est = OnlineEstimator(log.needle, "kf-us", planes=2)  # as `stream` (default --planes 2)
+    # one reply per message (protocol 1): the estimates are the ft messages' replies
+    replies = [r for x in out.splitlines() if x.strip() and (r := json.loads(x))["type"] == "estimate"]
+    est = OnlineEstimator(log.needle, "kf-us")  # as `stream` on a 1.0 log: planar, like the library
     want = []
     for m in msgs:
         if m["type"] == "ft":
