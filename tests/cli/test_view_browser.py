@@ -29,14 +29,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _browser import headless_chromium
 
 from needlefuse.data import InsertionProtocol, read_log, simulate_log, write_log
 from needlefuse.fusion import OnlineEstimator
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 FIGURE = Path(__file__).resolve().parents[2] / "docs" / "figures" / "view.png"
 
 #: The page's redraws per second in these tests: the default (10), unless the machine's browser
@@ -69,43 +68,10 @@ return n ? [n.textContent, tip.textContent, ended !== null] : null;
 """
 
 
-def _require_browser() -> None:
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
-    for mod in ("selenium", "bokeh"):
-        try:
-            __import__(mod)
-        except ImportError:
-            missing.append(f"python package {mod}")
-    if missing:
-        what = ", ".join(missing)
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must run the browser tests, but these are missing: {what}")
-        pytest.skip(f"no browser here: {what} missing")
-
-
 @pytest.fixture
 def browser(tmp_path):
-    _require_browser()
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    os.environ.setdefault("SE_OFFLINE", "true")  # selenium must not look for drivers on the network
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                "--disable-dev-shm-usage", f"--user-data-dir={tmp_path / 'chromium-profile'}",
-                "--window-size=1400,1000"):
-        opts.add_argument(arg)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    # generous: on a loaded 2-core machine the page's first load takes tens of seconds
-    driver.set_page_load_timeout(300)
-    driver.set_script_timeout(120)
-    try:
+    with headless_chromium(tmp_path / "chromium-profile") as driver:
         yield driver
-    finally:
-        driver.quit()
 
 
 def status_element(driver, timeout: float = 120.0):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import inspect
 import json
 import math
-import os
 import re
 import subprocess
 import sys
@@ -19,6 +18,7 @@ import threading
 import time
 
 import pytest
+from _browser import headless_chromium
 
 from needlefuse.cli._streaming import serve
 from needlefuse.data import InsertionProtocol, simulate_log, write_log
@@ -31,39 +31,13 @@ pytestmark = [
                        reason="the stream has no --view yet (serve() takes no tap)"),
 ]
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 _TITLE = re.compile(r"needlefuse view · (\d+) samples · tip (\S+) mm")
 
 
 @pytest.fixture
 def browser(tmp_path):
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
-    try:
-        from selenium import webdriver
-        from selenium.webdriver.chrome.service import Service
-    except ImportError:
-        missing.append("python package selenium")
-    if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must run the browser tests, but these are missing: {', '.join(missing)}")
-        pytest.skip(f"no browser here: {', '.join(missing)} missing")
-    os.environ.setdefault("SE_OFFLINE", "true")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                "--disable-dev-shm-usage", f"--user-data-dir={tmp_path / 'profile'}",
-                "--window-size=1400,1000"):
-        opts.add_argument(arg)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    driver.set_page_load_timeout(300)
-    driver.set_script_timeout(120)
-    try:
+    with headless_chromium(tmp_path / "profile") as driver:
         yield driver
-    finally:
-        driver.quit()
 
 
 def _messages(trial) -> list[dict]:
