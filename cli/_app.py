@@ -513,11 +513,16 @@ def check(
     line on stderr; the exit code stays 0.  A log must be self-contained (no external
     links, virtual datasets or external storage), and its detections must pass the
     online estimator's rules (z on the needle, times within the force/torque span)."""
-    from needlefuse.data import LogFormatError, plausibility_warnings, read_log
-    from needlefuse.data._plausibility import unit_warnings
-
     bad = 0
     for path in logs:
+        if not os.path.lexists(path):
+            # said before the data layer (numpy, h5py) loads: a mistyped name answers at once
+            bad += 1
+            _err_line(f"invalid: {path}: no such file")
+            continue
+        from needlefuse.data import LogFormatError, plausibility_warnings, read_log
+        from needlefuse.data._plausibility import unit_warnings
+
         try:
             log = read_log(path)
             warnings = plausibility_warnings(log) + unit_warnings(log)

@@ -75,6 +75,21 @@ def test_a_usage_error_loads_no_numerical_library(tmp_path, args):
     assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+def test_check_of_a_missing_file_says_so_before_the_data_layer_loads(tmp_path):
+    """`check nothere.h5` is the newcomer's first typo: exit 3, the same line as read_log's, at once."""
+    proc = subprocess.run([sys.executable, "-c", _PROBE.format(heavy=_HEAVY), "check", "nothere.h5"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    code, heavy = proc.stdout.split()
+    assert code == "3", proc.stderr
+    assert heavy == "-", f"imported {heavy} before saying the file is missing"
+    assert proc.stderr == "invalid: nothere.h5: no such file\n"
+    # several missing files: each named, in order, exit 3
+    done = subprocess.run([sys.executable, "-m", "needlefuse.cli", "check", "a.h5", "b.h5"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 3
+    assert done.stderr.splitlines() == ["invalid: a.h5: no such file", "invalid: b.h5: no such file"]
+
+
 def test_the_light_lists_of_names_match_the_real_ones():
     from needlefuse.cli import _app
     from needlefuse.cli.evaluation import VARIANTS
