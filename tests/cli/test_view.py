@@ -270,9 +270,12 @@ def test_other_host_warns_and_ctrl_c_exits_0_with_a_summary(log_path):
     assert proc.returncode == 0, err
     last = [ln for ln in err.splitlines() if ln.strip()][-1]
     assert last.startswith("view: replayed 0 of ") and f"served http://0.0.0.0:{port}/" in last
-    # the port is free again: the server's process has gone
+    # the port is free again: the server's process has gone.  SO_REUSEADDR, as a server binds:
+    # the page's closed connection may sit in TIME_WAIT, but no listener may remain
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
+        s.listen()
 
 
 @pytest.mark.slow
