@@ -105,7 +105,7 @@ def one_run(log_path: Path, msgs, needle, *, view: bool, rate_hz: float = 1000.0
                 data = rx.recv(65507)
             except BlockingIOError:
                 return
-            if data.startswith(b'{"type": "estimate"'):
+            if data.startswith((b'{"type":"estimate"', b'{"type": "estimate"')):  # protocol 1: compact
                 replies.append(data)
 
     period_ns = round(1e9 / rate_hz)
@@ -115,8 +115,9 @@ def one_run(log_path: Path, msgs, needle, *, view: bool, rate_hz: float = 1000.0
         if is_ft:
             target = t0 + k * period_ns
             drain()
-            if target - time.perf_counter_ns() > 400_000:
-                time.sleep((target - time.perf_counter_ns() - 300_000) / 1e9)
+            ahead_ns = target - time.perf_counter_ns()
+            if ahead_ns > 400_000:
+                time.sleep((ahead_ns - 300_000) / 1e9)
             while time.perf_counter_ns() < target:
                 drain()
             k += 1
@@ -137,7 +138,7 @@ def one_run(log_path: Path, msgs, needle, *, view: bool, rate_hz: float = 1000.0
     m = re.search(r"p50 (\d+) us, p99 (\d+) us", summary)
     from needlefuse.fusion import OnlineEstimator
 
-    est = OnlineEstimator(needle, "kf-us", planes=2)
+    est = OnlineEstimator(needle, "kf-us")  # as the stream on a 1.0 log: planar
     mismatched = j = 0
     for is_ft, data in msgs:
         msg = json.loads(data)
