@@ -39,20 +39,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _trial_lines(trial) -> list[str]:
-    ft, us = trial.ft, trial.us
-    ev = [(float(t), 0, k) for k, t in enumerate(ft.time_s)]
-    ev += [(float(a), 1, j) for j, a in enumerate(us.available_s)]
-    ev.sort()
-    out = []
-    for _, kind, i in ev:
-        if kind == 0:
-            vals = [ft.time_s[i], ft.depth_m[i], *ft.wrench[i]]
-            out.append("ft " + " ".join(repr(float(v)) for v in vals))
-        else:
-            vals = [us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i]]
-            out.append("us " + " ".join(repr(float(v)) for v in vals))
-    return out
+def _example_module(name: str):
+    """A Python module of examples/cpp, loaded by path (examples/ is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"nf_example_{name}", EXAMPLE / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def main(duration_s: float = 20.0, fifo: int = 0) -> dict:
@@ -65,7 +59,7 @@ def main(duration_s: float = 20.0, fifo: int = 0) -> dict:
     trial = simulate_trial("gelatin-160", rng=np.random.default_rng(12), name="t1", protocol=protocol)
     needle = paper_needle()
     write_log(ExperimentLog(needle=needle, trials={"t1": trial}), tmp / "needle.h5")
-    lines = _trial_lines(trial)
+    lines = _example_module("trial_file").trial_lines(trial)
     (tmp / "trial.txt").write_text("\n".join(lines) + "\n")
     port_in, port_out = _free_port(), _free_port()
     server = subprocess.Popen(

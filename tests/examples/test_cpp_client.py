@@ -41,21 +41,14 @@ def build_client(build_dir: Path) -> Path:
     return build_dir / "needlefuse_client"
 
 
-def write_trial_file(trial, path: Path) -> None:
-    """The trial as the client reads it: ft at its time, a detection once available (repr: exact)."""
-    ft, us = trial.ft, trial.us
-    ev = [(float(t), 0, k) for k, t in enumerate(ft.time_s)]
-    ev += [(float(a), 1, j) for j, a in enumerate(us.available_s)]
-    ev.sort()
-    lines = []
-    for _, kind, i in ev:
-        if kind == 0:
-            vals = [ft.time_s[i], ft.depth_m[i], *ft.wrench[i]]
-            lines.append("ft " + " ".join(repr(float(v)) for v in vals))
-        else:
-            vals = [us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i]]
-            lines.append("us " + " ".join(repr(float(v)) for v in vals))
-    path.write_text("\n".join(lines) + "\n")
+def _example_module(name: str):
+    """A Python module of examples/cpp, loaded by path (examples/ is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"nf_example_{name}", EXAMPLE / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def reference(needle, trial_file: Path):
@@ -113,7 +106,7 @@ def test_cpp_client_gets_every_estimate_equal_to_online_estimator(tmp_path):
     log_path = tmp_path / "needle.h5"
     write_log(ExperimentLog(needle=needle, trials={"t1": trial}), log_path)
     trial_file = tmp_path / "trial.txt"
-    write_trial_file(trial, trial_file)
+    _example_module("trial_file").write_trial_file(trial, trial_file)
     out_csv = tmp_path / "estimates.csv"
     proc, server_err = run_against_stream(client, log_path, trial_file, out_csv)
     assert proc.returncode == 0, proc.stdout + proc.stderr + server_err
