@@ -8,6 +8,8 @@ in memory and as a file.
 
 from __future__ import annotations
 
+import os
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -52,3 +54,20 @@ def short_log_path(short_log, tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("shared-logs") / "gelatin-160.h5"
     write_log(short_log, path)
     return path
+
+
+@pytest.fixture
+def fail_replace(monkeypatch) -> Callable[[object, Callable[..., object]], None]:
+    """Make one module's final rename fail, and only that module's.
+
+    Patching ``os.replace`` itself (the module object is shared) also broke numba's cache
+    writes whenever a kernel compiled during the test: on a fresh machine (CI) the command then
+    died of the injected fault inside numba (exit 1) instead of in our writer (exit 4).
+    """
+
+    def apply(module: object, fault: Callable[..., object]) -> None:
+        proxy = types.SimpleNamespace(**{k: getattr(os, k) for k in dir(os) if not k.startswith("__")})
+        proxy.replace = fault
+        monkeypatch.setattr(module, "os", proxy)
+
+    return apply

@@ -73,10 +73,10 @@ def test_exit_code_4_is_documented():
 
 @pytest.mark.parametrize(("fault", "code"), [(_no_space, errno.ENOSPC), (_read_only, errno.EROFS)],
                          ids=["ENOSPC", "EROFS"])
-def test_estimate_disk_full_or_read_only_is_exit_4(runner, short_log_path, tmp_path, monkeypatch,
+def test_estimate_disk_full_or_read_only_is_exit_4(fail_replace, runner, short_log_path, tmp_path,
                                                    fault, code):
     out = tmp_path / "results.h5"
-    monkeypatch.setattr(atomic.os, "replace", fault)
+    fail_replace(atomic, fault)
     res = runner.invoke(app, ["estimate", str(short_log_path), "-m", "model1", "--out", str(out)])
     assert res.exit_code == 4, res.output
     _one_error_line(res.stderr, str(out), os.strerror(code))
@@ -126,14 +126,14 @@ def test_simulate_on_a_full_disk_real_process(tmp_path):
     assert list(out.iterdir()) == []
 
 
-def test_simulate_disk_full_and_folder_under_a_file_are_exit_4(runner, tmp_path, monkeypatch):
+def test_simulate_disk_full_and_folder_under_a_file_are_exit_4(fail_replace, runner, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     res = runner.invoke(app, ["simulate", str(blocker / "logs"), "-t", "gelatin-160", "--trials", "1",
                               "--final-depth-mm", "10"])
     assert res.exit_code == 4, res.output
     _one_error_line(res.stderr, str(blocker / "logs"))
-    monkeypatch.setattr(atomic.os, "replace", _no_space)
+    fail_replace(atomic, _no_space)
     out = tmp_path / "logs"
     res = runner.invoke(app, ["simulate", str(out), "-t", "gelatin-160", "--trials", "1",
                               "--final-depth-mm", "10"])
@@ -142,8 +142,8 @@ def test_simulate_disk_full_and_folder_under_a_file_are_exit_4(runner, tmp_path,
     assert list(out.iterdir()) == []
 
 
-def test_plot_disk_full_is_exit_4(runner, short_log_path, tmp_path, monkeypatch):
-    monkeypatch.setattr(atomic.os, "replace", _no_space)
+def test_plot_disk_full_is_exit_4(fail_replace, runner, short_log_path, tmp_path):
+    fail_replace(atomic, _no_space)
     out = tmp_path / "figs"
     res = runner.invoke(app, ["plot", str(short_log_path), "--out", str(out), "-m", "model1"])
     assert res.exit_code == 4, res.output
@@ -198,10 +198,10 @@ def _fake_benchmark(calls: list[int]):
     return simulate
 
 
-def test_benchmark_cache_disk_full_is_exit_4(runner, tmp_path, monkeypatch):
+def test_benchmark_cache_disk_full_is_exit_4(fail_replace, runner, tmp_path, monkeypatch):
     monkeypatch.setenv("NEEDLEFUSE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(bm, "simulate_benchmark", _fake_benchmark([]))
-    monkeypatch.setattr(atomic.os, "replace", _no_space)
+    fail_replace(atomic, _no_space)
     res = runner.invoke(app, ["evaluate", "-m", "model1"])
     assert res.exit_code == 4, res.output
     assert res.stderr.strip().splitlines()[-1].startswith(f"error: {bm.benchmark_dir()}")

@@ -51,9 +51,9 @@ def test_stream_infinite_template_gap_is_a_usage_error(runner, short_log_path, d
         assert "--template-gap-mm" in res.stderr
 
 
-def test_tune_disk_full_is_exit_4_and_leaves_nothing(runner, short_log_path, tmp_path, monkeypatch):
+def test_tune_disk_full_is_exit_4_and_leaves_nothing(fail_replace, runner, short_log_path, tmp_path):
     out = tmp_path / "tuned.toml"
-    monkeypatch.setattr(atomic.os, "replace", _no_space)
+    fail_replace(atomic, _no_space)
     res = runner.invoke(app, ["tune", str(short_log_path), "--variant", "kf", "--max-evaluations", "2",
                               "-j", "1", "-o", str(out)])
     assert res.exit_code == 4, res.output
@@ -62,9 +62,9 @@ def test_tune_disk_full_is_exit_4_and_leaves_nothing(runner, short_log_path, tmp
 
 
 @pytest.mark.parametrize("extra", [["--3d"], ["--template-gap", "5"]], ids=["3d", "template"])
-def test_simulate_new_modes_disk_full_is_exit_4(runner, tmp_path, monkeypatch, extra):
+def test_simulate_new_modes_disk_full_is_exit_4(fail_replace, runner, tmp_path, extra):
     out = tmp_path / "logs"
-    monkeypatch.setattr(atomic.os, "replace", _no_space)
+    fail_replace(atomic, _no_space)
     res = runner.invoke(app, ["simulate", str(out), "-t", "gelatin-160", "--trials", "1",
                               "--final-depth-mm", "10", *extra])
     assert res.exit_code == 4, res.output

@@ -329,6 +329,7 @@ def test_cli_memory_error_is_one_line_exit_3(folder: Path, monkeypatch) -> None:
     assert res.exit_code == 3 and res.stderr.count("\n") == 1, res.output
     assert "input too large" in res.stderr and "m.toml" in res.stderr
     monkeypatch.setattr(data, "read_log", boom)
+    (folder / "x.h5").write_bytes(b"")  # check names a missing file before it reads anything
     res = CliRunner().invoke(app, ["check", str(folder / "x.h5")])
     assert res.exit_code == 3 and "x.h5: input too large" in res.stderr, res.output
 
