@@ -492,3 +492,35 @@ def test_chunks_split_lines_anywhere(folder: Path, monkeypatch) -> None:
     path.write_bytes(b"t,x\n" + b"".join(b"%d,%r\n" % (i, i * 0.37) for i in range(200)) + b"1,\n")
     src = CsvSource(path)
     np.testing.assert_array_equal(src.column("x"), np.asarray(_csv_module_columns(path)[1]))
+
+
+@pytest.mark.parametrize(("data", "line"), [
+    (b"t,x\n1,2\n\n3,4\n", 3), (b"t,x\r\n1,2\r\n\r\n3,4\r\n", 3), (b"t,x\n\n1,2\n", 2),
+    (b"t,x\r\n\r\n1,2\r\n", 2), (b"t,x\n1,2\n3,4\n\n5,6\n", 4),
+])
+def test_a_blank_line_inside_the_data_is_refused_when_every_column_is_read(folder: Path, data: bytes,
+                                                                           line: int) -> None:
+    # reading every column takes the fast structure check (delimiter count + blank lines only)
+    path = folder / "f.csv"
+    path.write_bytes(data)
+    with pytest.raises(SourceError, match=rf"f\.csv line {line}: 0 cells, the header has 2 .*a blank line"):
+        CsvSource(path, columns=["t", "x"])
+
+
+def test_the_blank_line_scan_agrees_with_splitlines() -> None:
+    # a second implementation: Python's own line splitting, on random lines of 1 , \r \n
+    from needlefuse.data._import_sources import _count_byte, _has_blank_line
+
+    rng = np.random.default_rng(20)
+    for _ in range(3000):
+        data = bytes(rng.choice([ord("1"), ord(","), 13, 10], size=int(rng.integers(0, 12)),
+                                p=[0.35, 0.15, 0.15, 0.35]))
+        lines = data.split(b"\n")
+        if data.endswith(b"\n"):
+            lines.pop()  # nothing after the last line break is no line
+        whole = data.endswith(b"\n")
+        # a line of nothing: empty, or only a \r before its \n (only lines that end with one)
+        expected = any(ln in (b"", b"\r") and (i < len(lines) - 1 or whole) for i, ln in enumerate(lines))
+        buf = np.frombuffer(data, dtype=np.uint8)
+        assert _has_blank_line(buf) is expected, data
+        assert _count_byte(data, 10) == data.count(b"\n") and _count_byte(buf, 44) == data.count(b",")
