@@ -8,7 +8,10 @@ median:
   and a bad option (``evaluate --models model4``): target 0.5 s or less;
 * ``stream`` until its ``stream: ready`` line (the needle read, the filter
   built and warmed up), with a warm numba cache (a first run compiles the
-  kernels into ``$NUMBA_CACHE_DIR`` before the timed ones): target 1 s or less.
+  kernels into ``$NUMBA_CACHE_DIR`` before the timed ones): target 1 s or less;
+* the floor under it: a bare Python process that imports numba and calls one
+  cached ``@njit`` function (numba's own start-up: its import, its CPU target's
+  registries, which import ``scipy.linalg`` for BLAS, and one cache load).
 
 Usage: ``python benchmarks/bench_cli_startup.py``.  On a busy machine the
 figures scale with the load; compare them with ``--version`` in the same run.
@@ -71,6 +74,31 @@ def stream_ready_s(needle: Path, runs: int = RUNS) -> float:
     return statistics.median(times)
 
 
+_NUMBA_FLOOR = """
+import numpy as np
+from numba import njit
+
+@njit(cache=True)
+def one(x):
+    return x[0] + 1.0
+
+one(np.zeros(3))
+"""
+
+
+def numba_floor_s(folder: Path, runs: int = RUNS) -> float:
+    """Median wall time of a process that imports numba and calls one cached kernel."""
+    script = folder / "numba_floor.py"  # a file: numba caches functions of files only
+    script.write_text(_NUMBA_FLOOR)
+    subprocess.run([sys.executable, str(script)], check=True, env=_env())  # fills the cache
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, str(script)], check=True, env=_env())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def _needle_log(folder: Path) -> Path:
     from needlefuse.data import InsertionProtocol, simulate_log, write_log
 
@@ -94,6 +122,7 @@ def main() -> None:
         needle = _needle_log(Path(tmp))
         stream_ready_s(needle, runs=1)  # compiles into the numba cache if it is cold
         rows.append(("stream (until ready)", stream_ready_s(needle), STREAM_TARGET_S))
+        rows.append(("(floor: numba + 1 kernel)", numba_floor_s(Path(tmp)), None))
     for name, seconds, target in rows:
         met = target is not None and seconds <= target
         verdict = "" if target is None else f"  (target <= {target:g} s: {'met' if met else 'NOT met'})"
