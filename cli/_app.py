@@ -76,10 +76,27 @@ def _usage_error(err: Any) -> str:
 
 
 class _Command(TyperCommand):
-    """A command whose flags show no type in the help."""
+    """A command whose flags show no type in the help, and whose variant names are checked first."""
 
     def get_params(self, ctx: Any) -> list[Any]:
         return _hide_flag_types(super().get_params(ctx))
+
+    def check_variant_names(self, ctx: Any, args: list[str]) -> None:
+        """Refuse an unknown name in --models/--model from the raw arguments (exit 2).
+
+        Before typer converts any option: its conversion imports pydantic (~0.2 s), and a
+        usage error should be instant.  A malformed command line is left to the full parse.
+        """
+        from typer._click.exceptions import ClickException
+
+        try:
+            sub = ctx.__class__(self, info_name=self.name, parent=ctx, resilient_parsing=True)
+            opts, _, _ = self.make_parser(sub).parse_args(args=list(args))
+        except ClickException:
+            return
+        raw = opts.get("models", opts.get("model"))
+        if raw is not None:
+            _resolve_models([raw] if isinstance(raw, str) else list(raw), [])
 
 
 class _Group(TyperGroup):
@@ -92,6 +109,21 @@ class _Group(TyperGroup):
 
     def get_params(self, ctx: Any) -> list[Any]:
         return _hide_flag_types(super().get_params(ctx))
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        # the group's own options are converted by typer (pydantic) before the command is
+        # found: the command's variant names are checked first, from the raw arguments
+        if not ctx.resilient_parsing:
+            from typer._click.exceptions import ClickException
+
+            try:
+                _, rest, _ = self.make_parser(ctx).parse_args(args=list(args))
+            except ClickException:
+                rest = []
+            cmd = self.get_command(ctx, rest[0]) if rest else None
+            if isinstance(cmd, _Command):
+                cmd.check_variant_names(ctx, rest[1:])
+        return super().parse_args(ctx, args)
 
     def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
              complete_var: str | None = None, standalone_mode: bool = True,

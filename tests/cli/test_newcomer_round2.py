@@ -75,6 +75,37 @@ def test_a_usage_error_loads_no_numerical_library(tmp_path, args):
     assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+@pytest.mark.parametrize("args", [
+    ["evaluate", "--models", "model4"], ["evaluate", "-m", "model1,model4"], ["evaluate", "--models=model4"],
+    ["evaluate", "-mmodel4"], ["evaluate", "-m", "model1", "-m", "kf-x"], ["--debug", "evaluate", "-m", "x"],
+    ["evaluate", "nothere.h5", "--json", "--models", "model4"],
+    ["estimate", "nothere.h5", "--model", "kf-usx", "--out", "r.h5"], ["estimate", "-m", "kf-usx"],
+    ["plot", "--models", "model4", "--out", "figs"],
+])
+def test_an_unknown_variant_is_refused_before_typer_converts_options(tmp_path, args):
+    # typer converts every option with pydantic (~0.2 s to import): a wrong variant name is
+    # refused from the raw arguments first, however the option is spelled
+    probe = _PROBE.format(heavy=_HEAVY + ("pydantic",))
+    proc = subprocess.run([sys.executable, "-c", probe, *args], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    code, heavy = proc.stdout.split()
+    assert (code, heavy) == ("2", "-"), proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("error: unknown model ") and "known: model1, model2" in line, line
+
+
+@pytest.mark.parametrize(("args", "fragment"), [
+    (["evaluate", "--models"], "--models"),  # no value: the full parse says it
+    (["evaluate", "--modelz", "kf"], "--modelz"),
+    (["estimate", "nothere.h5", "--out", "r.h5"], "--model"),  # missing: not an unknown name
+])
+def test_a_malformed_command_line_is_still_the_full_parse_s_one_line(runner, args, fragment):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    line = _one_error_line(res)
+    assert fragment in line and "unknown model" not in line, line
+
+
 def test_check_of_a_missing_file_says_so_before_the_data_layer_loads(tmp_path):
     """`check nothere.h5` is the newcomer's first typo: exit 3, the same line as read_log's, at once."""
     proc = subprocess.run([sys.executable, "-c", _PROBE.format(heavy=_HEAVY), "check", "nothere.h5"],
