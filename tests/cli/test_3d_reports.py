@@ -162,6 +162,7 @@ def test_filters_use_world_frame_loads(log11, tmp_path):
     assert not any("gave no x-plane estimate" in w for w in rolled["warnings"])
 
 
+@pytest.mark.slow  # three filter variants twice over every trial, then evaluate: ~25 s quiet
 def test_filters_take_the_rolled_sensor_frame_data(log11):
     """The kf variants hand the sensor-frame wrench and the roll to the two-plane
     filter (which de-rotates itself: biases and noise stay in the sensor frame) and
