@@ -1190,14 +1190,19 @@ def _on_sample(c, s, d, w, o, k, two):
     _steps(c, s, d, w, o, k, k + 1, k + 1, two)
     if d.count[CNT_PENDING] > 0:
         # pending detections acquired exactly at this sample belong to step k
+        touched = False
         j = lo
         while j < n_det and df[j, D_TIME_S] <= t_k:
             if di[j, I_STATE] == DET_PENDING and df[j, D_TIME_S] == t_k:
                 d.count[CNT_PENDING] -= 1
-                _attach(s, d, j, k, k + 1)
+                if _attach(s, d, j, k, k + 1) != STEP_HELD:
+                    touched = True
             j += 1
-        _snap_slot(d, w, k + 1)
-    _apply_slot(c, d, w, k + 1, two)
+        if touched:
+            # back to step k's pre-detection state, then its whole slot once: _steps
+            # has applied the detections attached to it before (those released at the
+            # first F/T update); applying the slot again on top applied those twice
+            _recompute(c, s, d, w, o, k, k + 1, two)
     _output(c, s, w, o, k, two)
 
 
