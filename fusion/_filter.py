@@ -26,6 +26,7 @@ from needlefuse.model import (
 from . import _errormodel as E
 from . import _kernels as K
 from . import _sigmascale as SC
+from . import _step as S
 from ._config import FilterConfig
 
 __all__ = ["FilterRun", "filter_insertion", "ft_counts", "load_model_of", "measure_ft_noise", "run_filter"]
@@ -166,8 +167,7 @@ def sigma_scale_series(
             lam[start:k] = value
             start = k
         if SC.eligible(df, di, j, first, gate):
-            scale.add(df[j, K.D_TIME_S], df[j, K.D_Y_M], df[j, K.D_R_M2], SC.row_of(c, df, j),
-                      *pre_state(df, j, w.x.size), df[j, K.D_ROLL_RAD])
+            scale.add_det(c, df, j, *pre_state(df, j, w.x.size))
             value = scale.value()
     lam[start:] = value
     return lam
@@ -340,113 +340,36 @@ def hole_variance(config: FilterConfig, dt_s: ArrayLike) -> NDArray:
     return config.template_hole_sigma_m**2 * config.template_hole_interval_s / dt
 
 
-def _carry_finite(a: NDArray) -> NDArray:
-    """``a`` with each non-finite entry replaced by the last finite one before it
-    (0 before the first finite one: causal, as :class:`OnlineEstimator`)."""
-    ok = np.isfinite(a)
-    if ok.all():
-        return a.astype(float, copy=True)
-    if not ok.any():
-        return np.zeros(a.shape)
-    idx = np.where(ok, np.arange(a.size), 0)
-    np.maximum.accumulate(idx, out=idx)
-    out = a[idx].astype(float)
-    out[: int(np.argmax(ok))] = 0.0
-    return out
-
-
-#: Rows of the sample array filled at a time by :func:`_ft_samples`: a block
-#: (~0.3 MiB) stays in cache while its ~20 columns are written (column by column
-#: over the whole array, each column was a full memory pass: 3.6 s of 2 million
-#: samples on the 2-core test machine).
-_FILL_BLOCK = 2048
-
-
 def _ft_samples(
     t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, roll: NDArray | None = None,
     template: tuple[NDArray | None] | None = None,
 ) -> K.Samples:
     """The kernels' sample arrays; ``roll`` (rad) given: the two-plane filter;
     ``template`` given, ``(force,)`` with the measured ``(N, 2)`` template force
-    or None (unsensed): its columns (``K.S_TPL_*``, ``K.S_R_TPL``, ``K.S_R_HOLE``)."""
-    valid = np.isfinite(w).all(axis=1)
-    if roll is not None:
-        valid &= np.isfinite(roll)
-    vi = np.flatnonzero(valid)
-    w_n = config.noise_window
-    noise = None
-    if w_n and vi.size > w_n:
-        first = vi[:w_n]
-        if roll is None:
-            noise = measure_ft_noise(w[first, 1], w[first, 3], config)
-        else:  # both planes: one pooled force and one moment noise (measure_ft_noise_pairs)
-            noise = measure_ft_noise_pairs(w[first, 0], w[first, 1], w[first, 3], w[first, 4], config)
-    # a dropped sample (NaN wrench) still has the needle's roll: detections
-    # interpolate the roll at their acquisition time between neighbouring
-    # samples, so it must be the real angle, not a placeholder 0 (which
-    # would make the result depend on the absolute roll); a non-finite
-    # roll is carried from the last finite one
-    carried = None if roll is None else _carry_finite(roll)
-    sf = np.zeros((t.size, K.N_S_FIELDS))
-    for a in range(0, t.size, _FILL_BLOCK):
-        z = min(a + _FILL_BLOCK, t.size)
-        _fill_rows(sf[a:z], a, z, t, b, w, config, vi, noise, roll, carried, template)
-    if roll is not None:
-        K.fill_trig(sf)
-    fy, mx = w[:, 1], w[:, 3]
-    plausible = (np.abs(fy) <= config.ft_max_fy_n) & (np.abs(mx) <= config.ft_max_mx_nm)
-    if roll is not None:
-        # the bound applies to each sensor channel, the x pair as the y pair
-        plausible &= (np.abs(w[:, 0]) <= config.ft_max_fy_n) & (np.abs(w[:, 4]) <= config.ft_max_mx_nm)
-    flags = np.zeros((t.size, K.N_F_FIELDS), dtype=np.bool_)
-    deep = valid & (b >= config.min_depth_m)
-    implausible = deep & ~plausible
-    flags[:, K.F_VALID] = valid
-    flags[:, K.F_UPDATE] = deep & ~implausible
-    flags[:, K.F_IMPLAUSIBLE] = implausible
-    return K.Samples(sf, flags)
+    or None (unsensed): its columns (``K.S_TPL_*``, ``K.S_R_TPL``, ``K.S_R_HOLE``).
 
-
-def _fill_rows(
-    s: NDArray, a: int, z: int, t: NDArray, b: NDArray, w: NDArray, config: FilterConfig, vi: NDArray,
-    noise: tuple[float, float] | None, roll: NDArray | None, carried: NDArray | None,
-    template: tuple[NDArray | None] | None,
-) -> None:
-    """Rows ``a:z`` of the sample array (``s`` is ``sf[a:z]``): the values, the spans
-    since the previous valid sample (``vi``: the valid rows), the noise (measured
-    from the ``noise_window``-th valid sample on)."""
-    s[:, K.S_TIME_S] = t[a:z]
-    s[:, K.S_DEPTH_M] = b[a:z]
-    s[:, K.S_FY_N] = w[a:z, 1]
-    s[:, K.S_MX_NM] = w[a:z, 3]
-    j0, j1 = (int(v) for v in np.searchsorted(vi, [a, z]))
-    js = np.arange(max(j0, 1), j1)
-    cur, prv = vi[js], vi[js - 1]
-    rows = cur - a
-    s[rows, K.S_DSPAN_M] = np.abs(b[cur] - b[prv])
-    s[rows, K.S_TSPAN_S] = t[cur] - t[prv]
-    channels = [(K.S_R_FY, 0), (K.S_R_MX, 1)]
-    if roll is not None:
-        s[:, K.S_FX_N] = w[a:z, 0]
-        s[:, K.S_MY_NM] = w[a:z, 4]
-        s[:, K.S_ROLL_RAD] = carried[a:z]
-        s[rows, K.S_RSPAN_RAD] = np.abs(roll[cur] - roll[prv])
-        channels += [(K.S_R_FX, 0), (K.S_R_MY, 1)]  # the x pair as the y pair
-    defaults = (config.ft_sigma_fy_n**2, config.ft_sigma_mx_nm**2)
-    measured = vi[max(j0, config.noise_window):j1] - a if noise is not None else None
-    for col, which in channels:
-        s[:, col] = defaults[which]
-        if measured is not None:
-            s[measured, col] = noise[which]
-    if template is not None:
-        s[:, K.S_TPL_Y_N] = s[:, K.S_TPL_X_N] = np.nan
-        force = template[0]
-        if force is not None:  # sensed: the reading per sample (NaN rows: dropped)
-            s[:, K.S_TPL_X_N] = force[a:z, 0]
-            s[:, K.S_TPL_Y_N] = force[a:z, 1]
-            s[:, K.S_R_TPL] = config.template_force_sigma_n**2
-        else:  # unsensed: the hole constraint, one reading's worth per interval
-            s[rows, K.S_R_HOLE] = hole_variance(config, t[cur] - t[prv])
+    Row by row with :func:`fusion._step.pack`, the function the online estimator
+    packs each sample with; the F/T noise is measured (:func:`fusion._step.measure_noise`)
+    when the window fills, as online."""
+    n = t.size
+    sf = np.zeros((n, K.N_S_FIELDS))
+    flags = np.zeros((n, K.N_F_FIELDS), dtype=np.bool_)
+    pk, nb = S.new_packer(config, template is not None)
+    force = None if template is None else template[0]
+    tpl = np.zeros((0, 2)) if force is None else np.require(force, np.float64, ["C", "W"])
+    rr = np.zeros(0) if roll is None else np.require(roll, np.float64, ["C", "W"])
+    planes = 1 if roll is None else 2
+    window = int(config.noise_window)
+    args = (np.require(t, np.float64, ["C", "W"]), np.require(b, np.float64, ["C", "W"]),
+            np.require(w, np.float64, ["C", "W"]), rr, tpl)
+    k, measured = 0, False
+    while True:
+        k = S.pack_samples(sf, flags, pk, nb, *args, k, K.two_flag(planes))
+        if window and not measured and pk[S.PK_N_VALID] >= window:
+            S.measure_noise(pk, nb, config, planes)  # from the next valid sample on
+            measured = True
+        if k >= n:
+            return K.Samples(sf, flags)
 
 
 def _check_ft(ft: ForceTorqueStream, length_m: float) -> tuple[NDArray, NDArray, NDArray]:

@@ -1,0 +1,417 @@
+"""The per-sample rules shared by the batch filter and the online estimator, compiled.
+
+* :func:`pack` -- one force/torque sample into the kernels' sample row and flags
+  (validity, the spans since the previous valid sample, the F/T noise of the
+  window, the carried roll, the template's columns, depth and plausibility);
+  :func:`pack_samples` runs it over a whole trial (batch), :func:`online_step`
+  over one sample (:meth:`OnlineEstimator.add_ft`): the same function, so the
+  two paths cannot differ in a rule.  The noise measurement at the
+  ``noise_window``-th valid sample is :func:`measure_noise` (numpy's medians),
+  called by both when :func:`pack` says the window is full.
+* :func:`scale_add` / :func:`scale_value` -- the variance scale of
+  :mod:`._sigmascale` (its :class:`SigmaScale` is a view of these), with
+  :func:`eligible` and :func:`fold` (online: the detections no late detection
+  can replay any more, inside the step).
+* :func:`online_step` -- one ``add_ft`` as one compiled call: packing, the
+  event kernel :func:`~needlefuse.fusion._kernels._on_sample` (pending
+  detections, step, detections, readout), ``kf``'s error model, the variance
+  scale and the reported sigma.
+
+The packer's state and constants are one float array (columns ``PK_*``,
+built by :func:`new_packer`); the variance scale's one float array
+(``SS_*``); the online bookkeeping one int array (``OI_*``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from . import _kernels as K
+from ._config import FilterConfig
+from ._errormodel import error_steps as _error_steps
+
+# -- the packer's state (PK_*) -------------------------------------------------------
+#: the previous valid sample (time, depth, roll), whether there is one, valid samples so far
+PK_LAST_T, PK_LAST_B, PK_LAST_ROLL, PK_HAS_LAST, PK_N_VALID = range(5)
+#: the roll carried over a dropped reading (rad)
+PK_CARRY_ROLL = 5
+#: the noise variances in use (measured, or the defaults) and the defaults
+PK_R_FY, PK_R_MX, PK_R_FX, PK_R_MY, PK_DEF_FY, PK_DEF_MX = range(6, 12)
+#: constants: noise window, min depth, plausibility bounds, template (sensed variance,
+#: hole numerator sigma_h^2 * interval, 1 when the layout has template columns)
+PK_WINDOW, PK_MIN_DEPTH, PK_MAX_FY, PK_MAX_MX, PK_R_TPL, PK_HOLE_NUM, PK_TEMPLATE = range(12, 19)
+N_PK = 19
+
+# -- the variance scale's state (SS_*) ------------------------------------------------
+SS_NU0, SS_A1, SS_A2, SS_A3, SS_B1, SS_B2, SS_NCHAIN, SS_LAM, SS_SETTLE = range(9)
+#: the last two counted detections from here, each (time, y, R, roll, row...)
+SS_CHAIN = 9
+_CH_T, _CH_Y, _CH_R, _CH_ROLL, _CH_ROW = range(5)
+
+# -- the online bookkeeping (OI_*) ------------------------------------------------------
+#: global index of buffer slot 0; detection rows before OI_FOLD are folded into the
+#: scale; global index of the first accepted F/T update (-1 before); 1: scale on
+OI_BASE, OI_FOLD, OI_FIRST, OI_SCALE = range(4)
+N_OI = 4
+
+#: The variance scale's constants (fusion/_sigmascale.py documents them).
+TRIPLET_SPAN_S = 0.4
+TRIPLET_MAX_ROLL_RAD = 0.05
+LAMBDA_FLOOR = 0.01
+SETTLE_S = 0.25
+
+
+def new_packer(config: FilterConfig, template: bool) -> tuple[NDArray, NDArray]:
+    """The packer's state at the start (``PK_*``) and its noise window buffer
+    (``(window, 4)``: Fy, Mx, Fx, My of the first valid samples)."""
+    pk = np.zeros(N_PK)
+    d_fy, d_mx = config.ft_sigma_fy_n**2, config.ft_sigma_mx_nm**2
+    pk[[PK_R_FY, PK_R_FX, PK_DEF_FY]] = d_fy
+    pk[[PK_R_MX, PK_R_MY, PK_DEF_MX]] = d_mx
+    pk[PK_WINDOW] = config.noise_window
+    pk[PK_MIN_DEPTH] = config.min_depth_m
+    pk[PK_MAX_FY] = config.ft_max_fy_n
+    pk[PK_MAX_MX] = config.ft_max_mx_nm
+    if template:
+        pk[PK_TEMPLATE] = 1.0
+        pk[PK_R_TPL] = config.template_force_sigma_n**2
+        # hole_variance's numerator: sigma_h^2 * interval, then / dt per sample
+        pk[PK_HOLE_NUM] = config.template_hole_sigma_m**2 * config.template_hole_interval_s
+    return pk, np.zeros((max(int(config.noise_window), 1), 4))
+
+
+def measure_noise(pk: NDArray, nb: NDArray, config: FilterConfig, planes: int) -> None:
+    """The window is full: measure the F/T noise from it (``_filter.measure_ft_noise``,
+    two planes ``measure_ft_noise_pairs``) for every later valid sample."""
+    from ._filter import measure_ft_noise, measure_ft_noise_pairs
+
+    if planes == 2:
+        rf, rm = measure_ft_noise_pairs(nb[:, 2], nb[:, 0], nb[:, 1], nb[:, 3], config)
+        pk[[PK_R_FY, PK_R_MX, PK_R_FX, PK_R_MY]] = rf, rm, rf, rm
+    else:
+        rf, rm = measure_ft_noise(nb[:, 0], nb[:, 1], config)
+        pk[[PK_R_FY, PK_R_MX]] = rf, rm
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def pack(sf, flags, k, pk, nb, t, b, w0, w1, w2, w3, w4, w5, roll, tx, ty, sensed, two):
+    """Sample k's row ``sf[k]`` (columns ``K.S_*``) and input flags (``K.F_VALID``,
+    ``F_UPDATE``, ``F_IMPLAUSIBLE``; the kernel's verdicts cleared) from its time,
+    depth, wrench ``w0..w5`` (``[Fx, Fy, Fz, Mx, My, Mz]``), roll (0 for one plane),
+    template reading ``tx, ty`` (NaN: none) and ``sensed``.  Returns True when this
+    sample fills the noise window (the caller then calls :func:`measure_noise`)."""
+    valid = (np.isfinite(w0) and np.isfinite(w1) and np.isfinite(w2) and np.isfinite(w3)
+             and np.isfinite(w4) and np.isfinite(w5))
+    if two is not None and not np.isfinite(roll):
+        valid = False
+    dspan = 0.0
+    tspan = 0.0
+    rspan = 0.0
+    r_fy = r_mx = r_fx = r_my = 0.0  # (unused for a skipped sample)
+    full = False
+    if valid:
+        if pk[PK_HAS_LAST] != 0.0:
+            dspan = abs(b - pk[PK_LAST_B])
+            tspan = t - pk[PK_LAST_T]
+            rspan = abs(roll - pk[PK_LAST_ROLL])
+        pk[PK_LAST_T] = t
+        pk[PK_LAST_B] = b
+        pk[PK_LAST_ROLL] = roll
+        pk[PK_HAS_LAST] = 1.0
+        v = pk[PK_N_VALID]
+        pk[PK_N_VALID] = v + 1.0
+        win = pk[PK_WINDOW]
+        if win > 0.0 and v < win:
+            # the defaults until the window is measured (both pairs alike)
+            r_fy = r_fx = pk[PK_DEF_FY]
+            r_mx = r_my = pk[PK_DEF_MX]
+            i = int(v)
+            nb[i, 0] = w1
+            nb[i, 1] = w3
+            nb[i, 2] = w0
+            nb[i, 3] = w4
+            full = v + 1.0 == win
+        else:
+            r_fy = pk[PK_R_FY]
+            r_mx = pk[PK_R_MX]
+            r_fx = pk[PK_R_FX]
+            r_my = pk[PK_R_MY]
+    # a dropped sample keeps the needle's roll (detections interpolate it); a
+    # non-finite roll carries the last finite one (0 before any)
+    if np.isfinite(roll):
+        pk[PK_CARRY_ROLL] = roll
+    th = pk[PK_CARRY_ROLL]
+    r_tpl = 0.0
+    r_hole = 0.0
+    if pk[PK_TEMPLATE] != 0.0:
+        if sensed:
+            r_tpl = pk[PK_R_TPL]
+        elif valid and tspan > 0.0:
+            r_hole = pk[PK_HOLE_NUM] / tspan  # _filter.hole_variance
+    row = sf[k]
+    row[K.S_TIME_S] = t
+    row[K.S_DEPTH_M] = b
+    row[K.S_FY_N] = w1
+    row[K.S_MX_NM] = w3
+    row[K.S_DSPAN_M] = dspan
+    row[K.S_TSPAN_S] = tspan
+    row[K.S_R_FY] = r_fy
+    row[K.S_R_MX] = r_mx
+    row[K.S_FT_NIS] = np.nan
+    row[K.S_FX_N] = w0
+    row[K.S_MY_NM] = w4
+    row[K.S_R_FX] = r_fx
+    row[K.S_R_MY] = r_my
+    row[K.S_ROLL_RAD] = th
+    row[K.S_RSPAN_RAD] = rspan
+    row[K.S_COS] = np.cos(th)
+    row[K.S_SIN] = np.sin(th)
+    row[K.S_TPL_Y_N] = ty
+    row[K.S_TPL_X_N] = tx
+    row[K.S_R_TPL] = r_tpl
+    row[K.S_R_HOLE] = r_hole
+    # deep enough, and within the plausibility bound (each sensor channel)
+    deep = valid and b >= pk[PK_MIN_DEPTH]
+    max_f, max_m = pk[PK_MAX_FY], pk[PK_MAX_MX]
+    implausible = deep and not (abs(w1) <= max_f and abs(w3) <= max_m)
+    if two is not None and deep and not implausible:
+        implausible = not (abs(w0) <= max_f and abs(w4) <= max_m)
+    fl = flags[k]
+    fl[K.F_VALID] = valid
+    fl[K.F_UPDATE] = deep and not implausible
+    fl[K.F_IMPLAUSIBLE] = implausible
+    fl[K.F_REJECTED] = False
+    fl[K.F_GATE_OPEN] = False
+    fl[K.F_RESET] = False
+    return full
+
+
+@njit(cache=True, error_model="numpy")
+def pack_samples(sf, flags, pk, nb, t, b, w, roll, tpl, k0, two):
+    """Batch: :func:`pack` for samples ``k0..`` of a trial (``roll``, ``tpl`` ``(N, 2)``
+    ``[R_x, R_y]``: read only with ``two``, resp. a sensed template, else ``(0,)``,
+    ``(0, 2)``).  Stops after the sample that fills the noise window; returns the next
+    sample to pack (``t.size`` when done)."""
+    n = t.size
+    sensed = tpl.shape[0] > 0
+    for k in range(k0, n):
+        th = roll[k] if two is not None else 0.0
+        tx = tpl[k, 0] if sensed else np.nan
+        ty = tpl[k, 1] if sensed else np.nan
+        if pack(sf, flags, k, pk, nb, t[k], b[k], w[k, 0], w[k, 1], w[k, 2], w[k, 3], w[k, 4], w[k, 5],
+                th, tx, ty, sensed, two):
+            return k + 1
+    return n
+
+
+# -- the variance scale -------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def scale_add(ss, t, y, r, row, x, p, roll):
+    """One detection into the scale ``ss`` (``SS_*``): time ``t``, value ``y``, noise
+    variance ``r``, row ``row``, against the state ``x, p`` it was applied to, roll at
+    acquisition ``roll`` (:meth:`._sigmascale.SigmaScale.add`)."""
+    n = x.shape[0]
+    hph = 0.0
+    hx = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += p[i, j] * row[j]
+        hph += row[i] * acc
+        hx += row[i] * x[i]
+    innov = y - hx
+    s = hph + r
+    if not (np.isfinite(s) and s > 0.0 and np.isfinite(innov)):
+        # an absurd detection or a state without a finite variance: inf / inf would
+        # make the scale NaN for the rest of the run; it tells nothing: left out
+        return
+    h = hph / s
+    ss[SS_A1] += h * (innov * innov / s)
+    ss[SS_A2] += h * (r / s)
+    ss[SS_A3] += h * h
+    size = _CH_ROW + n
+    c0 = SS_CHAIN
+    c1 = SS_CHAIN + size
+    nch = ss[SS_NCHAIN]
+    if (nch == 2.0 and t - ss[c0 + _CH_T] <= TRIPLET_SPAN_S
+            and abs(roll - ss[c0 + _CH_ROLL]) <= TRIPLET_MAX_ROLL_RAD
+            and abs(roll - ss[c1 + _CH_ROLL]) <= TRIPLET_MAX_ROLL_RAD):
+        # all three against one state: the model's prediction removes the trend,
+        # its error is (nearly) common to all three and cancels
+        e0 = ss[c0 + _CH_Y]
+        e1 = ss[c1 + _CH_Y]
+        for i in range(n):
+            e0 -= ss[c0 + _CH_ROW + i] * x[i]
+            e1 -= ss[c1 + _CH_ROW + i] * x[i]
+        t0, t1 = ss[c0 + _CH_T], ss[c1 + _CH_T]
+        r0, r1 = ss[c0 + _CH_R], ss[c1 + _CH_R]
+        wgt = (t1 - t0) / (t - t0)
+        d = e1 - ((1.0 - wgt) * e0 + wgt * innov)
+        ss[SS_B1] += d * d / (r1 + (1.0 - wgt) * (1.0 - wgt) * r0 + wgt * wgt * r)
+        ss[SS_B2] += 1.0
+    # the chain keeps the last two: (older, newer)
+    if nch == 2.0:
+        for i in range(size):
+            ss[c0 + i] = ss[c1 + i]
+        dst = c1
+    elif nch == 1.0:
+        dst = c1
+        ss[SS_NCHAIN] = 2.0
+    else:
+        dst = c0
+        ss[SS_NCHAIN] = 1.0
+    ss[dst + _CH_T] = t
+    ss[dst + _CH_Y] = y
+    ss[dst + _CH_R] = r
+    ss[dst + _CH_ROLL] = roll
+    for i in range(n):
+        ss[dst + _CH_ROW + i] = row[i]
+
+
+@njit(cache=True, error_model="numpy")
+def scale_value(ss):
+    """The current scale ``a`` (multiplies the reported variance), at least ``LAMBDA_FLOOR``."""
+    nu0 = ss[SS_NU0]
+    b = (nu0 + ss[SS_B1]) / (nu0 + ss[SS_B2])
+    a = (nu0 + ss[SS_A1] - b * ss[SS_A2]) / (nu0 + ss[SS_A3])
+    return max(a, LAMBDA_FLOOR)
+
+
+@njit(cache=True, error_model="numpy")
+def eligible(df, di, j, first_update, gate):
+    """Whether detection row ``j`` counts in the scale: fused (attached, within the
+    gate), attached after the first F/T update step ``first_update`` (in the index base
+    of the rows' slots), and the first fused detection of its step."""
+    if di[j, K.I_STATE] != K.DET_ATTACHED:
+        return False
+    if gate > 0.0 and not (df[j, K.D_NIS] <= gate):
+        return False
+    slot = di[j, K.I_SLOT]
+    if slot - 1 <= first_update:
+        return False
+    i = j - 1
+    while i >= 0 and di[i, K.I_SLOT] == slot:
+        if di[i, K.I_STATE] == K.DET_ATTACHED:
+            return False
+        i -= 1
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def det_row(c, df, j, row, two):
+    """The y-plane measurement row of detection ``j`` (as the kernels build it)."""
+    if two is not None:
+        b = df[j, K.D_DEPTH_M]
+        th = df[j, K.D_ROLL_RAD]
+        K._shape_row2(df[j, K.D_Z_M], b, np.cos(th), np.sin(th), c.length_m, c.ei_nm2, c.cols, K.PLANE_Y,
+                      row, K._zg(c.length_m, b, c.template_gap_m))
+    else:
+        K._shape_row(df[j, K.D_Z_M], df[j, K.D_DEPTH_M], c.length_m, c.ei_nm2, c.cols[0], c.cols[1], row)
+
+
+@njit(cache=True, error_model="numpy")
+def scale_add_det(c, ss, df, j, x, p, row, two):
+    """Detection row ``j`` into the scale, against its step's stored state ``x, p``."""
+    det_row(c, df, j, row, two)
+    scale_add(ss, df[j, K.D_TIME_S], df[j, K.D_Y_M], df[j, K.D_R_M2], row, x, p, df[j, K.D_ROLL_RAD])
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def fold(c, d, w, ss, oi, t, two):
+    """Online: fold in the detections that no late detection can replay any more
+    (acquired before ``t - history_s - SETTLE_S``), in acquisition order, from their
+    steps' stored pre-detection states (``_filter.sigma_scale_series`` batch)."""
+    if oi[OI_FIRST] < 0:
+        return  # no F/T update yet: nothing can count (batch: the same rows fail `eligible`)
+    df, di = d.f, d.i
+    thr = t - ss[SS_SETTLE]
+    i = oi[OI_FOLD]
+    m = df.shape[0]
+    first_buf = oi[OI_FIRST] - oi[OI_BASE]
+    changed = False
+    row = w.scratch[5]
+    while i < m and df[i, K.D_TIME_S] < thr:
+        if eligible(df, di, i, first_buf, c.gate_chi2):
+            step = di[i, K.I_SLOT] - 1
+            scale_add_det(c, ss, df, i, w.pre_x[step], w.pre_p[step], row, two)
+            changed = True
+        i += 1
+    oi[OI_FOLD] = i
+    if changed:
+        ss[SS_LAM] = scale_value(ss)
+
+
+def new_scale(pseudo_detections: float, n: int, settle_s: float = 0.0) -> NDArray:
+    """A variance scale's state (``SS_*``) with ``n``-state rows, before any detection."""
+    ss = np.zeros(SS_CHAIN + 2 * (_CH_ROW + n))
+    ss[SS_NU0] = float(pseudo_detections)
+    ss[SS_LAM] = 1.0
+    ss[SS_SETTLE] = settle_s
+    return ss
+
+
+# -- one online sample ------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, roll, tx,
+                ty, sensed):
+    """One :meth:`OnlineEstimator.add_ft` (its inputs checked): :func:`pack` into buffer
+    row ``k``, the event kernel, ``kf``'s error model (``em, est``; None for a filter
+    without one: pruned), the variance scale (``oi[OI_SCALE]``).  Returns
+    ``(tip, sigma, tip_x, sigma_x, skipped, window_full)``."""
+    full = pack(s.f, s.flags, k, pk, nb, t, b, w0, w1, w2, w3, w4, w5, roll, tx, ty, sensed, two)
+    K._on_sample(c, s, d, w, o, k, two)
+    tip = o.tip[k, 0]
+    var = o.tip[k, 1]
+    tip_x = np.nan
+    var_x = 0.0
+    if two is not None:
+        tip_x = o.tip[k, 2]
+        var_x = o.tip[k, 3]
+    if em is not None:
+        _error_steps(em, s, est, k, k + 1, ev[0:1], ev[1:2], two)
+        var = ev[0]
+        if two is not None:
+            var_x = ev[1]
+    if oi[OI_SCALE] != 0:
+        if oi[OI_FIRST] < 0:
+            first = d.count[K.CNT_FIRST_UPDATE]
+            if first >= 0:
+                oi[OI_FIRST] = oi[OI_BASE] + first
+        if oi[OI_FOLD] < d.f.shape[0] and d.f[oi[OI_FOLD], K.D_TIME_S] < t - ss[SS_SETTLE]:
+            fold(c, d, w, ss, oi, t, two)
+        lam = ss[SS_LAM]
+        var = max(var, 0.0) * lam
+        var_x = max(var_x, 0.0) * lam
+    # a restarted state is no estimate of this sample (flagged, counted)
+    skipped = not s.flags[k, K.F_VALID] or s.flags[k, K.F_RESET]
+    return tip, math.sqrt(max(var, 0.0)), tip_x, math.sqrt(max(var_x, 0.0)), skipped, full
+
+
+@njit(cache=True, error_model="numpy")
+def ranges_insert(slots, j):
+    """Online: detection row ``j`` was inserted (rows ``j..`` moved down one): every slot's
+    row range ``[a, b)`` follows its rows (``a >= j``: ``a + 1``; ``b > j``: ``b + 1``)."""
+    for s_ in range(slots.shape[0]):
+        if slots[s_, 0] >= j:
+            slots[s_, 0] += 1
+        if slots[s_, 1] > j:
+            slots[s_, 1] += 1
+
+
+@njit(cache=True, error_model="numpy")
+def ranges_remove(slots, j):
+    """Online: detection row ``j`` was removed (rows after it moved up one)."""
+    for s_ in range(slots.shape[0]):
+        if slots[s_, 0] > j:
+            slots[s_, 0] -= 1
+        if slots[s_, 1] > j:
+            slots[s_, 1] -= 1
+
