@@ -24,17 +24,14 @@ from needlefuse.model import (
 
 from . import _errormodel as E
 from . import _kernels as K
-from . import _sigmascale as SC
+from . import _step as S
 from ._config import VARIANT_CONFIGS, FilterConfig
 from ._filter import (
     FT_COUNT_KEYS,
     consts_of,
     error_model_of,
     ft_counts,
-    hole_variance,
     load_model_of,
-    measure_ft_noise,
-    measure_ft_noise_pairs,
     new_counts,
     shape_rows2,
     sigma_scaled,
@@ -161,6 +158,150 @@ class Estimate(NamedTuple):
     tip_x_sigma_m: float = math.nan
 
 
+def _check_ft_call(est: OnlineEstimator, time_s: object, depth_m: object, wrench: object, roll_rad: object,
+                   template_force: object) -> tuple:
+    """The checked inputs of :meth:`OnlineEstimator.add_ft` (DataError / ParameterError
+    before anything changes): ``(t, b, wrench, roll, tpl_x, tpl_y, sensed)``."""
+    t = time_s if type(time_s) is float else _real("time_s", time_s)
+    if not (est._last_t < t < math.inf):
+        if not math.isfinite(t):
+            raise DataError(f"time_s must be finite, got {t!r}")
+        raise DataError(f"time_s must increase: {t!r} is not after the previous sample ({est._last_t!r})")
+    b = depth_m if type(depth_m) is float else _real("depth_m", depth_m)
+    if not 0.0 <= b <= est._length:
+        b = _depth("depth_m", b, est._length)
+    w = _wrench(wrench)
+    roll = roll_rad if type(roll_rad) is float else _real("roll_rad", roll_rad)
+    if roll != 0.0:
+        if est.planes != 2:
+            raise ParameterError(
+                "a non-zero roll_rad needs both planes: construct the estimator with planes=2"
+            )
+        if abs(roll) > ROLL_MAX_ABS_RAD and math.isfinite(roll):  # (NaN, inf: a dropped roll)
+            raise DataError(f"roll_rad must be within +-{ROLL_MAX_ABS_RAD!r} rad (a few turns), got {roll!r}")
+    if template_force is None:
+        return t, b, w, roll, math.nan, math.nan, False
+    if est.template_gap_m is None:
+        raise ParameterError("template_force needs an estimator built with template_gap_m")
+    tpl_x, tpl_y = _template_pair(template_force)
+    return t, b, w, roll, tpl_x, tpl_y, True
+
+
+def _check_us_call(est: OnlineEstimator, time_s: object, z_m: object, deflection_m: object, sigma_m: object,
+                   deflection_x_m: object) -> tuple[float, float, float, float, float]:
+    """The checked inputs of :meth:`OnlineEstimator.add_us`: ``(t, z, y, sigma, x)``."""
+    t = _real("time_s", time_s)
+    z = _real("z_m", z_m)
+    y = _real("deflection_m", deflection_m)
+    if not (math.isfinite(t) and math.isfinite(y)):
+        raise DataError(f"detection time and deflection must be finite, got {t!r}, {y!r}")
+    z = _depth("z_m", z, est._length)
+    ux = math.nan if deflection_x_m is None else _real("deflection_x_m", deflection_x_m)
+    if math.isinf(ux):
+        raise DataError(f"deflection_x_m must be finite or NaN, got {ux!r}")
+    if math.isfinite(ux) and est.planes != 2:
+        raise ParameterError("an x detection needs both planes: construct the estimator with planes=2")
+    sig = est.config.us_sigma_m if sigma_m is None else _real("sigma_m", sigma_m)
+    if not (math.isfinite(sig) and 0.0 < sig <= US_SIGMA_MAX_M):
+        raise DataError(f"sigma_m must be finite, > 0 and <= US_SIGMA_MAX_M = {US_SIGMA_MAX_M!r} m, "
+                        f"got {sig!r}")
+    horizon = est.config.us_future_horizon_s
+    if est.n_samples and t > est._last_t + horizon:
+        # a wrong clock (an epoch time?): it would wait for ever
+        raise DataError(
+            f"detection time {t!r} s is more than us_future_horizon_s = {horizon!r} s after "
+            f"the newest force/torque sample ({est._last_t!r} s)"
+        )
+    return t, z, y, sig, ux
+
+
+class _Detections:
+    """The estimator's detection rows (``K.D_*`` / ``K.I_*`` columns, sorted by acquisition
+    time, spare capacity), the sample buffer's slot ranges (``K.Dets.slots``, kept up
+    to date row by row: no rebuild per detection) and the totals of rows that have
+    left the history."""
+
+    def __init__(self, count: NDArray, gate: float) -> None:
+        self.f = np.zeros((64, K.N_D_FIELDS))
+        self.i = np.zeros((64, K.N_I_FIELDS), dtype=np.int64)
+        self.m = 0
+        self.count = count
+        self.gate = gate
+        self.slots = np.zeros((1, 2), dtype=np.int64)
+        self.dropped_on_arrival = 0
+        # rows that left the history with their samples (ultrasound_summary is since the start)
+        self.forgotten_used = self.forgotten_rejected = self.forgotten_dropped = 0
+
+    def view(self) -> K.Dets:
+        return K.Dets(self.f[: self.m], self.i[: self.m], self.slots, self.count)
+
+    def reslot(self, cap: int) -> None:
+        """Rebuild the slot ranges of a buffer of ``cap`` samples (after it grew or was trimmed)."""
+        slot = self.i[: self.m, K.I_SLOT]
+        slots = np.arange(cap + 1)
+        self.slots = np.empty((cap + 1, 2), dtype=np.int64)
+        self.slots[:, 0] = np.searchsorted(slot, slots, side="left")
+        self.slots[:, 1] = np.searchsorted(slot, slots, side="right")
+
+    def insert(self, t: float, z: float, y: float, r: float, ux: float, slot: int) -> int:
+        """A new row (not yet arrived), in acquisition order (equal times: arrival order)."""
+        m = self.m
+        if m == self.f.shape[0]:
+            self.f = np.concatenate([self.f, np.zeros_like(self.f)])
+            self.i = np.concatenate([self.i, np.zeros_like(self.i)])
+        j = int(np.searchsorted(self.f[:m, K.D_TIME_S], t, side="right"))
+        # numpy copies overlapping slices correctly
+        self.f[j + 1 : m + 1] = self.f[j:m]
+        self.i[j + 1 : m + 1] = self.i[j:m]
+        self.f[j] = (t, z, y, r, math.nan, 0.0, ux, 0.0)  # columns K.D_*
+        self.i[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
+        self.m = m + 1
+        S.ranges_insert(self.slots, j)
+        return j
+
+    def remove(self, j: int) -> None:
+        """Row ``j`` goes (dropped on arrival: too late)."""
+        m = self.m
+        for a in (self.f, self.i):
+            a[j : m - 1] = a[j + 1 : m]
+        self.m = m - 1
+        S.ranges_remove(self.slots, j)
+        self.dropped_on_arrival += 1
+
+    def trim(self, drop: int) -> int:
+        """The buffer's first ``drop`` samples left: rows of their steps are forgotten
+        (counted), the others move with their slots.  Returns the rows forgotten."""
+        slot = self.i[: self.m, K.I_SLOT]
+        known = slot != K.SLOT_UNKNOWN
+        slot[known] -= drop
+        keep = np.flatnonzero(~known | (slot >= 1))
+        gone = np.flatnonzero(known & (slot < 1))
+        used, rejected = self.used_rejected(gone)
+        self.forgotten_used += used
+        self.forgotten_rejected += rejected
+        self.forgotten_dropped += int(np.sum(self.i[gone, K.I_STATE] == K.DET_DROPPED))
+        for a in (self.f, self.i):
+            a[: keep.size] = a[keep]
+        self.m = keep.size
+        return gone.size
+
+    def used_rejected(self, rows: NDArray) -> tuple[int, int]:
+        """Among rows ``rows``: attached and used, attached and rejected by the gate."""
+        attached = self.i[rows, K.I_STATE] == K.DET_ATTACHED
+        rejected = int(np.sum(attached & (self.gate > 0) & (self.f[rows, K.D_NIS] > self.gate)))
+        return int(attached.sum()) - rejected, rejected
+
+    def summary(self) -> dict[str, int]:
+        state = self.i[: self.m, K.I_STATE]
+        used, rejected = self.used_rejected(np.arange(self.m))
+        return {
+            "used": used + self.forgotten_used,
+            "rejected": rejected + self.forgotten_rejected,
+            "dropped": self.dropped_on_arrival + self.forgotten_dropped + int(np.sum(state == K.DET_DROPPED)),
+            "pending": int(np.sum((state == K.DET_PENDING) | (state == K.DET_HELD))),
+        }
+
+
 class OnlineEstimator:
     """Causal, latency-aware Kalman filter over the needle's load parameters.
 
@@ -171,6 +312,11 @@ class OnlineEstimator:
     had then) and the force/torque samples since are replayed: exact for a
     linear filter.  Detections more than ``config.history_s`` late are
     dropped; outliers are rejected by an innovation gate.
+
+    One :meth:`add_ft` is one compiled call (``fusion/_step.py``: the same
+    packing as the batch path, the event kernel, the error model, the
+    variance scale), after the checks in Python; it returns a new
+    :class:`Estimate` (a small named tuple).
 
     A call that raises (a :class:`~needlefuse.model.NeedlefuseError`: bad
     data, a parameter the estimator was not built for) changes nothing: every
@@ -237,86 +383,67 @@ class OnlineEstimator:
         if planes not in (1, 2) or isinstance(planes, bool):
             raise ParameterError(f"planes must be 1 or 2, got {planes!r}")
         self.planes = int(planes)
-        if template_gap_m is not None:
-            gap = _real("template_gap_m", template_gap_m)
-            if not (math.isfinite(gap) and gap >= 0.0):
-                raise DataError(f"template_gap_m must be finite and >= 0, got {template_gap_m!r}")
-            if self.planes != 2:
-                raise ParameterError(
-                    "a grid template needs both planes: construct the estimator with planes=2"
-                )
-            template_gap_m = gap
-        self.template_gap_m = template_gap_m
+        self.template_gap_m = _checked_gap(template_gap_m, self.planes)
         if variant not in VARIANT_CONFIGS:
             raise ParameterError(
                 f"unknown online variant {variant!r}; expected one of {', '.join(VARIANT_CONFIGS)}"
             )
         self.needle = needle
         self._length = float(needle.length_m)
-        # the threading contract (class docstring): one call at a time
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the threading contract (class docstring): one call at a time
         self.variant = variant
         self.config = cfg = config or VARIANT_CONFIGS[variant]
         if variant == "kf" and cfg.use_ultrasound:
             self.config = cfg = cfg.with_(use_ultrasound=False)
         self.load_model = load_model_of(cfg)
-        # the same grouped structures as the batch path (fusion/_kernels.py),
-        # as buffers: sample arrays and stored states of the recent history
-        self._c = consts_of(needle, cfg, self.planes, template_gap_m)
-        self._n_state = self._c.x0.size
+        self._build(cfg)
+        if warm_up:
+            self.warm_up()
+
+    def _build(self, cfg: FilterConfig) -> None:
+        """The compiled step's state: the batch path's groups (fusion/_kernels.py) as
+        buffers of the recent history, the packer, the error model, the variance scale."""
+        gap = self.template_gap_m
+        self._c = consts_of(self.needle, cfg, self.planes, gap)
+        self._n_state = n = self._c.x0.size
         self._w: K.Work = work_of(self._c, 0)
         self._len = 0  # samples in the buffer
         self._base = 0  # global index of buffer slot 0
         self._cap = 0
-        # detection rows with spare capacity (views [:m] go to the kernels), as in K.Dets
-        self._df = np.zeros((64, K.N_D_FIELDS))
-        self._di = np.zeros((64, K.N_I_FIELDS), dtype=np.int64)
-        self._m = 0
         self._count = new_counts()
-        self._alloc(4096)
+        self._dets = _Detections(self._count, cfg.gate_chi2)
         self._last_t = -math.inf
-        self._last_valid: tuple[float, float] | None = None
-        self._last_roll = 0.0  # the roll of dropped samples (rad)
-        self._n_valid = 0
-        self._noise_fy: list[float] = []
-        self._noise_mx: list[float] = []
-        self._r = (cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2)
-        self._r_x = self._r
-        self._noise_fx: list[float] = []
-        self._noise_my: list[float] = []
-        self.n_us_dropped = 0
-        self._forgotten_used = 0
-        self._forgotten_rejected = 0
-        self._forgotten_dropped = 0
         # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
         self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
-        self._ft_max = (cfg.ft_max_fy_n, cfg.ft_max_mx_nm)
-        self._min_depth = cfg.min_depth_m
         self._last_estimate: Estimate | None = None
-        # the kernels' specialisations for these argument types, resolved once
-        args = (self._c, self._s, self._d, self._w, self._o)
+        self._pk, self._nb = S.new_packer(cfg, gap is not None)
+        # kf: the reported sigma is that of the error in the fuller world model
+        self._err = error_model_of(self.needle, cfg, self.planes, gap)
+        # kf-us: the reported variance times the scale measured from the detections
+        self._ss = S.new_scale(cfg.sigma_scale_pseudo_detections, n, cfg.history_s + S.SETTLE_S)
+        self._oi = np.zeros(S.N_OI, dtype=np.int64)
+        self._oi[S.OI_FIRST] = -1
+        self._oi[S.OI_SCALE] = int(sigma_scaled(cfg))
+        self._ev = np.zeros(2)
         self._two = K.two_flag(self.planes)
-        self._on_sample = K.bound(K.on_sample, *args, 0, self._two)
-        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0, self._two)
+        self._alloc(4096)
+        self._on_arrival = K.bound(K.on_arrival, self._c, self._s, self._d, self._w, self._o, 0, 0, self._two)
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
         self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
-        # kf: the reported sigma is that of the error in the fuller world model
-        self._err = error_model_of(needle, cfg, self.planes, template_gap_m)
-        self._evar = np.zeros(1)
-        self._evar_x = np.zeros(1)
-        if self._err is not None:
-            self._error_steps = K.bound(E.error_steps, self._err[0], self._s, self._err[1], 0, 0,
-                                        self._evar, self._evar_x, self._two)
-        # kf-us: the reported variance times the scale measured from the detections
-        # (fusion/_sigmascale.py), folded in exactly as the batch path does
-        self._scale = SC.SigmaScale(cfg.sigma_scale_pseudo_detections) if sigma_scaled(cfg) else None
-        self._lam = 1.0
-        self._fold = 0  # detection rows before this one have been folded in (or passed over)
-        self._first_global = -1  # global index of the first accepted F/T update
-        self._settle = cfg.history_s + SC.SETTLE_S
-        self._fold_t = math.inf  # acquisition time of row self._fold (a float: no numpy access per sample)
-        if warm_up:
-            self.warm_up()
+        em, est = self._err if self._err is not None else (None, None)
+        self._step = K.bound(S.online_step, *self._fixed(), self._two, em, est, 0, 0.0, 0.0,
+                             *([0.0] * 6), 0.0, 0.0, 0.0, False)
+        self._rebind()
+
+    def _fixed(self) -> tuple:
+        return (self._c, self._s, self._d, self._w, self._o, self._pk, self._nb, self._ss, self._oi, self._ev)
+
+    def _rebind(self) -> None:
+        """The step's fixed arguments, bound once (again whenever a buffer or the detection
+        rows' view changes): a call then passes only the sample's numbers."""
+        self._d = self._dets.view()
+        em, est = self._err if self._err is not None else (None, None)
+        self._call = functools.partial(self._step, *self._fixed(), self._two, em, est)
 
     def warm_up(self) -> None:
         """Run every code path once on a throwaway copy, so the first real call is fast.
@@ -324,9 +451,9 @@ class OnlineEstimator:
         The constructor calls it (``warm_up=False`` to skip).  The compiled
         kernels load from numba's cache at construction, but their first
         calls, the F/T noise measurement after ``noise_window`` samples
-        (scipy) and a late detection's replay still cost milliseconds once:
-        a 1 kHz control loop must not see that stall.  This estimator's
-        state is untouched.
+        (numpy's medians) and a late detection's replay still cost
+        milliseconds once: a 1 kHz control loop must not see that stall.
+        This estimator's state is untouched.
         """
         dummy = OnlineEstimator(
             self.needle, self.variant, config=self.config, warm_up=False, planes=self.planes,
@@ -345,10 +472,6 @@ class OnlineEstimator:
         dummy.add_ft(n * 1e-3 + 2e-3, b, [math.nan] * 6)
         dummy.add_ft(n * 1e-3 + 3e-3, b, [0.0, 1.0, 0.0, -1.0, 0.0, 0.0])  # a glitch: gated
         dummy.deflection([0.0, self.needle.length_m], planes="both" if self.planes == 2 else "y")
-        if dummy._scale is not None:
-            # the variance scale's first detection (its row kernel loads from the cache)
-            dummy._first_global = 0
-            dummy._fold_detections(math.inf)
         dummy.ultrasound_summary()
         dummy.ft_summary()
 
@@ -373,17 +496,8 @@ class OnlineEstimator:
         # outputs of the newest sample are read from its slot; no posteriors stored
         self._o = K.Out(np.zeros((cap, n)), np.zeros((cap, 4)), np.zeros((1, n, n)), False)
         self._cap = cap
-        self._reslot()
-
-    def _reslot(self) -> None:
-        """Rebuild the kernels' detection group after the detection list or the buffer changed."""
-        m = self._m
-        slot = self._di[:m, K.I_SLOT]
-        slots = np.arange(self._cap + 1)
-        ranges = np.empty((self._cap + 1, 2), dtype=np.int64)
-        ranges[:, 0] = np.searchsorted(slot, slots, side="left")
-        ranges[:, 1] = np.searchsorted(slot, slots, side="right")
-        self._d = K.Dets(self._df[:m], self._di[:m], ranges, self._count)
+        self._dets.reslot(cap)
+        self._d = self._dets.view()
 
     def _make_room(self) -> None:
         # Drop samples that no admissible late detection can reach.
@@ -397,31 +511,19 @@ class OnlineEstimator:
                 arr[:m] = arr[drop : self._len]
             self._len = m
             self._base += drop
+            self._oi[S.OI_BASE] = self._base
             self._count[K.CNT_TRIMMED] = self._base
             if self._count[K.CNT_FIRST_UPDATE] >= 0:
                 # older than the buffer: any detection that can still arrive is after it
                 self._count[K.CNT_FIRST_UPDATE] = max(self._count[K.CNT_FIRST_UPDATE] - drop, 0)
-            # detections of the dropped steps are forgotten; the others move with their slots
-            slot = self._di[: self._m, K.I_SLOT]
-            known = slot != K.SLOT_UNKNOWN
-            slot[known] -= drop
-            keep = np.flatnonzero(~known | (slot >= 1))
-            # forgotten detections still count in ultrasound_summary() (totals since the start)
-            gone = np.flatnonzero(known & (slot < 1))
-            used, rejected = self._used_rejected(gone)
-            self._forgotten_used += used
-            self._forgotten_rejected += rejected
-            self._forgotten_dropped += int(np.sum(self._di[gone, K.I_STATE] == K.DET_DROPPED))
-            for a in (self._df, self._di):
-                a[: keep.size] = a[keep]
-            self._m = keep.size
+            gone = self._dets.trim(drop)
             # the forgotten rows are the oldest, folded in already (older than the settle time)
-            self._fold = max(self._fold - gone.size, 0)
-            self._set_fold_t()
+            self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - gone, 0)
         if self._len >= self._cap * 3 // 4:
             self._alloc(self._cap * 2)
         else:
-            self._reslot()
+            self._dets.reslot(self._cap)
+        self._rebind()
 
     # -- public API ---------------------------------------------------------------
     @property
@@ -478,110 +580,25 @@ class OnlineEstimator:
     def _add_ft(
         self, time_s: object, depth_m: object, wrench: object, roll_rad: object, template_force: object,
     ) -> Estimate:
-        # Transactional: everything that can raise is checked before the first
-        # change of the estimator's state (a refused call leaves it bit for bit).
-        t = _real("time_s", time_s)
-        if not math.isfinite(t):
-            raise DataError(f"time_s must be finite, got {t!r}")
-        if t <= self._last_t:
-            raise DataError(
-                f"time_s must increase: {t!r} is not after the previous sample ({self._last_t!r})"
-            )
-        b = _depth("depth_m", _real("depth_m", depth_m), self._length)
-        w = _wrench(wrench)
-        fy = w[1]
-        mx = w[3]
-        roll = roll_rad if type(roll_rad) is float else _real("roll_rad", roll_rad)
-        two = self.planes == 2
-        if roll != 0.0:
-            if not two:
-                raise ParameterError(
-                    "a non-zero roll_rad needs both planes: construct the estimator with planes=2"
-                )
-            if abs(roll) > ROLL_MAX_ABS_RAD and math.isfinite(roll):  # (NaN, inf: a dropped roll)
-                raise DataError(
-                    f"roll_rad must be within +-{ROLL_MAX_ABS_RAD!r} rad (a few turns), got {roll!r}"
-                )
-        tpl_y = tpl_x = math.nan
-        sensed = template_force is not None
-        if sensed:
-            if self.template_gap_m is None:
-                raise ParameterError("template_force needs an estimator built with template_gap_m")
-            tpl_x, tpl_y = _template_pair(template_force)
+        # Transactional: everything that can raise is checked before the first change.
+        t, b, w, roll, tpl_x, tpl_y, sensed = _check_ft_call(self, time_s, depth_m, wrench, roll_rad,
+                                                              template_force)
         # -- commit: nothing below raises --
-        # a finite sum means every component is finite (a NaN or an infinity makes
-        # it non-finite); only a non-finite sum, possibly an overflow, needs the loop
-        valid = math.isfinite(sum(w)) or all(math.isfinite(v) for v in w)
-        if two and not math.isfinite(roll):
-            valid = False
         if self._len == self._cap:
             self._make_room()
         pos = self._len
-        smp = self._s
-        dspan = tspan = r_fy = r_mx = rspan = r_fx = r_my = 0.0  # (unused for a skipped sample)
-        fx = my = 0.0
-        if valid:
-            if self._last_valid is not None:
-                dspan = abs(b - self._last_valid[1])
-                tspan = t - self._last_valid[0]
-                rspan = abs(roll - self._last_valid[2])
-            self._last_valid = (t, b, roll)
-            if two:
-                fx = w[0]
-                my = w[4]
-                r_fy, r_mx, r_fx, r_my = self._noise2(fy, mx, fx, my)
-            else:
-                r_fy, r_mx = self._noise(fy, mx)
-        # columns K.S_TIME_S .. K.S_SIN (S_FT_NIS written by the kernel)
-        # a dropped sample keeps the needle's roll (detections interpolate it);
-        # a non-finite roll carries the last finite one (as _filter._carry_finite)
-        if math.isfinite(roll):
-            self._last_roll = roll
-        th = self._last_roll
-        # the template's columns K.S_TPL_Y_N .. K.S_R_HOLE (as _filter._ft_samples)
-        r_tpl = r_hole = 0.0
-        if self.template_gap_m is not None:
-            if sensed:
-                r_tpl = self.config.template_force_sigma_n**2
-            elif valid and tspan > 0.0:
-                r_hole = float(hole_variance(self.config, tspan))
-        smp.f[pos] = (t, b, fy, mx, dspan, tspan, r_fy, r_mx, math.nan,
-                      fx, my, r_fx, r_my, th, rspan, math.cos(th), math.sin(th),
-                      tpl_y, tpl_x, r_tpl, r_hole)
-        # as _filter._ft_samples: deep enough, and within the plausibility bound
-        deep = valid and b >= self._min_depth
-        implausible = deep and not (abs(fy) <= self._ft_max[0] and abs(mx) <= self._ft_max[1])
-        if two and deep and not implausible:
-            implausible = not (abs(fx) <= self._ft_max[0] and abs(my) <= self._ft_max[1])
-        # columns K.F_VALID, F_UPDATE, F_IMPLAUSIBLE; the kernel's verdicts after them
-        smp.flags[pos] = (valid, deep and not implausible, implausible, False, False, False)
-        self._len += 1
+        # packing, pending detections, the step, its detections, the error model, the
+        # variance scale and the readout: one compiled call (fusion/_step.py)
+        tip, sigma, tip_x, sigma_x, skipped, full = self._call(pos, t, b, w[0], w[1], w[2], w[3], w[4], w[5],
+                                                              roll, tpl_x, tpl_y, sensed)
+        self._len = pos + 1
         self._last_t = t
-        # pending detections, the step, its detections and the readout: the batch kernel
-        self._on_sample(self._c, smp, self._d, self._w, self._o, pos, self._two)
-        tip, var, tip_x, var_x = self._o.tip[pos].tolist()
-        if self._err is not None:
-            self._error_steps(self._err[0], smp, self._err[1], pos, pos + 1, self._evar, self._evar_x,
-                              self._two)
-            var = float(self._evar[0])
-            var_x = float(self._evar_x[0])
-        if self._scale is not None:
-            if self._first_global < 0:
-                # recorded at once: the buffer index is shifted (and clamped) by trimming
-                first = int(self._count[K.CNT_FIRST_UPDATE])
-                if first >= 0:
-                    self._first_global = self._base + first
-            if self._fold_t < t - self._settle:
-                self._fold_detections(t)
-            lam = self._lam
-            var = max(var, 0.0) * lam
-            var_x = max(var_x, 0.0) * lam
-        # a restarted state is no estimate of this sample (flagged, counted)
-        skipped = not valid or smp.flags.item(pos, K.F_RESET)
-        if two:
-            est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), skipped, tip_x, math.sqrt(max(var_x, 0.0)))
+        if full:  # the noise window is full: measured once, for the later samples
+            S.measure_noise(self._pk, self._nb, self.config, self.planes)
+        if self._two is None:
+            est = Estimate(t, b, tip, sigma, skipped)
         else:
-            est = Estimate(t, b, tip, math.sqrt(max(var, 0.0)), skipped)
+            est = Estimate(t, b, tip, sigma, skipped, tip_x, sigma_x)
         self._last_estimate = est
         return est
 
@@ -613,28 +630,7 @@ class OnlineEstimator:
         self, time_s: object, z_m: object, deflection_m: object, sigma_m: object, deflection_x_m: object,
     ) -> None:
         # Transactional as _add_ft: every check before the first change.
-        t = _real("time_s", time_s)
-        z = _real("z_m", z_m)
-        y = _real("deflection_m", deflection_m)
-        if not (math.isfinite(t) and math.isfinite(y)):
-            raise DataError(f"detection time and deflection must be finite, got {t!r}, {y!r}")
-        z = _depth("z_m", z, self._length)
-        ux = math.nan if deflection_x_m is None else _real("deflection_x_m", deflection_x_m)
-        if math.isinf(ux):
-            raise DataError(f"deflection_x_m must be finite or NaN, got {ux!r}")
-        if math.isfinite(ux) and self.planes != 2:
-            raise ParameterError("an x detection needs both planes: construct the estimator with planes=2")
-        sig = self.config.us_sigma_m if sigma_m is None else _real("sigma_m", sigma_m)
-        if not (math.isfinite(sig) and 0.0 < sig <= US_SIGMA_MAX_M):
-            raise DataError(f"sigma_m must be finite, > 0 and <= US_SIGMA_MAX_M = {US_SIGMA_MAX_M!r} m, "
-                            f"got {sig!r}")
-        horizon = self.config.us_future_horizon_s
-        if self.n_samples and t > self._last_t + horizon:
-            # a wrong clock (an epoch time?): it would wait for ever
-            raise DataError(
-                f"detection time {t!r} s is more than us_future_horizon_s = {horizon!r} s after "
-                f"the newest force/torque sample ({self._last_t!r} s)"
-            )
+        t, z, y, sig, ux = _check_us_call(self, time_s, z_m, deflection_m, sigma_m, deflection_x_m)
         if not self.config.use_ultrasound:
             return
         r = sig * sig + self.config.us_model_sigma_m**2
@@ -642,48 +638,38 @@ class OnlineEstimator:
             slot = K.SLOT_UNKNOWN  # pending: its step is the next sample's
         else:
             slot = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], t, side="right"))
-        # keep the detections sorted by acquisition time (equal times: in arrival order)
-        m = self._m
-        if m == self._df.shape[0]:
-            self._df = np.concatenate([self._df, np.zeros_like(self._df)])
-            self._di = np.concatenate([self._di, np.zeros_like(self._di)])
-        j = int(np.searchsorted(self._df[:m, K.D_TIME_S], t, side="right"))
-        # numpy copies overlapping slices correctly
-        self._df[j + 1 : m + 1] = self._df[j:m]
-        self._di[j + 1 : m + 1] = self._di[j:m]
-        self._df[j] = (t, z, y, r, math.nan, 0.0, ux, 0.0)  # columns K.D_*
-        self._di[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
-        self._m = m + 1
-        if j < self._fold:  # among the folded rows: far too late, it will be dropped
-            self._fold += 1
-        self._set_fold_t()
-        self._reslot()
+        j = self._dets.insert(t, z, y, r, ux, slot)
+        oi = self._oi
+        if j < oi[S.OI_FOLD]:  # among the folded rows: far too late, it will be dropped
+            oi[S.OI_FOLD] += 1
+        self._rebind()
         state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len, self._two)
         if state == K.DET_DROPPED:
-            self.n_us_dropped += 1
-            for a in (self._df, self._di):
-                a[j:m] = a[j + 1 : m + 1]
-            self._m = m
-            if j < self._fold:
-                self._fold -= 1
-            self._set_fold_t()
-            self._reslot()
+            self._dets.remove(j)
+            if j < oi[S.OI_FOLD]:
+                oi[S.OI_FOLD] -= 1
+            self._rebind()
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
-            depth = float(self._s.f[self._len - 1, K.S_DEPTH_M])
-            if self.planes == 2:
-                tip, var, tip_x, var_x = self._readout2(
-                    self._c, self._w, depth, float(self._s.f[self._len - 1, K.S_ROLL_RAD])
-                )
-                lam = self._lam
-                self._last_estimate = self._last_estimate._replace(
-                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * lam),
-                    tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0) * lam),
-                )
-            else:
-                tip, var = self._readout(self._c, self._w, depth)
-                self._last_estimate = self._last_estimate._replace(
-                    tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * self._lam)
-                )
+            self._reread()
+
+    def _reread(self) -> None:
+        """The newest estimate after a replay: the tip and sigma of the current state."""
+        last = self._len - 1
+        depth = float(self._s.f[last, K.S_DEPTH_M])
+        lam = float(self._ss[S.SS_LAM])
+        assert self._last_estimate is not None
+        if self.planes == 2:
+            roll = float(self._s.f[last, K.S_ROLL_RAD])
+            tip, var, tip_x, var_x = self._readout2(self._c, self._w, depth, roll)
+            self._last_estimate = self._last_estimate._replace(
+                tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * lam),
+                tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0) * lam),
+            )
+        else:
+            tip, var = self._readout(self._c, self._w, depth)
+            self._last_estimate = self._last_estimate._replace(
+                tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * lam)
+            )
 
     @_exclusive
     def deflection(self, z_m: ArrayLike, planes: str = "y") -> tuple[NDArray, ...]:
@@ -707,33 +693,11 @@ class OnlineEstimator:
             # as add_us: the shape is defined on the needle only
             raise DataError(f"z_m must be within [0, L] = [0, {self.needle.length_m}], got {z_m!r}")
         depth = self._s.f[self._len - 1, K.S_DEPTH_M]
+        lam = float(self._ss[S.SS_LAM])
         if self.planes == 2:
-            roll = self._s.f[self._len - 1, K.S_ROLL_RAD]
-            gap = self.template_gap_m
-            gy, gx = shape_rows2(self.needle, self.config, depth, roll, z, gap)
-            out: list[NDArray] = []
-            for g, plane in ((gy, 0), (gx, 1)):
-                mean = g @ self._w.x
-                if self._err is None:
-                    var = np.einsum("...k,kl,...l->...", g, self._w.p, g)
-                else:
-                    gw = shape_rows2(self.needle, self.config.world(), depth, roll, z, gap)[plane]
-                    var = E.shape_error_variance(self._err[1].c, gw, g)
-                out += [mean, np.sqrt(np.maximum(var, 0.0) * self._lam)]
+            out = _shape2(self, z, depth, self._s.f[self._len - 1, K.S_ROLL_RAD], lam)
             return tuple(out) if planes == "both" else tuple(out[:2])
-        g = self.load_model.shape_map(self.needle, depth, z)
-        nl = self.load_model.n_params
-        mean = g @ self._w.x[:nl]
-        if self._err is None:
-            var = np.einsum("...k,kl,...l->...", g, self._w.p[:nl, :nl], g)
-        else:
-            world = self.config.world()
-            gw = load_model_of(world).shape_map(self.needle, depth, z)
-            pad = world.n_states - gw.shape[-1]  # bias columns: no deflection of their own
-            gw = np.concatenate([gw, np.zeros(gw.shape[:-1] + (pad,))], axis=-1)
-            gf = np.concatenate([g, np.zeros(g.shape[:-1] + (self._n_state - nl,))], axis=-1)
-            var = E.shape_error_variance(self._err[1].c, gw, gf)
-        return mean, np.sqrt(np.maximum(var, 0.0) * self._lam)
+        return _shape1(self, z, depth, lam)
 
     @_exclusive
     def ultrasound_summary(self) -> dict[str, int]:
@@ -744,15 +708,12 @@ class OnlineEstimator:
         passed to :meth:`add_us` (by a variant that fuses them).  ``pending``
         includes detections held until the first force/torque update.
         """
-        state = self._d.i[:, K.I_STATE]
-        used, rejected = self._used_rejected(np.arange(self._m))
-        return {
-            "used": used + self._forgotten_used,
-            "rejected": rejected + self._forgotten_rejected,
-            "dropped": self.n_us_dropped + self._forgotten_dropped
-            + int(np.sum(state == K.DET_DROPPED)),
-            "pending": int(np.sum((state == K.DET_PENDING) | (state == K.DET_HELD))),
-        }
+        return self._dets.summary()
+
+    @property
+    def n_us_dropped(self) -> int:
+        """Detections dropped on arrival (more than ``history_s`` late) still in the history."""
+        return self._dets.dropped_on_arrival
 
     @_exclusive
     def ft_summary(self) -> dict[str, int]:
@@ -770,89 +731,60 @@ class OnlineEstimator:
         counts = ft_counts(self._s.flags[: self._len])
         return {key: v + self._forgotten_ft[key] for key, v in counts.items()}
 
-    def _used_rejected(self, rows: NDArray) -> tuple[int, int]:
-        """Among detection rows ``rows``: attached and used, attached and rejected by the gate."""
-        gate = self.config.gate_chi2
-        attached = self._di[rows, K.I_STATE] == K.DET_ATTACHED
-        rejected = int(np.sum(attached & (gate > 0) & (self._df[rows, K.D_NIS] > gate)))
-        return int(attached.sum()) - rejected, rejected
-
     @property
     def sigma_scale(self) -> float:
         """The variance scale measured from the detections so far (1 before any,
         and for ``kf``): the reported variances are the filter's own times this
         (``FilterConfig.sigma_from_innovations``; :attr:`covariance` is not scaled)."""
-        return self._lam
+        return float(self._ss[S.SS_LAM])
 
-    # -- internals ----------------------------------------------------------------
     def _busy(self) -> ConcurrentUseError:
         return ConcurrentUseError(
             "OnlineEstimator called while another call on it is running (another thread?): "
             "an estimator is used by one thread at a time (docs/fusion.md)"
         )
 
-    def _fold_detections(self, t: float) -> None:
-        """Fold in the detections that no late detection can replay any more
-        (acquired before ``t - history_s - SETTLE_S``), in acquisition order:
-        :func:`~needlefuse.fusion._filter.sigma_scale_series` online."""
-        if self._first_global < 0:
-            return  # no F/T update yet: nothing can count (batch: the same rows fail `eligible`)
-        thr = t - self._settle
-        df, di, i, m = self._df, self._di, self._fold, self._m
-        first_buf = self._first_global - self._base
-        gate = self.config.gate_chi2
-        scale = self._scale
-        assert scale is not None
-        pre_x, pre_p = self._w.pre_x, self._w.pre_p
-        changed = False
-        while i < m and df[i, K.D_TIME_S] < thr:
-            if SC.eligible(df, di, i, first_buf, gate):
-                step = di[i, K.I_SLOT] - 1
-                scale.add(df[i, K.D_TIME_S], df[i, K.D_Y_M], df[i, K.D_R_M2], SC.row_of(self._c, df, i),
-                          pre_x[step], pre_p[step], df[i, K.D_ROLL_RAD])
-                changed = True
-            i += 1
-        self._fold = i
-        self._set_fold_t()
-        if changed:
-            self._lam = scale.value()
 
-    def _set_fold_t(self) -> None:
-        self._fold_t = float(self._df[self._fold, K.D_TIME_S]) if self._fold < self._m else math.inf
+def _checked_gap(template_gap_m: object, planes: int) -> float | None:
+    """The constructor's ``template_gap_m``: None, or a finite gap >= 0 with two planes."""
+    if template_gap_m is None:
+        return None
+    gap = _real("template_gap_m", template_gap_m)
+    if not (math.isfinite(gap) and gap >= 0.0):
+        raise DataError(f"template_gap_m must be finite and >= 0, got {template_gap_m!r}")
+    if planes != 2:
+        raise ParameterError("a grid template needs both planes: construct the estimator with planes=2")
+    return gap
 
-    def _noise2(self, fy: float, mx: float, fx: float, my: float) -> tuple[float, float, float, float]:
-        """Both planes: the noise of the y pair (as :meth:`_noise`) and of the x pair."""
-        w = self.config.noise_window
-        v = self._n_valid
-        if w and v < w:
-            # the y pair's buffers fill in _noise; the pooled measurement replaces
-            # its per-channel one (as the batch filter: measure_ft_noise_pairs)
-            self._noise_fx.append(fx)
-            self._noise_my.append(my)
-            if v + 1 == w:
-                fy_buf, mx_buf = np.array([*self._noise_fy, fy]), np.array([*self._noise_mx, mx])
-            r_y = self._noise(fy, mx)
-            if v + 1 == w:
-                rf, rm = measure_ft_noise_pairs(np.array(self._noise_fx), fy_buf, mx_buf,
-                                                np.array(self._noise_my), self.config)
-                self._r = self._r_x = (rf, rm)
-                self._noise_fx, self._noise_my = [], []
-            return (*r_y, *r_y)  # the defaults (both pairs alike) until measured
-        r_y = self._noise(fy, mx)
-        return (*r_y, *self._r_x)
 
-    def _noise(self, fy: float, mx: float) -> tuple[float, float]:
-        w = self.config.noise_window
-        v = self._n_valid
-        self._n_valid += 1
-        if not w:
-            return self._r
-        if v < w:
-            r = (self.config.ft_sigma_fy_n**2, self.config.ft_sigma_mx_nm**2)
-            self._noise_fy.append(fy)
-            self._noise_mx.append(mx)
-            if v + 1 == w:
-                self._r = measure_ft_noise(np.array(self._noise_fy), np.array(self._noise_mx), self.config)
-                self._noise_fy, self._noise_mx = [], []
-            return r
-        return self._r
+def _shape2(est: OnlineEstimator, z: NDArray, depth: float, roll: float, lam: float) -> list[NDArray]:
+    """Both planes: ``[u_y, sigma_y, u_x, sigma_x]`` of the current state at ``z``."""
+    gap = est.template_gap_m
+    gy, gx = shape_rows2(est.needle, est.config, depth, roll, z, gap)
+    out: list[NDArray] = []
+    for g, plane in ((gy, 0), (gx, 1)):
+        mean = g @ est._w.x
+        if est._err is None:
+            var = np.einsum("...k,kl,...l->...", g, est._w.p, g)
+        else:
+            gw = shape_rows2(est.needle, est.config.world(), depth, roll, z, gap)[plane]
+            var = E.shape_error_variance(est._err[1].c, gw, g)
+        out += [mean, np.sqrt(np.maximum(var, 0.0) * lam)]
+    return out
+
+
+def _shape1(est: OnlineEstimator, z: NDArray, depth: float, lam: float) -> tuple[NDArray, NDArray]:
+    """One plane: ``(u, sigma)`` of the current state at ``z``."""
+    g = est.load_model.shape_map(est.needle, depth, z)
+    nl = est.load_model.n_params
+    mean = g @ est._w.x[:nl]
+    if est._err is None:
+        var = np.einsum("...k,kl,...l->...", g, est._w.p[:nl, :nl], g)
+    else:
+        world = est.config.world()
+        gw = load_model_of(world).shape_map(est.needle, depth, z)
+        pad = world.n_states - gw.shape[-1]  # bias columns: no deflection of their own
+        gw = np.concatenate([gw, np.zeros(gw.shape[:-1] + (pad,))], axis=-1)
+        gf = np.concatenate([g, np.zeros(g.shape[:-1] + (est._n_state - nl,))], axis=-1)
+        var = E.shape_error_variance(est._err[1].c, gw, gf)
+    return mean, np.sqrt(np.maximum(var, 0.0) * lam)
