@@ -35,7 +35,6 @@ from ._filter import (
     new_counts,
     shape_rows2,
     sigma_scaled,
-    work_of,
 )
 
 __all__ = ["ConcurrentUseError", "Estimate", "OnlineEstimator"]
@@ -158,20 +157,27 @@ class Estimate(NamedTuple):
     tip_x_sigma_m: float = math.nan
 
 
+_tuple_new = tuple.__new__
+_NO_X = (math.nan, math.nan)
+#: The argument types taken as floats at once (np.float64 is a float subclass, but
+#: ``type(x) is float`` is False for it: the rows of a log's arrays).
+_FLOATS = frozenset((float, np.float64))
+
+
 def _check_ft_call(est: OnlineEstimator, time_s: object, depth_m: object, wrench: object, roll_rad: object,
                    template_force: object) -> tuple:
     """The checked inputs of :meth:`OnlineEstimator.add_ft` (DataError / ParameterError
     before anything changes): ``(t, b, wrench, roll, tpl_x, tpl_y, sensed)``."""
-    t = time_s if type(time_s) is float else _real("time_s", time_s)
+    t = float(time_s) if type(time_s) in _FLOATS else _real("time_s", time_s)
     if not (est._last_t < t < math.inf):
         if not math.isfinite(t):
             raise DataError(f"time_s must be finite, got {t!r}")
         raise DataError(f"time_s must increase: {t!r} is not after the previous sample ({est._last_t!r})")
-    b = depth_m if type(depth_m) is float else _real("depth_m", depth_m)
+    b = float(depth_m) if type(depth_m) in _FLOATS else _real("depth_m", depth_m)
     if not 0.0 <= b <= est._length:
         b = _depth("depth_m", b, est._length)
     w = _wrench(wrench)
-    roll = roll_rad if type(roll_rad) is float else _real("roll_rad", roll_rad)
+    roll = float(roll_rad) if type(roll_rad) in _FLOATS else _real("roll_rad", roll_rad)
     if roll != 0.0:
         if est.planes != 2:
             raise ParameterError(
@@ -221,13 +227,12 @@ class _Detections:
     to date row by row: no rebuild per detection) and the totals of rows that have
     left the history."""
 
-    def __init__(self, count: NDArray, gate: float) -> None:
-        self.f = np.zeros((64, K.N_D_FIELDS))
-        self.i = np.zeros((64, K.N_I_FIELDS), dtype=np.int64)
+    def __init__(self, gate: float, grow) -> None:
+        # f, i (capacity rows), slots, count: views of the estimator's arena (set by it)
+        self.f = self.i = self.slots = self.count = np.zeros((0, 0))
         self.m = 0
-        self.count = count
         self.gate = gate
-        self.slots = np.zeros((1, 2), dtype=np.int64)
+        self.grow = grow  # makes room for twice the rows (a new arena)
         self.dropped_on_arrival = 0
         # rows that left the history with their samples (ultrasound_summary is since the start)
         self.forgotten_used = self.forgotten_rejected = self.forgotten_dropped = 0
@@ -239,7 +244,6 @@ class _Detections:
         """Rebuild the slot ranges of a buffer of ``cap`` samples (after it grew or was trimmed)."""
         slot = self.i[: self.m, K.I_SLOT]
         slots = np.arange(cap + 1)
-        self.slots = np.empty((cap + 1, 2), dtype=np.int64)
         self.slots[:, 0] = np.searchsorted(slot, slots, side="left")
         self.slots[:, 1] = np.searchsorted(slot, slots, side="right")
 
@@ -247,8 +251,7 @@ class _Detections:
         """A new row (not yet arrived), in acquisition order (equal times: arrival order)."""
         m = self.m
         if m == self.f.shape[0]:
-            self.f = np.concatenate([self.f, np.zeros_like(self.f)])
-            self.i = np.concatenate([self.i, np.zeros_like(self.i)])
+            self.grow()
         j = int(np.searchsorted(self.f[:m, K.D_TIME_S], t, side="right"))
         # numpy copies overlapping slices correctly
         self.f[j + 1 : m + 1] = self.f[j:m]
@@ -402,48 +405,79 @@ class OnlineEstimator:
 
     def _build(self, cfg: FilterConfig) -> None:
         """The compiled step's state: the batch path's groups (fusion/_kernels.py) as
-        buffers of the recent history, the packer, the error model, the variance scale."""
+        buffers of the recent history, the packer, the error model, the variance scale,
+        all views of one arena (fusion/_step.py)."""
         gap = self.template_gap_m
-        self._c = consts_of(self.needle, cfg, self.planes, gap)
-        self._n_state = n = self._c.x0.size
-        self._w: K.Work = work_of(self._c, 0)
+        self._consts = consts_of(self.needle, cfg, self.planes, gap)
+        self._n_state = n = self._consts.x0.size
         self._len = 0  # samples in the buffer
         self._base = 0  # global index of buffer slot 0
-        self._cap = 0
-        self._count = new_counts()
-        self._dets = _Detections(self._count, cfg.gate_chi2)
+        self._dets = _Detections(cfg.gate_chi2, lambda: self._arena(self._cap, 2 * self._dets.f.shape[0]))
         self._last_t = -math.inf
         # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
         self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
         self._last_estimate: Estimate | None = None
-        self._pk, self._nb = S.new_packer(cfg, gap is not None)
         # kf: the reported sigma is that of the error in the fuller world model
         self._err = error_model_of(self.needle, cfg, self.planes, gap)
-        # kf-us: the reported variance times the scale measured from the detections
-        self._ss = S.new_scale(cfg.sigma_scale_pseudo_detections, n, cfg.history_s + S.SETTLE_S)
-        self._oi = np.zeros(S.N_OI, dtype=np.int64)
-        self._oi[S.OI_FIRST] = -1
-        self._oi[S.OI_SCALE] = int(sigma_scaled(cfg))
-        self._ev = np.zeros(2)
         self._two = K.two_flag(self.planes)
-        self._alloc(4096)
-        self._on_arrival = K.bound(K.on_arrival, self._c, self._s, self._d, self._w, self._o, 0, 0, self._two)
+        self._cap = 0
+        self._arena(4096, 64)
+        v = self._views
+        v["x"][:], v["p"][:] = self._consts.x0, self._consts.p0
+        v["count"][:] = new_counts()
+        v["pk"][:], v["nb"][:] = S.new_packer(cfg, gap is not None)
+        # kf-us: the reported variance times the scale measured from the detections
+        v["ss"][:] = S.new_scale(cfg.sigma_scale_pseudo_detections, n, cfg.history_s + S.SETTLE_S)
+        v["oi"][S.OI_FIRST] = -1
+        v["oi"][S.OI_SCALE] = int(sigma_scaled(cfg))
+        args = (self._c, self._s, self._d, self._w, self._o)
+        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0, self._two)
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
         self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
         em, est = self._err if self._err is not None else (None, None)
-        self._step = K.bound(S.online_step, *self._fixed(), self._two, em, est, 0, 0.0, 0.0,
-                             *([0.0] * 6), 0.0, 0.0, 0.0, False)
+        self._step = K.bound(S.online_step, *self._a[:4], self._two, em, est, 0, 0.0, 0.0, *([0.0] * 6),
+                             0.0, 0.0, 0.0, False)
         self._rebind()
 
-    def _fixed(self) -> tuple:
-        return (self._c, self._s, self._d, self._w, self._o, self._pk, self._nb, self._ss, self._oi, self._ev)
+    def _arena(self, cap: int, mcap: int) -> None:
+        """(Re)build the arena for ``cap`` samples and ``mcap`` detection rows, keeping
+        what the old one held (its leading rows), and the groups as its views."""
+        c = self._consts
+        scratch = (6, self._n_state) if self.planes == 1 else (12, max(self._n_state, 4))
+        win = max(int(self.config.noise_window), 1)
+        *self._a, v = S.arena(self._n_state, cap, mcap, win, scratch, S.SS_CHAIN + 2 * (4 + self._n_state))
+        old = getattr(self, "_views", None)
+        if old is not None:
+            for name, arr in old.items():
+                v[name][: arr.shape[0]] = arr  # the leading rows (buffers grow, never shrink)
+        else:
+            v["cs"][:] = (c.length_m, c.ei_nm2, c.clamp_m, c.gate_chi2, c.history_s, c.ft_gate_chi2,
+                          c.ft_gate_max_run_s, c.template_gap_m)
+            v["qdiag"][:], v["x0"][:], v["p0"][:], v["cols"][:] = c.qdiag, c.x0, c.p0, c.cols
+            v["planes"][0] = c.planes
+        self._views = v
+        self._c = c._replace(cols=v["cols"], qdiag=v["qdiag"], x0=v["x0"], p0=v["p0"])
+        self._s = K.Samples(v["sf"], v["flags"])
+        self._w = K.Work(v["x"], v["p"], v["pre_x"], v["pre_p"], v["scratch"])
+        # outputs of the newest sample are read from its slot; no posteriors stored
+        self._o = K.Out(v["ox"], v["otip"], v["op"], False)
+        self._pk, self._nb, self._ss, self._oi, self._count = v["pk"], v["nb"], v["ss"], v["oi"], v["count"]
+        dets = self._dets
+        dets.f, dets.i, dets.slots, dets.count = v["df"], v["di"], v["slots"], v["count"]
+        self._cap = cap
+        dets.reslot(cap)
+        if hasattr(self, "_step"):
+            self._rebind()
+        else:
+            self._d = dets.view()
 
     def _rebind(self) -> None:
-        """The step's fixed arguments, bound once (again whenever a buffer or the detection
-        rows' view changes): a call then passes only the sample's numbers."""
+        """After the detection rows or the arena changed: the kernels' view of the rows,
+        and the step with its fixed arguments bound (a call passes only the sample's numbers)."""
         self._d = self._dets.view()
+        self._a[3][S.L_M] = self._dets.m
         em, est = self._err if self._err is not None else (None, None)
-        self._call = functools.partial(self._step, *self._fixed(), self._two, em, est)
+        self._call = functools.partial(self._step, *self._a[:4], self._two, em, est)
 
     def warm_up(self) -> None:
         """Run every code path once on a throwaway copy, so the first real call is fast.
@@ -476,29 +510,6 @@ class OnlineEstimator:
         dummy.ft_summary()
 
     # -- buffers ------------------------------------------------------------------
-    def _alloc(self, cap: int) -> None:
-        n = self._n_state
-        m = self._len
-        old_s = getattr(self, "_s", None)
-
-        def grown(old: NDArray | None, shape: tuple[int, ...], dtype=np.float64) -> NDArray:
-            arr = np.zeros(shape, dtype=dtype)
-            if old is not None:
-                arr[:m] = old[:m]
-            return arr
-
-        self._s = K.Samples(
-            grown(None if old_s is None else old_s.f, (cap, K.N_S_FIELDS)),
-            grown(None if old_s is None else old_s.flags, (cap, K.N_F_FIELDS), np.bool_),
-        )
-        w = self._w
-        self._w = w._replace(pre_x=grown(w.pre_x, (cap, n)), pre_p=grown(w.pre_p, (cap, n, n)))
-        # outputs of the newest sample are read from its slot; no posteriors stored
-        self._o = K.Out(np.zeros((cap, n)), np.zeros((cap, 4)), np.zeros((1, n, n)), False)
-        self._cap = cap
-        self._dets.reslot(cap)
-        self._d = self._dets.view()
-
     def _make_room(self) -> None:
         # Drop samples that no admissible late detection can reach.
         keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
@@ -520,7 +531,7 @@ class OnlineEstimator:
             # the forgotten rows are the oldest, folded in already (older than the settle time)
             self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - gone, 0)
         if self._len >= self._cap * 3 // 4:
-            self._alloc(self._cap * 2)
+            self._arena(self._cap * 2, self._dets.f.shape[0])
         else:
             self._dets.reslot(self._cap)
         self._rebind()
@@ -589,17 +600,15 @@ class OnlineEstimator:
         pos = self._len
         # packing, pending detections, the step, its detections, the error model, the
         # variance scale and the readout: one compiled call (fusion/_step.py)
-        tip, sigma, tip_x, sigma_x, skipped, full = self._call(pos, t, b, w[0], w[1], w[2], w[3], w[4], w[5],
-                                                              roll, tpl_x, tpl_y, sensed)
+        fields, full = self._call(pos, t, b, w[0], w[1], w[2], w[3], w[4], w[5], roll, tpl_x, tpl_y, sensed)
         self._len = pos + 1
         self._last_t = t
         if full:  # the noise window is full: measured once, for the later samples
             S.measure_noise(self._pk, self._nb, self.config, self.planes)
         if self._two is None:
-            est = Estimate(t, b, tip, sigma, skipped)
-        else:
-            est = Estimate(t, b, tip, sigma, skipped, tip_x, sigma_x)
-        self._last_estimate = est
+            fields = fields[:5] + _NO_X  # one plane: the x fields' defaults (the math.nan objects)
+        # the named tuple from its seven fields without its Python __new__ (a third of the cost)
+        est = self._last_estimate = _tuple_new(Estimate, fields)
         return est
 
     def add_us(

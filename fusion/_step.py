@@ -359,13 +359,10 @@ def new_scale(pseudo_detections: float, n: int, settle_s: float = 0.0) -> NDArra
 # -- one online sample ------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
-def online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, roll, tx,
-                ty, sensed):
-    """One :meth:`OnlineEstimator.add_ft` (its inputs checked): :func:`pack` into buffer
-    row ``k``, the event kernel, ``kf``'s error model (``em, est``; None for a filter
-    without one: pruned), the variance scale (``oi[OI_SCALE]``).  Returns
-    ``(tip, sigma, tip_x, sigma_x, skipped, window_full)``."""
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, roll, tx,
+                 ty, sensed):
+    """:func:`online_step` on the groups."""
     full = pack(s.f, s.flags, k, pk, nb, t, b, w0, w1, w2, w3, w4, w5, roll, tx, ty, sensed, two)
     K._on_sample(c, s, d, w, o, k, two)
     tip = o.tip[k, 0]
@@ -392,7 +389,98 @@ def online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1
         var_x = max(var_x, 0.0) * lam
     # a restarted state is no estimate of this sample (flagged, counted)
     skipped = not s.flags[k, K.F_VALID] or s.flags[k, K.F_RESET]
-    return tip, math.sqrt(max(var, 0.0)), tip_x, math.sqrt(max(var_x, 0.0)), skipped, full
+    return (t, b, tip, math.sqrt(max(var, 0.0)), skipped, tip_x, math.sqrt(max(var_x, 0.0))), full
+
+
+# -- the online arena -------------------------------------------------------------------
+# Every buffer of an online estimator is a view of one float, one int and one bool
+# array: numba unboxes each array argument of a call from Python (~70 ns), and the
+# groups hold ~25 of them (2 µs a call, more than the step itself).  ``lay`` (int64)
+# holds the sizes (``L_*``) and then each view's offset (``VIEWS`` order).
+L_N, L_CAP, L_M, L_MCAP, L_WIN, L_SCR_R, L_SCR_C, L_SS = range(8)
+N_L_SIZES = 8
+#: (name, arena, shape in terms of the sizes); arena 0 float, 1 int, 2 bool
+VIEWS = (
+    ("cs", 0, ("8",)), ("qdiag", 0, ("3", "n")), ("x0", 0, ("n",)), ("p0", 0, ("n", "n")),
+    ("sf", 0, ("cap", "NS")), ("df", 0, ("mcap", "ND")), ("x", 0, ("n",)), ("p", 0, ("n", "n")),
+    ("pre_x", 0, ("cap", "n")), ("pre_p", 0, ("cap", "n", "n")), ("scratch", 0, ("sr", "sc")),
+    ("ox", 0, ("cap", "n")), ("otip", 0, ("cap", "4")), ("op", 0, ("1", "n", "n")), ("pk", 0, ("NPK",)),
+    ("nb", 0, ("win", "4")), ("ss", 0, ("nss",)), ("ev", 0, ("2",)),
+    ("cols", 1, ("3", "n")), ("di", 1, ("mcap", "NI")), ("slots", 1, ("cap1", "2")), ("count", 1, ("NC",)),
+    ("oi", 1, ("NOI",)), ("planes", 1, ("1",)),
+    ("flags", 2, ("cap", "NF")), ("store_p", 2, ("1",)),
+)
+(V_CS, V_QDIAG, V_X0, V_P0, V_SF, V_DF, V_X, V_P, V_PRE_X, V_PRE_P, V_SCRATCH, V_OX, V_OTIP, V_OP, V_PK,
+ V_NB, V_SS, V_EV, V_COLS, V_DI, V_SLOTS, V_COUNT, V_OI, V_PLANES, V_FLAGS, V_STORE_P) = range(len(VIEWS))
+#: Consts' scalars in the ``cs`` view
+CS_LENGTH, CS_EI, CS_CLAMP, CS_GATE, CS_HISTORY, CS_FT_GATE, CS_FT_MAX_RUN, CS_GAP = range(8)
+
+
+def arena(n: int, cap: int, mcap: int, win: int, scratch: tuple[int, int], nss: int
+          ) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, NDArray]]:
+    """A new arena ``(fa, ia, ba, lay, views)`` (zeros): the views by name, as numpy views."""
+    dims = {"n": n, "cap": cap, "cap1": cap + 1, "mcap": mcap, "win": win, "sr": scratch[0],
+            "sc": scratch[1], "nss": nss, "NS": K.N_S_FIELDS, "ND": K.N_D_FIELDS, "NI": K.N_I_FIELDS,
+            "NF": K.N_F_FIELDS, "NC": K.N_COUNTS, "NOI": N_OI, "NPK": N_PK}
+    shapes = [tuple(dims[d] if d in dims else int(d) for d in shape) for _, _, shape in VIEWS]
+    lay = np.zeros(N_L_SIZES + len(VIEWS), dtype=np.int64)
+    lay[[L_N, L_CAP, L_M, L_MCAP, L_WIN, L_SCR_R, L_SCR_C, L_SS]] = n, cap, 0, mcap, win, *scratch, nss
+    ends = [0, 0, 0]
+    for v, ((_, a, _), shape) in enumerate(zip(VIEWS, shapes)):
+        lay[N_L_SIZES + v] = ends[a]
+        ends[a] += int(np.prod(shape))
+    fa, ia, ba = np.zeros(ends[0]), np.zeros(ends[1], dtype=np.int64), np.zeros(ends[2], dtype=np.bool_)
+    views = {}
+    for v, ((name, a, _), shape) in enumerate(zip(VIEWS, shapes)):
+        o = int(lay[N_L_SIZES + v])
+        views[name] = (fa, ia, ba)[a][o : o + int(np.prod(shape))].reshape(shape)
+    return fa, ia, ba, lay, views
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _v(a, lay, v, size):
+    o = lay[N_L_SIZES + v]
+    return a[o : o + size]
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _groups(fa, ia, ba, lay):
+    """The kernels' groups (and the step's arrays) as views of the arena."""
+    n, cap, m = lay[L_N], lay[L_CAP], lay[L_M]
+    cs = _v(fa, lay, V_CS, 8)
+    c = K.Consts(cs[CS_LENGTH], cs[CS_EI], cs[CS_CLAMP], _v(ia, lay, V_COLS, 3 * n).reshape((3, n)),
+                 _v(fa, lay, V_QDIAG, 3 * n).reshape((3, n)), _v(fa, lay, V_X0, n),
+                 _v(fa, lay, V_P0, n * n).reshape((n, n)), cs[CS_GATE], cs[CS_HISTORY], cs[CS_FT_GATE],
+                 cs[CS_FT_MAX_RUN], _v(ia, lay, V_PLANES, 1)[0], cs[CS_GAP])
+    s = K.Samples(_v(fa, lay, V_SF, cap * K.N_S_FIELDS).reshape((cap, K.N_S_FIELDS)),
+                  _v(ba, lay, V_FLAGS, cap * K.N_F_FIELDS).reshape((cap, K.N_F_FIELDS)))
+    # the first m rows of the detection rows (capacity mcap): the first m * fields entries
+    d = K.Dets(_v(fa, lay, V_DF, m * K.N_D_FIELDS).reshape((m, K.N_D_FIELDS)),
+               _v(ia, lay, V_DI, m * K.N_I_FIELDS).reshape((m, K.N_I_FIELDS)),
+               _v(ia, lay, V_SLOTS, (cap + 1) * 2).reshape((cap + 1, 2)), _v(ia, lay, V_COUNT, K.N_COUNTS))
+    sr, sc = lay[L_SCR_R], lay[L_SCR_C]
+    w = K.Work(_v(fa, lay, V_X, n), _v(fa, lay, V_P, n * n).reshape((n, n)),
+               _v(fa, lay, V_PRE_X, cap * n).reshape((cap, n)),
+               _v(fa, lay, V_PRE_P, cap * n * n).reshape((cap, n, n)),
+               _v(fa, lay, V_SCRATCH, sr * sc).reshape((sr, sc)))
+    o = K.Out(_v(fa, lay, V_OX, cap * n).reshape((cap, n)), _v(fa, lay, V_OTIP, cap * 4).reshape((cap, 4)),
+              _v(fa, lay, V_OP, n * n).reshape((1, n, n)), _v(ba, lay, V_STORE_P, 1)[0])
+    win = lay[L_WIN]
+    return (c, s, d, w, o, _v(fa, lay, V_PK, N_PK), _v(fa, lay, V_NB, win * 4).reshape((win, 4)),
+            _v(fa, lay, V_SS, lay[L_SS]), _v(ia, lay, V_OI, N_OI), _v(fa, lay, V_EV, 2))
+
+
+@njit(cache=True, error_model="numpy")
+def online_step(fa, ia, ba, lay, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, roll, tx, ty, sensed):
+    """One :meth:`OnlineEstimator.add_ft` (its inputs checked) on the estimator's arena
+    (:func:`arena`): :func:`pack` into buffer row ``k``, the event kernel, ``kf``'s error
+    model (``em, est``; None for a filter without one: pruned), the variance scale
+    (``oi[OI_SCALE]``).  Returns the fields of the :class:`~needlefuse.fusion.Estimate`
+    (``time_s, depth_m, tip_m, tip_sigma_m, skipped, tip_x_m, tip_x_sigma_m``; the x
+    fields are meaningless for one plane) and whether the noise window just filled."""
+    c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
+    return _online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5,
+                        roll, tx, ty, sensed)
 
 
 @njit(cache=True, error_model="numpy")
