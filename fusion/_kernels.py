@@ -832,19 +832,11 @@ def _steps(c, s, d, w, o, k0, k1, out_from, two):
                 # the gate: each channel's NIS against the prediction (both before
                 # either update, so that one glitching channel cannot move the
                 # state that judges the other); the larger decides
-                # (one call site per inlined kernel, in a loop over the two
-                # channels: each inlined copy costs cold compile time; the
-                # columns are adjacent: S_MX_NM = S_FY_N + 1, S_R_MX = S_R_FY + 1)
                 # (two planes: the four sensor channels, _ft_nis2 / _ft_update2)
                 if two is not None:
                     nis = _ft_nis2(x, p, sc, sf, k)
                 else:
-                    nis = 0.0
-                    for m in range(2):
-                        h = h_fy if m == 0 else h_mx
-                        nis_m = innovation_nis(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m])
-                        if nis_m > nis or m == 0:
-                            nis = nis_m
+                    nis = _ft_nis1(x, p, h_fy, h_mx, sf, k)
                 sf[k, S_FT_NIS] = nis
                 use = True
                 if gate > 0.0 and nis > gate * GATE_CLOSE_FRACTION:
@@ -857,9 +849,7 @@ def _steps(c, s, d, w, o, k0, k1, out_from, two):
                     if two is not None:
                         _ft_update2(x, p, sc, sf, k)
                     else:
-                        for m in range(2):
-                            h = h_fy if m == 0 else h_mx
-                            scalar_update(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m], 0.0, ph)
+                        _ft_update1(x, p, h_fy, h_mx, sf, k, ph)
                     if cnt[CNT_FIRST_UPDATE] < 0:
                         cnt[CNT_FIRST_UPDATE] = k
                         if cnt[CNT_HELD] > 0:
@@ -890,6 +880,29 @@ def _steps(c, s, d, w, o, k0, k1, out_from, two):
                 out_x[k, i] = x[i]
                 for j in range(n):
                     out_p[k, i, j] = p[i, j]
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _ft_nis1(x, p, h_fy, h_mx, sf, k):
+    """One plane: the larger of the Fy and Mx NIS against the prediction (the gate;
+    a NaN first channel stays NaN).  One call site of the inlined ``innovation_nis``
+    in a loop over the two channels: each inlined copy costs cold compile time (the
+    columns are adjacent: ``S_MX_NM = S_FY_N + 1``, ``S_R_MX = S_R_FY + 1``)."""
+    nis = 0.0
+    for m in range(2):
+        h = h_fy if m == 0 else h_mx
+        nis_m = innovation_nis(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m])
+        if nis_m > nis or m == 0:
+            nis = nis_m
+    return nis
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _ft_update1(x, p, h_fy, h_mx, sf, k, ph):
+    """One plane: the Fy then the Mx scalar update (the exact joint update of independent channels)."""
+    for m in range(2):
+        h = h_fy if m == 0 else h_mx
+        scalar_update(x, p, h, sf[k, S_FY_N + m], sf[k, S_R_FY + m], 0.0, ph)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)

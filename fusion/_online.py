@@ -305,7 +305,120 @@ class _Detections:
         }
 
 
-class OnlineEstimator:
+class _Buffers:
+    """The online estimator's buffers: the batch path's groups (fusion/_kernels.py) over
+    the recent history, the packer, the error model and the variance scale, all views
+    of one arena (fusion/_step.py), grown and trimmed here."""
+
+    needle: Needle
+    config: FilterConfig
+    planes: int
+    template_gap_m: float | None
+
+    def _build(self, cfg: FilterConfig) -> None:
+        """The compiled step's state: the batch path's groups (fusion/_kernels.py) as
+        buffers of the recent history, the packer, the error model, the variance scale,
+        all views of one arena (fusion/_step.py)."""
+        gap = self.template_gap_m
+        self._consts = consts_of(self.needle, cfg, self.planes, gap)
+        self._n_state = n = self._consts.x0.size
+        self._len = 0  # samples in the buffer
+        self._base = 0  # global index of buffer slot 0
+        self._dets = _Detections(cfg.gate_chi2, lambda: self._arena(self._cap, 2 * self._dets.f.shape[0]))
+        self._last_t = -math.inf
+        # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
+        self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
+        self._last_estimate: Estimate | None = None
+        # kf: the reported sigma is that of the error in the fuller world model
+        self._err = error_model_of(self.needle, cfg, self.planes, gap)
+        self._two = K.two_flag(self.planes)
+        self._cap = 0
+        self._arena(4096, 64)
+        v = self._views
+        v["x"][:], v["p"][:] = self._consts.x0, self._consts.p0
+        v["count"][:] = new_counts()
+        v["pk"][:], v["nb"][:] = S.new_packer(cfg, gap is not None)
+        # kf-us: the reported variance times the scale measured from the detections
+        v["ss"][:] = S.new_scale(cfg.sigma_scale_pseudo_detections, n, cfg.history_s + S.SETTLE_S)
+        v["oi"][S.OI_FIRST] = -1
+        v["oi"][S.OI_SCALE] = int(sigma_scaled(cfg))
+        args = (self._c, self._s, self._d, self._w, self._o)
+        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0, self._two)
+        self._readout = K.bound(K.readout, self._c, self._w, 0.0)
+        self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
+        em, est = self._err if self._err is not None else (None, None)
+        self._step = K.bound(S.online_step, *self._a[:4], self._two, em, est, 0, 0.0, 0.0, *([0.0] * 6),
+                             0.0, 0.0, 0.0, False)
+        self._rebind()
+
+    def _arena(self, cap: int, mcap: int) -> None:
+        """(Re)build the arena for ``cap`` samples and ``mcap`` detection rows, keeping
+        what the old one held (its leading rows), and the groups as its views."""
+        c = self._consts
+        scratch = (6, self._n_state) if self.planes == 1 else (12, max(self._n_state, 4))
+        win = max(int(self.config.noise_window), 1)
+        *self._a, v = S.arena(self._n_state, cap, mcap, win, scratch, S.SS_CHAIN + 2 * (4 + self._n_state))
+        old = getattr(self, "_views", None)
+        if old is not None:
+            for name, arr in old.items():
+                v[name][: arr.shape[0]] = arr  # the leading rows (buffers grow, never shrink)
+        else:
+            v["cs"][:] = (c.length_m, c.ei_nm2, c.clamp_m, c.gate_chi2, c.history_s, c.ft_gate_chi2,
+                          c.ft_gate_max_run_s, c.template_gap_m)
+            v["qdiag"][:], v["x0"][:], v["p0"][:], v["cols"][:] = c.qdiag, c.x0, c.p0, c.cols
+            v["planes"][0] = c.planes
+        self._views = v
+        self._c = c._replace(cols=v["cols"], qdiag=v["qdiag"], x0=v["x0"], p0=v["p0"])
+        self._s = K.Samples(v["sf"], v["flags"])
+        self._w = K.Work(v["x"], v["p"], v["pre_x"], v["pre_p"], v["scratch"])
+        # outputs of the newest sample are read from its slot; no posteriors stored
+        self._o = K.Out(v["ox"], v["otip"], v["op"], False)
+        self._pk, self._nb, self._ss, self._oi, self._count = v["pk"], v["nb"], v["ss"], v["oi"], v["count"]
+        dets = self._dets
+        dets.f, dets.i, dets.slots, dets.count = v["df"], v["di"], v["slots"], v["count"]
+        self._cap = cap
+        dets.reslot(cap)
+        if hasattr(self, "_step"):
+            self._rebind()
+        else:
+            self._d = dets.view()
+
+    def _rebind(self) -> None:
+        """After the detection rows or the arena changed: the kernels' view of the rows,
+        and the step with its fixed arguments bound (a call passes only the sample's numbers)."""
+        self._d = self._dets.view()
+        self._a[3][S.L_M] = self._dets.m
+        em, est = self._err if self._err is not None else (None, None)
+        self._call = functools.partial(self._step, *self._a[:4], self._two, em, est)
+
+    def _make_room(self) -> None:
+        # Drop samples that no admissible late detection can reach.
+        keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
+        drop = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
+        if drop > 0:
+            for key, v in ft_counts(self._s.flags[:drop]).items():
+                self._forgotten_ft[key] += v
+            m = self._len - drop
+            for arr in (self._s.f, self._s.flags, self._w.pre_x, self._w.pre_p):
+                arr[:m] = arr[drop : self._len]
+            self._len = m
+            self._base += drop
+            self._oi[S.OI_BASE] = self._base
+            self._count[K.CNT_TRIMMED] = self._base
+            if self._count[K.CNT_FIRST_UPDATE] >= 0:
+                # older than the buffer: any detection that can still arrive is after it
+                self._count[K.CNT_FIRST_UPDATE] = max(self._count[K.CNT_FIRST_UPDATE] - drop, 0)
+            gone = self._dets.trim(drop)
+            # the forgotten rows are the oldest, folded in already (older than the settle time)
+            self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - gone, 0)
+        if self._len >= self._cap * 3 // 4:
+            self._arena(self._cap * 2, self._dets.f.shape[0])
+        else:
+            self._dets.reslot(self._cap)
+        self._rebind()
+
+
+class OnlineEstimator(_Buffers):
     """Causal, latency-aware Kalman filter over the needle's load parameters.
 
     Feed every force/torque sample with :meth:`add_ft` (it returns the
@@ -403,82 +516,6 @@ class OnlineEstimator:
         if warm_up:
             self.warm_up()
 
-    def _build(self, cfg: FilterConfig) -> None:
-        """The compiled step's state: the batch path's groups (fusion/_kernels.py) as
-        buffers of the recent history, the packer, the error model, the variance scale,
-        all views of one arena (fusion/_step.py)."""
-        gap = self.template_gap_m
-        self._consts = consts_of(self.needle, cfg, self.planes, gap)
-        self._n_state = n = self._consts.x0.size
-        self._len = 0  # samples in the buffer
-        self._base = 0  # global index of buffer slot 0
-        self._dets = _Detections(cfg.gate_chi2, lambda: self._arena(self._cap, 2 * self._dets.f.shape[0]))
-        self._last_t = -math.inf
-        # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
-        self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
-        self._last_estimate: Estimate | None = None
-        # kf: the reported sigma is that of the error in the fuller world model
-        self._err = error_model_of(self.needle, cfg, self.planes, gap)
-        self._two = K.two_flag(self.planes)
-        self._cap = 0
-        self._arena(4096, 64)
-        v = self._views
-        v["x"][:], v["p"][:] = self._consts.x0, self._consts.p0
-        v["count"][:] = new_counts()
-        v["pk"][:], v["nb"][:] = S.new_packer(cfg, gap is not None)
-        # kf-us: the reported variance times the scale measured from the detections
-        v["ss"][:] = S.new_scale(cfg.sigma_scale_pseudo_detections, n, cfg.history_s + S.SETTLE_S)
-        v["oi"][S.OI_FIRST] = -1
-        v["oi"][S.OI_SCALE] = int(sigma_scaled(cfg))
-        args = (self._c, self._s, self._d, self._w, self._o)
-        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0, self._two)
-        self._readout = K.bound(K.readout, self._c, self._w, 0.0)
-        self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
-        em, est = self._err if self._err is not None else (None, None)
-        self._step = K.bound(S.online_step, *self._a[:4], self._two, em, est, 0, 0.0, 0.0, *([0.0] * 6),
-                             0.0, 0.0, 0.0, False)
-        self._rebind()
-
-    def _arena(self, cap: int, mcap: int) -> None:
-        """(Re)build the arena for ``cap`` samples and ``mcap`` detection rows, keeping
-        what the old one held (its leading rows), and the groups as its views."""
-        c = self._consts
-        scratch = (6, self._n_state) if self.planes == 1 else (12, max(self._n_state, 4))
-        win = max(int(self.config.noise_window), 1)
-        *self._a, v = S.arena(self._n_state, cap, mcap, win, scratch, S.SS_CHAIN + 2 * (4 + self._n_state))
-        old = getattr(self, "_views", None)
-        if old is not None:
-            for name, arr in old.items():
-                v[name][: arr.shape[0]] = arr  # the leading rows (buffers grow, never shrink)
-        else:
-            v["cs"][:] = (c.length_m, c.ei_nm2, c.clamp_m, c.gate_chi2, c.history_s, c.ft_gate_chi2,
-                          c.ft_gate_max_run_s, c.template_gap_m)
-            v["qdiag"][:], v["x0"][:], v["p0"][:], v["cols"][:] = c.qdiag, c.x0, c.p0, c.cols
-            v["planes"][0] = c.planes
-        self._views = v
-        self._c = c._replace(cols=v["cols"], qdiag=v["qdiag"], x0=v["x0"], p0=v["p0"])
-        self._s = K.Samples(v["sf"], v["flags"])
-        self._w = K.Work(v["x"], v["p"], v["pre_x"], v["pre_p"], v["scratch"])
-        # outputs of the newest sample are read from its slot; no posteriors stored
-        self._o = K.Out(v["ox"], v["otip"], v["op"], False)
-        self._pk, self._nb, self._ss, self._oi, self._count = v["pk"], v["nb"], v["ss"], v["oi"], v["count"]
-        dets = self._dets
-        dets.f, dets.i, dets.slots, dets.count = v["df"], v["di"], v["slots"], v["count"]
-        self._cap = cap
-        dets.reslot(cap)
-        if hasattr(self, "_step"):
-            self._rebind()
-        else:
-            self._d = dets.view()
-
-    def _rebind(self) -> None:
-        """After the detection rows or the arena changed: the kernels' view of the rows,
-        and the step with its fixed arguments bound (a call passes only the sample's numbers)."""
-        self._d = self._dets.view()
-        self._a[3][S.L_M] = self._dets.m
-        em, est = self._err if self._err is not None else (None, None)
-        self._call = functools.partial(self._step, *self._a[:4], self._two, em, est)
-
     def warm_up(self) -> None:
         """Run every code path once on a throwaway copy, so the first real call is fast.
 
@@ -508,33 +545,6 @@ class OnlineEstimator:
         dummy.deflection([0.0, self.needle.length_m], planes="both" if self.planes == 2 else "y")
         dummy.ultrasound_summary()
         dummy.ft_summary()
-
-    # -- buffers ------------------------------------------------------------------
-    def _make_room(self) -> None:
-        # Drop samples that no admissible late detection can reach.
-        keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
-        drop = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
-        if drop > 0:
-            for key, v in ft_counts(self._s.flags[:drop]).items():
-                self._forgotten_ft[key] += v
-            m = self._len - drop
-            for arr in (self._s.f, self._s.flags, self._w.pre_x, self._w.pre_p):
-                arr[:m] = arr[drop : self._len]
-            self._len = m
-            self._base += drop
-            self._oi[S.OI_BASE] = self._base
-            self._count[K.CNT_TRIMMED] = self._base
-            if self._count[K.CNT_FIRST_UPDATE] >= 0:
-                # older than the buffer: any detection that can still arrive is after it
-                self._count[K.CNT_FIRST_UPDATE] = max(self._count[K.CNT_FIRST_UPDATE] - drop, 0)
-            gone = self._dets.trim(drop)
-            # the forgotten rows are the oldest, folded in already (older than the settle time)
-            self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - gone, 0)
-        if self._len >= self._cap * 3 // 4:
-            self._arena(self._cap * 2, self._dets.f.shape[0])
-        else:
-            self._dets.reslot(self._cap)
-        self._rebind()
 
     # -- public API ---------------------------------------------------------------
     @property

@@ -108,9 +108,7 @@ def pack(sf, flags, k, pk, nb, t, b, w0, w1, w2, w3, w4, w5, roll, tx, ty, sense
              and np.isfinite(w4) and np.isfinite(w5))
     if two is not None and not np.isfinite(roll):
         valid = False
-    dspan = 0.0
-    tspan = 0.0
-    rspan = 0.0
+    dspan = tspan = rspan = 0.0
     r_fy = r_mx = r_fx = r_my = 0.0  # (unused for a skipped sample)
     full = False
     if valid:
