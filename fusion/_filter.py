@@ -62,21 +62,10 @@ def ft_counts(flags: NDArray) -> dict[str, int]:
     and restarted from the prior.  A sample is counted once, in that order
     of precedence from the last: a reset sample is only ``reset``.
     """
-    f = np.asarray(flags, dtype=bool)
-    reset = f[:, K.F_RESET]
-    valid = f[:, K.F_VALID] & ~reset
-    rejected = valid & f[:, K.F_REJECTED]
-    implausible = valid & f[:, K.F_IMPLAUSIBLE]
-    used = valid & f[:, K.F_UPDATE] & ~rejected
-    shallow = valid & ~f[:, K.F_UPDATE] & ~implausible
-    return {
-        "used": int(used.sum()),
-        "rejected": int(rejected.sum()),
-        "implausible": int(implausible.sum()),
-        "shallow": int(shallow.sum()),
-        "nonfinite": int((~f[:, K.F_VALID]).sum()),
-        "reset": int(reset.sum()),
-    }
+    out = np.zeros(S.N_T, dtype=np.int64)
+    f = np.require(flags, np.bool_, ["C"])
+    S.count_ft(f, 0, f.shape[0], out)
+    return dict(zip(FT_COUNT_KEYS, (int(v) for v in out[: len(FT_COUNT_KEYS)])))
 
 
 def new_counts() -> NDArray:

@@ -27,7 +27,6 @@ from . import _kernels as K
 from . import _step as S
 from ._config import VARIANT_CONFIGS, FilterConfig
 from ._filter import (
-    FT_COUNT_KEYS,
     consts_of,
     error_model_of,
     ft_counts,
@@ -234,18 +233,16 @@ class _Detections:
         self.gate = gate
         self.grow = grow  # makes room for twice the rows (a new arena)
         self.dropped_on_arrival = 0
-        # rows that left the history with their samples (ultrasound_summary is since the start)
-        self.forgotten_used = self.forgotten_rejected = self.forgotten_dropped = 0
+        # what left the history with its samples (the summaries are since the start):
+        # F/T outcomes, detections used, rejected, dropped (fusion/_step.py: T_*)
+        self.forgotten = np.zeros(S.N_T, dtype=np.int64)
 
     def view(self) -> K.Dets:
         return K.Dets(self.f[: self.m], self.i[: self.m], self.slots, self.count)
 
-    def reslot(self, cap: int) -> None:
-        """Rebuild the slot ranges of a buffer of ``cap`` samples (after it grew or was trimmed)."""
-        slot = self.i[: self.m, K.I_SLOT]
-        slots = np.arange(cap + 1)
-        self.slots[:, 0] = np.searchsorted(slot, slots, side="left")
-        self.slots[:, 1] = np.searchsorted(slot, slots, side="right")
+    def reslot(self) -> None:
+        """Rebuild the slot ranges (after the buffer grew)."""
+        S.reslot(self.i[: self.m], self.slots)
 
     def insert(self, t: float, z: float, y: float, r: float, ux: float, slot: int) -> int:
         """A new row (not yet arrived), in acquisition order (equal times: arrival order)."""
@@ -271,36 +268,15 @@ class _Detections:
         S.ranges_remove(self.slots, j)
         self.dropped_on_arrival += 1
 
-    def trim(self, drop: int) -> int:
-        """The buffer's first ``drop`` samples left: rows of their steps are forgotten
-        (counted), the others move with their slots.  Returns the rows forgotten."""
-        slot = self.i[: self.m, K.I_SLOT]
-        known = slot != K.SLOT_UNKNOWN
-        slot[known] -= drop
-        keep = np.flatnonzero(~known | (slot >= 1))
-        gone = np.flatnonzero(known & (slot < 1))
-        used, rejected = self.used_rejected(gone)
-        self.forgotten_used += used
-        self.forgotten_rejected += rejected
-        self.forgotten_dropped += int(np.sum(self.i[gone, K.I_STATE] == K.DET_DROPPED))
-        for a in (self.f, self.i):
-            a[: keep.size] = a[keep]
-        self.m = keep.size
-        return gone.size
-
-    def used_rejected(self, rows: NDArray) -> tuple[int, int]:
-        """Among rows ``rows``: attached and used, attached and rejected by the gate."""
-        attached = self.i[rows, K.I_STATE] == K.DET_ATTACHED
-        rejected = int(np.sum(attached & (self.gate > 0) & (self.f[rows, K.D_NIS] > self.gate)))
-        return int(attached.sum()) - rejected, rejected
-
     def summary(self) -> dict[str, int]:
+        totals = self.forgotten.copy()
+        for j in range(self.m):
+            S.count_det(self.f, self.i, j, self.gate, totals)
         state = self.i[: self.m, K.I_STATE]
-        used, rejected = self.used_rejected(np.arange(self.m))
         return {
-            "used": used + self.forgotten_used,
-            "rejected": rejected + self.forgotten_rejected,
-            "dropped": self.dropped_on_arrival + self.forgotten_dropped + int(np.sum(state == K.DET_DROPPED)),
+            "used": int(totals[S.T_US_USED]),
+            "rejected": int(totals[S.T_US_REJECTED]),
+            "dropped": self.dropped_on_arrival + int(totals[S.T_US_DROPPED]),
             "pending": int(np.sum((state == K.DET_PENDING) | (state == K.DET_HELD))),
         }
 
@@ -326,8 +302,6 @@ class _Buffers:
         self._base = 0  # global index of buffer slot 0
         self._dets = _Detections(cfg.gate_chi2, lambda: self._arena(self._cap, 2 * self._dets.f.shape[0]))
         self._last_t = -math.inf
-        # F/T outcomes of samples that have left the buffer (ft_summary is since the start)
-        self._forgotten_ft = dict.fromkeys(FT_COUNT_KEYS, 0)
         self._last_estimate: Estimate | None = None
         # kf: the reported sigma is that of the error in the fuller world model
         self._err = error_model_of(self.needle, cfg, self.planes, gap)
@@ -347,6 +321,7 @@ class _Buffers:
         self._readout = K.bound(K.readout, self._c, self._w, 0.0)
         self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
         em, est = self._err if self._err is not None else (None, None)
+        self._trim = K.bound(S.trim, *self._a[:4], 1, 2, 0.0, self._dets.forgotten)
         self._step = K.bound(S.online_step, *self._a[:4], self._two, em, est, 0, 0.0, 0.0, *([0.0] * 6),
                              0.0, 0.0, 0.0, False)
         self._rebind()
@@ -377,7 +352,7 @@ class _Buffers:
         dets = self._dets
         dets.f, dets.i, dets.slots, dets.count = v["df"], v["di"], v["slots"], v["count"]
         self._cap = cap
-        dets.reslot(cap)
+        dets.reslot()
         if hasattr(self, "_step"):
             self._rebind()
         else:
@@ -392,29 +367,21 @@ class _Buffers:
         self._call = functools.partial(self._step, *self._a[:4], self._two, em, est)
 
     def _make_room(self) -> None:
-        # Drop samples that no admissible late detection can reach.
+        """The buffer is full: drop the samples that no admissible late detection can
+        reach (one compiled pass: fusion/_step.trim), or grow it."""
         keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
         drop = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
         if drop > 0:
-            for key, v in ft_counts(self._s.flags[:drop]).items():
-                self._forgotten_ft[key] += v
-            m = self._len - drop
-            for arr in (self._s.f, self._s.flags, self._w.pre_x, self._w.pre_p):
-                arr[:m] = arr[drop : self._len]
-            self._len = m
+            dets = self._dets
+            m_before = dets.m
+            dets.m = int(self._trim(*self._a[:4], drop, self._len, dets.gate, dets.forgotten))
+            self._len -= drop
             self._base += drop
             self._oi[S.OI_BASE] = self._base
-            self._count[K.CNT_TRIMMED] = self._base
-            if self._count[K.CNT_FIRST_UPDATE] >= 0:
-                # older than the buffer: any detection that can still arrive is after it
-                self._count[K.CNT_FIRST_UPDATE] = max(self._count[K.CNT_FIRST_UPDATE] - drop, 0)
-            gone = self._dets.trim(drop)
             # the forgotten rows are the oldest, folded in already (older than the settle time)
-            self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - gone, 0)
+            self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - (m_before - dets.m), 0)
         if self._len >= self._cap * 3 // 4:
             self._arena(self._cap * 2, self._dets.f.shape[0])
-        else:
-            self._dets.reslot(self._cap)
         self._rebind()
 
 
@@ -748,7 +715,8 @@ class OnlineEstimator(_Buffers):
         ones, equal to :func:`~needlefuse.fusion.run_filter`'s.
         """
         counts = ft_counts(self._s.flags[: self._len])
-        return {key: v + self._forgotten_ft[key] for key, v in counts.items()}
+        gone = self._dets.forgotten
+        return {key: v + int(gone[i]) for i, (key, v) in enumerate(counts.items())}
 
     @property
     def sigma_scale(self) -> float:

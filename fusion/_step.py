@@ -481,6 +481,106 @@ def online_step(fa, ia, ba, lay, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, 
                         roll, tx, ty, sensed)
 
 
+# -- counts and trimming ------------------------------------------------------------------
+#: ``count_ft`` outcome order (``_filter.FT_COUNT_KEYS``)
+FT_USED, FT_REJECTED, FT_IMPLAUSIBLE, FT_SHALLOW, FT_NONFINITE, FT_RESET = range(6)
+#: ``trim``'s totals: the F/T outcomes (``FT_*``), then detections used, rejected, dropped
+T_US_USED, T_US_REJECTED, T_US_DROPPED = 6, 7, 8
+N_T = 9
+
+
+@njit(cache=True, error_model="numpy")
+def count_ft(flags, lo, hi, out):
+    """Add the outcomes of samples ``lo..hi-1`` (``Samples.flags`` rows) to ``out[FT_*]``:
+    each sample once, a reset sample only as ``reset`` (``_filter.ft_counts``)."""
+    for k in range(lo, hi):
+        if not flags[k, K.F_VALID]:
+            out[FT_NONFINITE] += 1
+        elif flags[k, K.F_RESET]:
+            out[FT_RESET] += 1
+        elif flags[k, K.F_REJECTED]:
+            out[FT_REJECTED] += 1
+        elif flags[k, K.F_IMPLAUSIBLE]:
+            out[FT_IMPLAUSIBLE] += 1
+        elif flags[k, K.F_UPDATE]:
+            out[FT_USED] += 1
+        else:
+            out[FT_SHALLOW] += 1
+
+
+@njit(cache=True, error_model="numpy")
+def count_det(df, di, j, gate, out):
+    """Add detection row ``j``'s outcome to ``out[T_US_*]`` (attached: used, or rejected
+    beyond the gate; dropped); pending and held rows count nowhere."""
+    state = di[j, K.I_STATE]
+    if state == K.DET_ATTACHED:
+        if gate > 0.0 and df[j, K.D_NIS] > gate:
+            out[T_US_REJECTED] += 1
+        else:
+            out[T_US_USED] += 1
+    elif state == K.DET_DROPPED:
+        out[T_US_DROPPED] += 1
+
+
+@njit(cache=True, error_model="numpy")
+def reslot(di, slots):
+    """The slot ranges ``slots[s] = [first, last + 1)`` of the rows ``di`` attached to
+    slot ``s`` (empty where none), from scratch."""
+    for s_ in range(slots.shape[0]):
+        slots[s_, 0] = 0
+        slots[s_, 1] = 0
+    for j in range(di.shape[0]):
+        s_ = di[j, K.I_SLOT]
+        if 0 <= s_ < slots.shape[0]:
+            if slots[s_, 1] <= slots[s_, 0]:
+                slots[s_, 0] = j
+            slots[s_, 1] = j + 1
+
+
+@njit(cache=True, error_model="numpy")
+def trim(fa, ia, ba, lay, drop, n_len, gate, totals):
+    """Online: the buffer's first ``drop`` of ``n_len`` samples go (their F/T outcomes and
+    the detections of their steps into ``totals``); the rest move to the front with
+    their stored states, the detection rows with their slots.  Returns the rows kept."""
+    c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
+    count_ft(s.flags, 0, drop, totals)
+    sf, flags, pre_x, pre_p = s.f, s.flags, w.pre_x, w.pre_p
+    n = pre_x.shape[1]
+    for k in range(n_len - drop):
+        for i in range(sf.shape[1]):
+            sf[k, i] = sf[k + drop, i]
+        for i in range(flags.shape[1]):
+            flags[k, i] = flags[k + drop, i]
+        for i in range(n):
+            pre_x[k, i] = pre_x[k + drop, i]
+            for j in range(n):
+                pre_p[k, i, j] = pre_p[k + drop, i, j]
+    cnt = d.count
+    cnt[K.CNT_TRIMMED] += drop
+    if cnt[K.CNT_FIRST_UPDATE] >= 0:
+        # older than the buffer: any detection that can still arrive is after it
+        cnt[K.CNT_FIRST_UPDATE] = max(cnt[K.CNT_FIRST_UPDATE] - drop, 0)
+    # detections of the dropped steps are forgotten (counted); the others move with their slots
+    df, di = d.f, d.i
+    kept = 0
+    for j in range(df.shape[0]):
+        slot = di[j, K.I_SLOT]
+        if slot != K.SLOT_UNKNOWN:
+            slot -= drop
+            di[j, K.I_SLOT] = slot
+            if slot < 1:
+                count_det(df, di, j, gate, totals)
+                continue
+        for i in range(df.shape[1]):
+            df[kept, i] = df[j, i]
+        for i in range(di.shape[1]):
+            di[kept, i] = di[j, i]
+        kept += 1
+    lay[L_M] = kept
+    reslot(di[:kept], d.slots)
+    return kept
+
+
 @njit(cache=True, error_model="numpy")
 def ranges_insert(slots, j):
     """Online: detection row ``j`` was inserted (rows ``j..`` moved down one): every slot's
