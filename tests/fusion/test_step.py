@@ -1,0 +1,128 @@
+"""fusion/_step.py: the batch path and the online estimator pack samples with one function.
+
+The sample rows and flags an online estimator holds after a replay (late
+detections, the noise window, a dropped row, a glitch, shallow samples, a
+dropped roll) must be bit for bit the batch path's after its run, column by
+column: both pack with ``_step.pack`` and measure the noise with
+``_step.measure_noise``; a rule written twice would show here as a differing
+column.  And ``pack`` itself is checked against values written out by hand.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator
+from needlefuse.fusion import _kernels as K
+from needlefuse.fusion import _step as S
+from needlefuse.fusion._filter import execute, prepare
+from needlefuse.model import ForceTorqueStream, UltrasoundStream
+from tests._synthetic import NEEDLE, synthetic, synthetic3d
+from tests._template_logs import template_trial
+
+
+def _case(kind, n=1500):
+    if kind == "template":
+        tr = template_trial("g2", "gelatin", seed=2, roll0=0.7, flip_at=0.07)
+        t, b, w, roll, tf = tr.time_s[:n], tr.depth_m[:n], tr.wrench[:n], tr.roll_rad[:n].copy(), \
+            tr.template_force[:n]
+        us = tr.us
+        keep = us["time_s"] < t[-1]
+        dets = dict(us_time_s=us["time_s"][keep], us_z_m=us["z_m"][keep],
+                    us_deflection_m=us["deflection_m"][keep], us_sigma_m=us["sigma_m"][keep],
+                    us_available_time_s=us["time_s"][keep] + 0.07,
+                    us_deflection_x_m=np.full(int(keep.sum()), np.nan))
+    elif kind == 2:
+        d = synthetic3d(n=n, seed=3, roll0=0.3)
+        t, b, w, roll, dets, tf = d["t"], d["depth"], d["w"].copy(), d["roll"].copy(), d["us"], None
+    else:
+        t, b, w, dets, _ = synthetic(n=n, seed=1)
+        w, roll, tf = w.copy(), None, None
+    w[300] = [0.0, 5.0, 0.0, -5.0, 0.0, 0.0]  # a glitch: gated
+    w[400, 1] = 1e3  # beyond the plausibility bound
+    b = b.copy()
+    b[:20] = 0.5 * VARIANT_CONFIGS["kf-us"].min_depth_m  # shallow
+    if roll is not None:
+        roll[500] = math.nan  # a dropped roll: carried
+    return t, b, w, roll, tf, dets
+
+
+@pytest.mark.parametrize("kind", [1, 2, "template"])
+def test_online_and_batch_hold_the_same_sample_rows_bit_for_bit(kind):
+    t, b, w, roll, tf, dets = _case(kind)
+    planes = 1 if kind == 1 else 2
+    gap = 0.02 if kind == "template" else None
+    ft = ForceTorqueStream(t, b, w, roll_rad=roll, template_force=tf)
+    us = UltrasoundStream(dets["us_time_s"], dets["us_z_m"], dets["us_deflection_m"], dets["us_sigma_m"],
+                          dets["us_available_time_s"],
+                          deflection_x_m=None if planes == 1 else dets["us_deflection_x_m"])
+    prep = prepare(NEEDLE, ft, us, config=VARIANT_CONFIGS["kf-us"], planes=planes, template_gap_m=gap)
+    execute(prep)
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=planes, template_gap_m=gap)
+    order = np.lexsort((us.time_s, us.available_s))
+    j = 0
+    for k in range(t.size):
+        while j < order.size and us.available_s[order[j]] <= t[k]:
+            i = order[j]
+            est.add_us(us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i],
+                       None if planes == 1 else us.deflection_x_m[i])
+            j += 1
+        est.add_ft(t[k], b[k], w[k], 0.0 if roll is None else roll[k],
+                   template_force=None if tf is None else tf[k])
+    assert est._len == t.size  # nothing trimmed: every row is there to compare
+    batch_f, online_f = prep.samples.f, est._s.f[: t.size]
+    for col in range(K.N_S_FIELDS):
+        np.testing.assert_array_equal(online_f[:, col], batch_f[:, col], err_msg=f"sample column {col}")
+    np.testing.assert_array_equal(est._s.flags[: t.size], prep.samples.flags)
+    # the rows are not trivially equal: the measured noise replaced the default, the
+    # glitch was rejected, the implausible row flagged, the shallow rows not updated
+    cfg = VARIANT_CONFIGS["kf-us"]
+    assert batch_f[-1, K.S_R_FY] != cfg.ft_sigma_fy_n**2
+    assert prep.samples.flags[300, K.F_REJECTED] and prep.samples.flags[400, K.F_IMPLAUSIBLE]
+    assert not prep.samples.flags[:20, K.F_UPDATE].any()
+
+
+def _pack(cfg, t, b, w, roll, tpl):
+    """``pack`` over a few samples (through ``pack_samples``, its batch loop)."""
+    pk, _ = S.new_packer(cfg, template=True)
+    pk[S.PK_WINDOW], nb = 2, np.zeros((2, 4))  # a window of 2 (the config's minimum is 16)
+    sf = np.zeros((len(t), K.N_S_FIELDS))
+    flags = np.zeros((len(t), K.N_F_FIELDS), dtype=np.bool_)
+    f = np.array
+    k = S.pack_samples(sf, flags, pk, nb, f(t, float), f(b, float), f(w, float), f(roll, float),
+                       f(tpl, float).reshape(-1, 2), 0, True)
+    return sf, flags, nb, k
+
+
+def test_pack_by_hand():
+    cfg = VARIANT_CONFIGS["kf-us"]
+    # sample 0: valid, deep; 1: a NaN wrench (skipped) with a NaN roll; 2: valid, Fy beyond the bound
+    w = [[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [np.nan, 0.2, 0.3, 0.4, 0.5, 0.6], [0.1, 60.0, 0.3, 0.4, 0.5, 0.6]]
+    tpl = [[np.nan, np.nan], [np.nan, np.nan], [1.0, 2.0]]
+    sf, flags, nb, k = _pack(cfg, [0.0, 1e-3, 3e-3], [0.05, 0.051, 0.054], w, [0.3, np.nan, 0.5], tpl)
+    assert k == 3  # the second valid sample fills a window of 2: the caller measures then
+    d_fy, d_mx = cfg.ft_sigma_fy_n**2, cfg.ft_sigma_mx_nm**2
+    r0, r2 = sf[0], sf[2]
+    # the spans are since the previous *valid* sample (0, not the skipped 1)
+    assert (r2[K.S_DSPAN_M], r2[K.S_TSPAN_S], r2[K.S_RSPAN_RAD]) == (abs(0.054 - 0.05), 3e-3, abs(0.5 - 0.3))
+    assert (r0[K.S_DSPAN_M], r0[K.S_TSPAN_S]) == (0.0, 0.0)
+    assert (r2[K.S_R_FY], r2[K.S_R_MX], r2[K.S_R_FX], r2[K.S_R_MY]) == (d_fy, d_mx, d_fy, d_mx)
+    assert sf[1, K.S_ROLL_RAD] == 0.3  # the dropped roll carries the last finite one
+    assert r2[K.S_COS] == math.cos(0.5) and r2[K.S_SIN] == math.sin(0.5)
+    assert (r2[K.S_FY_N], r2[K.S_MX_NM], r2[K.S_FX_N], r2[K.S_MY_NM]) == (60.0, 0.4, 0.1, 0.5)
+    # a sensed template: its variance and reading (NaN: a dropped reading), no hole row
+    assert (r2[K.S_TPL_X_N], r2[K.S_TPL_Y_N], r2[K.S_R_TPL]) == (1.0, 2.0, cfg.template_force_sigma_n**2)
+    assert math.isnan(r0[K.S_TPL_Y_N]) and r2[K.S_R_HOLE] == 0.0
+    # flags (valid, update, implausible): used; skipped; Fy = 60 N beyond the 50 N bound
+    np.testing.assert_array_equal(flags[:, :3], [[True, True, False], [False, False, False],
+                                                 [True, False, True]])
+    np.testing.assert_array_equal(nb, [[0.2, 0.4, 0.1, 0.5], [60.0, 0.4, 0.1, 0.5]])  # Fy, Mx, Fx, My
+    # not sensed: the hole constraint, sigma_h^2 * interval / dt since the previous valid sample
+    w2 = [[0.1, 0.2, 0.3, 0.4, 0.5, 0.6]] * 2
+    sf, flags, nb, k = _pack(cfg, [0.0, 2e-3], [0.05, 0.05], w2, [0.0, 0.0], np.zeros((0, 2)))
+    assert sf[0, K.S_R_HOLE] == 0.0
+    assert sf[1, K.S_R_HOLE] == cfg.template_hole_sigma_m**2 * cfg.template_hole_interval_s / 2e-3
+    # shallow: valid but not updating, and not implausible
+    sf, flags, nb, k = _pack(cfg, [0.0], [0.5 * cfg.min_depth_m], w[:1], [0.0], np.zeros((0, 2)))
+    np.testing.assert_array_equal(flags[0, :3], [True, False, False])
