@@ -873,14 +873,22 @@ def _smooth(prep: Prepared, out: K.Out) -> None:
         out.tip[:, 1] = np.einsum("nk,nkl,nl->n", g, out_p[:, :nl, :nl], g)
 
 
-def report(trace: Trace, ft: ForceTorqueStream, *, reported_sigma: bool = True) -> FilterRun:
+def report(
+    trace: Trace, ft: ForceTorqueStream, *, reported_sigma: bool = True,
+    error_var: tuple[NDArray, NDArray] | None = None,
+) -> FilterRun:
     """The :class:`FilterRun` of an executed trial: estimates, sigmas (the world-model
-    error of ``kf``, the detections' variance scale of ``kf-us``), counts."""
+    error of ``kf``, the detections' variance scale of ``kf-us``), counts.
+    ``error_var``: ``kf``'s reported variances (y, x) computed already (by
+    ``filter_with_predictions``, which steps the error model once for both)."""
     prep = trace.prep
     cfg, flags, n_samples, two = prep.config, prep.samples.flags, prep.time_s.size, prep.planes == 2
     out_var, out_var_x = trace.tip[:, 1], trace.tip[:, 3]
     # (reported_sigma=False: detection_predictions, which steps the error model itself)
-    err = error_model_of(prep.needle, cfg, prep.planes, prep.gap) if reported_sigma else None
+    own = reported_sigma and error_var is None
+    err = error_model_of(prep.needle, cfg, prep.planes, prep.gap) if own else None
+    if error_var is not None:
+        out_var, out_var_x = error_var
     if err is not None:
         # the reported variance: of the estimate's error in the fuller world
         out_var = np.empty(n_samples)

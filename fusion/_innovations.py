@@ -29,25 +29,30 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from needlefuse.model import US_SIGMA_MAX_M, ForceTorqueStream, Needle, UltrasoundStream
+from needlefuse.model import US_SIGMA_MAX_M, ForceTorqueStream, Needle, ParameterError, UltrasoundStream
 
 from . import _errormodel as E
 from . import _kernels as K
 from ._config import FilterConfig
 from ._filter import (
+    FilterRun,
+    Trace,
     _green,
     _per_zg,
     _rows2,
     error_model_of,
+    execute,
     filter_trace,
     load_model_of,
     pre_state,
+    prepare,
+    report,
     shape_rows2,
     template_zg,
     within_needle,
 )
 
-__all__ = ["DetectionPredictions", "detection_predictions"]
+__all__ = ["DetectionPredictions", "detection_predictions", "filter_with_predictions"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,20 +165,63 @@ def _fused_predictions(
             var_x[j] = gx @ p @ gx + df[r, K.D_R_M2]
 
 
+def filter_with_predictions(
+    needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream | None, *, config: FilterConfig | None = None,
+    planes: int | None = None, template_gap_m: float | None = None,
+) -> tuple[FilterRun, DetectionPredictions | None]:
+    """:func:`~needlefuse.fusion.run_filter` of a filter that does not fuse detections
+    (``kf``) and its :func:`detection_predictions` for ``us``, from one run of the
+    kernels and one pass of the world-model error (which gives both the reported
+    sigma and the predictions' variances): bit for bit the two calls, at about half
+    their cost.  ``us`` None or empty: the run and None.
+
+    Raises
+    ------
+    ParameterError
+        For a configuration that fuses detections (``use_ultrasound``).
+    """
+    cfg = config or FilterConfig()
+    if cfg.use_ultrasound:
+        raise ParameterError(
+            "filter_with_predictions is for a filter without detections (use_ultrasound off)"
+        )
+    prep = prepare(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m)
+    if us is None or not len(us):
+        return report(execute(prep), ft), None
+    pl = planes if planes is not None else (2 if template_gap_m is not None else _planes(ft, us))
+    out = DetectionPredictions(*(np.full(len(us), np.nan) for _ in range(4)))
+    if pl != prep.planes:  # the predictions read x detections the run does not: two runs
+        _kf_predictions(needle, ft, us, cfg, pl, template_gap_m, out)
+        return report(execute(prep), ft), out
+    trace = execute(prep, every_step=not cfg.has_error_model)
+    error_var = _kf_from_trace(trace, needle, ft, us, cfg, out, whole_run=True)
+    return report(trace, ft, error_var=error_var), out
+
+
 def _kf_predictions(
     needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, cfg: FilterConfig, planes: int | None,
     template_gap_m: float | None, out: DetectionPredictions,
 ) -> None:
     """A filter without detections: its estimate at each detection's acquisition sample,
     the variance its world-model error there (or its own covariance) plus ``R``."""
-    res, var, res_x, var_x = out.residual_m, out.variance_m2, out.residual_x_m, out.variance_x_m2
-    k_us = len(us)
-    ux_all = getattr(us, "deflection_x_m", None)
     # kf: the estimate at the acquisition sample and its world-model error there
     if planes is None:
         planes = 2 if template_gap_m is not None else _planes(ft, us)
     _, trace = filter_trace(needle, ft, None, config=cfg, planes=planes, template_gap_m=template_gap_m,
                             every_step=not cfg.has_error_model, reported_sigma=False)
+    _kf_from_trace(trace, needle, ft, us, cfg, out)
+
+
+def _kf_from_trace(
+    trace: Trace, needle: Needle, ft: ForceTorqueStream, us: UltrasoundStream, cfg: FilterConfig,
+    out: DetectionPredictions, *, whole_run: bool = False,
+) -> tuple[NDArray, NDArray] | None:
+    """:func:`_kf_predictions` from a run's trace.  ``whole_run``: step the error model
+    to the end and return the reported variances of every sample (what
+    :func:`~needlefuse.fusion._filter.report` computes; None without an error model)."""
+    res, var, res_x, var_x = out.residual_m, out.variance_m2, out.residual_x_m, out.variance_x_m2
+    k_us = len(us)
+    ux_all = getattr(us, "deflection_x_m", None)
     samples, out_x, pl, gap = trace.prep.samples, trace.x, trace.prep.planes, trace.prep.gap
     t = np.asarray(ft.time_s, dtype=float)
     sf, flags = samples.f, samples.flags
@@ -207,34 +255,54 @@ def _kf_predictions(
     if has_x:
         xs = np.isfinite(ux[sel])
         res_x[sel[xs]] = ux[sel[xs]] - np.einsum("mk,mk->m", gfx[xs], xk[xs])
+    whole = None
     if err is None:
         p = trace.work.pre_p[ks]  # no detections: the posterior of each sample k
         vy = np.einsum("mk,mkl,ml->m", gfy, p, gfy)
         vx = np.einsum("mk,mkl,ml->m", gfx, p, gfx) if has_x else None
     else:
-        nw = err[1].c.shape[0] - nf
-        gwy, gwx = _rows_all(needle, cfg.world(), pl, depth, roll, uz[sel], nw, gap)
-        vy = np.empty(sel.size)
-        vx = np.empty(sel.size) if has_x else None
-        scratch_var = np.empty(t.size)
-        scratch_x = np.empty(t.size if pl == 2 else 1)
-        two = K.two_flag(pl)
-        # detections of one sample share its joint covariance: one step and one
-        # quadratic form per sample that has detections
-        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        ends = np.r_[starts[1:], ks.size]
-        done = 0
-        for a, z in zip(starts.tolist(), ends.tolist()):
-            k = int(ks[a])
-            E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
-                          scratch_x[done:k + 1] if pl == 2 else scratch_x, two)
-            done = k + 1
-            vy[a:z] = E.shape_error_variance(err[1].c, gwy[a:z], gfy[a:z])
-            if has_x:
-                vx[a:z] = E.shape_error_variance(err[1].c, gwx[a:z], gfx[a:z])
+        vy, vx, whole = _error_at(err, samples, needle, cfg, pl, depth, roll, uz[sel], ks, gfy, gfx, gap,
+                                  whole_run)
     var[sel] = vy + r_all[sel]
     if has_x:
         var_x[sel[xs]] = vx[xs] + r_all[sel[xs]]
+    return whole
+
+
+def _error_at(
+    err: tuple, samples: K.Samples, needle: Needle, cfg: FilterConfig, pl: int, depth: NDArray,
+    roll: NDArray | None, z: NDArray, ks: NDArray, gfy: NDArray, gfx: NDArray | None, gap: float | None,
+    whole_run: bool,
+) -> tuple[NDArray, NDArray | None, tuple[NDArray, NDArray] | None]:
+    """The world-model error variance at each detection (its sample ``ks``, rows ``gf*``),
+    stepping the joint covariance once in sample order; ``whole_run``: on to the end,
+    with the reported tip variances of every sample (else None)."""
+    nf, n_s = gfy.shape[1], samples.f.shape[0]
+    nw = err[1].c.shape[0] - nf
+    gwy, gwx = _rows_all(needle, cfg.world(), pl, depth, roll, z, nw, gap)
+    vy = np.empty(ks.size)
+    vx = np.empty(ks.size) if gfx is not None else None
+    scratch_var = np.empty(n_s)
+    scratch_x = np.empty(n_s if pl == 2 else 1)
+    two = K.two_flag(pl)
+    # detections of one sample share its joint covariance: one step and one
+    # quadratic form per sample that has detections
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]]) if ks.size else np.zeros(0, dtype=int)
+    ends = np.r_[starts[1:], ks.size]
+    done = 0
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        k = int(ks[a])
+        E.error_steps(err[0], samples, err[1], done, k + 1, scratch_var[done:k + 1],
+                      scratch_x[done:k + 1] if pl == 2 else scratch_x, two)
+        done = k + 1
+        vy[a:b] = E.shape_error_variance(err[1].c, gwy[a:b], gfy[a:b])
+        if vx is not None:
+            vx[a:b] = E.shape_error_variance(err[1].c, gwx[a:b], gfx[a:b])
+    if not whole_run:
+        return vy, vx, None
+    E.error_steps(err[0], samples, err[1], done, n_s, scratch_var[done:], scratch_x[done:] if pl == 2
+                  else scratch_x, two)
+    return vy, vx, (scratch_var, scratch_x)
 
 
 

@@ -20,7 +20,13 @@ from dataclasses import dataclass
 from numpy.typing import NDArray
 
 from needlefuse.data import Trial
-from needlefuse.fusion import VARIANT_CONFIGS, FilterConfig, detection_predictions, run_filter
+from needlefuse.fusion import (
+    VARIANT_CONFIGS,
+    FilterConfig,
+    detection_predictions,
+    filter_with_predictions,
+    run_filter,
+)
 from needlefuse.model import (
     PAPER_MODELS,
     ClosedFormEstimator,
@@ -87,6 +93,12 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
+#: The consistency figure of kf's last run, ``(trial, config, nis)``: computed with the
+#: run (fusion.filter_with_predictions), handed to the next prediction_nis call for the
+#: same trial and configuration objects, then forgotten.
+_LAST_NIS: list = [None]
+
+
 def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
@@ -108,8 +120,17 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
         # the hole constraint; two planes when the data need them, planar and
         # bit-identical on 1.0 logs); its tips and shapes include the template's
         # bending and the estimate carries the reaction (est.template)
-        done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial),
-                          template_gap_m=trial.template_gap_m)
+        if us is None and trial.us is not None and len(trial.us):
+            # kf with detections to judge it by: the run and its consistency figure
+            # from one pass of the filter and its error model (prediction_nis, called
+            # next by evaluate, takes the figure from here instead of running both again)
+            done, pred = filter_with_predictions(needle, ft, trial.us, config=cfg,
+                                                 planes=filter_planes(trial),
+                                                 template_gap_m=trial.template_gap_m)
+            _LAST_NIS[0] = (trial, cfg, pred.nis())
+        else:
+            done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial),
+                              template_gap_m=trial.template_gap_m)
         return dataclasses.replace(done.estimate, counts=done.ft_summary())
 
     return run
@@ -162,6 +183,9 @@ def prediction_nis(
     if v.tuned_as is None or v.uses_ultrasound or trial.us is None or not len(trial.us):
         return None
     cfg = config if config is not None else VARIANT_CONFIGS[v.tuned_as]
+    last, _LAST_NIS[0] = _LAST_NIS[0], None
+    if last is not None and last[0] is trial and last[1] is cfg:
+        return last[2]  # computed with the run of this trial and configuration
     pred = detection_predictions(needle, trial.ft, trial.us, config=cfg, planes=filter_planes(trial),
                                  template_gap_m=trial.template_gap_m)
     return pred.nis()
