@@ -9,6 +9,7 @@ numba 5-state Kalman step called from Python on the same floats (:func:`floor_ra
 from __future__ import annotations
 
 import math
+import os
 import platform
 import time
 
@@ -243,7 +244,10 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
     return {f"planes{planes}_add_ft_median_us": med_ft, f"planes{planes}_floor_median_us": med_fl,
             f"planes{planes}_add_ft_over_floor": med_ft / med_fl,
             f"planes{planes}_add_ft_p99_us": float(np.percentile(t_ft, 99) / 1e3),
+            # the floor's own tail: on a loaded machine the scheduler's, not the estimator's
+            f"planes{planes}_floor_p99_us": float(np.percentile(t_fl, 99) / 1e3),
             f"planes{planes}_add_ft_max_us": float(np.max(t_ft[1000:]) / 1e3),
+            f"planes{planes}_add_ft_over_100us": int(np.sum(t_ft[1000:] > 100e3)),
             f"planes{planes}_add_us_median_us": med_us, f"planes{planes}_add_us_over_floor": med_us / med_fl}
 
 
@@ -251,9 +255,14 @@ if __name__ == "__main__":
     import sys
 
     if "--floor" in sys.argv:
+        # three interleaved repeats per plane count, the median of each figure
+        repeat = 3
         for planes in (1, 2):
-            for k, v in floor_ratio(planes=planes).items():
-                print(f"{k}: {v:.3f}")
+            runs = [floor_ratio(planes=planes) for _ in range(repeat)]
+            for k in runs[0]:
+                vals = [r[k] for r in runs]
+                print(f"{k}: {np.median(vals):.3f}  (runs: {', '.join(f'{v:.3f}' for v in vals)})")
+        print(f"load average: {os.getloadavg()}, {platform.processor()}, {time.strftime('%Y-%m-%d %H:%M')}")
         sys.exit(0)
     for k, v in two_planes().items():
         print(f"{k}: {v:.3f}")

@@ -577,7 +577,7 @@ class OnlineEstimator(_Buffers):
         pos = self._len
         # packing, pending detections, the step, its detections, the error model, the
         # variance scale and the readout: one compiled call (fusion/_step.py)
-        fields, full = self._call(pos, t, b, w[0], w[1], w[2], w[3], w[4], w[5], roll, tpl_x, tpl_y, sensed)
+        fields, full = self._call(pos, t, b, *w, roll, tpl_x, tpl_y, sensed)
         self._len = pos + 1
         self._last_t = t
         if full:  # the noise window is full: measured once, for the later samples
