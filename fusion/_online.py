@@ -223,8 +223,8 @@ def _check_us_call(est: OnlineEstimator, time_s: object, z_m: object, deflection
 class _Detections:
     """The estimator's detection rows (``K.D_*`` / ``K.I_*`` columns, sorted by acquisition
     time, spare capacity), the sample buffer's slot ranges (``K.Dets.slots``, kept up
-    to date row by row: no rebuild per detection) and the totals of rows that have
-    left the history."""
+    to date row by row by ``_step.online_arrival``: no rebuild per detection) and the
+    totals of rows that have left the history."""
 
     def __init__(self, gate: float, grow) -> None:
         # f, i (capacity rows), slots, count: views of the estimator's arena (set by it)
@@ -243,30 +243,6 @@ class _Detections:
     def reslot(self) -> None:
         """Rebuild the slot ranges (after the buffer grew)."""
         S.reslot(self.i[: self.m], self.slots)
-
-    def insert(self, t: float, z: float, y: float, r: float, ux: float, slot: int) -> int:
-        """A new row (not yet arrived), in acquisition order (equal times: arrival order)."""
-        m = self.m
-        if m == self.f.shape[0]:
-            self.grow()
-        j = int(np.searchsorted(self.f[:m, K.D_TIME_S], t, side="right"))
-        # numpy copies overlapping slices correctly
-        self.f[j + 1 : m + 1] = self.f[j:m]
-        self.i[j + 1 : m + 1] = self.i[j:m]
-        self.f[j] = (t, z, y, r, math.nan, 0.0, ux, 0.0)  # columns K.D_*
-        self.i[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
-        self.m = m + 1
-        S.ranges_insert(self.slots, j)
-        return j
-
-    def remove(self, j: int) -> None:
-        """Row ``j`` goes (dropped on arrival: too late)."""
-        m = self.m
-        for a in (self.f, self.i):
-            a[j : m - 1] = a[j + 1 : m]
-        self.m = m - 1
-        S.ranges_remove(self.slots, j)
-        self.dropped_on_arrival += 1
 
     def summary(self) -> dict[str, int]:
         totals = self.forgotten.copy()
@@ -316,12 +292,9 @@ class _Buffers:
         v["ss"][:] = S.new_scale(cfg.sigma_scale_pseudo_detections, n, cfg.history_s + S.SETTLE_S)
         v["oi"][S.OI_FIRST] = -1
         v["oi"][S.OI_SCALE] = int(sigma_scaled(cfg))
-        args = (self._c, self._s, self._d, self._w, self._o)
-        self._on_arrival = K.bound(K.on_arrival, *args, 0, 0, self._two)
-        self._readout = K.bound(K.readout, self._c, self._w, 0.0)
-        self._readout2 = K.bound(K.readout2, self._c, self._w, 0.0, 0.0)
         em, est = self._err if self._err is not None else (None, None)
         self._trim = K.bound(S.trim, *self._a[:4], 1, 2, 0.0, self._dets.forgotten)
+        self._arrive = K.bound(S.online_arrival, *self._a[:4], self._two, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._step = K.bound(S.online_step, *self._a[:4], self._two, em, est, 0, 0.0, 0.0, *([0.0] * 6),
                              0.0, 0.0, 0.0, False)
         self._rebind()
@@ -620,42 +593,22 @@ class OnlineEstimator(_Buffers):
         if not self.config.use_ultrasound:
             return
         r = sig * sig + self.config.us_model_sigma_m**2
-        if self.n_samples == 0 or t > self._last_t:
-            slot = K.SLOT_UNKNOWN  # pending: its step is the next sample's
-        else:
-            slot = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], t, side="right"))
-        j = self._dets.insert(t, z, y, r, ux, slot)
-        oi = self._oi
-        if j < oi[S.OI_FOLD]:  # among the folded rows: far too late, it will be dropped
-            oi[S.OI_FOLD] += 1
-        self._rebind()
-        state = self._on_arrival(self._c, self._s, self._d, self._w, self._o, j, self._len, self._two)
+        dets = self._dets
+        if dets.m == dets.f.shape[0]:
+            dets.grow()
+        # the row, the arrival, the replay and the newest sample's readout: one compiled call
+        state, tip, var, tip_x, var_x = self._arrive(*self._a[:4], self._two, self._len, t, z, y, r, ux)
+        dets.m = int(self._a[3][S.L_M])
+        self._d = dets.view()
         if state == K.DET_DROPPED:
-            self._dets.remove(j)
-            if j < oi[S.OI_FOLD]:
-                oi[S.OI_FOLD] -= 1
-            self._rebind()
+            dets.dropped_on_arrival += 1
         elif state == K.DET_ATTACHED and self._last_estimate is not None:
-            self._reread()
-
-    def _reread(self) -> None:
-        """The newest estimate after a replay: the tip and sigma of the current state."""
-        last = self._len - 1
-        depth = float(self._s.f[last, K.S_DEPTH_M])
-        lam = float(self._ss[S.SS_LAM])
-        assert self._last_estimate is not None
-        if self.planes == 2:
-            roll = float(self._s.f[last, K.S_ROLL_RAD])
-            tip, var, tip_x, var_x = self._readout2(self._c, self._w, depth, roll)
-            self._last_estimate = self._last_estimate._replace(
-                tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * lam),
-                tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0) * lam),
-            )
-        else:
-            tip, var = self._readout(self._c, self._w, depth)
-            self._last_estimate = self._last_estimate._replace(
-                tip_m=tip, tip_sigma_m=math.sqrt(max(var, 0.0) * lam)
-            )
+            # the newest estimate after the replay: the tip and sigma of the current state
+            lam = float(self._ss[S.SS_LAM])
+            fields = {"tip_m": tip, "tip_sigma_m": math.sqrt(max(var, 0.0) * lam)}
+            if self._two is not None:
+                fields.update(tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0) * lam))
+            self._last_estimate = self._last_estimate._replace(**fields)
 
     @_exclusive
     def deflection(self, z_m: ArrayLike, planes: str = "y") -> tuple[NDArray, ...]:

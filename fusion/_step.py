@@ -481,6 +481,67 @@ def online_step(fa, ia, ba, lay, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, 
                         roll, tx, ty, sensed)
 
 
+@njit(cache=True, error_model="numpy")
+def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
+    """One :meth:`OnlineEstimator.add_us` (its inputs checked, a free detection row):
+    the row inserted in acquisition order (equal times: arrival order) with the slot
+    ranges kept up to date, then the event kernel ``_on_arrival`` (pending, dropped,
+    or attached and replayed); a dropped row leaves again.  Returns the detection's
+    state and, when attached, the readout of the newest sample ``(tip, var, tip_x,
+    var_x)`` (NaN otherwise; x NaN for one plane)."""
+    c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
+    m, mcap = lay[L_M], lay[L_MCAP]
+    df = _v(fa, lay, V_DF, mcap * K.N_D_FIELDS).reshape((mcap, K.N_D_FIELDS))
+    di = _v(ia, lay, V_DI, mcap * K.N_I_FIELDS).reshape((mcap, K.N_I_FIELDS))
+    sf = s.f
+    if n_len == 0 or t > sf[n_len - 1, K.S_TIME_S]:
+        slot = K.SLOT_UNKNOWN  # pending: its step is the next sample's
+    else:
+        slot = _after(sf[:n_len, K.S_TIME_S], t)
+    j = _after(df[:m, K.D_TIME_S], t)
+    for i in range(m, j, -1):
+        df[i] = df[i - 1]
+        di[i] = di[i - 1]
+    df[j] = (t, z, y, r, np.nan, 0.0, ux, 0.0)  # columns K.D_*
+    di[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
+    lay[L_M] = m + 1
+    ranges_insert(d.slots, j)
+    if j < oi[OI_FOLD]:  # among the folded rows: far too late, it will be dropped
+        oi[OI_FOLD] += 1
+    dn = K.Dets(df[: m + 1], di[: m + 1], d.slots, d.count)
+    state = K._on_arrival(c, s, dn, w, o, j, n_len, two)
+    tip = var = tip_x = var_x = np.nan
+    if state == K.DET_DROPPED:
+        for i in range(j, m):
+            df[i] = df[i + 1]
+            di[i] = di[i + 1]
+        lay[L_M] = m
+        ranges_remove(d.slots, j)
+        if j < oi[OI_FOLD]:
+            oi[OI_FOLD] -= 1
+    elif state == K.DET_ATTACHED and n_len > 0:
+        depth = sf[n_len - 1, K.S_DEPTH_M]
+        if two is not None:
+            tip, var, tip_x, var_x = K.readout2(c, w, depth, sf[n_len - 1, K.S_ROLL_RAD])
+        else:
+            tip, var = K.readout(c, w, depth)
+    return state, tip, var, tip_x, var_x
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _after(a, t):
+    """The number of entries of the sorted ``a`` that are ``<= t`` (numpy's
+    ``searchsorted(a, t, side="right")``)."""
+    lo, hi = 0, a.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if a[mid] <= t:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 # -- counts and trimming ------------------------------------------------------------------
 #: ``count_ft`` outcome order (``_filter.FT_COUNT_KEYS``)
 FT_USED, FT_REJECTED, FT_IMPLAUSIBLE, FT_SHALLOW, FT_NONFINITE, FT_RESET = range(6)
@@ -581,7 +642,7 @@ def trim(fa, ia, ba, lay, drop, n_len, gate, totals):
     return kept
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def ranges_insert(slots, j):
     """Online: detection row ``j`` was inserted (rows ``j..`` moved down one): every slot's
     row range ``[a, b)`` follows its rows (``a >= j``: ``a + 1``; ``b > j``: ``b + 1``)."""
@@ -592,7 +653,7 @@ def ranges_insert(slots, j):
             slots[s_, 1] += 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def ranges_remove(slots, j):
     """Online: detection row ``j`` was removed (rows after it moved up one)."""
     for s_ in range(slots.shape[0]):

@@ -71,10 +71,13 @@ def test_each_detections_snapshot_is_the_final_stored_state_of_its_step():
 
 
 @pytest.mark.parametrize("two", [False, True])
-def test_the_sample_rows_do_not_depend_on_the_fill_block(monkeypatch, two):
-    """The sample array is filled in row blocks (cache-sized): block boundaries (a span
-    across them, the noise window starting inside one) change nothing."""
+def test_the_sample_rows_do_not_depend_on_where_packing_stops(two):
+    """The batch path packs the whole trial (``_step.pack_samples``, pausing once where
+    the noise window fills); packing one sample per call, as online, with the same
+    packer state gives the same rows: no boundary (a span across one, the noise
+    window ending at one) changes anything."""
     from needlefuse.fusion import _filter as F
+    from needlefuse.fusion import _step as S
 
     rng = np.random.default_rng(3)
     n = 1000
@@ -84,9 +87,16 @@ def test_the_sample_rows_do_not_depend_on_the_fill_block(monkeypatch, two):
     tf = (rng.normal(size=(n, 2)),) if two else None
     cfg = FilterConfig(noise_window=16)
     whole = F._ft_samples(t, b, w, cfg, roll, tf)
-    monkeypatch.setattr(F, "_FILL_BLOCK", 7)
-    blocks = F._ft_samples(t, b, w, cfg, roll, tf)
-    np.testing.assert_array_equal(blocks.f, whole.f)
-    np.testing.assert_array_equal(blocks.flags, whole.flags)
+    pk, nb = S.new_packer(cfg, two)
+    sf, flags = np.zeros_like(whole.f), np.zeros_like(whole.flags)
+    rr = roll if two else np.zeros(n)
+    tpl = tf[0] if two else np.zeros((n, 2))
+    for k in range(n):  # one sample per call, the packer's state carried over
+        S.pack_samples(sf[k:k + 1], flags[k:k + 1], pk, nb, t[k:k + 1], b[k:k + 1], w[k:k + 1], rr[k:k + 1],
+                       tpl[k:k + 1] if two else np.zeros((0, 2)), 0, True if two else None)
+        if pk[S.PK_N_VALID] == cfg.noise_window and flags[k, F.K.F_VALID]:
+            S.measure_noise(pk, nb, cfg, 2 if two else 1)
+    np.testing.assert_array_equal(sf, whole.f)
+    np.testing.assert_array_equal(flags, whole.flags)
     # (the spans are since the previous valid sample, across a dropped one)
-    assert blocks.f[8, F.K.S_TSPAN_S] == pytest.approx(2e-3)
+    assert whole.f[8, F.K.S_TSPAN_S] == pytest.approx(2e-3)
