@@ -105,8 +105,12 @@ def _depth(name: str, value: float, length_m: float) -> float:
 
 def _wrench(wrench: object) -> list[float]:
     """The six wrench components as floats, or DataError (a string is not six numbers)."""
-    if type(wrench) is np.ndarray and wrench.dtype is _F64 and wrench.shape == (6,):
-        return wrench.tolist()  # the common case (a row of a log's wrench array), fast
+    if type(wrench) is np.ndarray and wrench.dtype is _F64 and wrench.size == 6:
+        # the common case (a row of a log's wrench array), fast: a 1-D row gives six
+        # floats (a 2-D array of 6 entries gives lists: the checks below refuse it)
+        row = wrench.tolist()
+        if type(row[0]) is float:
+            return row
     if isinstance(wrench, np.ndarray):
         if wrench.ndim != 1 or wrench.dtype.kind not in "fiu":
             raise DataError(
