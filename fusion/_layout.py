@@ -13,10 +13,13 @@ planes the loads of x (the same kinds), then the sensor biases (Fy, Mx; two
 planes also Fx, My), then (two planes, a template) the template's moment of
 y and of x.
 
-A new kind of state (say an Fz bias) is one entry here (its kind, prior and
-noise, in :func:`layout_of`) plus its row in the kernels' measurement rows
+A new kind of state is one entry here (its kind, prior and noise, in
+:func:`layout_of`) plus its row in the kernels' measurement rows
 (``fusion/_kernels.py``: a new ``COL_*`` constant and its case in
-``_ft_rows`` / ``_ft_rows2`` / ``_shape_row``; docs/fusion.md).
+``_ft_rows`` / ``_ft_rows2`` / ``_shape_row``).  An Fz bias also needs the
+Fz channel, which the filter does not read today: its sample columns
+(packed for both paths by ``fusion/_step.pack``) and its update in
+``_steps`` (docs/fusion.md, "Adding a state kind").
 """
 
 from __future__ import annotations
