@@ -546,8 +546,22 @@ class OnlineEstimator(_Buffers):
         self, time_s: object, depth_m: object, wrench: object, roll_rad: object, template_force: object,
     ) -> Estimate:
         # Transactional: everything that can raise is checked before the first change.
-        t, b, w, roll, tpl_x, tpl_y, sensed = _check_ft_call(self, time_s, depth_m, wrench, roll_rad,
-                                                              template_force)
+        # The common call of a control loop (floats, a float64 wrench row, no roll, no
+        # template) is accepted here at once; any other goes through _check_ft_call, which
+        # accepts exactly these with the same values and words the errors.
+        ok = False
+        if (type(time_s) in _FLOATS and type(depth_m) in _FLOATS and type(wrench) is np.ndarray
+                and type(roll_rad) is float and roll_rad == 0.0 and template_force is None):
+            t, b = float(time_s), float(depth_m)
+            if (self._last_t < t < math.inf and 0.0 <= b <= self._length and wrench.dtype is _F64
+                    and wrench.size == 6):
+                w = wrench.tolist()
+                ok = type(w[0]) is float  # (a 2-D array of six entries gives lists)
+        if ok:
+            roll, tpl_x, tpl_y, sensed = 0.0, math.nan, math.nan, False
+        else:
+            t, b, w, roll, tpl_x, tpl_y, sensed = _check_ft_call(self, time_s, depth_m, wrench, roll_rad,
+                                                                  template_force)
         # -- commit: nothing below raises --
         if self._len == self._cap:
             self._make_room()
