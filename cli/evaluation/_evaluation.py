@@ -486,7 +486,7 @@ def _run_log(
                                  has_x_ref=has_x_ref))
                 continue
             seconds = time.perf_counter() - t0
-            nis = prediction_nis(v.name, log.needle, trial, config=cfg)  # kf: outside the timing
+            nis = prediction_nis(v.name, log.needle, trial, config=cfg)  # kf: from its run (timed)
             if nis is not None:
                 est = dataclasses.replace(est, us_nis=nis)
             errs = trial_errors(trial, est)
