@@ -69,15 +69,23 @@ TESTS: dict[str, list[str]] = {
                              "tests/model/test_frames.py", "tests/model/test_template.py"],
     "model/_needle.py": ["tests/model/test_needle.py", "tests/model/test_loads.py"],
     "model/_template.py": ["tests/model/test_template.py"],
+    # test_hostile_round2: data from outside the file and 1.1 objects in a 1.0 file (seed 2412's
+    # survivors 10 and 15 were killed by it once it was in the selection)
     "data/_logformat.py": ["tests/data/test_logformat_behaviour.py", "tests/data/test_logformat.py",
-                           "tests/data/test_format11.py", "tests/data/test_robustness.py"],
+                           "tests/data/test_format11.py", "tests/data/test_robustness.py",
+                           "tests/data/test_hostile_round2.py"],
     # (fast and sharp first: with -x a killed mutant stops at its first failure)
     "fusion/_kernels.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_robust.py",
                            "tests/fusion/test_filter.py", "tests/fusion/test_3d.py",
                            "tests/fusion/test_template.py"],
+    # (test_online: the estimator's refusals, its lock and the depth tolerance; ~10 s without the JIT)
     "fusion/_online.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_online_behaviour.py",
-                          "tests/fusion/test_robust.py", "tests/fusion/test_filter.py",
-                          "tests/fusion/test_3d.py"],
+                          "tests/fusion/test_online.py", "tests/fusion/test_robust.py",
+                          "tests/fusion/test_filter.py", "tests/fusion/test_3d.py"],
+    # the stream's message handling: the bridge in process (contract first: sharp and fast), then
+    # one stdin/stdout subprocess and the needle source's bad input; ~30 s warm
+    "cli/_streaming.py": ["tests/cli/test_stream_contract.py", "tests/cli/test_stream.py",
+                          "tests/cli/test_new_command_faults.py::test_bad_mapping_needle_or_encoding_is_bad_input"],
 }
 
 #: modules whose code numba compiles: their mutants run as pure Python

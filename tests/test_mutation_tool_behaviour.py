@@ -117,3 +117,18 @@ def test_the_import_name_follows_the_package_layout():
     assert mut._import_name("fusion/_kernels.py") == "needlefuse.fusion._kernels"
     assert mut._import_name("cli/evaluation/_metrics.py") == "needlefuse.cli.evaluation._metrics"
     assert mut._import_name("model/_loads.py") == "needlefuse.model._loads"
+
+
+def test_every_module_and_test_of_the_selection_is_in_the_tree():
+    """A renamed test file would make a module's mutants "survive" (pytest exits 5 only when
+    nothing at all is collected); the issue's critical modules all have an entry."""
+    for module, tests in mut.TESTS.items():
+        assert (ROOT / module).is_file(), module
+        for target in tests:
+            path, _, node = target.partition("::")
+            assert (ROOT / path).is_file(), (module, target)
+            if node:  # a test function of that file
+                assert f"def {node}(" in (ROOT / path).read_text(encoding="utf-8"), (module, target)
+    for module in ("model/_loads.py", "data/_logformat.py", "fusion/_kernels.py", "fusion/_online.py",
+                   "cli/_streaming.py"):
+        assert module in mut.TESTS, module

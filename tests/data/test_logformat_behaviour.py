@@ -224,3 +224,51 @@ def test_a_valid_tube_geometry_gives_the_rigidity_e_times_i(tmp_path):
     log = read_log(_write(tmp_path / "tube.h5", geometry=(e, od, idm)))
     i_m4 = np.pi / 64 * (od**4 - idm**4)  # second moment of area of a tube
     assert log.needle.flexural_rigidity_nm2 == pytest.approx(e * i_m4, rel=1e-12)
+
+
+# -- survivors of the fresh sample (seed 2412, docs/testing.md) ------------------------------
+
+
+@pytest.mark.parametrize("inner_m", [1.27e-3, 1.5e-3], ids=["ID-equals-OD", "ID-above-OD"])
+def test_an_inner_diameter_not_below_the_outer_is_the_format_s_message(tmp_path, inner_m):
+    """docs/log-format.md: ``inner_diameter_m < outer_diameter_m``.  The reader says so
+    itself; the model's own check (a ValueError) would reach the user as "unreadable
+    (truncated or corrupt?)", which sends them looking for a broken file."""
+    err = _refused(_write(tmp_path / "id.h5", geometry=(200e9, 1.27e-3, inner_m)), "/needle")
+    assert err.problem.startswith("attribute 'inner_diameter_m' ("), err.problem
+    assert "must be smaller than 'outer_diameter_m'" in err.problem
+    assert "corrupt" not in err.problem
+
+
+def test_a_failure_without_a_message_is_named_by_its_type(tmp_path, monkeypatch):
+    """An OS error can come without text (``OSError()``): the one line still says what
+    happened (its type), never ends in an empty reason."""
+    import needlefuse.data._logformat as lf
+
+    def no_text(path):
+        raise OSError()
+
+    monkeypatch.setattr(lf, "suspicious_heaps", no_text)
+    err = _refused(_write(tmp_path / "q.h5"), "")
+    assert err.problem == "cannot read: OSError", err.problem
+
+
+def _wrench_unit(path: Path, unit: str) -> Path:
+    with h5py.File(path, "r+") as f:
+        f["trials/t1/ft/wrench"].attrs["unit"] = unit
+    return path
+
+
+@pytest.mark.parametrize("unit", ["[N, N·m]", "(N; N m)", "N and N·m"])
+def test_a_wrench_unit_in_brackets_or_without_is_read(tmp_path, unit):
+    """docs/log-format.md: ``N, N·m``, ``N; N m``, ``N and N·m`` or in brackets."""
+    log = read_log(_wrench_unit(_write(tmp_path / "u.h5"), unit))
+    assert log.trials["t1"].ft.wrench.shape == (12, 6)
+
+
+@pytest.mark.parametrize("unit", ["mN, N·m]", "kN, N·m)", "[mN, N·m]"])
+def test_a_wrench_unit_is_unbracketed_only_when_both_brackets_are_there(tmp_path, unit):
+    """Only a pair of brackets is stripped: a closing one alone leaves the text as it is,
+    so a milli- or kilonewton force is never read as newtons (the values are never rescaled)."""
+    err = _refused(_wrench_unit(_write(tmp_path / "u.h5"), unit), "/trials/t1/ft/wrench")
+    assert f"unit '{unit}'" in err.problem, err.problem
