@@ -82,9 +82,10 @@ TESTS: dict[str, list[str]] = {
     "fusion/_online.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_online_behaviour.py",
                           "tests/fusion/test_online.py", "tests/fusion/test_robust.py",
                           "tests/fusion/test_filter.py", "tests/fusion/test_3d.py"],
-    # the stream's message handling: the bridge in process (contract first: sharp and fast), then
-    # one stdin/stdout subprocess and the needle source's bad input; ~30 s warm
-    "cli/_streaming.py": ["tests/cli/test_stream_contract.py", "tests/cli/test_stream.py",
+    # the stream's message handling: the bridge in process (behaviour and contract first: sharp
+    # and fast), then one stdin/stdout subprocess and the needle source's bad input; ~30 s warm
+    "cli/_streaming.py": ["tests/cli/test_streaming_behaviour.py", "tests/cli/test_stream_contract.py",
+                          "tests/cli/test_stream.py",
                           "tests/cli/test_new_command_faults.py::test_bad_mapping_needle_or_encoding_is_bad_input"],
 }
 

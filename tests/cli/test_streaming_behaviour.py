@@ -10,11 +10,19 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import time
 
 import pytest
 
-from needlefuse.cli._streaming import LatencyHistogram, StreamBridge, parse_udp, serve, stream_needle
+from needlefuse.cli._streaming import (
+    LatencyHistogram,
+    StreamBridge,
+    _UdpIn,
+    parse_udp,
+    serve,
+    stream_needle,
+)
 from needlefuse.fusion import OnlineEstimator
 from needlefuse.model import Needle, ParameterError
 
@@ -156,3 +164,71 @@ def test_the_detection_counts_add_up_over_a_reset_and_pending_ones_count_as_drop
         "used": a["used"] + b["used"], "rejected": a["rejected"] + b["rejected"],
         "dropped": a["dropped"] + a["pending"] + b["dropped"], "pending": 0,
     }
+
+
+def test_a_udp_message_s_time_is_its_arrival_not_its_reading():
+    """The kernel's arrival stamp (Linux, SO_TIMESTAMPNS), on the ``time.time_ns`` clock: the
+    latency includes the wait in the socket's queue.  Without a stamp (another system, or the
+    first datagrams while the kernel switches its stamping on) the moment it was read."""
+    src = _UdpIn("127.0.0.1", 0)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    queued = []
+    try:
+        it = src.messages()
+        for k in range(3):
+            sent_ns = time.time_ns()
+            tx.sendto(b'{"type": "hello"}', src.address)
+            time.sleep(0.05 * (k + 1))  # queued, unread
+            read_ns = time.time_ns()
+            assert next(it) == b'{"type": "hello"}'
+            # (1 ms: the kernel's stamp and time.time_ns read the same clock at different points)
+            assert sent_ns - 1_000_000 <= src.last_ns <= time.time_ns(), (k, sent_ns, src.last_ns)
+            queued.append(src.last_ns < read_ns)
+    finally:
+        tx.close()
+        src.close()
+    if src.stamped:
+        assert any(queued)  # at least one stamped on arrival, before it was read
+
+
+class _Tap:
+    def __init__(self) -> None:
+        self.us: list[dict] = []
+
+    def offer(self, kind: str, rec: dict) -> None:
+        if kind == "us":
+            self.us.append(rec)
+
+    def wants_shape(self) -> bool:
+        return False
+
+    def offer_shape(self, est: object) -> None:
+        pass
+
+
+class _Feed:
+    def __init__(self, msgs: list[dict]) -> None:
+        self.lines = [json.dumps(m).encode() for m in msgs]
+        self.sent: list[bytes] = []
+
+    def messages(self):
+        yield from self.lines
+
+    def send(self, data: bytes) -> None:
+        self.sent.append(data)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_late_detection_held_for_the_first_update_is_late_in_the_view_not_rejected():
+    """Before the first force/torque update (here every sample dropped: null wrench) a
+    detection is held, neither used nor rejected (OnlineEstimator.ultrasound_summary): the
+    live view must not show it as rejected by the gate."""
+    msgs = [dict(FT, time_s=0.001 * k, wrench=[None] * 6) for k in range(20)]
+    msgs.append({"type": "us", "time_s": 0.005, "z_m": 0.15, "deflection_m": 1e-4, "sigma_m": 2e-4})
+    tap, io = _Tap(), _Feed(msgs)
+    summary = serve(NEEDLE, "kf-us", io, io, handle_signals=False, tap=tap)
+    assert summary.us == {"used": 0, "rejected": 0, "dropped": 0, "pending": 1}  # held
+    assert json.loads(io.sent[-1])["status"] == "applied"
+    assert [r["status"] for r in tap.us] == ["late"]
