@@ -49,6 +49,8 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from filelock import FileLock, Timeout
+
 ROOT = Path(__file__).resolve().parent.parent
 
 #: the installed package layout (pyproject.toml's package-dir): package -> folder
@@ -398,6 +400,33 @@ def run_tests(overlay: Path, module: str, tests: Sequence[str], timeout_s: float
     return ("passed" if proc.returncode == 0 else "failed"), dt, tail
 
 
+
+def module_lock(base_dir: Path, module: str) -> FileLock:
+    """Hold the lock of ``module``'s overlays, or stop: two runs of one module would write the
+    same overlay folders (their path is fixed, for numba's cache) and judge each other's mutants.
+
+    Parameters
+    ----------
+    base_dir : Path
+        The folder of the overlays.
+    module : str
+        The module, relative to the repository (e.g. ``cli/_streaming.py``).
+
+    Returns
+    -------
+    FileLock
+        Acquired; use it as a context manager to release it.
+    """
+    base_dir.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(base_dir / (module.replace("/", "_").removesuffix(".py") + ".lock")))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise SystemExit(f"mutation: another run of {module} is under way (its overlays are "
+                         f"{base_dir}); wait for it or stop it") from None
+    return lock
+
+
 def run(module: str, n: int, seed: int, tests: Sequence[str], jobs: int = 1,
         timeout_s: float | None = None, root: Path = ROOT,
         pick: Sequence[int] | None = None) -> tuple[Outcome, list[Outcome], int]:
@@ -413,35 +442,36 @@ def run(module: str, n: int, seed: int, tests: Sequence[str], jobs: int = 1,
         numbered = [numbered[i - 1] for i in pick]
     base_dir = Path(tempfile.gettempdir()) / f"needlefuse-mutation-{os.getuid()}"
     tag = module.replace("/", "_").removesuffix(".py")
-    first = build_overlay(root, base_dir / f"{tag}-0", module, ast.unparse(ast.parse(source)) + "\n")
-    check_overlay(first, module)
-    status, dt, tail = run_tests(first, module, tests, timeout_s=3600.0)
-    baseline = Outcome(None, status, dt, tail)
-    if status != "passed":
-        raise SystemExit(f"mutation: the unmutated module fails the selected tests:\n{tail}")
-    limit = timeout_s if timeout_s is not None else max(60.0, 3.0 * dt)
+    with module_lock(base_dir, module):
+        first = build_overlay(root, base_dir / f"{tag}-0", module, ast.unparse(ast.parse(source)) + "\n")
+        check_overlay(first, module)
+        status, dt, tail = run_tests(first, module, tests, timeout_s=3600.0)
+        baseline = Outcome(None, status, dt, tail)
+        if status != "passed":
+            raise SystemExit(f"mutation: the unmutated module fails the selected tests:\n{tail}")
+        limit = timeout_s if timeout_s is not None else max(60.0, 3.0 * dt)
 
-    def one(pos: int) -> Outcome:
-        number, site = numbered[pos]
-        slot = base_dir / f"{tag}-{pos % jobs}"
-        text = mutate(source, site)
-        build_overlay(root, slot, module, text)
-        st, sec, tl = run_tests(slot, module, tests, limit)
-        verdict = {"failed": "killed", "timeout": "timeout", "passed": "survived"}[st]
-        print(f"  [{number}/{n}] {verdict:8s} {sec:6.1f} s  {diff_line(site)}", flush=True)
-        return Outcome(site, verdict, sec, tl, number)
+        def one(pos: int) -> Outcome:
+            number, site = numbered[pos]
+            slot = base_dir / f"{tag}-{pos % jobs}"
+            text = mutate(source, site)
+            build_overlay(root, slot, module, text)
+            st, sec, tl = run_tests(slot, module, tests, limit)
+            verdict = {"failed": "killed", "timeout": "timeout", "passed": "survived"}[st]
+            print(f"  [{number}/{n}] {verdict:8s} {sec:6.1f} s  {diff_line(site)}", flush=True)
+            return Outcome(site, verdict, sec, tl, number)
 
-    if jobs <= 1:
-        outcomes = [one(pos) for pos in range(len(numbered))]
-    else:
-        # one overlay per worker thread: mutants i, i + jobs, ... share slot i % jobs in turn
-        outcomes = []
-        for start in range(0, len(numbered), jobs):
-            with ThreadPoolExecutor(max_workers=jobs) as ex:
-                outcomes.extend(ex.map(one, range(start, min(start + jobs, len(numbered)))))
-    for i in range(jobs):
-        shutil.rmtree(base_dir / f"{tag}-{i}", ignore_errors=True)
-    return baseline, outcomes, len(sites)
+        if jobs <= 1:
+            outcomes = [one(pos) for pos in range(len(numbered))]
+        else:
+            # one overlay per worker thread: mutants i, i + jobs, ... share slot i % jobs in turn
+            outcomes = []
+            for start in range(0, len(numbered), jobs):
+                with ThreadPoolExecutor(max_workers=jobs) as ex:
+                    outcomes.extend(ex.map(one, range(start, min(start + jobs, len(numbered)))))
+        for i in range(jobs):
+            shutil.rmtree(base_dir / f"{tag}-{i}", ignore_errors=True)
+        return baseline, outcomes, len(sites)
 
 
 def report(module: str, seed: int, n_sites: int, baseline: Outcome, outcomes: Sequence[Outcome]) -> str:

@@ -132,3 +132,15 @@ def test_every_module_and_test_of_the_selection_is_in_the_tree():
     for module in ("model/_loads.py", "data/_logformat.py", "fusion/_kernels.py", "fusion/_online.py",
                    "cli/_streaming.py"):
         assert module in mut.TESTS, module
+
+
+def test_a_second_run_of_the_same_module_stops_while_the_first_holds_its_overlays(tmp_path):
+    """Two runs of one module share the overlay folders (a fixed path): the second would
+    rebuild the first's mutant under it (seen once: a killed mutant reported as a survivor)."""
+    with mut.module_lock(tmp_path, "cli/_streaming.py"):
+        with pytest.raises(SystemExit, match="another run of cli/_streaming.py is under way"):
+            mut.module_lock(tmp_path, "cli/_streaming.py")
+        with mut.module_lock(tmp_path, "fusion/_kernels.py"):  # another module: its own folders
+            pass
+    with mut.module_lock(tmp_path, "cli/_streaming.py"):  # released at the end of the run
+        pass
