@@ -80,10 +80,12 @@ TESTS: dict[str, list[str]] = {
     "fusion/_kernels.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_robust.py",
                            "tests/fusion/test_filter.py", "tests/fusion/test_3d.py",
                            "tests/fusion/test_template.py"],
-    # (test_online: the estimator's refusals, its lock and the depth tolerance; ~10 s without the JIT)
+    # (test_online: the estimator's refusals, its lock and the depth tolerance, ~10 s without the JIT;
+    # test_template: the online replay with a template's force, ~50 s)
     "fusion/_online.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_online_behaviour.py",
                           "tests/fusion/test_online.py", "tests/fusion/test_robust.py",
-                          "tests/fusion/test_filter.py", "tests/fusion/test_3d.py"],
+                          "tests/fusion/test_filter.py", "tests/fusion/test_3d.py",
+                          "tests/fusion/test_template.py"],
     # the stream's message handling: the bridge in process (behaviour and contract first: sharp
     # and fast), then one stdin/stdout subprocess and the needle source's bad input; ~30 s warm
     "cli/_streaming.py": ["tests/cli/test_streaming_behaviour.py", "tests/cli/test_stream_contract.py",

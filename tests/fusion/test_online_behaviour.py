@@ -114,3 +114,23 @@ def test_a_detection_exactly_at_the_future_horizon_waits_and_one_beyond_is_refus
     assert est.ultrasound_summary()["pending"] == 1
     with pytest.raises(DataError, match="us_future_horizon_s"):
         est.add_us(np.nextafter(0.25 + horizon, np.inf), L - 0.004, 0.0)
+
+
+# -- survivors of the fresh sample (seed 2412, docs/testing.md) ------------------------------
+
+
+@pytest.mark.parametrize(
+    "force",
+    [[1.0, 2.0, 3.0], [1.0], np.zeros(3), "ab", b"\x01\x02", 5.0, {0: 1.0, 1: 2.0}],
+    ids=["three", "one", "array-of-3", "str-of-2", "bytes-of-2", "number", "dict-of-2"],
+)
+def test_a_template_force_that_is_not_two_numbers_is_refused_and_changes_nothing(force):
+    """docs/fusion.md: ``template_force`` is ``[R_x, R_y]``.  Three numbers are not two with
+    one ignored, and two characters or bytes are not two numbers (``None``: no reading)."""
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=0.02, warm_up=False)
+    first = est.add_ft(0.0, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=[0.0, 0.1])
+    with pytest.raises(DataError, match=r"template_force must be two real numbers \[R_x, R_y\]"):
+        est.add_ft(1e-3, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=force)
+    assert est.n_samples == 1 and first.time_s == 0.0
