@@ -272,3 +272,18 @@ def test_a_wrench_unit_is_unbracketed_only_when_both_brackets_are_there(tmp_path
     so a milli- or kilonewton force is never read as newtons (the values are never rescaled)."""
     err = _refused(_wrench_unit(_write(tmp_path / "u.h5"), unit), "/trials/t1/ft/wrench")
     assert f"unit '{unit}'" in err.problem, err.problem
+
+
+def _tissue(path: Path, value: object) -> Path:
+    with h5py.File(path, "r+") as f:
+        f["trials/t1"].attrs["tissue"] = value
+    return path
+
+
+def test_a_text_attribute_of_several_strings_is_not_a_string(tmp_path):
+    """(Seed 3141.) An array of two strings is not one string: not its first element."""
+    err = _refused(_tissue(_write(tmp_path / "a.h5"), np.array([b"gelatin", b"agar"])), "/trials/t1")
+    assert err.problem == "attribute 'tissue' is not a string", err.problem
+    # one string in an array of one is that string
+    log = read_log(_tissue(_write(tmp_path / "b.h5"), np.array([b"agar"])))
+    assert log.trials["t1"].tissue == "agar"
