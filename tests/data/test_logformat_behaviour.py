@@ -287,3 +287,16 @@ def test_a_text_attribute_of_several_strings_is_not_a_string(tmp_path):
     # one string in an array of one is that string
     log = read_log(_tissue(_write(tmp_path / "b.h5"), np.array([b"agar"])))
     assert log.trials["t1"].tissue == "agar"
+
+
+def test_an_inconsistent_rigidity_says_how_far_off_it_is(tmp_path):
+    """(Seed 3141.) E·I of the tube, by hand, against a stated rigidity 10 % above it: the
+    message gives the difference relative to the stated value, 100·|EI − R|/R = 9.09 %."""
+    e, od, idm = 200e9, 1.27e-3, 0.838e-3
+    ei = e * np.pi / 64 * (od**4 - idm**4)
+    path = _write(tmp_path / "r.h5", geometry=(e, od, idm))
+    with h5py.File(path, "r+") as f:
+        f["needle"].attrs["flexural_rigidity_nm2"] = 1.1 * ei
+    err = _refused(path, "/needle")
+    assert err.problem.startswith("inconsistent rigidity"), err.problem
+    assert "(9.09 % off, limit 1 %)" in err.problem, err.problem
