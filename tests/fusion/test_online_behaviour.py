@@ -134,3 +134,21 @@ def test_a_template_force_that_is_not_two_numbers_is_refused_and_changes_nothing
     with pytest.raises(DataError, match=r"template_force must be two real numbers \[R_x, R_y\]"):
         est.add_ft(1e-3, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=force)
     assert est.n_samples == 1 and first.time_s == 0.0
+
+
+def test_a_long_bad_value_is_shown_shortened_in_one_data_error():
+    """A value in a message is cut at 80 characters (77 and "..."), an integer beyond the float
+    range at 12 digits and its length: the error stays one readable line, and is a DataError
+    (not a TypeError from building the message)."""
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf", warm_up=False)
+    text = "x" * 100
+    with pytest.raises(DataError) as info:
+        est.add_ft(0.0, text, [0.0] * 6)
+    assert str(info.value) == f"depth_m must be a real number, got {repr(text)[:77]}..."
+    with pytest.raises(DataError) as info:
+        est.add_ft(0.0, 0.05, [0.0, 10**400, 0.0, 0.0, 0.0, 0.0])
+    # 10**400: a 1 and 400 zeros
+    assert str(info.value).endswith("out of the floating-point range, got 100000000000...(401 digits)")
+    assert est.n_samples == 0
