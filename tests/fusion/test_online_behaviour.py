@@ -152,3 +152,27 @@ def test_a_long_bad_value_is_shown_shortened_in_one_data_error():
     # 10**400: a 1 and 400 zeros
     assert str(info.value).endswith("out of the floating-point range, got 100000000000...(401 digits)")
     assert est.n_samples == 0
+
+
+def _roll_run(first_wrench, first_roll):
+    """Two planes, sample 0 as given, then rolls of 0.2 rad; a detection (both planes)
+    acquired between samples 0 and 1, so that its roll is interpolated from sample 0's."""
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=2, warm_up=False)
+    w = [0.004, 0.05, 0.0, -0.012, -0.001, 0.0]
+    out = [est.add_ft(0.0, 0.05, first_wrench, first_roll)]
+    for k in range(1, 40):
+        out.append(est.add_ft(1e-3 * k, 0.05 + 1e-5 * k, w, 0.2))
+        if k == 5:
+            est.add_us(5e-4, 0.04, 1e-4, 2e-4, deflection_x_m=5e-5)
+    return [(e.tip_m, e.tip_sigma_m, e.tip_x_m, e.tip_x_sigma_m) for e in out]
+
+
+def test_before_the_first_finite_roll_the_roll_is_zero():
+    """As the batch path (``_filter._carry_finite``: "0 before the first finite one: causal, as
+    OnlineEstimator"), a non-finite roll carries the last finite one, 0 before the first.  A
+    first sample with a NaN roll is then the same as a dropped first sample (NaN wrench) at
+    roll 0, down to the bit, and not the same as one at 0.2 rad."""
+    nan_w = [float("nan")] * 6
+    nan_roll = _roll_run([0.004, 0.05, 0.0, -0.012, -0.001, 0.0], float("nan"))
+    assert nan_roll == _roll_run(nan_w, 0.0)
+    assert nan_roll != _roll_run(nan_w, 0.2)  # the interpolated roll reaches the estimates
