@@ -176,3 +176,16 @@ def test_before_the_first_finite_roll_the_roll_is_zero():
     nan_roll = _roll_run([0.004, 0.05, 0.0, -0.012, -0.001, 0.0], float("nan"))
     assert nan_roll == _roll_run(nan_w, 0.0)
     assert nan_roll != _roll_run(nan_w, 0.2)  # the interpolated roll reaches the estimates
+
+
+def test_a_template_gap_of_zero_is_valid_and_a_negative_one_is_not():
+    """``template_gap_m``: "finite, >= 0" (docs/log-format.md; the reader takes 0,
+    tests/data/test_format11.py): the online estimator takes 0 too (a template on the tissue)."""
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=0.0, warm_up=False)
+    assert est.template_gap_m == 0.0
+    e = est.add_ft(0.0, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=[0.0, 0.1])
+    assert e.time_s == 0.0 and np.isfinite(e.tip_m)
+    with pytest.raises(DataError, match="template_gap_m must be finite and >= 0"):
+        OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=-1e-9, warm_up=False)
