@@ -189,3 +189,24 @@ def test_a_template_gap_of_zero_is_valid_and_a_negative_one_is_not():
     assert e.time_s == 0.0 and np.isfinite(e.tip_m)
     with pytest.raises(DataError, match="template_gap_m must be finite and >= 0"):
         OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=-1e-9, warm_up=False)
+
+
+def test_with_the_gate_off_no_detection_counts_as_rejected():
+    """``gate_chi2 = 0`` turns the innovation gate off (FilterConfig): every attached detection
+    is used, however far off, so the summary counts none as rejected, as the batch path."""
+    import dataclasses
+
+    cfg = dataclasses.replace(VARIANT_CONFIGS["kf-us"], gate_chi2=0.0)
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg, warm_up=False)
+    w = [0.0, 0.05, 0.0, -0.012, 0.0, 0.0]
+    for k in range(60):
+        est.add_ft(1e-3 * k, 0.05 + 1e-5 * k, w)
+        if k in (20, 40):  # late detections, one close and one 3 mm off (the gate would take it)
+            est.add_us(1e-3 * (k - 5), 0.04, 1e-4 if k == 20 else 3e-3, 2e-4)
+    assert est.ultrasound_summary() == {"used": 2, "rejected": 0, "dropped": 0, "pending": 0}
+    gated = OnlineEstimator(NEEDLE, "kf-us", warm_up=False)  # the default gate: the 3 mm one is out
+    for k in range(60):
+        gated.add_ft(1e-3 * k, 0.05 + 1e-5 * k, w)
+        if k in (20, 40):
+            gated.add_us(1e-3 * (k - 5), 0.04, 1e-4 if k == 20 else 3e-3, 2e-4)
+    assert gated.ultrasound_summary()["rejected"] == 1
