@@ -403,6 +403,15 @@ def run_tests(overlay: Path, module: str, tests: Sequence[str], timeout_s: float
 
 
 
+def killed_by(tail: str) -> str:
+    """The first failing test named in the end of a ``pytest -q -x`` run (``""`` if none is):
+    which test caught a mutant (a late one means the fast first files missed it)."""
+    for line in tail.splitlines():
+        if line.startswith(("FAILED ", "ERROR ")):
+            return line.split(" ", 2)[1]
+    return ""
+
+
 def module_lock(base_dir: Path, module: str) -> FileLock:
     """Hold the lock of ``module``'s overlays, or stop: two runs of one module would write the
     same overlay folders (their path is fixed, for numba's cache) and judge each other's mutants.
@@ -460,7 +469,9 @@ def run(module: str, n: int, seed: int, tests: Sequence[str], jobs: int = 1,
             build_overlay(root, slot, module, text)
             st, sec, tl = run_tests(slot, module, tests, limit)
             verdict = {"failed": "killed", "timeout": "timeout", "passed": "survived"}[st]
-            print(f"  [{number}/{n}] {verdict:8s} {sec:6.1f} s  {diff_line(site)}", flush=True)
+            by = killed_by(tl) if verdict == "killed" else ""
+            print(f"  [{number}/{n}] {verdict:8s} {sec:6.1f} s  {diff_line(site)}"
+                  + (f"\n             by {by}" if by else ""), flush=True)
             return Outcome(site, verdict, sec, tl, number)
 
         if jobs <= 1:

@@ -144,3 +144,15 @@ def test_a_second_run_of_the_same_module_stops_while_the_first_holds_its_overlay
             pass
     with mut.module_lock(tmp_path, "cli/_streaming.py"):  # released at the end of the run
         pass
+
+
+def test_the_killing_test_is_read_from_the_end_of_the_run(tmp_path):
+    """A real ``pytest -q -x`` run: its last three lines (what the tool keeps) name the test."""
+    import subprocess
+
+    (tmp_path / "test_k.py").write_text("def test_ok():\n    pass\n\n\ndef test_bad():\n    assert 1 == 2\n")
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "test_k.py"],
+                         cwd=tmp_path, capture_output=True, text=True)
+    tail = "\n".join(res.stdout.strip().splitlines()[-3:])
+    assert mut.killed_by(tail) == "test_k.py::test_bad", res.stdout
+    assert mut.killed_by("5 passed in 0.1s") == ""
