@@ -232,3 +232,37 @@ def test_a_late_detection_held_for_the_first_update_is_late_in_the_view_not_reje
     assert summary.us == {"used": 0, "rejected": 0, "dropped": 0, "pending": 1}  # held
     assert json.loads(io.sent[-1])["status"] == "applied"
     assert [r["status"] for r in tap.us] == ["late"]
+
+
+# -- survivors of a second fresh sample (seed 3141) ------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("msg", "text"),
+    [({"type": "ft", "depth_m": 0.05, "wrench": [0.0] * 6}, "ft message: missing 'time_s'"),
+     ({"type": "us", "time_s": 0.1, "deflection_m": 0.0}, "us message: missing 'z_m'"),
+     ({"type": "us", "time_s": 0.1, "z_m": 0.1}, "us message: missing 'deflection_m'")],
+    ids=["ft-time", "us-z", "us-deflection"],
+)
+def test_a_missing_key_is_called_missing_not_null(msg, text):
+    """A key that is not there is missing; one that is there as null is not a number (above)."""
+    r = _reply(_bridge(), msg)
+    assert r["type"] == "error" and r["message"] == text, r
+
+
+def test_the_latency_percentiles_in_microseconds():
+    """The summary's figures are in µs: 5000 ns is 5 µs (not 5·10^6)."""
+    h = LatencyHistogram()
+    for ns in (5000, 1007, 1007):
+        h.add(ns)
+    assert h.percentile_us(100) == 5.0 and h.percentile_us(50) == 1.007
+
+
+def test_serve_gives_the_garbage_collector_back():
+    """The loop runs with the collector off (no pauses); the program after it gets it back."""
+    import gc
+
+    assert gc.isenabled()
+    io = _Feed([FT])
+    serve(NEEDLE, "kf", io, io, handle_signals=False)
+    assert gc.isenabled() and len(io.sent) == 1
