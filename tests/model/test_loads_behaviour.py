@@ -115,3 +115,18 @@ def test_a_load_model_holds_its_components_as_a_tuple():
     comps.append(PolynomialLoad(power=2))
     assert isinstance(model.components, tuple) and len(model.components) == 2
     assert hash(model) == hash(LoadModel(components=tuple(comps[:2])))
+
+
+class _Lenient(_PointAt):
+    """A user's component that answers every quantity (here: the deflection's formula)."""
+
+    def response(self, quantity, length_m, depth_m, z_m):
+        return super().response("deflection", length_m, depth_m, z_m)
+
+
+def test_the_model_refuses_an_unknown_quantity_whatever_its_components_do():
+    """(Seed 4242.) LoadModel.field_map checks the quantity itself: a user's component need not."""
+    model = LoadModel((_Lenient(0.1),))
+    assert model.field_map("deflection", NEEDLE, np.array([0.1]), np.array([0.15])).shape == (1, 1, 1)
+    with pytest.raises(ValueError, match="unknown quantity 'curvature'"):
+        model.field_map("curvature", NEEDLE, np.array([0.1]), np.array([0.15]))  # type: ignore[arg-type]
