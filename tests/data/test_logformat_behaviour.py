@@ -300,3 +300,41 @@ def test_an_inconsistent_rigidity_says_how_far_off_it_is(tmp_path):
     err = _refused(path, "/needle")
     assert err.problem.startswith("inconsistent rigidity"), err.problem
     assert "(9.09 % off, limit 1 %)" in err.problem, err.problem
+
+
+# -- survivors of a third fresh sample (seed 4242) ---------------------------------------------
+
+
+def test_a_dataset_stored_outside_the_file_is_refused_also_where_the_reader_does_not_look(tmp_path):
+    """docs/log-format.md: a log is self-contained, every dataset of it, not only those read
+    (the report's SHA-256 covers this file only).  An extra dataset whose values live in a raw
+    file next to it is refused by name."""
+    raw = tmp_path / "values.bin"
+    raw.write_bytes(np.arange(4, dtype="<f8").tobytes())
+    path = _write(tmp_path / "x.h5")
+    with h5py.File(path, "r+") as f:
+        f.create_dataset("trials/t1/extras", shape=(4,), dtype="<f8", external=[(str(raw), 0, 32)])
+    err = _refused(path, "/trials/t1/extras")
+    assert "external file" in err.problem and "self-contained" in err.problem, err.problem
+
+
+def _with_shape_x(path: Path, version: str) -> Path:
+    """A shape reference (S = 3 frames, P = 2 points) with its x plane, written with data."""
+    with h5py.File(path, "r+") as f:
+        f.attrs["format_version"] = version
+        sg = f.create_group("trials/t1/reference/shape")
+        sg.create_dataset("time_s", data=np.array([0.0, 0.05, 0.1]))
+        sg.create_dataset("z_m", data=np.tile([0.15, 0.17], (3, 1)))
+        sg.create_dataset("deflection_m", data=np.zeros((3, 2)))
+        sg.create_dataset("deflection_x_m", data=np.full((3, 2), 1e-4))
+    return path
+
+
+def test_a_shape_reference_s_x_plane_needs_format_1_1(tmp_path):
+    """``reference/shape/deflection_x_m`` is a format-1.1 object (docs/log-format.md): refused in a
+    file that says 1.0, with the fix named; read in a 1.1 file."""
+    obj = "/trials/t1/reference/shape/deflection_x_m"
+    err = _refused(_with_shape_x(_write(tmp_path / "a.h5"), "1.0"), obj)
+    assert "format_version 1.0" in err.problem and 'set format_version to "1.1"' in err.problem
+    log = read_log(_with_shape_x(_write(tmp_path / "b.h5"), "1.1"))
+    np.testing.assert_array_equal(log.trials["t1"].reference.shape.deflection_x_m, np.full((3, 2), 1e-4))
