@@ -117,3 +117,42 @@ def test_the_import_name_follows_the_package_layout():
     assert mut._import_name("fusion/_kernels.py") == "needlefuse.fusion._kernels"
     assert mut._import_name("cli/evaluation/_metrics.py") == "needlefuse.cli.evaluation._metrics"
     assert mut._import_name("model/_loads.py") == "needlefuse.model._loads"
+
+
+def test_every_module_and_test_of_the_selection_is_in_the_tree():
+    """A renamed test file would make a module's mutants "survive" (pytest exits 5 only when
+    nothing at all is collected); the issue's critical modules all have an entry."""
+    for module, tests in mut.TESTS.items():
+        assert (ROOT / module).is_file(), module
+        for target in tests:
+            path, _, node = target.partition("::")
+            assert (ROOT / path).is_file(), (module, target)
+            if node:  # a test function of that file
+                assert f"def {node}(" in (ROOT / path).read_text(encoding="utf-8"), (module, target)
+    for module in ("model/_loads.py", "data/_logformat.py", "fusion/_kernels.py", "fusion/_online.py",
+                   "cli/_streaming.py"):
+        assert module in mut.TESTS, module
+
+
+def test_a_second_run_of_the_same_module_stops_while_the_first_holds_its_overlays(tmp_path):
+    """Two runs of one module share the overlay folders (a fixed path): the second would
+    rebuild the first's mutant under it (seen once: a killed mutant reported as a survivor)."""
+    with mut.module_lock(tmp_path, "cli/_streaming.py"):
+        with pytest.raises(SystemExit, match="another run of cli/_streaming.py is under way"):
+            mut.module_lock(tmp_path, "cli/_streaming.py")
+        with mut.module_lock(tmp_path, "fusion/_kernels.py"):  # another module: its own folders
+            pass
+    with mut.module_lock(tmp_path, "cli/_streaming.py"):  # released at the end of the run
+        pass
+
+
+def test_the_killing_test_is_read_from_the_end_of_the_run(tmp_path):
+    """A real ``pytest -q -x`` run: its last three lines (what the tool keeps) name the test."""
+    import subprocess
+
+    (tmp_path / "test_k.py").write_text("def test_ok():\n    pass\n\n\ndef test_bad():\n    assert 1 == 2\n")
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "test_k.py"],
+                         cwd=tmp_path, capture_output=True, text=True)
+    tail = "\n".join(res.stdout.strip().splitlines()[-3:])
+    assert mut.killed_by(tail) == "test_k.py::test_bad", res.stdout
+    assert mut.killed_by("5 passed in 0.1s") == ""

@@ -224,3 +224,117 @@ def test_a_valid_tube_geometry_gives_the_rigidity_e_times_i(tmp_path):
     log = read_log(_write(tmp_path / "tube.h5", geometry=(e, od, idm)))
     i_m4 = np.pi / 64 * (od**4 - idm**4)  # second moment of area of a tube
     assert log.needle.flexural_rigidity_nm2 == pytest.approx(e * i_m4, rel=1e-12)
+
+
+# -- survivors of the fresh sample (seed 2412, docs/testing.md) ------------------------------
+
+
+@pytest.mark.parametrize("inner_m", [1.27e-3, 1.5e-3], ids=["ID-equals-OD", "ID-above-OD"])
+def test_an_inner_diameter_not_below_the_outer_is_the_format_s_message(tmp_path, inner_m):
+    """docs/log-format.md: ``inner_diameter_m < outer_diameter_m``.  The reader says so
+    itself; the model's own check (a ValueError) would reach the user as "unreadable
+    (truncated or corrupt?)", which sends them looking for a broken file."""
+    err = _refused(_write(tmp_path / "id.h5", geometry=(200e9, 1.27e-3, inner_m)), "/needle")
+    assert err.problem.startswith("attribute 'inner_diameter_m' ("), err.problem
+    assert "must be smaller than 'outer_diameter_m'" in err.problem
+    assert "corrupt" not in err.problem
+
+
+def test_a_failure_without_a_message_is_named_by_its_type(tmp_path, monkeypatch):
+    """An OS error can come without text (``OSError()``): the one line still says what
+    happened (its type), never ends in an empty reason."""
+    import needlefuse.data._logformat as lf
+
+    def no_text(path):
+        raise OSError()
+
+    monkeypatch.setattr(lf, "suspicious_heaps", no_text)
+    err = _refused(_write(tmp_path / "q.h5"), "")
+    assert err.problem == "cannot read: OSError", err.problem
+
+
+def _wrench_unit(path: Path, unit: str) -> Path:
+    with h5py.File(path, "r+") as f:
+        f["trials/t1/ft/wrench"].attrs["unit"] = unit
+    return path
+
+
+@pytest.mark.parametrize("unit", ["[N, N·m]", "(N; N m)", "N and N·m"])
+def test_a_wrench_unit_in_brackets_or_without_is_read(tmp_path, unit):
+    """docs/log-format.md: ``N, N·m``, ``N; N m``, ``N and N·m`` or in brackets."""
+    log = read_log(_wrench_unit(_write(tmp_path / "u.h5"), unit))
+    assert log.trials["t1"].ft.wrench.shape == (12, 6)
+
+
+@pytest.mark.parametrize("unit", ["mN, N·m]", "kN, N·m)", "[mN, N·m]"])
+def test_a_wrench_unit_is_unbracketed_only_when_both_brackets_are_there(tmp_path, unit):
+    """Only a pair of brackets is stripped: a closing one alone leaves the text as it is,
+    so a milli- or kilonewton force is never read as newtons (the values are never rescaled)."""
+    err = _refused(_wrench_unit(_write(tmp_path / "u.h5"), unit), "/trials/t1/ft/wrench")
+    assert f"unit '{unit}'" in err.problem, err.problem
+
+
+def _tissue(path: Path, value: object) -> Path:
+    with h5py.File(path, "r+") as f:
+        f["trials/t1"].attrs["tissue"] = value
+    return path
+
+
+def test_a_text_attribute_of_several_strings_is_not_a_string(tmp_path):
+    """(Seed 3141.) An array of two strings is not one string: not its first element."""
+    err = _refused(_tissue(_write(tmp_path / "a.h5"), np.array([b"gelatin", b"agar"])), "/trials/t1")
+    assert err.problem == "attribute 'tissue' is not a string", err.problem
+    # one string in an array of one is that string
+    log = read_log(_tissue(_write(tmp_path / "b.h5"), np.array([b"agar"])))
+    assert log.trials["t1"].tissue == "agar"
+
+
+def test_an_inconsistent_rigidity_says_how_far_off_it_is(tmp_path):
+    """(Seed 3141.) E·I of the tube, by hand, against a stated rigidity 10 % above it: the
+    message gives the difference relative to the stated value, 100·|EI − R|/R = 9.09 %."""
+    e, od, idm = 200e9, 1.27e-3, 0.838e-3
+    ei = e * np.pi / 64 * (od**4 - idm**4)
+    path = _write(tmp_path / "r.h5", geometry=(e, od, idm))
+    with h5py.File(path, "r+") as f:
+        f["needle"].attrs["flexural_rigidity_nm2"] = 1.1 * ei
+    err = _refused(path, "/needle")
+    assert err.problem.startswith("inconsistent rigidity"), err.problem
+    assert "(9.09 % off, limit 1 %)" in err.problem, err.problem
+
+
+# -- survivors of a third fresh sample (seed 4242) ---------------------------------------------
+
+
+def test_a_dataset_stored_outside_the_file_is_refused_also_where_the_reader_does_not_look(tmp_path):
+    """docs/log-format.md: a log is self-contained, every dataset of it, not only those read
+    (the report's SHA-256 covers this file only).  An extra dataset whose values live in a raw
+    file next to it is refused by name."""
+    raw = tmp_path / "values.bin"
+    raw.write_bytes(np.arange(4, dtype="<f8").tobytes())
+    path = _write(tmp_path / "x.h5")
+    with h5py.File(path, "r+") as f:
+        f.create_dataset("trials/t1/extras", shape=(4,), dtype="<f8", external=[(str(raw), 0, 32)])
+    err = _refused(path, "/trials/t1/extras")
+    assert "external file" in err.problem and "self-contained" in err.problem, err.problem
+
+
+def _with_shape_x(path: Path, version: str) -> Path:
+    """A shape reference (S = 3 frames, P = 2 points) with its x plane, written with data."""
+    with h5py.File(path, "r+") as f:
+        f.attrs["format_version"] = version
+        sg = f.create_group("trials/t1/reference/shape")
+        sg.create_dataset("time_s", data=np.array([0.0, 0.05, 0.1]))
+        sg.create_dataset("z_m", data=np.tile([0.15, 0.17], (3, 1)))
+        sg.create_dataset("deflection_m", data=np.zeros((3, 2)))
+        sg.create_dataset("deflection_x_m", data=np.full((3, 2), 1e-4))
+    return path
+
+
+def test_a_shape_reference_s_x_plane_needs_format_1_1(tmp_path):
+    """``reference/shape/deflection_x_m`` is a format-1.1 object (docs/log-format.md): refused in a
+    file that says 1.0, with the fix named; read in a 1.1 file."""
+    obj = "/trials/t1/reference/shape/deflection_x_m"
+    err = _refused(_with_shape_x(_write(tmp_path / "a.h5"), "1.0"), obj)
+    assert "format_version 1.0" in err.problem and 'set format_version to "1.1"' in err.problem
+    log = read_log(_with_shape_x(_write(tmp_path / "b.h5"), "1.1"))
+    np.testing.assert_array_equal(log.trials["t1"].reference.shape.deflection_x_m, np.full((3, 2), 1e-4))

@@ -114,3 +114,99 @@ def test_a_detection_exactly_at_the_future_horizon_waits_and_one_beyond_is_refus
     assert est.ultrasound_summary()["pending"] == 1
     with pytest.raises(DataError, match="us_future_horizon_s"):
         est.add_us(np.nextafter(0.25 + horizon, np.inf), L - 0.004, 0.0)
+
+
+# -- survivors of the fresh sample (seed 2412, docs/testing.md) ------------------------------
+
+
+@pytest.mark.parametrize(
+    "force",
+    [[1.0, 2.0, 3.0], [1.0], np.zeros(3), "ab", b"\x01\x02", 5.0, {0: 1.0, 1: 2.0}],
+    ids=["three", "one", "array-of-3", "str-of-2", "bytes-of-2", "number", "dict-of-2"],
+)
+def test_a_template_force_that_is_not_two_numbers_is_refused_and_changes_nothing(force):
+    """docs/fusion.md: ``template_force`` is ``[R_x, R_y]``.  Three numbers are not two with
+    one ignored, and two characters or bytes are not two numbers (``None``: no reading)."""
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=0.02, warm_up=False)
+    first = est.add_ft(0.0, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=[0.0, 0.1])
+    with pytest.raises(DataError, match=r"template_force must be two real numbers \[R_x, R_y\]"):
+        est.add_ft(1e-3, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=force)
+    assert est.n_samples == 1 and first.time_s == 0.0
+
+
+def test_a_long_bad_value_is_shown_shortened_in_one_data_error():
+    """A value in a message is cut at 80 characters (77 and "..."), an integer beyond the float
+    range at 12 digits and its length: the error stays one readable line, and is a DataError
+    (not a TypeError from building the message)."""
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf", warm_up=False)
+    text = "x" * 100
+    with pytest.raises(DataError) as info:
+        est.add_ft(0.0, text, [0.0] * 6)
+    assert str(info.value) == f"depth_m must be a real number, got {repr(text)[:77]}..."
+    with pytest.raises(DataError) as info:
+        est.add_ft(0.0, 0.05, [0.0, 10**400, 0.0, 0.0, 0.0, 0.0])
+    # 10**400: a 1 and 400 zeros
+    assert str(info.value).endswith("out of the floating-point range, got 100000000000...(401 digits)")
+    assert est.n_samples == 0
+
+
+def _roll_run(first_wrench, first_roll):
+    """Two planes, sample 0 as given, then rolls of 0.2 rad; a detection (both planes)
+    acquired between samples 0 and 1, so that its roll is interpolated from sample 0's."""
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=2, warm_up=False)
+    w = [0.004, 0.05, 0.0, -0.012, -0.001, 0.0]
+    out = [est.add_ft(0.0, 0.05, first_wrench, first_roll)]
+    for k in range(1, 40):
+        out.append(est.add_ft(1e-3 * k, 0.05 + 1e-5 * k, w, 0.2))
+        if k == 5:
+            est.add_us(5e-4, 0.04, 1e-4, 2e-4, deflection_x_m=5e-5)
+    return [(e.tip_m, e.tip_sigma_m, e.tip_x_m, e.tip_x_sigma_m) for e in out]
+
+
+def test_before_the_first_finite_roll_the_roll_is_zero():
+    """As the batch path (``_filter._carry_finite``: "0 before the first finite one: causal, as
+    OnlineEstimator"), a non-finite roll carries the last finite one, 0 before the first.  A
+    first sample with a NaN roll is then the same as a dropped first sample (NaN wrench) at
+    roll 0, down to the bit, and not the same as one at 0.2 rad."""
+    nan_w = [float("nan")] * 6
+    nan_roll = _roll_run([0.004, 0.05, 0.0, -0.012, -0.001, 0.0], float("nan"))
+    assert nan_roll == _roll_run(nan_w, 0.0)
+    assert nan_roll != _roll_run(nan_w, 0.2)  # the interpolated roll reaches the estimates
+
+
+def test_a_template_gap_of_zero_is_valid_and_a_negative_one_is_not():
+    """``template_gap_m``: "finite, >= 0" (docs/log-format.md; the reader takes 0,
+    tests/data/test_format11.py): the online estimator takes 0 too (a template on the tissue)."""
+    from needlefuse.model import DataError
+
+    est = OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=0.0, warm_up=False)
+    assert est.template_gap_m == 0.0
+    e = est.add_ft(0.0, 0.05, [0.0, 0.05, 0.0, -0.012, 0.0, 0.0], template_force=[0.0, 0.1])
+    assert e.time_s == 0.0 and np.isfinite(e.tip_m)
+    with pytest.raises(DataError, match="template_gap_m must be finite and >= 0"):
+        OnlineEstimator(NEEDLE, "kf-us", planes=2, template_gap_m=-1e-9, warm_up=False)
+
+
+def test_with_the_gate_off_no_detection_counts_as_rejected():
+    """``gate_chi2 = 0`` turns the innovation gate off (FilterConfig): every attached detection
+    is used, however far off, so the summary counts none as rejected, as the batch path."""
+    import dataclasses
+
+    cfg = dataclasses.replace(VARIANT_CONFIGS["kf-us"], gate_chi2=0.0)
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg, warm_up=False)
+    w = [0.0, 0.05, 0.0, -0.012, 0.0, 0.0]
+    for k in range(60):
+        est.add_ft(1e-3 * k, 0.05 + 1e-5 * k, w)
+        if k in (20, 40):  # late detections, one close and one 3 mm off (the gate would take it)
+            est.add_us(1e-3 * (k - 5), 0.04, 1e-4 if k == 20 else 3e-3, 2e-4)
+    assert est.ultrasound_summary() == {"used": 2, "rejected": 0, "dropped": 0, "pending": 0}
+    gated = OnlineEstimator(NEEDLE, "kf-us", warm_up=False)  # the default gate: the 3 mm one is out
+    for k in range(60):
+        gated.add_ft(1e-3 * k, 0.05 + 1e-5 * k, w)
+        if k in (20, 40):
+            gated.add_us(1e-3 * (k - 5), 0.04, 1e-4 if k == 20 else 3e-3, 2e-4)
+    assert gated.ultrasound_summary()["rejected"] == 1
