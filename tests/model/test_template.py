@@ -167,6 +167,37 @@ def test_tissue_wrench_gives_the_tissue_base_loads():
     assert np.isnan(tw[7]).all() == bool(acting[7])
 
 
+def _into_sensor(w, theta):
+    """World-frame wrench rows into a sensor rolled by theta (R(theta)^T, by hand)."""
+    ct, st = np.cos(theta), np.sin(theta)
+    out = np.array(w, dtype=float)
+    for a, b in ((0, 1), (3, 4)):  # [Fx, Fy] and [Mx, My] turn alike; Fz, Mz stay
+        out[:, a] = ct * w[:, a] + st * w[:, b]
+        out[:, b] = -st * w[:, a] + ct * w[:, b]
+    return out
+
+
+def test_tissue_wrench_in_a_rolled_sensor_frame_is_the_rolled_world_one():
+    # taking the template out commutes with the roll: rows read by a sensor rolled by theta
+    # give the world-frame result turned by R(theta)^T (every component, per row)
+    rng = np.random.default_rng(4)
+    n = 40
+    b = rng.uniform(0.01, 0.16, n)
+    w = rng.normal(0, 0.1, (n, 6))
+    f = rng.normal(0, 0.2, (n, 2))
+    theta = rng.uniform(-np.pi, np.pi, n)
+    tpl = template_reaction(NEEDLE, b, 0.02, f)
+    assert np.isfinite(tpl.position_m).sum() > n // 2  # the template acts on most rows
+    got = tpl.tissue_wrench(_into_sensor(w, theta), C, roll_rad=theta)
+    want = _into_sensor(tpl.tissue_wrench(w, C), theta)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    # a quarter turn by hand: the sensor's x axis is the world's y axis
+    q = tpl.tissue_wrench(_into_sensor(w, np.full(n, np.pi / 2)), C, roll_rad=np.full(n, np.pi / 2))
+    world = tpl.tissue_wrench(w, C)
+    np.testing.assert_allclose(q[:, [0, 1, 3, 4]], np.column_stack(
+        [world[:, 1], -world[:, 0], world[:, 4], -world[:, 3]]), rtol=1e-12, atol=1e-15)
+
+
 @pytest.mark.parametrize("name", list(PAPER_MODELS))
 def test_rank_and_null_space_of_tissue_plus_template(name):
     """(p, R) -> (F_b, M_b) has rank 2 with a one-dimensional null space: the
