@@ -224,7 +224,7 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
     step(x, p, q, h1, 0.0, 1e-4, h2, 0.0, 1e-6, ph)
     order = np.argsort(us.available_s, kind="stable")
     j = 0
-    t_ft, t_fl, t_us = np.empty(m), np.empty(m), []
+    t_ft, t_fl, t_us, t_trim = np.empty(m), np.empty(m), [], []
     for i in range(m):
         while j < len(order) and us.available_s[order[j]] <= ft.time_s[i]:
             d = order[j]
@@ -233,12 +233,15 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
             t_us.append(time.perf_counter_ns() - t0)
             j += 1
         w = ft.wrench[i]
+        base = est._base
         t0 = time.perf_counter_ns()
         est.add_ft(ft.time_s[i], ft.depth_m[i], w)
         t1 = time.perf_counter_ns()
         step(x, p, q, h1, float(w[1]), 1e-4, h2, float(w[3]), 1e-6, ph)
         t2 = time.perf_counter_ns()
         t_ft[i], t_fl[i] = t1 - t0, t2 - t1
+        if est._base != base:  # this call trimmed the buffer
+            t_trim.append(t1 - t0)
     med_ft, med_fl = float(np.median(t_ft) / 1e3), float(np.median(t_fl) / 1e3)
     med_us = float(np.median(t_us) / 1e3) if t_us else math.nan
     return {f"planes{planes}_add_ft_median_us": med_ft, f"planes{planes}_floor_median_us": med_fl,
@@ -248,7 +251,10 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
             f"planes{planes}_floor_p99_us": float(np.percentile(t_fl, 99) / 1e3),
             f"planes{planes}_add_ft_max_us": float(np.max(t_ft[1000:]) / 1e3),
             f"planes{planes}_add_ft_over_100us": int(np.sum(t_ft[1000:] > 100e3)),
-            f"planes{planes}_add_us_median_us": med_us, f"planes{planes}_add_us_over_floor": med_us / med_fl}
+            f"planes{planes}_add_us_median_us": med_us, f"planes{planes}_add_us_over_floor": med_us / med_fl,
+            # the calls that trimmed the buffer (issue 19: none above 100 µs)
+            f"planes{planes}_trims": len(t_trim),
+            f"planes{planes}_trim_call_max_us": float(np.max(t_trim) / 1e3) if t_trim else math.nan}
 
 
 if __name__ == "__main__":

@@ -38,13 +38,13 @@ from ._filter import (
 
 __all__ = ["ConcurrentUseError", "Estimate", "OnlineEstimator"]
 
-#: Samples kept before the oldest step a late detection can reach (s).  The
-#: F/T gate looks back up to ``ft_gate_max_run_s`` (<= MAX_GATE_RUN_S, 0.25 s)
-#: from a replayed step: this margin keeps that look-back inside the buffer.
-_TRIM_MARGIN_S = 0.5
+#: Samples kept before the oldest step a late detection can reach (s): fusion/_step.py.
+_TRIM_MARGIN_S = S.TRIM_MARGIN_S
 
 
 _F64 = np.dtype(np.float64)
+#: the views a trim swaps with their spare ones (``name + "_b"``; fusion/_step.swap_trim)
+_SWAPPED = frozenset(n + b for n in ("sf", "flags", "pre_x", "pre_p") for b in ("", "_b"))
 
 
 def _exclusive(method):
@@ -287,7 +287,13 @@ class _Buffers:
         self._err = error_model_of(self.needle, cfg, self.planes, gap)
         self._two = K.two_flag(self.planes)
         self._cap = 0
-        self._arena(4096, 64)
+        # room for twice the kept window at 1 kHz (history_s + the margin) and a quarter
+        # more, so that a trim never grows the buffer at that rate (growing, a new arena,
+        # costs milliseconds); a faster sensor grows it once or twice at the start
+        cap = 4096
+        while cap < 2.5e3 * (cfg.history_s + _TRIM_MARGIN_S):
+            cap *= 2
+        self._arena(cap, 64)
         v = self._views
         v["x"][:], v["p"][:] = self._consts.x0, self._consts.p0
         v["count"][:] = new_counts()
@@ -298,6 +304,7 @@ class _Buffers:
         v["oi"][S.OI_SCALE] = int(sigma_scaled(cfg))
         em, est = self._err if self._err is not None else (None, None)
         self._trim = K.bound(S.trim, *self._a[:4], 1, 2, 0.0, self._dets.forgotten)
+        self._swap_trim = K.bound(S.swap_trim, *self._a[:4], 1, 0.0, self._dets.forgotten)
         self._arrive = K.bound(S.online_arrival, *self._a[:4], self._two, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self._step = K.bound(S.online_step, *self._a[:4], self._two, em, est, 0, 0.0, 0.0, *([0.0] * 6),
                              0.0, 0.0, 0.0, False)
@@ -313,6 +320,9 @@ class _Buffers:
         old = getattr(self, "_views", None)
         if old is not None:
             for name, arr in old.items():
+                if self._half and name in _SWAPPED:
+                    # the spare buffers are live: into the new arena's live ones
+                    name = name[:-2] if name.endswith("_b") else name + "_b"
                 v[name][: arr.shape[0]] = arr  # the leading rows (buffers grow, never shrink)
         else:
             v["cs"][:] = (c.length_m, c.ei_nm2, c.clamp_m, c.gate_chi2, c.history_s, c.ft_gate_chi2,
@@ -321,14 +331,20 @@ class _Buffers:
             v["planes"][0] = c.planes
         self._views = v
         self._c = c._replace(cols=v["cols"], qdiag=v["qdiag"], x0=v["x0"], p0=v["p0"])
-        self._s = K.Samples(v["sf"], v["flags"])
-        self._w = K.Work(v["x"], v["p"], v["pre_x"], v["pre_p"], v["scratch"])
+        # the sample buffers' groups: live, and the spare ones (swapped in by a trim)
+        self._halves = tuple(
+            (K.Samples(v["sf" + b], v["flags" + b]),
+             K.Work(v["x"], v["p"], v["pre_x" + b], v["pre_p" + b], v["scratch"])) for b in ("", "_b"))
+        self._half = 0
+        self._s, self._w = self._halves[0]
         # outputs of the newest sample are read from its slot; no posteriors stored
         self._o = K.Out(v["ox"], v["otip"], v["op"], False)
         self._pk, self._nb, self._ss, self._oi, self._count = v["pk"], v["nb"], v["ss"], v["oi"], v["count"]
         dets = self._dets
         dets.f, dets.i, dets.slots, dets.count = v["df"], v["di"], v["slots"], v["count"]
         self._cap = cap
+        # a quarter before the buffer is full, the rows to keep start moving (_step.start_move)
+        self._oi[S.OI_CP_AT] = cap - cap // 4
         dets.reslot()
         if hasattr(self, "_step"):
             self._rebind()
@@ -343,23 +359,41 @@ class _Buffers:
         em, est = self._err if self._err is not None else (None, None)
         self._call = functools.partial(self._step, *self._a[:4], self._two, em, est)
 
-    def _make_room(self) -> None:
-        """The buffer is full: drop the samples that no admissible late detection can
-        reach (one compiled pass: fusion/_step.trim), or grow it."""
+    def _droppable(self) -> int:
+        """The leading samples no admissible late detection can reach any more."""
         keep_from_t = self._last_t - self.config.history_s - _TRIM_MARGIN_S
-        drop = int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
+        return int(np.searchsorted(self._s.f[: self._len, K.S_TIME_S], keep_from_t, side="left")) - 1
+
+    def _make_room(self) -> None:
+        """The buffer is full: the samples no admissible late detection can reach go.  The
+        rows to keep were moved to the spare buffers a few per :meth:`add_ft` from a
+        quarter before (fusion/_step.precopy), which are swapped in now
+        (fusion/_step.swap_trim): no call moves the whole kept window (~0.2 ms).  Without
+        such a move, one compiled pass moves them (fusion/_step.trim); a buffer still
+        three quarters full grows."""
+        # (as few Python steps as can be: each costs microseconds on this rare, cold path)
+        oi, dets = self._oi, self._dets
+        drop = int(oi[S.OI_CP_SRC])
         if drop > 0:
-            dets = self._dets
-            m_before = dets.m
-            dets.m = int(self._trim(*self._a[:4], drop, self._len, dets.gate, dets.forgotten))
+            dets.m = int(self._swap_trim(*self._a[:4], self._len, dets.gate, dets.forgotten))
+            self._half ^= 1
+            self._s, self._w = self._halves[self._half]
             self._len -= drop
             self._base += drop
-            self._oi[S.OI_BASE] = self._base
-            # the forgotten rows are the oldest, folded in already (older than the settle time)
-            self._oi[S.OI_FOLD] = max(int(self._oi[S.OI_FOLD]) - (m_before - dets.m), 0)
+        else:
+            drop = self._droppable()
+            if drop > 0:
+                m_before = dets.m
+                dets.m = int(self._trim(*self._a[:4], drop, self._len, dets.gate, dets.forgotten))
+                self._len -= drop
+                self._base += drop
+                oi[S.OI_BASE] = self._base
+                # the forgotten rows are the oldest, folded in already (older than the settle time)
+                oi[S.OI_FOLD] = max(int(oi[S.OI_FOLD]) - (m_before - dets.m), 0)
         if self._len >= self._cap * 3 // 4:
-            self._arena(self._cap * 2, self._dets.f.shape[0])
-        self._rebind()
+            self._arena(self._cap * 2, self._dets.f.shape[0])  # (rebinds)
+        else:
+            self._d = dets.view()
 
 
 class OnlineEstimator(_Buffers):

@@ -56,7 +56,20 @@ _CH_T, _CH_Y, _CH_R, _CH_ROLL, _CH_ROW = range(5)
 #: global index of buffer slot 0; detection rows before OI_FOLD are folded into the
 #: scale; global index of the first accepted F/T update (-1 before); 1: scale on
 OI_BASE, OI_FOLD, OI_FIRST, OI_SCALE = range(4)
-N_OI = 4
+#: the move ahead of a trim (:func:`precopy`): the first buffer row kept (0: no move
+#: under way) and the first row not yet copied, each sample row ``r >= OI_CP_SRC`` going
+#: to row ``r - OI_CP_SRC`` of the spare buffers (the ``*_b`` views)
+OI_CP_SRC, OI_CP_CUR = 4, 5
+#: the buffer row from which on the move is started (a quarter of the buffer before full)
+OI_CP_AT = 6
+N_OI = 7
+#: rows a call moves at most ahead of a trim (~3 a call are needed: the move starts a
+#: quarter of the buffer before it is full, with at most three quarters to move)
+PRECOPY_ROWS = 8
+#: Samples kept before the oldest step a late detection can reach (s).  The F/T gate
+#: looks back up to ``ft_gate_max_run_s`` (<= MAX_GATE_RUN_S, 0.25 s) from a replayed
+#: step: this margin keeps that look-back inside the buffer.
+TRIM_MARGIN_S = 0.5
 
 #: The variance scale's constants (fusion/_sigmascale.py documents them).
 TRIPLET_SPAN_S = 0.4
@@ -407,9 +420,13 @@ VIEWS = (
     ("cols", 1, ("3", "n")), ("di", 1, ("mcap", "NI")), ("slots", 1, ("cap1", "2")), ("count", 1, ("NC",)),
     ("oi", 1, ("NOI",)), ("planes", 1, ("1",)),
     ("flags", 2, ("cap", "NF")), ("store_p", 2, ("1",)),
+    # the spare sample buffers, filled ahead of a trim (precopy) and then swapped in
+    ("sf_b", 0, ("cap", "NS")), ("pre_x_b", 0, ("cap", "n")), ("pre_p_b", 0, ("cap", "n", "n")),
+    ("flags_b", 2, ("cap", "NF")),
 )
 (V_CS, V_QDIAG, V_X0, V_P0, V_SF, V_DF, V_X, V_P, V_PRE_X, V_PRE_P, V_SCRATCH, V_OX, V_OTIP, V_OP, V_PK,
- V_NB, V_SS, V_EV, V_COLS, V_DI, V_SLOTS, V_COUNT, V_OI, V_PLANES, V_FLAGS, V_STORE_P) = range(len(VIEWS))
+ V_NB, V_SS, V_EV, V_COLS, V_DI, V_SLOTS, V_COUNT, V_OI, V_PLANES, V_FLAGS, V_STORE_P,
+ V_SF_B, V_PRE_X_B, V_PRE_P_B, V_FLAGS_B) = range(len(VIEWS))
 #: Consts' scalars in the ``cs`` view
 CS_LENGTH, CS_EI, CS_CLAMP, CS_GATE, CS_HISTORY, CS_FT_GATE, CS_FT_MAX_RUN, CS_GAP = range(8)
 
@@ -477,8 +494,13 @@ def online_step(fa, ia, ba, lay, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5, 
     (``time_s, depth_m, tip_m, tip_sigma_m, skipped, tip_x_m, tip_x_sigma_m``; the x
     fields are meaningless for one plane) and whether the noise window just filled."""
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
-    return _online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5,
-                        roll, tx, ty, sensed)
+    res = _online_step(c, s, d, w, o, pk, nb, ss, oi, ev, two, em, est, k, t, b, w0, w1, w2, w3, w4, w5,
+                       roll, tx, ty, sensed)
+    if oi[OI_CP_SRC] > 0:  # a trim is coming: a few more rows to keep moved ahead of it
+        precopy(fa, ba, lay, oi, k + 1, PRECOPY_ROWS)
+    elif k + 1 >= oi[OI_CP_AT]:
+        start_move(s.f, k + 1, t - c.history_s - TRIM_MARGIN_S, oi)
+    return res
 
 
 @njit(cache=True, error_model="numpy")
@@ -520,6 +542,10 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
         if j < oi[OI_FOLD]:
             oi[OI_FOLD] -= 1
     elif state == K.DET_ATTACHED and n_len > 0:
+        if oi[OI_CP_SRC] > 0 and di[j, K.I_SLOT] < oi[OI_CP_CUR]:
+            # the replay rewrote the rows from the detection's slot on (_kernels._recompute):
+            # those moved ahead of the trim are moved again
+            oi[OI_CP_CUR] = max(di[j, K.I_SLOT], oi[OI_CP_SRC])
         depth = sf[n_len - 1, K.S_DEPTH_M]
         if two is not None:
             tip, var, tip_x, var_x = K.readout2(c, w, depth, sf[n_len - 1, K.S_ROLL_RAD])
@@ -602,7 +628,8 @@ def reslot(di, slots):
 def trim(fa, ia, ba, lay, drop, n_len, gate, totals):
     """Online: the buffer's first ``drop`` of ``n_len`` samples go (their F/T outcomes and
     the detections of their steps into ``totals``); the rest move to the front with
-    their stored states, the detection rows with their slots.  Returns the rows kept."""
+    their stored states, the detection rows with their slots.  Returns the rows kept.
+    (The fallback of :func:`swap_trim`, when no move ran ahead of the trim.)"""
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
     count_ft(s.flags, 0, drop, totals)
     sf, flags, pre_x, pre_p = s.f, s.flags, w.pre_x, w.pre_p
@@ -616,6 +643,90 @@ def trim(fa, ia, ba, lay, drop, n_len, gate, totals):
             pre_x[k, i] = pre_x[k + drop, i]
             for j in range(n):
                 pre_p[k, i, j] = pre_p[k + drop, i, j]
+    return _forget(d, lay, drop, gate, totals)
+
+
+@njit(cache=True, error_model="numpy")
+def swap_trim(fa, ia, ba, lay, n_len, gate, totals):
+    """Online, the buffer full and the rows to keep moved ahead (:func:`precopy`, from row
+    ``oi[OI_CP_SRC]``): the last rows moved, the first ``OI_CP_SRC`` rows' F/T outcomes
+    and detections into ``totals``, then the spare buffers swapped in (their offsets in
+    ``lay``): :func:`trim`'s result, without moving the whole kept window in one call;
+    the bookkeeping (``OI_BASE``, ``OI_FOLD``) too.  Returns the detection rows kept."""
+    c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
+    drop = oi[OI_CP_SRC]
+    precopy(fa, ba, lay, oi, n_len, n_len)
+    count_ft(s.flags, 0, drop, totals)
+    _swap(lay, V_SF, V_SF_B)
+    _swap(lay, V_PRE_X, V_PRE_X_B)
+    _swap(lay, V_PRE_P, V_PRE_P_B)
+    _swap(lay, V_FLAGS, V_FLAGS_B)
+    oi[OI_CP_SRC] = 0
+    oi[OI_CP_CUR] = 0
+    m_before = d.f.shape[0]
+    kept = _forget(d, lay, drop, gate, totals)
+    oi[OI_BASE] += drop
+    # the forgotten rows are the oldest, folded in already (older than the settle time)
+    oi[OI_FOLD] = max(oi[OI_FOLD] - (m_before - kept), 0)
+    return kept
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _swap(lay, a, b):
+    o = lay[N_L_SIZES + a]
+    lay[N_L_SIZES + a] = lay[N_L_SIZES + b]
+    lay[N_L_SIZES + b] = o
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def start_move(sf, n_len, keep_from_t, oi):
+    """Online, a quarter before the buffer is full: the move ahead of the trim starts from
+    the first row to keep, the last sample before ``keep_from_t`` (no admissible late
+    detection reaches further back, now or later); none while that is row 0."""
+    lo, hi = 0, n_len
+    while lo < hi:  # numpy's searchsorted(times, keep_from_t, side="left")
+        mid = (lo + hi) // 2
+        if sf[mid, K.S_TIME_S] < keep_from_t:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo - 1 > 0:
+        oi[OI_CP_SRC] = lo - 1
+        oi[OI_CP_CUR] = lo - 1
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def precopy(fa, ba, lay, oi, hi, most):
+    """Online, ahead of a trim: up to ``most`` sample rows from ``oi[OI_CP_CUR]`` (below
+    ``hi``) with their stored states to the spare buffers, row ``r`` to ``r - OI_CP_SRC``.
+    A row moved is rewritten only by a late detection's replay: :func:`online_arrival`
+    then moves it again (``OI_CP_CUR`` back to the detection's slot)."""
+    lo = oi[OI_CP_CUR]
+    hi = min(hi, lo + most)
+    if hi <= lo:
+        return
+    src, n = oi[OI_CP_SRC], lay[L_N]
+    _move(fa, lay, V_SF, V_SF_B, K.N_S_FIELDS, lo, hi, src)
+    _move(fa, lay, V_PRE_X, V_PRE_X_B, n, lo, hi, src)
+    _move(fa, lay, V_PRE_P, V_PRE_P_B, n * n, lo, hi, src)
+    _move(ba, lay, V_FLAGS, V_FLAGS_B, K.N_F_FIELDS, lo, hi, src)
+    oi[OI_CP_CUR] = hi
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _move(a, lay, live, spare, width, lo, hi, src):
+    """Rows ``lo..hi-1`` of view ``live`` (``width`` entries a row, C order) to rows
+    ``lo - src..`` of view ``spare`` (another part of the same arena ``a``)."""
+    o_from = lay[N_L_SIZES + live]
+    o_to = lay[N_L_SIZES + spare] - src * width
+    for i in range(lo * width, hi * width):
+        a[o_to + i] = a[o_from + i]
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _forget(d, lay, drop, gate, totals):
+    """A trim's detection part: the rows of the dropped steps are counted into ``totals``
+    and forgotten, the others move with their slots (shifted by ``drop``)."""
     cnt = d.count
     cnt[K.CNT_TRIMMED] += drop
     if cnt[K.CNT_FIRST_UPDATE] >= 0:

@@ -126,3 +126,72 @@ def test_pack_by_hand():
     # shallow: valid but not updating, and not implausible
     sf, flags, nb, k = _pack(cfg, [0.0], [0.5 * cfg.min_depth_m], w[:1], [0.0], np.zeros((0, 2)))
     np.testing.assert_array_equal(flags[0, :3], [True, False, False])
+
+
+@pytest.mark.parametrize("rebuild", [False, True])
+def test_trims_move_the_kept_rows_ahead_and_keep_them_bit_for_bit(rebuild):
+    """Trimming moves the kept rows to the spare buffers a few per ``add_ft`` ahead of the
+    trim (``_step.precopy``) and swaps them in when the buffer is full (``swap_trim``);
+    late detections replay rows already moved (they must be moved again).  After several
+    trims the rows held are the batch path's rows of the same samples, column by column,
+    and each swap had only the last few rows left to move (those of a replay just before).
+    ``rebuild``: the arena is rebuilt twice while the spare buffers are live and a move
+    is under way (more detection rows, then a buffer twice as long): the same estimates."""
+    t, b, w, dets, _ = synthetic(n=12000, seed=1, latency=0.08)
+    ua = dets["us_available_time_s"].copy()
+    ua[3::11] += 0.3  # late, out of order: replays of rows moved already
+    cfg = VARIANT_CONFIGS["kf-us"].with_(history_s=0.5)
+    ft = ForceTorqueStream(t, b, w)
+    us = UltrasoundStream(dets["us_time_s"], dets["us_z_m"], dets["us_deflection_m"], dets["us_sigma_m"], ua)
+    prep = prepare(NEEDLE, ft, us, config=cfg)
+    trace = execute(prep, every_step=True)
+    work = trace.work  # every step's stored state, not a ring
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
+    left, fallback = [], []
+    swap, trim = est._swap_trim, est._trim
+
+    def counted_swap(fa, ia, ba, lay, n_len, *rest):
+        left.append(n_len - int(est._oi[S.OI_CP_CUR]))
+        return swap(fa, ia, ba, lay, n_len, *rest)
+
+    def counted_trim(*args):
+        fallback.append(1)
+        return trim(*args)
+
+    est._swap_trim, est._trim = counted_swap, counted_trim
+    order = np.lexsort((us.time_s, us.available_s))
+    j, replays_while_moving, rebuilt, out = 0, 0, [], []
+    for k in range(t.size):
+        if rebuild and est._half == 1 and est._oi[S.OI_CP_SRC] > 0 and len(rebuilt) < 2:
+            if not rebuilt:
+                est._dets.grow()
+            elif est._oi[S.OI_CP_CUR] > est._oi[S.OI_CP_SRC] + 100 and est._cap == 4096:
+                est._arena(2 * est._cap, est._dets.f.shape[0])
+            rebuilt.append(k) if len(rebuilt) == 0 or est._cap == 8192 else None
+        while j < order.size and us.available_s[order[j]] <= t[k]:
+            i = order[j]
+            before = int(est._oi[S.OI_CP_CUR])
+            est.add_us(us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i])
+            replays_while_moving += int(est._oi[S.OI_CP_CUR]) < before
+            j += 1
+        out.append(est.add_ft(t[k], b[k], w[k]))
+    for i in order[j:]:  # arriving after the last sample: the batch path applies them too
+        est.add_us(us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i])
+    assert len(left) >= (2 if rebuild else 3) and not fallback
+    assert len(rebuilt) == (2 if rebuild else 0)
+    assert replays_while_moving > 10  # the move was set back by replays, and caught up
+    # left to move at a swap: none, or the rows a replay just before it rewrote (at most
+    # history_s of them, fewer than the replay itself redid), never the kept window
+    lo, n = est._base, est._len
+    assert lo > 0 and lo + n == t.size and n > 1000
+    assert min(left) <= S.PRECOPY_ROWS and max(left) <= 0.5 / 1e-3
+    for col in range(K.N_S_FIELDS):
+        np.testing.assert_array_equal(est._s.f[:n, col], prep.samples.f[lo:, col], err_msg=f"column {col}")
+    np.testing.assert_array_equal(est._s.flags[:n], prep.samples.flags[lo:])
+    np.testing.assert_array_equal(est._w.pre_x[:n], work.pre_x[lo:])
+    np.testing.assert_array_equal(est._w.pre_p[:n], work.pre_p[lo:])
+    np.testing.assert_array_equal(est.state, work.x)
+    tip = np.array([e.tip_m for e in out])
+    ok = ~np.array([e.skipped for e in out])
+    assert ok.sum() > 11000
+    np.testing.assert_array_equal(tip[ok], trace.tip[ok, 0])
