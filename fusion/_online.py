@@ -569,49 +569,47 @@ class OnlineEstimator(_Buffers):
             NaN: a dropped reading (no template row this sample); None: no
             sensorised template, the hole constraint instead.
         """
+        # (one method, not a locked wrapper around a second: a call level is ~3% of it)
         if not self._lock.acquire(False):
             raise self._busy()
         try:
-            return self._add_ft(time_s, depth_m, wrench, roll_rad, template_force)
+            # Transactional: everything that can raise is checked before the first change.
+            # The common call of a control loop (floats, a float64 wrench row, no roll, no
+            # template) is accepted here at once; any other goes through _check_ft_call,
+            # which accepts exactly these with the same values and words the errors.
+            ok = False
+            if (type(time_s) in _FLOATS and type(depth_m) in _FLOATS and type(wrench) is np.ndarray
+                    and type(roll_rad) is float and roll_rad == 0.0 and template_force is None):
+                t, b = float(time_s), float(depth_m)
+                if (self._last_t < t < math.inf and 0.0 <= b <= self._length and wrench.dtype is _F64
+                        and wrench.size == 6):
+                    w = wrench.tolist()
+                    ok = type(w[0]) is float  # (a 2-D array of six entries gives lists)
+            if ok:
+                roll, tpl_x, tpl_y, sensed = 0.0, math.nan, math.nan, False
+            else:
+                t, b, w, roll, tpl_x, tpl_y, sensed = _check_ft_call(self, time_s, depth_m, wrench, roll_rad,
+                                                                      template_force)
+            # -- commit: nothing below raises --
+            if self._len == self._cap:
+                self._make_room()
+            pos = self._len
+            # packing, pending detections, the step, its detections, the error model, the
+            # variance scale and the readout: one compiled call (fusion/_step.py)
+            fields, full = self._call(pos, t, b, *w, roll, tpl_x, tpl_y, sensed)
+            self._len = pos + 1
+            self._last_t = t
+            if full:  # the noise window is full: measured once, for the later samples
+                S.measure_noise(self._pk, self._nb, self.config, self.planes)
+            if self._two is None:
+                # one plane: the x fields' defaults, the math.nan objects themselves (tuple
+                # equality takes identical objects as equal: NaN fields compare equal)
+                fields = fields[:5] + _NO_X
+            # the named tuple from its seven fields without its Python __new__ (a third of the cost)
+            est = self._last_estimate = _tuple_new(Estimate, fields)
+            return est
         finally:
             self._lock.release()
-
-    def _add_ft(
-        self, time_s: object, depth_m: object, wrench: object, roll_rad: object, template_force: object,
-    ) -> Estimate:
-        # Transactional: everything that can raise is checked before the first change.
-        # The common call of a control loop (floats, a float64 wrench row, no roll, no
-        # template) is accepted here at once; any other goes through _check_ft_call, which
-        # accepts exactly these with the same values and words the errors.
-        ok = False
-        if (type(time_s) in _FLOATS and type(depth_m) in _FLOATS and type(wrench) is np.ndarray
-                and type(roll_rad) is float and roll_rad == 0.0 and template_force is None):
-            t, b = float(time_s), float(depth_m)
-            if (self._last_t < t < math.inf and 0.0 <= b <= self._length and wrench.dtype is _F64
-                    and wrench.size == 6):
-                w = wrench.tolist()
-                ok = type(w[0]) is float  # (a 2-D array of six entries gives lists)
-        if ok:
-            roll, tpl_x, tpl_y, sensed = 0.0, math.nan, math.nan, False
-        else:
-            t, b, w, roll, tpl_x, tpl_y, sensed = _check_ft_call(self, time_s, depth_m, wrench, roll_rad,
-                                                                  template_force)
-        # -- commit: nothing below raises --
-        if self._len == self._cap:
-            self._make_room()
-        pos = self._len
-        # packing, pending detections, the step, its detections, the error model, the
-        # variance scale and the readout: one compiled call (fusion/_step.py)
-        fields, full = self._call(pos, t, b, *w, roll, tpl_x, tpl_y, sensed)
-        self._len = pos + 1
-        self._last_t = t
-        if full:  # the noise window is full: measured once, for the later samples
-            S.measure_noise(self._pk, self._nb, self.config, self.planes)
-        if self._two is None:
-            fields = fields[:5] + _NO_X  # one plane: the x fields' defaults (the math.nan objects)
-        # the named tuple from its seven fields without its Python __new__ (a third of the cost)
-        est = self._last_estimate = _tuple_new(Estimate, fields)
-        return est
 
     def add_us(
         self,

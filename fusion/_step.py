@@ -527,7 +527,7 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
     df[j] = (t, z, y, r, np.nan, 0.0, ux, 0.0)  # columns K.D_*
     di[j] = (slot, K.DET_NOT_ARRIVED, 0, 0)  # columns K.I_*
     lay[L_M] = m + 1
-    ranges_insert(d.slots, j)
+    ranges_insert(d.slots, di, j, m + 1)
     if j < oi[OI_FOLD]:  # among the folded rows: far too late, it will be dropped
         oi[OI_FOLD] += 1
     dn = K.Dets(df[: m + 1], di[: m + 1], d.slots, d.count)
@@ -538,7 +538,7 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
             df[i] = df[i + 1]
             di[i] = di[i + 1]
         lay[L_M] = m
-        ranges_remove(d.slots, j)
+        ranges_remove(d.slots, di, j, m)
         if j < oi[OI_FOLD]:
             oi[OI_FOLD] -= 1
     elif state == K.DET_ATTACHED and n_len > 0:
@@ -753,23 +753,53 @@ def _forget(d, lay, drop, gate, totals):
     return kept
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def ranges_insert(slots, j):
-    """Online: detection row ``j`` was inserted (rows ``j..`` moved down one): every slot's
-    row range ``[a, b)`` follows its rows (``a >= j``: ``a + 1``; ``b > j``: ``b + 1``)."""
-    for s_ in range(slots.shape[0]):
-        if slots[s_, 0] >= j:
-            slots[s_, 0] += 1
-        if slots[s_, 1] > j:
-            slots[s_, 1] += 1
+@njit(cache=True, error_model="numpy")
+def ranges_insert(slots, di, j, m):
+    """Online: detection row ``j`` of ``m`` was inserted (rows ``j..`` moved down one): every
+    slot's row range ``[a, b)`` follows its rows (``a >= j``: ``a + 1``; ``b > j``: ``b + 1``).
+    Only the slots of the rows after ``j`` can hold such a range (:func:`_shift_ranges`)."""
+    if not _shift_ranges(slots, di, j + 1, m, j, 1):
+        for s_ in range(slots.shape[0]):
+            _shift_range(slots, s_, j, 1)
+
+
+@njit(cache=True, error_model="numpy")
+def ranges_remove(slots, di, j, m):
+    """Online: detection row ``j`` was removed (rows after it, now ``j..m-1``, moved up one)."""
+    if not _shift_ranges(slots, di, j, m, j, -1):
+        for s_ in range(slots.shape[0]):
+            _shift_range(slots, s_, j, -1)
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def ranges_remove(slots, j):
-    """Online: detection row ``j`` was removed (rows after it moved up one)."""
-    for s_ in range(slots.shape[0]):
-        if slots[s_, 0] > j:
-            slots[s_, 0] -= 1
-        if slots[s_, 1] > j:
-            slots[s_, 1] -= 1
+def _shift_range(slots, s_, j, step):
+    """One slot's range after a row inserted (``step`` 1) or removed (-1) at ``j``."""
+    if slots[s_, 0] > j or (step > 0 and slots[s_, 0] == j):
+        slots[s_, 0] += step
+    if slots[s_, 1] > j:
+        slots[s_, 1] += step
 
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _shift_ranges(slots, di, lo, hi, j, step):
+    """:func:`_shift_range` for the slots of rows ``lo..hi-1`` only, each once, instead of
+    all ``cap + 1`` slots (a detection's cost grew with the buffer).  A non-empty range
+    ``[a, b)`` holds rows of its own slot only; one that moves (``b > j``) holds a row
+    after ``j``, so its slot is among these rows' (an empty range, moved or not, stays
+    empty: it can be left).  Rows are in acquisition order and so are their slots; if
+    not, nothing is changed and False returned (the caller then shifts every slot)."""
+    n_slots = slots.shape[0]
+    last = -1
+    for i in range(lo, hi):
+        s_ = di[i, K.I_SLOT]
+        if 0 <= s_ < n_slots:
+            if s_ < last:
+                return False
+            last = s_
+    last = -1
+    for i in range(lo, hi):
+        s_ = di[i, K.I_SLOT]
+        if 0 <= s_ < n_slots and s_ != last:
+            _shift_range(slots, s_, j, step)
+            last = s_
+    return True

@@ -233,7 +233,7 @@ def test_two_threads_on_one_estimator_get_a_clear_error_not_a_corrupted_state():
 
     got = []
     # hold the estimator inside one of its calls for a moment, so the intruder meets it busy
-    orig = est._add_ft
+    orig = est._call  # the compiled step, inside the call's lock
 
     def slow(*args):
         e = orig(*args)
@@ -241,7 +241,7 @@ def test_two_threads_on_one_estimator_get_a_clear_error_not_a_corrupted_state():
             stop.wait(0.002)
         return e
 
-    est._add_ft = slow
+    est._call = slow
     th = threading.Thread(target=intruder)
     th.start()
     try:

@@ -195,3 +195,43 @@ def test_trims_move_the_kept_rows_ahead_and_keep_them_bit_for_bit(rebuild):
     ok = ~np.array([e.skipped for e in out])
     assert ok.sum() > 11000
     np.testing.assert_array_equal(tip[ok], trace.tip[ok, 0])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_slot_ranges_follow_an_inserted_or_removed_row_as_the_full_scan(seed):
+    """``ranges_insert`` / ``ranges_remove`` shift only the slots of the rows after the
+    change; the result is every slot's range as the rule applied to all slots gives it
+    (and as rebuilt from the rows), for every insertion point.  Rows out of slot order
+    take the full scan."""
+    rng = np.random.default_rng(seed)
+    m, n_slots = 30, 40
+    rows = np.sort(rng.integers(1, n_slots, m))
+    rows[rng.random(m) < 0.2] = K.SLOT_UNKNOWN if seed else rows[0]  # pending rows / a disorder
+    if seed:
+        rows = np.concatenate([rows[rows != K.SLOT_UNKNOWN], rows[rows == K.SLOT_UNKNOWN]])
+    for j in range(m + 1):
+        di = np.zeros((m + 1, K.N_I_FIELDS), dtype=np.int64)
+        di[:m, K.I_SLOT] = rows
+        slots = np.zeros((n_slots, 2), dtype=np.int64)
+        S.reslot(di[:m], slots)
+        full = slots.copy()
+        for s_ in range(n_slots):  # the rule on every slot, by hand
+            full[s_, 0] += full[s_, 0] >= j
+            full[s_, 1] += full[s_, 1] > j
+        di[j + 1 :], di[j] = di[j:m].copy(), 0
+        di[j, K.I_SLOT] = K.SLOT_UNKNOWN  # the new row: not attached yet
+        S.ranges_insert(slots, di, j, m + 1)
+        nonempty = full[:, 1] > full[:, 0]
+        np.testing.assert_array_equal(slots[nonempty], full[nonempty])
+        assert not (slots[~nonempty, 1] > slots[~nonempty, 0]).any()
+        rebuilt = np.zeros_like(slots)
+        S.reslot(di[: m + 1], rebuilt)
+        np.testing.assert_array_equal(slots[nonempty], rebuilt[nonempty])
+        # and removed again: the ranges of the rows as they were
+        di[j:m] = di[j + 1 : m + 1].copy()
+        S.ranges_remove(slots, di, j, m)
+        before = np.zeros_like(slots)
+        S.reslot(di[:m], before)
+        ne = before[:, 1] > before[:, 0]
+        np.testing.assert_array_equal(slots[ne], before[ne])
+        assert not (slots[~ne, 1] > slots[~ne, 0]).any()
