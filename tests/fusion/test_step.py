@@ -16,7 +16,7 @@ import pytest
 from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator
 from needlefuse.fusion import _kernels as K
 from needlefuse.fusion import _step as S
-from needlefuse.fusion._filter import execute, prepare
+from needlefuse.fusion._filter import execute, ft_counts, prepare
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 from tests._synthetic import NEEDLE, synthetic, synthetic3d
 from tests._template_logs import template_trial
@@ -195,6 +195,8 @@ def test_trims_move_the_kept_rows_ahead_and_keep_them_bit_for_bit(rebuild):
     ok = ~np.array([e.skipped for e in out])
     assert ok.sum() > 11000
     np.testing.assert_array_equal(tip[ok], trace.tip[ok, 0])
+    # the F/T outcomes are totals since the start: the trimmed samples' counted at the trims
+    assert est.ft_summary() == ft_counts(prep.samples.flags)
 
 
 @pytest.mark.parametrize("seed", range(3))
