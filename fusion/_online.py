@@ -343,8 +343,9 @@ class _Buffers:
         dets = self._dets
         dets.f, dets.i, dets.slots, dets.count = v["df"], v["di"], v["slots"], v["count"]
         self._cap = cap
-        # a quarter before the buffer is full, the rows to keep start moving (_step.start_move)
-        self._oi[S.OI_CP_AT] = cap - cap // 4
+        # an eighth before the buffer is full, the rows to keep start moving (_step.start_move;
+        # later, fewer add_ft calls move rows: the kept window is the same)
+        self._oi[S.OI_CP_AT] = cap - cap // 8
         dets.reslot()
         if hasattr(self, "_step"):
             self._rebind()
@@ -366,8 +367,8 @@ class _Buffers:
 
     def _make_room(self) -> None:
         """The buffer is full: the samples no admissible late detection can reach go.  The
-        rows to keep were moved to the spare buffers a few per :meth:`add_ft` from a
-        quarter before (fusion/_step.precopy), which are swapped in now
+        rows to keep were moved to the spare buffers a few per :meth:`add_ft` from an
+        eighth before (fusion/_step.precopy), which are swapped in now
         (fusion/_step.swap_trim): no call moves the whole kept window (~0.2 ms).  Without
         such a move, one compiled pass moves them (fusion/_step.trim); a buffer still
         three quarters full grows."""

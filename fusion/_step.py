@@ -60,11 +60,11 @@ OI_BASE, OI_FOLD, OI_FIRST, OI_SCALE = range(4)
 #: under way) and the first row not yet copied, each sample row ``r >= OI_CP_SRC`` going
 #: to row ``r - OI_CP_SRC`` of the spare buffers (the ``*_b`` views)
 OI_CP_SRC, OI_CP_CUR = 4, 5
-#: the buffer row from which on the move is started (a quarter of the buffer before full)
+#: the buffer row from which on the move is started (an eighth of the buffer before full)
 OI_CP_AT = 6
 N_OI = 7
-#: rows a call moves at most ahead of a trim (~3 a call are needed: the move starts a
-#: quarter of the buffer before it is full, with at most three quarters to move)
+#: rows a call moves at most ahead of a trim (up to 6 a call are needed: the move starts an
+#: eighth of the buffer before it is full, with at most three quarters to move)
 PRECOPY_ROWS = 8
 #: Samples kept before the oldest step a late detection can reach (s).  The F/T gate
 #: looks back up to ``ft_gate_max_run_s`` (<= MAX_GATE_RUN_S, 0.25 s) from a replayed
@@ -680,7 +680,7 @@ def _swap(lay, a, b):
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def start_move(sf, n_len, keep_from_t, oi):
-    """Online, a quarter before the buffer is full: the move ahead of the trim starts from
+    """Online, an eighth before the buffer is full: the move ahead of the trim starts from
     the first row to keep, the last sample before ``keep_from_t`` (no admissible late
     detection reaches further back, now or later); none while that is row 0."""
     lo, hi = 0, n_len
