@@ -16,7 +16,7 @@ import pytest
 from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator
 from needlefuse.fusion import _kernels as K
 from needlefuse.fusion import _step as S
-from needlefuse.fusion._filter import execute, prepare
+from needlefuse.fusion._filter import execute, ft_counts, prepare
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 from tests._synthetic import NEEDLE, synthetic, synthetic3d
 from tests._template_logs import template_trial
@@ -126,3 +126,114 @@ def test_pack_by_hand():
     # shallow: valid but not updating, and not implausible
     sf, flags, nb, k = _pack(cfg, [0.0], [0.5 * cfg.min_depth_m], w[:1], [0.0], np.zeros((0, 2)))
     np.testing.assert_array_equal(flags[0, :3], [True, False, False])
+
+
+@pytest.mark.parametrize("rebuild", [False, True])
+def test_trims_move_the_kept_rows_ahead_and_keep_them_bit_for_bit(rebuild):
+    """Trimming moves the kept rows to the spare buffers a few per ``add_ft`` ahead of the
+    trim (``_step.precopy``) and swaps them in when the buffer is full (``swap_trim``);
+    late detections replay rows already moved (they must be moved again).  After several
+    trims the rows held are the batch path's rows of the same samples, column by column,
+    and each swap had only the last few rows left to move (those of a replay just before).
+    ``rebuild``: the arena is rebuilt twice while the spare buffers are live and a move
+    is under way (more detection rows, then a buffer twice as long): the same estimates."""
+    t, b, w, dets, _ = synthetic(n=12000, seed=1, latency=0.08)
+    ua = dets["us_available_time_s"].copy()
+    ua[3::11] += 0.3  # late, out of order: replays of rows moved already
+    cfg = VARIANT_CONFIGS["kf-us"].with_(history_s=0.5)
+    ft = ForceTorqueStream(t, b, w)
+    us = UltrasoundStream(dets["us_time_s"], dets["us_z_m"], dets["us_deflection_m"], dets["us_sigma_m"], ua)
+    prep = prepare(NEEDLE, ft, us, config=cfg)
+    trace = execute(prep, every_step=True)
+    work = trace.work  # every step's stored state, not a ring
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
+    left, fallback = [], []
+    swap, trim = est._swap_trim, est._trim
+
+    def counted_swap(fa, ia, ba, lay, n_len, *rest):
+        left.append(n_len - int(est._oi[S.OI_CP_CUR]))
+        return swap(fa, ia, ba, lay, n_len, *rest)
+
+    def counted_trim(*args):
+        fallback.append(1)
+        return trim(*args)
+
+    est._swap_trim, est._trim = counted_swap, counted_trim
+    order = np.lexsort((us.time_s, us.available_s))
+    j, replays_while_moving, rebuilt, out = 0, 0, [], []
+    for k in range(t.size):
+        if rebuild and est._half == 1 and est._oi[S.OI_CP_SRC] > 0 and len(rebuilt) < 2:
+            if not rebuilt:
+                est._dets.grow()
+            elif est._oi[S.OI_CP_CUR] > est._oi[S.OI_CP_SRC] + 100 and est._cap == 4096:
+                est._arena(2 * est._cap, est._dets.f.shape[0])
+            rebuilt.append(k) if len(rebuilt) == 0 or est._cap == 8192 else None
+        while j < order.size and us.available_s[order[j]] <= t[k]:
+            i = order[j]
+            before = int(est._oi[S.OI_CP_CUR])
+            est.add_us(us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i])
+            replays_while_moving += int(est._oi[S.OI_CP_CUR]) < before
+            j += 1
+        out.append(est.add_ft(t[k], b[k], w[k]))
+    for i in order[j:]:  # arriving after the last sample: the batch path applies them too
+        est.add_us(us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i])
+    assert len(left) >= (2 if rebuild else 3) and not fallback
+    assert len(rebuilt) == (2 if rebuild else 0)
+    assert replays_while_moving > 10  # the move was set back by replays, and caught up
+    # left to move at a swap: none, or the rows a replay just before it rewrote (at most
+    # history_s of them, fewer than the replay itself redid), never the kept window
+    lo, n = est._base, est._len
+    assert lo > 0 and lo + n == t.size and n > 1000
+    assert min(left) <= S.PRECOPY_ROWS and max(left) <= 0.5 / 1e-3
+    for col in range(K.N_S_FIELDS):
+        np.testing.assert_array_equal(est._s.f[:n, col], prep.samples.f[lo:, col], err_msg=f"column {col}")
+    np.testing.assert_array_equal(est._s.flags[:n], prep.samples.flags[lo:])
+    np.testing.assert_array_equal(est._w.pre_x[:n], work.pre_x[lo:])
+    np.testing.assert_array_equal(est._w.pre_p[:n], work.pre_p[lo:])
+    np.testing.assert_array_equal(est.state, work.x)
+    tip = np.array([e.tip_m for e in out])
+    ok = ~np.array([e.skipped for e in out])
+    assert ok.sum() > 11000
+    np.testing.assert_array_equal(tip[ok], trace.tip[ok, 0])
+    # the F/T outcomes are totals since the start: the trimmed samples' counted at the trims
+    assert est.ft_summary() == ft_counts(prep.samples.flags)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_slot_ranges_follow_an_inserted_or_removed_row_as_the_full_scan(seed):
+    """``ranges_insert`` / ``ranges_remove`` shift only the slots of the rows after the
+    change; the result is every slot's range as the rule applied to all slots gives it
+    (and as rebuilt from the rows), for every insertion point.  Rows out of slot order
+    take the full scan."""
+    rng = np.random.default_rng(seed)
+    m, n_slots = 30, 40
+    rows = np.sort(rng.integers(1, n_slots, m))
+    rows[rng.random(m) < 0.2] = K.SLOT_UNKNOWN if seed else rows[0]  # pending rows / a disorder
+    if seed:
+        rows = np.concatenate([rows[rows != K.SLOT_UNKNOWN], rows[rows == K.SLOT_UNKNOWN]])
+    for j in range(m + 1):
+        di = np.zeros((m + 1, K.N_I_FIELDS), dtype=np.int64)
+        di[:m, K.I_SLOT] = rows
+        slots = np.zeros((n_slots, 2), dtype=np.int64)
+        S.reslot(di[:m], slots)
+        full = slots.copy()
+        for s_ in range(n_slots):  # the rule on every slot, by hand
+            full[s_, 0] += full[s_, 0] >= j
+            full[s_, 1] += full[s_, 1] > j
+        di[j + 1 :], di[j] = di[j:m].copy(), 0
+        di[j, K.I_SLOT] = K.SLOT_UNKNOWN  # the new row: not attached yet
+        S.ranges_insert(slots, di, j, m + 1)
+        nonempty = full[:, 1] > full[:, 0]
+        np.testing.assert_array_equal(slots[nonempty], full[nonempty])
+        assert not (slots[~nonempty, 1] > slots[~nonempty, 0]).any()
+        rebuilt = np.zeros_like(slots)
+        S.reslot(di[: m + 1], rebuilt)
+        np.testing.assert_array_equal(slots[nonempty], rebuilt[nonempty])
+        # and removed again: the ranges of the rows as they were
+        di[j:m] = di[j + 1 : m + 1].copy()
+        S.ranges_remove(slots, di, j, m)
+        before = np.zeros_like(slots)
+        S.reslot(di[:m], before)
+        ne = before[:, 1] > before[:, 0]
+        np.testing.assert_array_equal(slots[ne], before[ne])
+        assert not (slots[~ne, 1] > slots[~ne, 0]).any()
