@@ -282,7 +282,6 @@ class _Buffers:
         self._base = 0  # global index of buffer slot 0
         self._dets = _Detections(cfg.gate_chi2, lambda: self._arena(self._cap, 2 * self._dets.f.shape[0]))
         self._last_t = -math.inf
-        self._last_estimate: Estimate | None = None
         # kf: the reported sigma is that of the error in the fuller world model
         self._err = error_model_of(self.needle, cfg, self.planes, gap)
         self._two = K.two_flag(self.planes)
@@ -607,8 +606,7 @@ class OnlineEstimator(_Buffers):
                 # equality takes identical objects as equal: NaN fields compare equal)
                 fields = fields[:5] + _NO_X
             # the named tuple from its seven fields without its Python __new__ (a third of the cost)
-            est = self._last_estimate = _tuple_new(Estimate, fields)
-            return est
+            return _tuple_new(Estimate, fields)
         finally:
             self._lock.release()
 
@@ -647,19 +645,12 @@ class OnlineEstimator(_Buffers):
         dets = self._dets
         if dets.m == dets.f.shape[0]:
             dets.grow()
-        # the row, the arrival, the replay and the newest sample's readout: one compiled call
-        state, tip, var, tip_x, var_x = self._arrive(*self._a[:4], self._two, self._len, t, z, y, r, ux)
+        # the row, the arrival and the replay: one compiled call
+        state = self._arrive(*self._a[:4], self._two, self._len, t, z, y, r, ux)
         dets.m = int(self._a[3][S.L_M])
         self._d = dets.view()
         if state == K.DET_DROPPED:
             dets.dropped_on_arrival += 1
-        elif state == K.DET_ATTACHED and self._last_estimate is not None:
-            # the newest estimate after the replay: the tip and sigma of the current state
-            lam = float(self._ss[S.SS_LAM])
-            fields = {"tip_m": tip, "tip_sigma_m": math.sqrt(max(var, 0.0) * lam)}
-            if self._two is not None:
-                fields.update(tip_x_m=tip_x, tip_x_sigma_m=math.sqrt(max(var_x, 0.0) * lam))
-            self._last_estimate = self._last_estimate._replace(**fields)
 
     @_exclusive
     def deflection(self, z_m: ArrayLike, planes: str = "y") -> tuple[NDArray, ...]:

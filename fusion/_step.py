@@ -509,8 +509,7 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
     the row inserted in acquisition order (equal times: arrival order) with the slot
     ranges kept up to date, then the event kernel ``_on_arrival`` (pending, dropped,
     or attached and replayed); a dropped row leaves again.  Returns the detection's
-    state and, when attached, the readout of the newest sample ``(tip, var, tip_x,
-    var_x)`` (NaN otherwise; x NaN for one plane)."""
+    state (the estimate it changes is the next :meth:`~OnlineEstimator.add_ft`'s)."""
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
     m, mcap = lay[L_M], lay[L_MCAP]
     df = _v(fa, lay, V_DF, mcap * K.N_D_FIELDS).reshape((mcap, K.N_D_FIELDS))
@@ -532,7 +531,6 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
         oi[OI_FOLD] += 1
     dn = K.Dets(df[: m + 1], di[: m + 1], d.slots, d.count)
     state = K._on_arrival(c, s, dn, w, o, j, n_len, two)
-    tip = var = tip_x = var_x = np.nan
     if state == K.DET_DROPPED:
         for i in range(j, m):
             df[i] = df[i + 1]
@@ -546,12 +544,7 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
             # the replay rewrote the rows from the detection's slot on (_kernels._recompute):
             # those moved ahead of the trim are moved again
             oi[OI_CP_CUR] = max(di[j, K.I_SLOT], oi[OI_CP_SRC])
-        depth = sf[n_len - 1, K.S_DEPTH_M]
-        if two is not None:
-            tip, var, tip_x, var_x = K.readout2(c, w, depth, sf[n_len - 1, K.S_ROLL_RAD])
-        else:
-            tip, var = K.readout(c, w, depth)
-    return state, tip, var, tip_x, var_x
+    return state
 
 
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)

@@ -1,7 +1,7 @@
 """The online estimator across its buffer's trims, and at its input bounds (issue 24).
 
 The online estimator keeps ``history_s`` of samples and forgets older ones
-(``_make_room``, once 4096 samples are buffered); its summaries are totals
+(once its buffer is full); its summaries are totals
 since the start.  The other online/batch comparisons run 4000 samples without
 the JIT, below the first trim, so a trim's bookkeeping went untested in the
 pure-Python pass (the one mutation testing uses).  The truth here is the batch
@@ -17,10 +17,13 @@ from _synthetic import NEEDLE, L, synthetic
 from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, run_filter
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
 
-# past the first trim of the 4096-sample buffer (the JIT run: past two)
-N = 5000 if numba.config.DISABLE_JIT else 9000
+#: the buffer's first size: the first trim comes when it is full (the size is the estimator's
+#: choice, 2.5 x the kept window rounded up; read, not assumed, so the trims stay covered)
+CAP = OnlineEstimator(NEEDLE, "kf-us", warm_up=False)._cap
+# past the first trim (the JIT run: past two)
+N = CAP + 800 if numba.config.DISABLE_JIT else 2 * CAP + 800
 #: F/T glitches, rejected by the gate before and after trims; two dropped rows
-SPIKES = tuple(r for r in (1000, 4500, 8200) if r < N)
+SPIKES = tuple(r for r in (1000, CAP // 2, CAP + 100, 2 * CAP - 500) if r < N)
 NAN_ROWS = (7, N - 300)
 
 
@@ -57,6 +60,8 @@ def runs():
                      config=VARIANT_CONFIGS["kf-us"])
     est = OnlineEstimator(NEEDLE, "kf-us")
     out = _feed(est, t, depth, w, us)
+    # samples were forgotten: once (a first trim), or twice (then more than a buffer's worth)
+    assert est._base > (0 if numba.config.DISABLE_JIT else CAP), (est._base, CAP)
     return t, us, run, est, out
 
 
