@@ -338,3 +338,32 @@ def test_a_shape_reference_s_x_plane_needs_format_1_1(tmp_path):
     assert "format_version 1.0" in err.problem and 'set format_version to "1.1"' in err.problem
     log = read_log(_with_shape_x(_write(tmp_path / "b.h5"), "1.1"))
     np.testing.assert_array_equal(log.trials["t1"].reference.shape.deflection_x_m, np.full((3, 2), 1e-4))
+
+
+def test_data_past_a_consistent_end_of_file_is_refused_naming_the_dataset(tmp_path):
+    """A file cut short whose superblock was made to agree (its end-of-file address patched):
+    the library opens it, the wrench's data lies partly beyond the end.  Refused, naming the
+    dataset.  (Seed 5151's survivor [18], the reader's own "beyond the end of the file"
+    check removed, gives the same refusal: HDF5 1.14 already refuses the dataset when it is
+    opened, so the check is a second line for other library builds; docs/testing.md.)"""
+    import struct
+
+    path = _write(tmp_path / "cut.h5")
+    name = "trials/t1/ft/wrench"
+    with h5py.File(path, "r+") as f:  # rewritten last: its data is the file's last bytes
+        old = f[name]  # held open while the new one is made: its space is not reused
+        data, attrs = old[()], dict(old.attrs)
+        del f[name]
+        d = f.create_dataset(name, data=data)
+        d.attrs.update(attrs)
+        del old
+    size = path.stat().st_size
+    with h5py.File(path, "r") as f:
+        assert f[name].id.get_offset() + data.nbytes == size
+    with open(path, "r+b") as fh:
+        assert fh.read(9)[8] == 0  # superblock version 0: the end-of-file address at byte 40
+        fh.truncate(size - 100)
+        fh.seek(40)
+        fh.write(struct.pack("<Q", size - 100))
+    err = _refused(path, "/" + name)
+    assert "corrupt" in err.problem, err.problem
