@@ -127,7 +127,8 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
             done, pred = filter_with_predictions(needle, ft, trial.us, config=cfg,
                                                  planes=filter_planes(trial),
                                                  template_gap_m=trial.template_gap_m)
-            _LAST_NIS[0] = (trial, cfg, pred.nis())
+            if pred is not None:  # (None only without detections, excluded above)
+                _LAST_NIS[0] = (trial, cfg, pred.nis())
         else:
             done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial),
                               template_gap_m=trial.template_gap_m)
