@@ -271,16 +271,33 @@ def test_unreadable_cached_log_is_rebuilt(tmp_path, monkeypatch):
 # -- 3. SIGINT at start-up: one line, exit 130 ----------------------------------------------
 
 
+def _estimate_cmd(log: Path, out: Path) -> list[str]:
+    return _cmd() + ["estimate", str(log), "-m", "kf", "--out", str(out)]
+
+
+@pytest.fixture(scope="module")
+def full_run_s(short_log_path, tmp_path_factory) -> float:
+    """The wall time of one whole `estimate -m kf` here (it also warms the caches): the
+    signals below come at fractions of it, so they land while the command runs on a fast
+    machine too (fixed delays of up to 1.5 s once hit its shutdown: killed by SIGINT, -2)."""
+    out = tmp_path_factory.mktemp("sigint") / "r.h5"
+    t0 = time.perf_counter()
+    subprocess.run(_estimate_cmd(short_log_path, out), check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("delay_s", [0.3, 0.6, 1.5])
-def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, tmp_path, delay_s):
+@pytest.mark.parametrize("fraction", [0.1, 0.25, 0.6])  # imports, kernels, work
+def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_run_s, tmp_path, fraction):
     out = tmp_path / "r.h5"
-    proc = subprocess.Popen(_cmd() + ["estimate", str(short_log_path), "-m", "kf", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(delay_s)
+    proc = subprocess.Popen(_estimate_cmd(short_log_path, out), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(fraction * full_run_s)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    if proc.returncode == 0:  # pragma: no cover - finished before the signal
+    # finished before the signal, or it came during the interpreter's shutdown (after the
+    # results were written, Python's default handler is back: killed by SIGINT)
+    if proc.returncode == 0 or (proc.returncode == -signal.SIGINT and out.exists()):  # pragma: no cover
         pytest.skip("the command finished before the signal")
     assert proc.returncode == 130, (proc.returncode, err[-2000:])
     assert err == "interrupted\n"
