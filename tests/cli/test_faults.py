@@ -287,12 +287,14 @@ def full_run_s(short_log_path, tmp_path_factory) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fraction", [0.1, 0.25, 0.6])  # imports, kernels, work
+@pytest.mark.parametrize("fraction", [0.15, 0.3, 0.6])  # imports, kernels, work
 def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_run_s, tmp_path, fraction):
     out = tmp_path / "r.h5"
     proc = subprocess.Popen(_estimate_cmd(short_log_path, out), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(fraction * full_run_s)
+    # not before 0.3 s: until the interpreter has installed its own SIGINT handler the
+    # default action (killed, -2) is the operating system's, not needlefuse's
+    time.sleep(max(0.3, fraction * full_run_s))
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     # finished before the signal, or it came during the interpreter's shutdown (after the
