@@ -12,7 +12,7 @@ construction (how many detections were fed, how many were too late).
 import numba
 import numpy as np
 import pytest
-from _synthetic import NEEDLE, L, synthetic
+from _synthetic import NEEDLE, L, feed_online, synthetic
 
 from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator, run_filter
 from needlefuse.model import ForceTorqueStream, UltrasoundStream
@@ -40,26 +40,14 @@ def _world():
     return t, depth, w, (ut, uz, uy, sg, ua)
 
 
-def _feed(est, t, depth, w, us):
-    ut, uz, uy, sg, ua = us
-    order = np.lexsort((ut, ua))
-    j, out = 0, []
-    for k in range(t.size):
-        while j < order.size and ua[order[j]] <= t[k]:
-            d = order[j]
-            est.add_us(ut[d], uz[d], uy[d], sg[d])
-            j += 1
-        out.append(est.add_ft(t[k], depth[k], w[k]))
-    return out
-
-
 @pytest.fixture(scope="module")
 def runs():
     t, depth, w, us = _world()
     run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w), UltrasoundStream(*us),
                      config=VARIANT_CONFIGS["kf-us"])
     est = OnlineEstimator(NEEDLE, "kf-us")
-    out = _feed(est, t, depth, w, us)
+    keys = ("us_time_s", "us_z_m", "us_deflection_m", "us_sigma_m", "us_available_time_s")
+    out = feed_online(est, t, depth, w, dict(zip(keys, us)))
     # samples were forgotten: once (a first trim), or twice (then more than a buffer's worth)
     assert est._base > (0 if numba.config.DISABLE_JIT else CAP), (est._base, CAP)
     return t, us, run, est, out
