@@ -26,8 +26,13 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 from numpy.typing import NDArray
 
 from . import _kernels as K
@@ -458,30 +463,82 @@ def _v(a, lay, v, size):
     return a[o : o + size]
 
 
+def _c_view_py(a, shape):
+    return a.reshape(shape)
+
+
+if numba.config.DISABLE_JIT:
+    _c_view = _c_view_py
+else:
+    @intrinsic
+    def _c_view(typingctx, a, shape):
+        """``a.reshape(shape)`` for a 1-D C-contiguous ``a`` of exactly ``prod(shape)``
+        items (the caller checks), without numba's general reshape (a C helper call,
+        ~27 ns; the step builds ~20 views a call: half a microsecond)."""
+        if not (isinstance(a, types.Array) and a.ndim == 1 and a.layout == "C"
+                and isinstance(shape, types.BaseTuple) and len(shape) >= 1
+                and all(isinstance(d, types.Integer) for d in shape)):
+            return None
+        ret = a.copy(ndim=len(shape), layout="C")
+
+        def codegen(context, builder, sig, args):
+            ary = make_array(sig.args[0])(context, builder, args[0])
+            dims = [context.cast(builder, d, t, types.intp)
+                    for d, t in zip(cgutils.unpack_tuple(builder, args[1]), sig.args[1])]
+            strides, acc = [], ary.itemsize
+            for d in reversed(dims):  # C order: the last axis is the itemsize apart
+                strides.insert(0, acc)
+                acc = builder.mul(acc, d)
+            out = make_array(sig.return_type)(context, builder)
+            populate_array(out, data=ary.data, shape=dims, strides=strides, itemsize=ary.itemsize,
+                           meminfo=ary.meminfo)
+            return impl_ret_borrowed(context, builder, sig.return_type, out._getvalue())
+
+        return ret(a, shape), codegen
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _vs(a, lay, v, rows, cols):
+    """View ``v`` of the arena ``a`` as a ``(rows, cols)`` C-ordered array."""
+    x = _v(a, lay, v, rows * cols)
+    if x.size != rows * cols:  # (an arena too short: never, but a view must not run past it)
+        raise IndexError("arena view out of range")
+    return _c_view(x, (rows, cols))
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _vs3(a, lay, v, d0, d1, d2):
+    """View ``v`` of the arena ``a`` as a ``(d0, d1, d2)`` C-ordered array."""
+    x = _v(a, lay, v, d0 * d1 * d2)
+    if x.size != d0 * d1 * d2:
+        raise IndexError("arena view out of range")
+    return _c_view(x, (d0, d1, d2))
+
+
 @njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _groups(fa, ia, ba, lay):
     """The kernels' groups (and the step's arrays) as views of the arena."""
     n, cap, m = lay[L_N], lay[L_CAP], lay[L_M]
     cs = _v(fa, lay, V_CS, 8)
-    c = K.Consts(cs[CS_LENGTH], cs[CS_EI], cs[CS_CLAMP], _v(ia, lay, V_COLS, 3 * n).reshape((3, n)),
-                 _v(fa, lay, V_QDIAG, 3 * n).reshape((3, n)), _v(fa, lay, V_X0, n),
-                 _v(fa, lay, V_P0, n * n).reshape((n, n)), cs[CS_GATE], cs[CS_HISTORY], cs[CS_FT_GATE],
+    c = K.Consts(cs[CS_LENGTH], cs[CS_EI], cs[CS_CLAMP], _vs(ia, lay, V_COLS, 3, n),
+                 _vs(fa, lay, V_QDIAG, 3, n), _v(fa, lay, V_X0, n),
+                 _vs(fa, lay, V_P0, n, n), cs[CS_GATE], cs[CS_HISTORY], cs[CS_FT_GATE],
                  cs[CS_FT_MAX_RUN], _v(ia, lay, V_PLANES, 1)[0], cs[CS_GAP])
-    s = K.Samples(_v(fa, lay, V_SF, cap * K.N_S_FIELDS).reshape((cap, K.N_S_FIELDS)),
-                  _v(ba, lay, V_FLAGS, cap * K.N_F_FIELDS).reshape((cap, K.N_F_FIELDS)))
+    s = K.Samples(_vs(fa, lay, V_SF, cap, K.N_S_FIELDS),
+                  _vs(ba, lay, V_FLAGS, cap, K.N_F_FIELDS))
     # the first m rows of the detection rows (capacity mcap): the first m * fields entries
-    d = K.Dets(_v(fa, lay, V_DF, m * K.N_D_FIELDS).reshape((m, K.N_D_FIELDS)),
-               _v(ia, lay, V_DI, m * K.N_I_FIELDS).reshape((m, K.N_I_FIELDS)),
-               _v(ia, lay, V_SLOTS, (cap + 1) * 2).reshape((cap + 1, 2)), _v(ia, lay, V_COUNT, K.N_COUNTS))
+    d = K.Dets(_vs(fa, lay, V_DF, m, K.N_D_FIELDS),
+               _vs(ia, lay, V_DI, m, K.N_I_FIELDS),
+               _vs(ia, lay, V_SLOTS, cap + 1, 2), _v(ia, lay, V_COUNT, K.N_COUNTS))
     sr, sc = lay[L_SCR_R], lay[L_SCR_C]
-    w = K.Work(_v(fa, lay, V_X, n), _v(fa, lay, V_P, n * n).reshape((n, n)),
-               _v(fa, lay, V_PRE_X, cap * n).reshape((cap, n)),
-               _v(fa, lay, V_PRE_P, cap * n * n).reshape((cap, n, n)),
-               _v(fa, lay, V_SCRATCH, sr * sc).reshape((sr, sc)))
-    o = K.Out(_v(fa, lay, V_OX, cap * n).reshape((cap, n)), _v(fa, lay, V_OTIP, cap * 4).reshape((cap, 4)),
-              _v(fa, lay, V_OP, n * n).reshape((1, n, n)), _v(ba, lay, V_STORE_P, 1)[0])
+    w = K.Work(_v(fa, lay, V_X, n), _vs(fa, lay, V_P, n, n),
+               _vs(fa, lay, V_PRE_X, cap, n),
+               _vs3(fa, lay, V_PRE_P, cap, n, n),
+               _vs(fa, lay, V_SCRATCH, sr, sc))
+    o = K.Out(_vs(fa, lay, V_OX, cap, n), _vs(fa, lay, V_OTIP, cap, 4),
+              _vs3(fa, lay, V_OP, 1, n, n), _v(ba, lay, V_STORE_P, 1)[0])
     win = lay[L_WIN]
-    return (c, s, d, w, o, _v(fa, lay, V_PK, N_PK), _v(fa, lay, V_NB, win * 4).reshape((win, 4)),
+    return (c, s, d, w, o, _v(fa, lay, V_PK, N_PK), _vs(fa, lay, V_NB, win, 4),
             _v(fa, lay, V_SS, lay[L_SS]), _v(ia, lay, V_OI, N_OI), _v(fa, lay, V_EV, 2))
 
 
@@ -512,8 +569,8 @@ def online_arrival(fa, ia, ba, lay, two, n_len, t, z, y, r, ux):
     state (the estimate it changes is the next :meth:`~OnlineEstimator.add_ft`'s)."""
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
     m, mcap = lay[L_M], lay[L_MCAP]
-    df = _v(fa, lay, V_DF, mcap * K.N_D_FIELDS).reshape((mcap, K.N_D_FIELDS))
-    di = _v(ia, lay, V_DI, mcap * K.N_I_FIELDS).reshape((mcap, K.N_I_FIELDS))
+    df = _vs(fa, lay, V_DF, mcap, K.N_D_FIELDS)
+    di = _vs(ia, lay, V_DI, mcap, K.N_I_FIELDS)
     sf = s.f
     if n_len == 0 or t > sf[n_len - 1, K.S_TIME_S]:
         slot = K.SLOT_UNKNOWN  # pending: its step is the next sample's

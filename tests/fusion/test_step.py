@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from numba import njit
 
 from needlefuse.fusion import VARIANT_CONFIGS, OnlineEstimator
 from needlefuse.fusion import _kernels as K
@@ -237,3 +238,42 @@ def test_slot_ranges_follow_an_inserted_or_removed_row_as_the_full_scan(seed):
         ne = before[:, 1] > before[:, 0]
         np.testing.assert_array_equal(slots[ne], before[ne])
         assert not (slots[~ne, 1] > slots[~ne, 0]).any()
+
+
+@njit
+def _probe_views(fa, ia, ba, lay):
+    c, s, d, w, o, pk, nb, ss, oi, ev = S._groups(fa, ia, ba, lay)
+    w.pre_p[2, 1, 3] = -7.5  # written through the compiled view
+    # the views themselves (boxed with their strides: numba's own indexing of a C-ordered
+    # array does not read them, numpy's does) and one copy
+    return (s.f, s.flags, d.slots, w.pre_p, w.scratch, o.p, nb, c.cols, w.p), w.pre_p.copy()
+
+
+@njit
+def _probe_short(fa, lay):
+    return S._vs(fa, lay, S.V_SF, lay[S.L_CAP], K.N_S_FIELDS)[0, 0]
+
+
+def test_the_compiled_arena_views_are_numpys_reshapes_of_the_same_memory():
+    # the step's views of the arena (_groups, through _step._c_view) against numpy's own
+    # reshape of each slice: same shape, same values, same memory (a write shows in numpy's)
+    fa, ia, ba, lay, views = S.arena(5, 40, 7, 6, (6, 5), 30)
+    rng = np.random.default_rng(4)
+    fa[:] = rng.standard_normal(fa.size)
+    ia[:] = rng.integers(-50, 50, ia.size)
+    ba[:] = rng.random(ba.size) < 0.5
+    lay[S.L_M] = 7
+    got, pre_p = _probe_views(fa, ia, ba, lay)
+    names = ("sf", "flags", "slots", "pre_p", "scratch", "op", "nb", "cols", "p")
+    for name, arr in zip(names, got):
+        want = views[name]
+        assert arr.shape == want.shape and arr.strides == want.strides, name
+        assert arr.__array_interface__["data"][0] == want.__array_interface__["data"][0], name
+        assert np.array_equal(arr, want), name
+    assert views["pre_p"][2, 1, 3] == -7.5
+    assert np.array_equal(pre_p, views["pre_p"])
+    # a layout whose view runs past the end of its arena is refused, not read
+    lay2 = lay.copy()
+    lay2[S.N_L_SIZES + S.V_SF] = fa.size - 10
+    with pytest.raises(IndexError):
+        _probe_short(fa, lay2)
