@@ -3,7 +3,10 @@ bare filterpy ``KalmanFilter.predict() + update()`` of a 2-state model, side by 
 in one process.  Target (issue 3): our median <= half of filterpy's.
 
 Run: ``python benchmarks/bench_online.py``; ``--floor``: issue 19's comparison with a bare
-numba 5-state Kalman step called from Python on the same floats (:func:`floor_ratio`).
+numba 5-state Kalman step called from Python on the same floats (:func:`floor_ratio`);
+``--hour [--paced] [--planes 2]``: issue 19's one-hour replay (:func:`hour_replay`: one
+simulated insertion of 3.6 million samples at 1 kHz into one estimator, every call timed;
+``--paced`` at the samples' own 1 kHz, one hour of wall time).
 """
 
 from __future__ import annotations
@@ -257,8 +260,129 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
             f"planes{planes}_trim_call_max_us": float(np.max(t_trim) / 1e3) if t_trim else math.nan}
 
 
+def hour_log_path() -> os.PathLike[str]:
+    """One simulated insertion of one hour at 1 kHz (3,600,001 samples; 0.13 m at 36 µm/s
+    after the gelatin preset's 10 mm pre-insertion), cached under NEEDLEFUSE_CACHE_DIR."""
+    from pathlib import Path
+
+    from needlefuse.data import InsertionProtocol, write_log
+
+    root = Path(os.environ.get("NEEDLEFUSE_CACHE_DIR", "/tmp")) / "bench"
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / "hour-3.6M.h5"
+    if not path.exists():
+        proto = InsertionProtocol(final_depth_m=0.14, speed_m_per_s=0.13 / 3599.0)
+        log = simulate_log("gelatin-160", n_trials=1, seed=7, protocol=proto)
+        tmp = path.with_suffix(".tmp.h5")
+        write_log(log, tmp)
+        tmp.replace(path)
+    return path
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") -> dict:
+    """Issue 19: the one-hour insertion into one estimator, detections fed as they arrive,
+    every ``add_ft`` and ``add_us`` timed, the floor kernel (:func:`_floor_kernel`) called
+    after each ``add_ft`` on the same floats: a call of both above 100 µs is the machine
+    (the scheduler), not the estimator.  ``paced``: each sample at its own time (1 kHz,
+    sleep then spin for the last 200 µs), as a control loop calls it."""
+    import sys
+
+    from needlefuse.data import read_log
+
+    log = read_log(hour_log_path())
+    trial = next(iter(log.trials.values()))
+    ft, us = trial.ft, trial.us
+    t_s, depth, wrench = ft.time_s, ft.depth_m, ft.wrench
+    n = len(t_s)
+    est = OnlineEstimator(log.needle, variant, planes=planes)
+    step = _floor_kernel()
+    x, p, q = np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9)
+    h1, h2, ph = np.ones(5) * 0.1, np.ones(5) * 0.2, np.zeros(5)
+    step(x, p, q, h1, 0.0, 1e-4, h2, 0.0, 1e-6, ph)
+    order = np.argsort(us.available_s, kind="stable")
+    # every array written once before the replay: its pages are resident before RSS is read
+    t_ft, t_fl = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
+    trimmed, after_us = np.full(n, False), np.full(n, False)
+    t_us = np.full(len(order), -1, dtype=np.int64)
+    late = np.full(n, -1, dtype=np.int64)
+    rss0 = _rss_mb()
+    j = 0
+    clock = time.perf_counter_ns
+    start = clock() + 10_000_000
+    t0_trial = float(t_s[0])
+    for i in range(n):
+        if paced:
+            due = start + int(round((float(t_s[i]) - t0_trial) * 1e9))
+            wait = due - clock()
+            if wait > 300_000:
+                time.sleep((wait - 200_000) / 1e9)
+            while clock() < due:
+                pass
+            late[i] = clock() - due
+        while j < len(order) and us.available_s[order[j]] <= t_s[i]:
+            d = order[j]
+            a = clock()
+            est.add_us(us.time_s[d], us.z_m[d], us.deflection_m[d])
+            t_us[j] = clock() - a
+            j += 1
+            after_us[i] = True
+        w = wrench[i]
+        base = est._base
+        a = clock()
+        est.add_ft(t_s[i], depth[i], w)
+        b = clock()
+        step(x, p, q, h1, float(w[1]), 1e-4, h2, float(w[3]), 1e-6, ph)
+        t_ft[i], t_fl[i] = b - a, clock() - b
+        trimmed[i] = est._base != base
+        if i % 600_000 == 0 and i:
+            print(f"  {i / 1000 / 60:.0f} min of the trial, add_ft median "
+                  f"{np.median(t_ft[i - 10_000:i]) / 1e3:.2f} us (last 10 s)", file=sys.stderr, flush=True)
+    rss_growth = _rss_mb() - rss0
+    ft_us, fl_us, us_us = t_ft / 1e3, t_fl / 1e3, t_us[:j] / 1e3
+    over = ft_us > 100.0
+    plain = ~trimmed & ~after_us  # neither a trim nor the first sample after a detection
+    out = {"samples": n, "detections": j, "planes": planes, "paced": paced,
+           "add_ft_median_us": float(np.median(ft_us)), "add_ft_p99_us": float(np.percentile(ft_us, 99)),
+           "add_ft_p99.9_us": float(np.percentile(ft_us, 99.9)), "add_ft_max_us": float(ft_us.max()),
+           "add_ft_over_100us": int(over.sum()),
+           "trims": int(trimmed.sum()), "trim_median_us": float(np.median(ft_us[trimmed])),
+           "trim_max_us": float(ft_us[trimmed].max()), "trims_over_100us": int((over & trimmed).sum()),
+           "after_detection_over_100us": int((over & after_us & ~trimmed).sum()),
+           "plain_over_100us": int((over & plain).sum()),
+           # the machine's own rate: calls over 100 µs per second of timed work, for the plain
+           # add_ft calls and for the floor (a stall hits a call by chance, in proportion to
+           # its length; a rate well above the floor's is the estimator's)
+           "plain_over_100us_per_s": float((over & plain).sum() / (ft_us[plain].sum() / 1e6)),
+           "floor_over_100us_per_s": float((fl_us > 100.0).sum() / (fl_us.sum() / 1e6)),
+           "floor_median_us": float(np.median(fl_us)), "floor_p99_us": float(np.percentile(fl_us, 99)),
+           "floor_max_us": float(fl_us.max()), "floor_over_100us": int((fl_us > 100.0).sum()),
+           "add_ft_over_floor": float(np.median(ft_us) / np.median(fl_us)),
+           "add_us_median_us": float(np.median(us_us)) if j else math.nan,
+           "add_us_max_us": float(us_us.max()) if j else math.nan,
+           "rss_growth_mb": rss_growth}
+    if paced:  # how late each sample's call started against its 1 kHz due time
+        out["start_late_p99_us"] = float(np.percentile(late / 1e3, 99))
+        out["start_late_max_us"] = float(late.max() / 1e3)
+    return out
+
+
 if __name__ == "__main__":
     import sys
+
+    if "--hour" in sys.argv:
+        planes = 2 if "--planes" in sys.argv and sys.argv[sys.argv.index("--planes") + 1] == "2" else 1
+        t0 = time.perf_counter()
+        res = hour_replay(paced="--paced" in sys.argv, planes=planes)
+        for k, v in res.items():
+            print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+        print(f"wall: {time.perf_counter() - t0:.0f} s; load average: {os.getloadavg()}, "
+              f"{time.strftime('%Y-%m-%d %H:%M')}")
+        sys.exit(0)
 
     if "--floor" in sys.argv:
         # three interleaved repeats per plane count, the median of each figure

@@ -67,7 +67,10 @@ OI_BASE, OI_FOLD, OI_FIRST, OI_SCALE = range(4)
 OI_CP_SRC, OI_CP_CUR = 4, 5
 #: the buffer row from which on the move is started (an eighth of the buffer before full)
 OI_CP_AT = 6
-N_OI = 7
+#: the rows to drop (before OI_CP_SRC: final, no replay reaches them) counted ahead of the
+#: trim too: the first row not yet counted, then their F/T outcomes so far (``FT_*``)
+OI_CNT_CUR, OI_CNT = 7, 8
+N_OI = 8 + 6
 #: rows a call moves at most ahead of a trim (up to 6 a call are needed: the move starts an
 #: eighth of the buffer before it is full, with at most three quarters to move)
 PRECOPY_ROWS = 8
@@ -666,6 +669,12 @@ def reslot(di, slots):
     for s_ in range(slots.shape[0]):
         slots[s_, 0] = 0
         slots[s_, 1] = 0
+    _set_ranges(di, slots)
+
+
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _set_ranges(di, slots):
+    """The rows' ranges into a table empty at their slots (:func:`reslot`)."""
     for j in range(di.shape[0]):
         s_ = di[j, K.I_SLOT]
         if 0 <= s_ < slots.shape[0]:
@@ -705,8 +714,11 @@ def swap_trim(fa, ia, ba, lay, n_len, gate, totals):
     the bookkeeping (``OI_BASE``, ``OI_FOLD``) too.  Returns the detection rows kept."""
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
     drop = oi[OI_CP_SRC]
-    precopy(fa, ba, lay, oi, n_len, n_len)
-    count_ft(s.flags, 0, drop, totals)
+    precopy(fa, ba, lay, oi, n_len, n_len)  # (the rest of the rows to drop counted too)
+    for i in range(6):
+        totals[i] += oi[OI_CNT + i]
+        oi[OI_CNT + i] = 0
+    oi[OI_CNT_CUR] = 0
     _swap(lay, V_SF, V_SF_B)
     _swap(lay, V_PRE_X, V_PRE_X_B)
     _swap(lay, V_PRE_P, V_PRE_P_B)
@@ -750,7 +762,14 @@ def precopy(fa, ba, lay, oi, hi, most):
     """Online, ahead of a trim: up to ``most`` sample rows from ``oi[OI_CP_CUR]`` (below
     ``hi``) with their stored states to the spare buffers, row ``r`` to ``r - OI_CP_SRC``.
     A row moved is rewritten only by a late detection's replay: :func:`online_arrival`
-    then moves it again (``OI_CP_CUR`` back to the detection's slot)."""
+    then moves it again (``OI_CP_CUR`` back to the detection's slot).  And up to ``most``
+    of the rows to drop have their F/T outcomes counted (into ``oi[OI_CNT:]``; final:
+    no replay reaches them), so that the trim counts only what is left of them."""
+    c_lo = oi[OI_CNT_CUR]
+    c_hi = min(oi[OI_CP_SRC], c_lo + most)
+    if c_hi > c_lo:
+        count_ft(_vs(ba, lay, V_FLAGS, lay[L_CAP], K.N_F_FIELDS), c_lo, c_hi, oi[OI_CNT : OI_CNT + 6])
+        oi[OI_CNT_CUR] = c_hi
     lo = oi[OI_CP_CUR]
     hi = min(hi, lo + most)
     if hi <= lo:
@@ -783,11 +802,16 @@ def _forget(d, lay, drop, gate, totals):
         # older than the buffer: any detection that can still arrive is after it
         cnt[K.CNT_FIRST_UPDATE] = max(cnt[K.CNT_FIRST_UPDATE] - drop, 0)
     # detections of the dropped steps are forgotten (counted); the others move with their slots
-    df, di = d.f, d.i
+    df, di, slots = d.f, d.i, d.slots
     kept = 0
     for j in range(df.shape[0]):
         slot = di[j, K.I_SLOT]
         if slot != K.SLOT_UNKNOWN:
+            # only the slots of the rows hold ranges: cleared here, set at their new slots
+            # below (not the whole table of cap + 1 rows rebuilt)
+            if 0 <= slot < slots.shape[0]:
+                slots[slot, 0] = 0
+                slots[slot, 1] = 0
             slot -= drop
             di[j, K.I_SLOT] = slot
             if slot < 1:
@@ -799,7 +823,7 @@ def _forget(d, lay, drop, gate, totals):
             di[kept, i] = di[j, i]
         kept += 1
     lay[L_M] = kept
-    reslot(di[:kept], d.slots)
+    _set_ranges(di[:kept], slots)
     return kept
 
 

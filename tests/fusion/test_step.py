@@ -151,9 +151,19 @@ def test_trims_move_the_kept_rows_ahead_and_keep_them_bit_for_bit(rebuild):
     left, fallback = [], []
     swap, trim = est._swap_trim, est._trim
 
+    slots_ok = []
+
     def counted_swap(fa, ia, ba, lay, n_len, *rest):
         left.append(n_len - int(est._oi[S.OI_CP_CUR]))
-        return swap(fa, ia, ba, lay, n_len, *rest)
+        kept = swap(fa, ia, ba, lay, n_len, *rest)
+        # the slot table (cleared and set at the rows' slots only) is the full rebuild's
+        d = est._dets
+        full = np.zeros_like(d.slots)
+        S.reslot(d.i[:kept], full)
+        ne = full[:, 1] > full[:, 0]
+        slots_ok.append(bool(np.array_equal(d.slots[ne], full[ne]) and not
+                             (d.slots[~ne, 1] > d.slots[~ne, 0]).any()) and ne.any())
+        return kept
 
     def counted_trim(*args):
         fallback.append(1)
@@ -179,6 +189,7 @@ def test_trims_move_the_kept_rows_ahead_and_keep_them_bit_for_bit(rebuild):
     for i in order[j:]:  # arriving after the last sample: the batch path applies them too
         est.add_us(us.time_s[i], us.z_m[i], us.deflection_m[i], us.sigma_m[i])
     assert len(left) >= (2 if rebuild else 3) and not fallback
+    assert all(slots_ok), slots_ok
     assert len(rebuilt) == (2 if rebuild else 0)
     assert replays_while_moving > 10  # the move was set back by replays, and caught up
     # left to move at a swap: none, or the rows a replay just before it rewrote (at most
