@@ -310,7 +310,7 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") ->
     trimmed, after_us = np.full(n, False), np.full(n, False)
     t_us = np.full(len(order), -1, dtype=np.int64)
     late = np.full(n, -1, dtype=np.int64)
-    rss0 = _rss_mb()
+    rss0 = rss10 = _rss_mb()
     j = 0
     clock = time.perf_counter_ns
     start = clock() + 10_000_000
@@ -340,9 +340,11 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") ->
         t_ft[i], t_fl[i] = b - a, clock() - b
         trimmed[i] = est._base != base
         if i % 600_000 == 0 and i:
+            if i == 600_000:
+                rss10 = _rss_mb()
             print(f"  {i / 1000 / 60:.0f} min of the trial, add_ft median "
                   f"{np.median(t_ft[i - 10_000:i]) / 1e3:.2f} us (last 10 s)", file=sys.stderr, flush=True)
-    rss_growth = _rss_mb() - rss0
+    rss1 = _rss_mb()
     ft_us, fl_us, us_us = t_ft / 1e3, t_fl / 1e3, t_us[:j] / 1e3
     over = ft_us > 100.0
     plain = ~trimmed & ~after_us  # neither a trim nor the first sample after a detection
@@ -364,7 +366,8 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") ->
            "add_ft_over_floor": float(np.median(ft_us) / np.median(fl_us)),
            "add_us_median_us": float(np.median(us_us)) if j else math.nan,
            "add_us_max_us": float(us_us.max()) if j else math.nan,
-           "rss_growth_mb": rss_growth}
+           # the estimator's first minutes (its detection rows grow to their size), then flat
+           "rss_growth_mb": rss1 - rss0, "rss_growth_after_10_min_mb": rss1 - rss10}
     if paced:  # how late each sample's call started against its 1 kHz due time
         out["start_late_p99_us"] = float(np.percentile(late / 1e3, 99))
         out["start_late_max_us"] = float(late.max() / 1e3)
