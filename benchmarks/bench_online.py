@@ -4,7 +4,7 @@ in one process.  Target (issue 3): our median <= half of filterpy's.
 
 Run: ``python benchmarks/bench_online.py``; ``--floor``: issue 19's comparison with a bare
 numba 5-state Kalman step called from Python on the same floats (:func:`floor_ratio`);
-``--hour [--paced] [--planes 2]``: issue 19's one-hour replay (:func:`hour_replay`: one
+``--hour [--paced [--spin]] [--planes 2]``: issue 19's one-hour replay (:func:`hour_replay`: one
 simulated insertion of 3.6 million samples at 1 kHz into one estimator, every call timed;
 ``--paced`` at the samples' own 1 kHz, one hour of wall time).
 """
@@ -284,12 +284,14 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
-def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") -> dict:
+def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us", spin: bool = False) -> dict:
     """Issue 19: the one-hour insertion into one estimator, detections fed as they arrive,
     every ``add_ft`` and ``add_us`` timed, the floor kernel (:func:`_floor_kernel`) called
     after each ``add_ft`` on the same floats: a call of both above 100 µs is the machine
     (the scheduler), not the estimator.  ``paced``: each sample at its own time (1 kHz,
-    sleep then spin for the last 200 µs), as a control loop calls it."""
+    sleep then spin for the last 200 µs), as a control loop calls it; ``spin``: spin the
+    whole millisecond (a loop that owns its core: between calls nothing else runs there, no
+    other process's data replaces the estimator's in the core's caches)."""
     import sys
 
     from needlefuse.data import read_log
@@ -319,7 +321,7 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") ->
         if paced:
             due = start + int(round((float(t_s[i]) - t0_trial) * 1e9))
             wait = due - clock()
-            if wait > 300_000:
+            if wait > 300_000 and not spin:
                 time.sleep((wait - 200_000) / 1e9)
             while clock() < due:
                 pass
@@ -348,7 +350,7 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us") ->
     ft_us, fl_us, us_us = t_ft / 1e3, t_fl / 1e3, t_us[:j] / 1e3
     over = ft_us > 100.0
     plain = ~trimmed & ~after_us  # neither a trim nor the first sample after a detection
-    out = {"samples": n, "detections": j, "planes": planes, "paced": paced,
+    out = {"samples": n, "detections": j, "planes": planes, "paced": paced, "spin": spin,
            "add_ft_median_us": float(np.median(ft_us)), "add_ft_p99_us": float(np.percentile(ft_us, 99)),
            "add_ft_p99.9_us": float(np.percentile(ft_us, 99.9)), "add_ft_max_us": float(ft_us.max()),
            "add_ft_over_100us": int(over.sum()),
@@ -380,7 +382,7 @@ if __name__ == "__main__":
     if "--hour" in sys.argv:
         planes = 2 if "--planes" in sys.argv and sys.argv[sys.argv.index("--planes") + 1] == "2" else 1
         t0 = time.perf_counter()
-        res = hour_replay(paced="--paced" in sys.argv, planes=planes)
+        res = hour_replay(paced="--paced" in sys.argv, planes=planes, spin="--spin" in sys.argv)
         for k, v in res.items():
             print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
         print(f"wall: {time.perf_counter() - t0:.0f} s; load average: {os.getloadavg()}, "

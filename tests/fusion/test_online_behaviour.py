@@ -203,3 +203,44 @@ def test_with_the_gate_off_no_detection_counts_as_rejected():
         if k in (20, 40):
             gated.add_us(1e-3 * (k - 5), 0.04, 1e-4 if k == 20 else 3e-3, 2e-4)
     assert gated.ultrasound_summary()["rejected"] == 1
+
+
+def test_detections_held_past_the_history_count_as_dropped_before_and_after_trims():
+    """Detections that arrive before the first accepted F/T update are held; at that update
+    those acquired more than ``history_s`` before it are dropped (they stay rows, state
+    dropped, until their step is trimmed).  Counted by hand: the first 0.9 s of wrenches
+    are NaN (no update), five detections are acquired in it, three more than
+    ``history_s = 0.5`` s before the first update at 0.9 s.  The count holds while the rows
+    are in the buffer and after the trims forget them, and equals the batch path's."""
+    cfg = VARIANT_CONFIGS["kf-us"].with_(history_s=0.5)
+    cap = OnlineEstimator(NEEDLE, "kf-us", config=cfg, warm_up=False)._cap
+    n = cap + 900
+    t, depth, w, us, _ = synthetic(n=n, nan_rows=())
+    w[:900] = np.nan
+    ut = np.concatenate([[0.05, 0.2, 0.35, 0.5, 0.7], us["us_time_s"][us["us_time_s"] > 1.0]])
+    ua = np.concatenate([[0.06, 0.21, 0.36, 0.51, 0.71], us["us_available_time_s"][us["us_time_s"] > 1.0]])
+    m = ut.size
+    uz, sg = np.full(m, us["us_z_m"][0]), np.full(m, 0.15e-3)
+    uy = np.concatenate([np.zeros(5), us["us_deflection_m"][us["us_time_s"] > 1.0]])
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
+    order = np.argsort(ua, kind="stable")
+    j, seen = 0, []
+    for k in range(n):
+        while j < m and ua[order[j]] <= t[k]:
+            i = order[j]
+            est.add_us(ut[i], uz[i], uy[i], sg[i])
+            j += 1
+        est.add_ft(t[k], depth[k], w[k])
+        if k in (899, 901, cap // 2):
+            seen.append(est.ultrasound_summary())
+    assert est._base > 900  # the held rows' steps were trimmed
+    # before the first update all five wait; after it three are dropped (0.05, 0.2, 0.35 s:
+    # more than 0.5 s before the update at 0.9 s), two attached
+    assert seen[0]["pending"] == 5 and seen[0]["dropped"] == 0
+    assert seen[1]["dropped"] == 3 and seen[1]["pending"] == 0
+    assert seen[2]["dropped"] == 3
+    end = est.ultrasound_summary()
+    assert end["dropped"] == 3
+    assert end["used"] + end["rejected"] + end["dropped"] + end["pending"] == j
+    run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w), UltrasoundStream(ut, uz, uy, sg, ua), config=cfg)
+    assert int(run.estimate.us_used.sum()) == end["used"]

@@ -288,3 +288,42 @@ def test_the_compiled_arena_views_are_numpys_reshapes_of_the_same_memory():
     lay2[S.N_L_SIZES + S.V_SF] = fa.size - 10
     with pytest.raises(IndexError):
         _probe_short(fa, lay2)
+
+
+def test_a_detection_rejected_by_the_gate_changes_neither_the_state_nor_the_variance_scale():
+    """A gross outlier (30 mm off) is rejected by the innovation gate: the run with it is
+    the run without that detection, estimates and variance scale bit for bit (the scale
+    counts only fused detections, ``_step.eligible``), online as in batch."""
+    from needlefuse.fusion import run_filter
+
+    t, depth, w, us, _ = synthetic(n=4000, nan_rows=())
+    keys = ("us_time_s", "us_z_m", "us_deflection_m", "us_sigma_m", "us_available_time_s")
+    ut, uz, uy, sg, ua = (np.asarray(us[k], dtype=float).copy() for k in keys)
+    # acquired at 0.41 s: folded into the scale from 0.41 + history_s + 0.25 s = 2.66 s on
+    bad = 8
+    uy[bad] += 30e-3
+
+    def run(keep):
+        stream = UltrasoundStream(ut[keep], uz[keep], uy[keep], sg[keep], ua[keep])
+        return run_filter(NEEDLE, ForceTorqueStream(t, depth, w), stream, config=VARIANT_CONFIGS["kf-us"])
+
+    every = np.ones(ut.size, dtype=bool)
+    without = every.copy()
+    without[bad] = False
+    a, b = run(every), run(without)
+    assert not a.estimate.us_used[bad] and a.estimate.us_used.sum() == b.estimate.us_used.sum()
+    assert a.sigma_scale[-1] != 1.0 and ut[bad] + VARIANT_CONFIGS["kf-us"].history_s + 0.25 < t[-1]
+    np.testing.assert_array_equal(a.sigma_scale, b.sigma_scale)
+    np.testing.assert_array_equal(a.estimate.tip_m, b.estimate.tip_m)
+    np.testing.assert_array_equal(a.estimate.tip_sigma_m, b.estimate.tip_sigma_m)
+    est = OnlineEstimator(NEEDLE, "kf-us")
+    order = np.argsort(ua, kind="stable")
+    j = 0
+    for k in range(t.size):
+        while j < order.size and ua[order[j]] <= t[k]:
+            i = order[j]
+            est.add_us(ut[i], uz[i], uy[i], sg[i])
+            j += 1
+        e = est.add_ft(t[k], depth[k], w[k])
+    assert est.sigma_scale == b.sigma_scale[-1]
+    assert e.tip_sigma_m == b.estimate.tip_sigma_m[-1]
