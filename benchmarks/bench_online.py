@@ -6,7 +6,9 @@ Run: ``python benchmarks/bench_online.py``; ``--floor``: issue 19's comparison w
 numba 5-state Kalman step called from Python on the same floats (:func:`floor_ratio`);
 ``--hour [--paced [--spin]] [--planes 2]``: issue 19's one-hour replay (:func:`hour_replay`: one
 simulated insertion of 3.6 million samples at 1 kHz into one estimator, every call timed;
-``--paced`` at the samples' own 1 kHz, one hour of wall time).
+``--paced`` at the samples' own 1 kHz, one hour of wall time); ``--gap``: :func:`gap_cost`,
+``add_ft`` and the floor after 0, 0.1 and 1 ms of spinning between calls (a paced loop's cold
+caches).
 """
 
 from __future__ import annotations
@@ -260,6 +262,40 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
             f"planes{planes}_trim_call_max_us": float(np.max(t_trim) / 1e3) if t_trim else math.nan}
 
 
+def gap_cost(gaps_us: tuple[float, ...] = (0.0, 100.0, 1000.0), n: int = 4000, repeat: int = 3) -> dict:
+    """``add_ft`` (kf-us, planar) and the floor, side by side, each sample after ``gap`` µs of
+    spinning (nothing of the estimator's runs in the gap: what the core's caches lost in it
+    is what the call pays); the first 500 samples left out, medians of ``repeat`` runs."""
+    log = simulate_log("gelatin-160", n_trials=1, seed=7)
+    ft = log.trials["t1"].ft
+    step = _floor_kernel()
+    x, p, q = np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9)
+    h1, h2, ph = np.ones(5) * 0.1, np.ones(5) * 0.2, np.zeros(5)
+    clock = time.perf_counter_ns
+    out = {}
+    for gap in gaps_us:
+        meds = []
+        for _ in range(repeat):
+            est = OnlineEstimator(log.needle, "kf-us")
+            ts = np.empty((n, 2))
+            for i in range(n):
+                due = clock() + int(gap * 1e3)
+                while clock() < due:
+                    pass
+                w = ft.wrench[i]
+                a = clock()
+                est.add_ft(ft.time_s[i], ft.depth_m[i], w)
+                b = clock()
+                step(x, p, q, h1, float(w[1]), 1e-4, h2, float(w[3]), 1e-6, ph)
+                ts[i] = b - a, clock() - b
+            meds.append(np.median(ts[500:], axis=0) / 1e3)
+        m = np.median(np.array(meds), axis=0)
+        out[f"gap{gap:.0f}us_add_ft_median_us"] = float(m[0])
+        out[f"gap{gap:.0f}us_floor_median_us"] = float(m[1])
+        out[f"gap{gap:.0f}us_add_ft_over_floor"] = float(m[0] / m[1])
+    return out
+
+
 def hour_log_path() -> os.PathLike[str]:
     """One simulated insertion of one hour at 1 kHz (3,600,001 samples; 0.13 m at 36 µm/s
     after the gelatin preset's 10 mm pre-insertion), cached under NEEDLEFUSE_CACHE_DIR."""
@@ -379,6 +415,11 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us", sp
 if __name__ == "__main__":
     import sys
 
+    if "--gap" in sys.argv:
+        for k, v in gap_cost().items():
+            print(f"{k}: {v:.3f}")
+        print(f"load average: {os.getloadavg()}, {time.strftime('%Y-%m-%d %H:%M')}")
+        sys.exit(0)
     if "--hour" in sys.argv:
         planes = 2 if "--planes" in sys.argv and sys.argv[sys.argv.index("--planes") + 1] == "2" else 1
         t0 = time.perf_counter()
