@@ -29,10 +29,6 @@ import math
 import numba
 import numpy as np
 from numba import njit, types
-from numba.core import cgutils
-from numba.core.imputils import impl_ret_borrowed
-from numba.extending import intrinsic
-from numba.np.arrayobj import make_array, populate_array
 from numpy.typing import NDArray
 
 from . import _kernels as K
@@ -470,8 +466,18 @@ def _c_view_py(a, shape):
     return a.reshape(shape)
 
 
+try:  # numba's array internals (stable since 0.5x; if they move, the general reshape)
+    from numba.core import cgutils
+    from numba.core.imputils import impl_ret_borrowed
+    from numba.extending import intrinsic
+    from numba.np.arrayobj import make_array, populate_array
+except ImportError:  # pragma: no cover
+    intrinsic = None
+
 if numba.config.DISABLE_JIT:
     _c_view = _c_view_py
+elif intrinsic is None:  # pragma: no cover
+    _c_view = njit(cache=True, no_cpython_wrapper=True)(_c_view_py)
 else:
     @intrinsic
     def _c_view(typingctx, a, shape):
