@@ -82,9 +82,12 @@ TESTS: dict[str, list[str]] = {
                            "tests/fusion/test_template.py"],
     # the shared packing, the online step's arena and its trims (test_step: batch = online rows,
     # the trims' moves and counts, the slot ranges)
+    # (the variance scale by hand: one test of test_sigmascale.py, whose whole-insertion runs
+    # take minutes each without the JIT)
     "fusion/_step.py": ["tests/fusion/test_step.py", "tests/fusion/test_kernels_behaviour.py",
-                        "tests/fusion/test_online_behaviour.py", "tests/fusion/test_online.py",
-                        "tests/fusion/test_filter.py"],
+                        "tests/fusion/test_online_behaviour.py",
+                        "tests/fusion/test_sigmascale.py::test_sigma_scale_by_hand",
+                        "tests/fusion/test_online.py", "tests/fusion/test_filter.py"],
     # (test_online: the estimator's refusals, its lock and the depth tolerance, ~10 s without the JIT;
     # test_template: the online replay with a template's force, ~50 s)
     "fusion/_online.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_online_behaviour.py",

@@ -279,8 +279,13 @@ def _estimate_cmd(log: Path, out: Path) -> list[str]:
 def full_run_s(short_log_path, tmp_path_factory) -> float:
     """The wall time of one whole `estimate -m kf` here (it also warms the caches): the
     signals below come at fractions of it, so they land while the command runs on a fast
-    machine too (fixed delays of up to 1.5 s once hit its shutdown: killed by SIGINT, -2)."""
+    machine too (fixed delays of up to 1.5 s once hit its shutdown: killed by SIGINT, -2).
+    Two runs, the second timed: the first may compile the kernels into a cold numba cache
+    (in CI's fresh cache it took long enough that every signal came after the warm runs
+    had finished: all three skipped)."""
     out = tmp_path_factory.mktemp("sigint") / "r.h5"
+    subprocess.run(_estimate_cmd(short_log_path, out), check=True, capture_output=True)
+    out.unlink()
     t0 = time.perf_counter()
     subprocess.run(_estimate_cmd(short_log_path, out), check=True, capture_output=True)
     return time.perf_counter() - t0

@@ -244,3 +244,58 @@ def test_detections_held_past_the_history_count_as_dropped_before_and_after_trim
     assert end["used"] + end["rejected"] + end["dropped"] + end["pending"] == j
     run = run_filter(NEEDLE, ForceTorqueStream(t, depth, w), UltrasoundStream(ut, uz, uy, sg, ua), config=cfg)
     assert int(run.estimate.us_used.sum()) == end["used"]
+
+
+
+def test_the_one_pass_trim_counts_every_sample_and_keeps_the_estimates():
+    """The one-pass trim (``_step.trim``) is the fallback of the swap when no move ahead is
+    under way at a full buffer (the move starts as soon as anything is droppable, so in a
+    plain run the swap always has one).  Here the move is abandoned just before the buffer
+    fills (its cursors and counts reset, as if it had never started): the full buffer is
+    trimmed in one pass.  The F/T counts stay totals of every sample (by hand: 3 NaN, 39
+    shallow; and the batch path's), the estimates the batch path's."""
+    from needlefuse.fusion import _step as S
+    from needlefuse.fusion._filter import execute, ft_counts, prepare
+
+    cfg = VARIANT_CONFIGS["kf-us"].with_(history_s=0.5)
+    cap = OnlineEstimator(NEEDLE, "kf-us", config=cfg, warm_up=False)._cap
+    n = cap + 1500
+    t, depth, w, us, _ = synthetic(n=n, nan_rows=(3, cap // 2, n - 10))
+    depth = depth.copy()
+    depth[:40] = 0.5 * cfg.min_depth_m  # 40 shallow samples: no update, counted as shallow
+    keys = ("us_time_s", "us_z_m", "us_deflection_m", "us_sigma_m", "us_available_time_s")
+    ut, uz, uy, sg, ua = (np.asarray(us[k], dtype=float) for k in keys)
+    est = OnlineEstimator(NEEDLE, "kf-us", config=cfg)
+    calls = []
+    trim = est._trim
+
+    def counted(*args):
+        calls.append(1)
+        return trim(*args)
+
+    est._trim = counted
+    order = np.argsort(ua, kind="stable")
+    j, out = 0, []
+    for k in range(n):
+        while j < ut.size and ua[order[j]] <= t[k]:
+            i = order[j]
+            est.add_us(ut[i], uz[i], uy[i], sg[i])
+            j += 1
+        if k == cap:  # the buffer is full; the move ahead abandoned before this call's trim
+            assert est._len == cap and est._oi[S.OI_CP_SRC] > 0
+            est._oi[[S.OI_CP_SRC, S.OI_CP_CUR, S.OI_CNT_CUR]] = 0
+            est._oi[S.OI_CNT : S.OI_CNT + 6] = 0
+        out.append(est.add_ft(t[k], depth[k], w[k]))
+    assert calls == [1] and est._base > 0
+    got = est.ft_summary()
+    # by hand: rows 0-39 shallow, row 3 among them NaN (non-finite counts first)
+    assert sum(got.values()) == n and got["nonfinite"] == 3 and got["shallow"] == 39
+    sel = order[:j]
+    prep = prepare(NEEDLE, ForceTorqueStream(t, depth, w),
+                   UltrasoundStream(ut[sel], uz[sel], uy[sel], sg[sel], ua[sel]), config=cfg)
+    assert got == ft_counts(prep.samples.flags)
+    trace = execute(prep)
+    tip = np.array([e.tip_m for e in out])
+    ok = ~np.array([e.skipped for e in out])
+    assert ok.sum() > n - 100
+    np.testing.assert_array_equal(tip[ok], trace.tip[ok, 0])
