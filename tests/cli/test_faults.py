@@ -295,8 +295,12 @@ def full_run_s(short_log_path, tmp_path_factory) -> float:
 @pytest.mark.parametrize("fraction", [0.15, 0.3, 0.6])  # imports, kernels, work
 def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_run_s, tmp_path, fraction):
     out = tmp_path / "r.h5"
+    # SIGINT's default action in the child, whatever this process inherited (a job started in
+    # the background by a non-interactive shell ignores SIGINT, and so would the command:
+    # every run then finished, all three skipped)
     proc = subprocess.Popen(_estimate_cmd(short_log_path, out), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # not before 0.3 s: until the interpreter has installed its own SIGINT handler the
     # default action (killed, -2) is the operating system's, not needlefuse's
     time.sleep(max(0.3, fraction * full_run_s))
