@@ -92,20 +92,26 @@ TARGET_TIME = {"kf": 2.0, "kf-us": 2.5}
 TARGET_MEM = {"kf": 2.0, "kf-us": 2.0, "kf-us-smoothed": 2.5}
 
 
-def long_log_path() -> Path:
-    """One simulated trial of 2 million F/T samples at 1 kHz (0.14 m at 0.07 mm/s), cached."""
+def slow_insertion_log(name: str, speed_m_per_s: float) -> Path:
+    """One simulated gelatin trial to 0.14 m at ``speed_m_per_s`` (1 kHz samples), cached as
+    ``name`` under NEEDLEFUSE_CACHE_DIR/bench (written to a temporary file, then renamed)."""
     from needlefuse.data import InsertionProtocol, simulate_log, write_log
 
     root = Path(os.environ.get("NEEDLEFUSE_CACHE_DIR", "/tmp")) / "bench"
     root.mkdir(parents=True, exist_ok=True)
-    path = root / "long-2M.h5"
+    path = root / name
     if not path.exists():
-        proto = InsertionProtocol(final_depth_m=0.14, speed_m_per_s=0.14 / 1999.0)
+        proto = InsertionProtocol(final_depth_m=0.14, speed_m_per_s=speed_m_per_s)
         log = simulate_log("gelatin-160", n_trials=1, seed=7, protocol=proto)
         tmp = path.with_suffix(".tmp.h5")
         write_log(log, tmp)
         tmp.replace(path)
     return path
+
+
+def long_log_path() -> Path:
+    """One simulated trial of 2 million F/T samples at 1 kHz (0.14 m at 0.07 mm/s), cached."""
+    return slow_insertion_log("long-2M.h5", 0.14 / 1999.0)
 
 
 def _cli(model: str, paths: list[Path]) -> dict:

@@ -214,6 +214,12 @@ def _floor_kernel():
     return step
 
 
+def _floor_state() -> tuple[np.ndarray, ...]:
+    """The floor's arrays ``x, p, q, h1, h2, ph`` (5 states; called with the wrench's Fy, Mx)."""
+    return (np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9), np.ones(5) * 0.1, np.ones(5) * 0.2,
+            np.zeros(5))
+
+
 def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
     """``add_ft`` (kf-us; detections fed as they arrive) against the floor on the same floats,
     interleaved sample by sample in one process: medians, their ratio, add_ft's p99 and
@@ -223,9 +229,7 @@ def floor_ratio(n: int = 20000, planes: int = 1) -> dict:
     ft, us = trial.ft, trial.us
     m = min(n, len(ft))
     est = OnlineEstimator(log.needle, "kf-us", planes=planes)
-    step = _floor_kernel()
-    x, p, q = np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9)
-    h1, h2, ph = np.ones(5) * 0.1, np.ones(5) * 0.2, np.zeros(5)
+    step, (x, p, q, h1, h2, ph) = _floor_kernel(), _floor_state()
     step(x, p, q, h1, 0.0, 1e-4, h2, 0.0, 1e-6, ph)
     order = np.argsort(us.available_s, kind="stable")
     j = 0
@@ -268,9 +272,7 @@ def gap_cost(gaps_us: tuple[float, ...] = (0.0, 100.0, 1000.0), n: int = 4000, r
     is what the call pays); the first 500 samples left out, medians of ``repeat`` runs."""
     log = simulate_log("gelatin-160", n_trials=1, seed=7)
     ft = log.trials["t1"].ft
-    step = _floor_kernel()
-    x, p, q = np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9)
-    h1, h2, ph = np.ones(5) * 0.1, np.ones(5) * 0.2, np.zeros(5)
+    step, (x, p, q, h1, h2, ph) = _floor_kernel(), _floor_state()
     clock = time.perf_counter_ns
     out = {}
     for gap in gaps_us:
@@ -299,20 +301,9 @@ def gap_cost(gaps_us: tuple[float, ...] = (0.0, 100.0, 1000.0), n: int = 4000, r
 def hour_log_path() -> os.PathLike[str]:
     """One simulated insertion of one hour at 1 kHz (3,600,001 samples; 0.13 m at 36 µm/s
     after the gelatin preset's 10 mm pre-insertion), cached under NEEDLEFUSE_CACHE_DIR."""
-    from pathlib import Path
+    from bench_evaluate import slow_insertion_log  # (this folder: on sys.path when run as a script)
 
-    from needlefuse.data import InsertionProtocol, write_log
-
-    root = Path(os.environ.get("NEEDLEFUSE_CACHE_DIR", "/tmp")) / "bench"
-    root.mkdir(parents=True, exist_ok=True)
-    path = root / "hour-3.6M.h5"
-    if not path.exists():
-        proto = InsertionProtocol(final_depth_m=0.14, speed_m_per_s=0.13 / 3599.0)
-        log = simulate_log("gelatin-160", n_trials=1, seed=7, protocol=proto)
-        tmp = path.with_suffix(".tmp.h5")
-        write_log(log, tmp)
-        tmp.replace(path)
-    return path
+    return slow_insertion_log("hour-3.6M.h5", 0.13 / 3599.0)
 
 
 def _rss_mb() -> float:
@@ -338,9 +329,7 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us", sp
     t_s, depth, wrench = ft.time_s, ft.depth_m, ft.wrench
     n = len(t_s)
     est = OnlineEstimator(log.needle, variant, planes=planes)
-    step = _floor_kernel()
-    x, p, q = np.zeros(5), np.eye(5) * 1e-2, np.full(5, 1e-9)
-    h1, h2, ph = np.ones(5) * 0.1, np.ones(5) * 0.2, np.zeros(5)
+    step, (x, p, q, h1, h2, ph) = _floor_kernel(), _floor_state()
     step(x, p, q, h1, 0.0, 1e-4, h2, 0.0, 1e-6, ph)
     order = np.argsort(us.available_s, kind="stable")
     # every array written once before the replay: its pages are resident before RSS is read

@@ -66,7 +66,9 @@ OI_CP_AT = 6
 #: the rows to drop (before OI_CP_SRC: final, no replay reaches them) counted ahead of the
 #: trim too: the first row not yet counted, then their F/T outcomes so far (``FT_*``)
 OI_CNT_CUR, OI_CNT = 7, 8
-N_OI = 8 + 6
+#: the F/T outcomes counted (``FT_*``, below)
+N_FT = 6
+N_OI = OI_CNT + N_FT
 #: rows a call moves at most ahead of a trim (up to 6 a call are needed: the move starts an
 #: eighth of the buffer before it is full, with at most three quarters to move)
 PRECOPY_ROWS = 8
@@ -694,7 +696,8 @@ def trim(fa, ia, ba, lay, drop, n_len, gate, totals):
     """Online: the buffer's first ``drop`` of ``n_len`` samples go (their F/T outcomes and
     the detections of their steps into ``totals``); the rest move to the front with
     their stored states, the detection rows with their slots.  Returns the rows kept.
-    (The fallback of :func:`swap_trim`, when no move ran ahead of the trim.)"""
+    (The fallback of :func:`swap_trim`, when no move ran ahead of the trim: then nothing was
+    counted ahead either, ``OI_CNT_CUR`` is 0, and every dropped row is counted here.)"""
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
     count_ft(s.flags, 0, drop, totals)
     sf, flags, pre_x, pre_p = s.f, s.flags, w.pre_x, w.pre_p
@@ -721,7 +724,7 @@ def swap_trim(fa, ia, ba, lay, n_len, gate, totals):
     c, s, d, w, o, pk, nb, ss, oi, ev = _groups(fa, ia, ba, lay)
     drop = oi[OI_CP_SRC]
     precopy(fa, ba, lay, oi, n_len, n_len)  # (the rest of the rows to drop counted too)
-    for i in range(6):
+    for i in range(N_FT):
         totals[i] += oi[OI_CNT + i]
         oi[OI_CNT + i] = 0
     oi[OI_CNT_CUR] = 0
@@ -774,7 +777,7 @@ def precopy(fa, ba, lay, oi, hi, most):
     c_lo = oi[OI_CNT_CUR]
     c_hi = min(oi[OI_CP_SRC], c_lo + most)
     if c_hi > c_lo:
-        count_ft(_vs(ba, lay, V_FLAGS, lay[L_CAP], K.N_F_FIELDS), c_lo, c_hi, oi[OI_CNT : OI_CNT + 6])
+        count_ft(_vs(ba, lay, V_FLAGS, lay[L_CAP], K.N_F_FIELDS), c_lo, c_hi, oi[OI_CNT : OI_CNT + N_FT])
         oi[OI_CNT_CUR] = c_hi
     lo = oi[OI_CP_CUR]
     hi = min(hi, lo + most)

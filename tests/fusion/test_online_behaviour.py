@@ -284,7 +284,7 @@ def test_the_one_pass_trim_counts_every_sample_and_keeps_the_estimates():
         if k == cap:  # the buffer is full; the move ahead abandoned before this call's trim
             assert est._len == cap and est._oi[S.OI_CP_SRC] > 0
             est._oi[[S.OI_CP_SRC, S.OI_CP_CUR, S.OI_CNT_CUR]] = 0
-            est._oi[S.OI_CNT : S.OI_CNT + 6] = 0
+            est._oi[S.OI_CNT : S.OI_CNT + S.N_FT] = 0
         out.append(est.add_ft(t[k], depth[k], w[k]))
     assert calls == [1] and est._base > 0
     got = est.ft_summary()
