@@ -47,7 +47,8 @@ EXIT_CODES = {
     EXIT_DATA: "bad input data (a log that is missing, unreadable or not valid format 1.x)",
     EXIT_WRITE: "cannot write output (disk full, read-only, no permission, a file where a folder "
     "should be, stdout closed or full; nothing is left half-written)",
-    EXIT_INTERRUPTED: "interrupted (Ctrl-C: one line, temporary files removed)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C: one line, temporary files removed; it names any output "
+    "already written in full)",
 }
 
 _EXIT_HELP = "Exit codes: " + "; ".join(f"{k} {v.split(' (')[0]}" for k, v in EXIT_CODES.items()) + "."
@@ -165,9 +166,20 @@ class _Group(TyperGroup):
 
 
 def _interrupted() -> None:
-    """Ctrl-C: one line, exit 130 (temporary files are already removed by the unwinding)."""
+    """Ctrl-C: one line, exit 130 (temporary files are already removed by the unwinding).
+
+    An output renamed into place before Ctrl-C came is complete and stays: the
+    line names it (a script that sees 130 would otherwise distrust a whole file).
+    """
+    line = "interrupted"
+    atomic = sys.modules.get("needlefuse.data._atomic")  # nothing written if never imported
+    count, recent = atomic.committed() if atomic is not None else (0, [])
+    if count:
+        names = list(dict.fromkeys(printable(str(p)) for p in recent))
+        more = count - len(recent)
+        line += f" after writing {', '.join(names)} in full" + (f" (and {more} more)" if more else "")
     try:
-        sys.stderr.write("interrupted\n")
+        sys.stderr.write(line + "\n")
         sys.stderr.flush()
     except (OSError, ValueError):
         pass

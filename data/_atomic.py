@@ -21,6 +21,7 @@ import re
 import secrets
 import stat
 import time
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -28,8 +29,8 @@ from pathlib import Path
 from needlefuse.model import ParameterError
 
 __all__ = [
-    "TEMP_MARK", "NotAFileError", "OutputError", "atomic_output", "check_replaceable", "ensure_room",
-    "remove_stale_temp_files",
+    "TEMP_MARK", "NotAFileError", "OutputError", "atomic_output", "check_replaceable", "committed",
+    "ensure_room", "remove_stale_temp_files",
 ]
 
 #: Part of every temporary file's name, so that leftovers (a process killed
@@ -44,6 +45,16 @@ DEAD_WRITER_AGE_S = 60.0
 #: A leftover without a process id (written before ids were part of the name)
 #: is removed once it is this old (s).
 LEGACY_AGE_S = 3600.0
+
+#: How many committed paths :func:`committed` remembers (the count is kept in full).
+_RECENT = 8
+
+# The files this process has committed (renamed into place), so that a command
+# interrupted after writing can say which outputs are complete: the last few
+# paths and the total.  Bounded, whatever a long-lived process writes.
+class _Commits:
+    count = 0
+    recent: deque[Path] = deque(maxlen=_RECENT)
 
 _TEMP_RE = re.compile(
     r"^\..+" + re.escape(TEMP_MARK) + r"(?:(?P<pid>[0-9]+)-)?[0-9a-f]{12}(?:\.[A-Za-z0-9]+)*\.tmp$"
@@ -241,6 +252,39 @@ def _new_file_mode(target: Path) -> int:
         return 0o666 & ~mask
 
 
+def _record_commit(path: Path) -> None:
+    _Commits.count += 1
+    _Commits.recent.append(path)
+
+
+def committed() -> tuple[int, list[Path]]:
+    """How many files :func:`atomic_output` has committed in this process, and the last few.
+
+    A file counts once its temporary file has been renamed onto the target:
+    it is complete.  The command line uses this to name the outputs that an
+    interruption (Ctrl-C) came too late to stop.
+
+    Returns
+    -------
+    count : int
+        Files committed so far (each write counts, also of the same path).
+    recent : list of pathlib.Path
+        The last few of them (at most 8), oldest first.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> before, _ = committed()
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "result.txt"
+    >>> with atomic_output(out) as tmp:
+    ...     _ = tmp.write_text("done")
+    >>> count, recent = committed()
+    >>> count - before, recent[-1] == out
+    (1, True)
+    """
+    return _Commits.count, list(_Commits.recent)
+
+
 @contextmanager
 def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success rename it onto ``path``.
@@ -279,12 +323,19 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
         except OSError as exc:
             reason, code = _reason(exc)
             raise OutputError(path, reason, code) from exc
+    renaming = False
     try:
         yield tmp
         os.chmod(tmp, mode)
         check_replaceable(path)  # again: it may have been made a FIFO meanwhile
+        renaming, recorded = True, _Commits.count
         os.replace(tmp, path)
+        _record_commit(path)
     except BaseException as exc:
+        # Ctrl-C runs its Python handler between two bytecodes: it may land after the
+        # rename and before the record, and the file is then complete all the same
+        if renaming and _Commits.count == recorded and not os.path.lexists(tmp):
+            _record_commit(path)
         try:
             os.unlink(tmp)
         except OSError:

@@ -7,6 +7,7 @@ Each test is the reproduction of the issue: it fails on the code before the fix.
 
 from __future__ import annotations
 
+import collections
 import errno
 import json
 import os
@@ -276,24 +277,29 @@ def _estimate_cmd(log: Path, out: Path) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def full_run_s(short_log_path, tmp_path_factory) -> float:
-    """The wall time of one whole `estimate -m kf` here (it also warms the caches): the
-    signals below come at fractions of it, so they land while the command runs on a fast
-    machine too (fixed delays of up to 1.5 s once hit its shutdown: killed by SIGINT, -2).
+def full_run(short_log_path, tmp_path_factory) -> tuple[float, bytes]:
+    """The wall time of one whole `estimate -m kf` here (it also warms the caches), and its
+    output's bytes (the file is byte-stable from run to run): the signals below come at
+    fractions of that time, so they land while the command runs on a fast machine too (fixed
+    delays of up to 1.5 s once hit its shutdown: killed by SIGINT, -2).
     Two runs, the second timed: the first may compile the kernels into a cold numba cache
     (in CI's fresh cache it took long enough that every signal came after the warm runs
     had finished: all three skipped)."""
     out = tmp_path_factory.mktemp("sigint") / "r.h5"
     subprocess.run(_estimate_cmd(short_log_path, out), check=True, capture_output=True)
+    first = out.read_bytes()
     out.unlink()
     t0 = time.perf_counter()
     subprocess.run(_estimate_cmd(short_log_path, out), check=True, capture_output=True)
-    return time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    assert out.read_bytes() == first  # byte-stable: a complete output can be recognised
+    return seconds, first
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("fraction", [0.15, 0.3, 0.6])  # imports, kernels, work
-def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_run_s, tmp_path, fraction):
+def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_run, tmp_path, fraction):
+    seconds, complete = full_run
     out = tmp_path / "r.h5"
     # SIGINT's default action in the child, whatever this process inherited (a job started in
     # the background by a non-interactive shell ignores SIGINT, and so would the command:
@@ -303,7 +309,7 @@ def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_r
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # not before 0.3 s: until the interpreter has installed its own SIGINT handler the
     # default action (killed, -2) is the operating system's, not needlefuse's
-    time.sleep(max(0.3, fraction * full_run_s))
+    time.sleep(max(0.3, fraction * seconds))
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     # finished before the signal, or it came during the interpreter's shutdown (after the
@@ -311,8 +317,77 @@ def test_sigint_soon_after_start_is_one_line_and_exit_130(short_log_path, full_r
     if proc.returncode == 0 or (proc.returncode == -signal.SIGINT and out.exists()):  # pragma: no cover
         pytest.skip("the command finished before the signal")
     assert proc.returncode == 130, (proc.returncode, err[-2000:])
-    assert err == "interrupted\n"
-    assert not out.exists() and _leftovers(tmp_path) == []
+    assert _leftovers(tmp_path) == []
+    if out.exists():
+        # the signal came after the rename (CI once hit this at 0.6): the output is whole, and
+        # the one line says so
+        assert err == f"interrupted after writing {out} in full\n"
+        assert out.read_bytes() == complete
+    else:
+        assert err == "interrupted\n"
+
+
+def test_sigint_just_after_the_rename_still_counts_the_file_as_written(tmp_path, fail_replace):
+    """Ctrl-C whose handler runs after ``os.replace`` and before the file is recorded (a Python
+    handler runs between two bytecodes) unwinds through :func:`atomic_output`: the file is
+    whole, it stays, and it is recorded as committed, so the command can name it."""
+    _atomic = atomic
+
+    class Stop(BaseException):
+        pass
+
+    def handler(signum, frame):
+        raise Stop()
+
+    real_replace = os.replace
+
+    def replace_then_sigint(src, dst):
+        real_replace(src, dst)
+        os.kill(os.getpid(), signal.SIGINT)  # the handler runs on the next bytecode, here
+
+    fail_replace(_atomic, replace_then_sigint)
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        before, _ = _atomic.committed()
+        out = tmp_path / "r.txt"
+        with pytest.raises(Stop):
+            with _atomic.atomic_output(out) as tmp:
+                tmp.write_text("whole")
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    count, recent = _atomic.committed()
+    assert count == before + 1 and recent[-1] == out
+    assert out.read_text() == "whole" and _leftovers(tmp_path) == []
+    # an interruption before the rename: nothing written, nothing recorded
+    out2 = tmp_path / "r2.txt"
+    with pytest.raises(Stop):
+        with _atomic.atomic_output(out2) as tmp:
+            tmp.write_text("half")
+            raise Stop()
+    assert _atomic.committed()[0] == count and not out2.exists() and _leftovers(tmp_path) == []
+
+
+def test_interrupted_names_the_outputs_already_written(monkeypatch, capsys, tmp_path):
+    from needlefuse.cli import _app
+
+    _atomic = atomic
+
+    class Fresh:  # this process's own history of writes, replaced by a known one
+        count = 0
+        recent: collections.deque = collections.deque(maxlen=_atomic._RECENT)
+
+    monkeypatch.setattr(_atomic, "_Commits", Fresh)
+    with pytest.raises(SystemExit) as done:
+        _app._interrupted()
+    assert done.value.code == 130 and capsys.readouterr().err == "interrupted\n"
+    for i in range(10):  # 10 writes, the last two of the same file
+        with _atomic.atomic_output(tmp_path / f"f{min(i, 8)}.txt") as tmp:
+            tmp.write_text(str(i))
+    with pytest.raises(SystemExit) as done:
+        _app._interrupted()
+    names = ", ".join(str(tmp_path / f"f{i}.txt") for i in range(2, 9))  # 8 remembered: f2..f8, f8
+    assert done.value.code == 130
+    assert capsys.readouterr().err == f"interrupted after writing {names} in full (and 2 more)\n"
 
 
 # -- 4. names from a file are escaped -------------------------------------------------------
