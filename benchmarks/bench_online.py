@@ -19,6 +19,7 @@ import platform
 import time
 
 import numpy as np
+from _proc import rss_mb  # (this folder: on sys.path when run as a script)
 from filterpy.kalman import KalmanFilter
 
 from needlefuse.data import simulate_log
@@ -306,11 +307,6 @@ def hour_log_path() -> os.PathLike[str]:
     return slow_insertion_log("hour-3.6M.h5", 0.13 / 3599.0)
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
-
-
 def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us", spin: bool = False) -> dict:
     """Issue 19: the one-hour insertion into one estimator, detections fed as they arrive,
     every ``add_ft`` and ``add_us`` timed, the floor kernel (:func:`_floor_kernel`) called
@@ -337,7 +333,7 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us", sp
     trimmed, after_us = np.full(n, False), np.full(n, False)
     t_us = np.full(len(order), -1, dtype=np.int64)
     late = np.full(n, -1, dtype=np.int64)
-    rss0 = rss10 = _rss_mb()
+    rss0 = rss10 = rss_mb()
     j = 0
     clock = time.perf_counter_ns
     start = clock() + 10_000_000
@@ -368,10 +364,10 @@ def hour_replay(paced: bool = False, planes: int = 1, variant: str = "kf-us", sp
         trimmed[i] = est._base != base
         if i % 600_000 == 0 and i:
             if i == 600_000:
-                rss10 = _rss_mb()
+                rss10 = rss_mb()
             print(f"  {i / 1000 / 60:.0f} min of the trial, add_ft median "
                   f"{np.median(t_ft[i - 10_000:i]) / 1e3:.2f} us (last 10 s)", file=sys.stderr, flush=True)
-    rss1 = _rss_mb()
+    rss1 = rss_mb()
     ft_us, fl_us, us_us = t_ft / 1e3, t_fl / 1e3, t_us[:j] / 1e3
     over = ft_us > 100.0
     plain = ~trimmed & ~after_us  # neither a trim nor the first sample after a detection

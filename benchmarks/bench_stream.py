@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import platform
 import re
 import signal
@@ -37,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _proc import rss_mb  # (this folder: on sys.path when run as a script)
 
 from needlefuse.data import ExperimentLog, InsertionProtocol, simulate_trial, write_log
 
@@ -279,11 +279,6 @@ class _StubEstimator:
         return self._e  # (time 0: the bridge's clock checks stay satisfied within the horizon)
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as fh:
-        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
-
 def flood(n_messages: int = 1_000_000, variant: str = "kf-us", samples: int = 10) -> dict:
     """N messages through serve() in process, a third hostile; estimates checked, RSS sampled."""
     from needlefuse.cli._streaming import MAX_MESSAGE_BYTES, serve
@@ -329,7 +324,7 @@ def flood(n_messages: int = 1_000_000, variant: str = "kf-us", samples: int = 10
         def send(self, data: bytes) -> None:
             state["seen"] += 1
             if state["seen"] % every == 0:
-                state["rss"].append(round(_rss_mb(), 2))
+                state["rss"].append(round(rss_mb(), 2))
             if data.startswith(b'{"type":"error"'):
                 state["errors"] += 1
                 return
@@ -350,7 +345,7 @@ def flood(n_messages: int = 1_000_000, variant: str = "kf-us", samples: int = 10
             pass
 
     pipe = Pipe()
-    rss0 = _rss_mb()
+    rss0 = rss_mb()
     t0 = time.perf_counter()
     summary = serve(needle, variant, pipe, pipe, handle_signals=False)
     wall = time.perf_counter() - t0

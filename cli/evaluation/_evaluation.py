@@ -26,7 +26,7 @@ from needlefuse.data import ExperimentLog, Trial, read_log
 from needlefuse.fusion import FilterConfig
 from needlefuse.model import DataError, ParameterError, TrialEstimate, UnidentifiableError
 
-from ._variants import Variant, get_variant, prediction_nis
+from ._variants import Variant, get_variant, run_judged
 
 __all__ = [
     "DEFAULT_TTEST_DEPTHS_MM",
@@ -478,7 +478,7 @@ def _run_log(
             cfg = _config_for(v, _name(source), trial.name, configs, trial_configs)
             t0 = time.perf_counter()
             try:
-                est = v.run(log.needle, trial, cfg)
+                est, nis = run_judged(v.name, log.needle, trial, config=cfg)  # kf: its NIS (timed)
             except UnidentifiableError as err:
                 rows.append(_Row(trial.tissue, trial.name, v.name, None,
                                  time.perf_counter() - t0, len(trial.ft), "unidentifiable", "",
@@ -486,7 +486,6 @@ def _run_log(
                                  has_x_ref=has_x_ref))
                 continue
             seconds = time.perf_counter() - t0
-            nis = prediction_nis(v.name, log.needle, trial, config=cfg)  # kf: from its run (timed)
             if nis is not None:
                 est = dataclasses.replace(est, us_nis=nis)
             errs = trial_errors(trial, est)

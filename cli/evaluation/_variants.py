@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from numpy.typing import NDArray
 
@@ -23,7 +24,6 @@ from needlefuse.data import Trial
 from needlefuse.fusion import (
     VARIANT_CONFIGS,
     FilterConfig,
-    detection_predictions,
     filter_with_predictions,
     run_filter,
 )
@@ -38,7 +38,11 @@ from needlefuse.model import (
 
 from ._names import VARIANT_NAMES
 
-__all__ = ["VARIANTS", "Variant", "get_variant", "run_variant", "variant_names"]
+__all__ = ["VARIANTS", "Variant", "get_variant", "run_judged", "run_variant", "variant_names"]
+
+
+#: A judged run: the estimate and a consistency figure (or None), see :func:`run_judged`.
+_Judged = tuple[TrialEstimate, NDArray | None]
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,7 @@ class Variant:
     causal: bool = True
     uses_ultrasound: bool = False
     tuned_as: str | None = None
+    judged: Callable[..., _Judged] | None = None  # see run_judged; None: the run, no figure
 
 
 def _closed_form(name: str) -> Callable[[Needle, Trial], TrialEstimate]:
@@ -93,16 +98,15 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
-#: The consistency figure of kf's last run, ``(trial, config, nis)``: computed with the
-#: run (fusion.filter_with_predictions), handed to the next prediction_nis call for the
-#: same trial and configuration objects, then forgotten.
-_LAST_NIS: list = [None]
+_Runs = tuple[Callable[..., TrialEstimate], Callable[..., _Judged]]
 
 
-def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], TrialEstimate]:
+def _kalman(name: str, *, smooth: bool = False) -> _Runs:
+    """A filter variant's ``run`` and its ``judged`` run (the estimate and, for kf with
+    detections, the NIS of each detection against its prediction, from the same pass)."""
     base = "kf-us" if name.startswith("kf-us") else "kf"
 
-    def run(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> TrialEstimate:
+    def go(needle: Needle, trial: Trial, config: FilterConfig | None, judge: bool) -> _Judged:
         cfg = config if config is not None else VARIANT_CONFIGS[base]
         if cfg.use_ultrasound != VARIANT_CONFIGS[base].use_ultrasound:
             raise ParameterError(
@@ -120,34 +124,45 @@ def _kalman(name: str, *, smooth: bool = False) -> Callable[[Needle, Trial], Tri
         # the hole constraint; two planes when the data need them, planar and
         # bit-identical on 1.0 logs); its tips and shapes include the template's
         # bending and the estimate carries the reaction (est.template)
-        if us is None and trial.us is not None and len(trial.us):
+        nis = None
+        if judge and us is None and trial.us is not None and len(trial.us):
             # kf with detections to judge it by: the run and its consistency figure
-            # from one pass of the filter and its error model (prediction_nis, called
-            # next by evaluate, takes the figure from here instead of running both again)
+            # from one pass of the filter and its error model (the run is bit for bit
+            # run_filter's: tests/fusion/test_innovations.py)
             done, pred = filter_with_predictions(needle, ft, trial.us, config=cfg,
                                                  planes=filter_planes(trial),
                                                  template_gap_m=trial.template_gap_m)
-            if pred is not None:  # (None only without detections, excluded above)
-                _LAST_NIS[0] = (trial, cfg, pred.nis())
+            nis = pred.nis() if pred is not None else None  # (None only without detections)
         else:
             done = run_filter(needle, ft, us, config=cfg, smooth=smooth, planes=filter_planes(trial),
                               template_gap_m=trial.template_gap_m)
-        return dataclasses.replace(done.estimate, counts=done.ft_summary())
+        return dataclasses.replace(done.estimate, counts=done.ft_summary()), nis
 
-    return run
+    def run(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> TrialEstimate:
+        return go(needle, trial, config, False)[0]
+
+    def judged(needle: Needle, trial: Trial, config: FilterConfig | None = None) -> _Judged:
+        return go(needle, trial, config, True)
+
+    return run, judged
+
+
+def _variant(name: str, description: str, runs: _Runs, **flags: Any) -> Variant:
+    run, judged = runs
+    return Variant(name, description, run, judged=judged, **flags)
 
 
 VARIANTS.update(
     {
-        "kf": Variant(
+        "kf": _variant(
             "kf", "Kalman filter over load parameters, force/torque only (online)",
             _kalman("kf"), reports_uncertainty=True, tuned_as="kf",
         ),
-        "kf-us": Variant(
+        "kf-us": _variant(
             "kf-us", "the same filter with ultrasound fused in (online, latency-aware replay)",
             _kalman("kf-us"), reports_uncertainty=True, uses_ultrasound=True, tuned_as="kf-us",
         ),
-        "kf-us-smoothed": Variant(
+        "kf-us-smoothed": _variant(
             "kf-us-smoothed", "kf-us followed by a Rauch-Tung-Striebel smoother (offline)",
             _kalman("kf-us-smoothed", smooth=True), reports_uncertainty=True, causal=False,
             uses_ultrasound=True, tuned_as="kf-us",
@@ -174,22 +189,18 @@ def filter_planes(trial: Trial) -> int | None:
     return 2 if trial.is_format_1_1 else None
 
 
-def prediction_nis(
+def run_judged(
     name: str, needle: Needle, trial: Trial, *, config: FilterConfig | None = None
-) -> NDArray | None:
-    """For a filter variant that does not fuse detections (``kf``): the NIS of each
-    detection against its prediction (``needlefuse.fusion.detection_predictions``),
-    its consistency figure; None for other variants or without detections."""
+) -> tuple[TrialEstimate, NDArray | None]:
+    """Run variant ``name`` on ``trial`` and judge it: the estimate, and for a filter variant
+    that does not fuse detections (``kf``) the NIS of each detection against its prediction
+    (``needlefuse.fusion.detection_predictions``, its consistency figure) from the same pass
+    of the filter; None as the figure for other variants or without detections.  The
+    estimate equals :func:`run_variant`'s bit for bit."""
     v = get_variant(name)
-    if v.tuned_as is None or v.uses_ultrasound or trial.us is None or not len(trial.us):
-        return None
-    cfg = config if config is not None else VARIANT_CONFIGS[v.tuned_as]
-    last, _LAST_NIS[0] = _LAST_NIS[0], None
-    if last is not None and last[0] is trial and last[1] is cfg:
-        return last[2]  # computed with the run of this trial and configuration
-    pred = detection_predictions(needle, trial.ft, trial.us, config=cfg, planes=filter_planes(trial),
-                                 template_gap_m=trial.template_gap_m)
-    return pred.nis()
+    if v.judged is not None:
+        return v.judged(needle, trial, config)
+    return v.run(needle, trial, config), None
 
 
 def run_variant(

@@ -252,3 +252,32 @@ def test_variant_contract_template_that_never_acts(name, template_logs):
     np.testing.assert_array_equal(est.tip_x_m, plain.tip_x_m)
     if v.reports_uncertainty:
         np.testing.assert_array_equal(est.tip_sigma_m, plain.tip_sigma_m)
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variant_judged_run_is_the_run_and_kfs_figure_is_its_prediction_nis(name):
+    """``run_judged`` (what evaluate calls) gives the run's estimate bit for bit, and a
+    consistency figure exactly for a filter that does not fuse the trial's detections: the
+    NIS of each detection against its prediction, as ``detection_predictions`` computes it
+    in a pass of its own."""
+    from needlefuse.cli.evaluation._variants import filter_planes, run_judged
+    from needlefuse.fusion import VARIANT_CONFIGS, detection_predictions
+
+    v = VARIANTS[name]
+    est, nis = run_judged(name, NEEDLE, TRIAL)
+    plain = v.run(NEEDLE, TRIAL)
+    for field in ("tip_m", "tip_sigma_m", "params", "tip_x_m"):
+        a, b = getattr(est, field), getattr(plain, field)
+        assert (a is None) == (b is None), field
+        if a is not None:
+            np.testing.assert_array_equal(a, b, err_msg=field)
+    assert est.counts == plain.counts
+    if v.tuned_as is None or v.uses_ultrasound:
+        assert nis is None
+    else:
+        pred = detection_predictions(NEEDLE, TRIAL.ft, TRIAL.us, config=VARIANT_CONFIGS[v.tuned_as],
+                                     planes=filter_planes(TRIAL), template_gap_m=TRIAL.template_gap_m)
+        assert len(nis) == len(TRIAL.us) > 0
+        np.testing.assert_array_equal(nis, pred.nis())
+        # without detections there is nothing to judge by
+        assert run_judged(name, NEEDLE, dataclasses.replace(TRIAL, us=None))[1] is None
