@@ -77,7 +77,10 @@ TESTS: dict[str, list[str]] = {
                            "tests/data/test_format11.py", "tests/data/test_robustness.py",
                            "tests/data/test_hostile_round2.py"],
     # (fast and sharp first: with -x a killed mutant stops at its first failure)
+    # (test_online_behaviour: the held detections' history rule, a survivor of seed 2112 until
+    # it was in the selection)
     "fusion/_kernels.py": ["tests/fusion/test_kernels_behaviour.py", "tests/fusion/test_robust.py",
+                           "tests/fusion/test_online_behaviour.py",
                            "tests/fusion/test_filter.py", "tests/fusion/test_3d.py",
                            "tests/fusion/test_template.py"],
     # the shared packing, the online step's arena and its trims (test_step: batch = online rows,
