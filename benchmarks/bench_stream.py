@@ -36,7 +36,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _proc import rss_mb  # (this folder: on sys.path when run as a script)
+from _pacing import send_paced  # (this folder: on sys.path when run as a script)
+from _proc import rss_mb
 
 from needlefuse.data import ExperimentLog, InsertionProtocol, simulate_trial, write_log
 
@@ -126,22 +127,11 @@ def main(duration_s: float = 60.0, rate_hz: float = 1000.0, variant: str = "kf-u
             elif data.startswith(b'{"type":"error"'):
                 errors += 1
 
-    period_ns = round(1e9 / rate_hz)
-    t0 = time.perf_counter_ns() + 10_000_000
-    k = 0
-    for is_ft, data in msgs:
-        if is_ft:
-            target = t0 + k * period_ns
-            drain()
-            if target - time.perf_counter_ns() > 400_000:
-                # sleep most of the gap: on a small machine a spinning client starves the server
-                time.sleep((target - time.perf_counter_ns() - 300_000) / 1e9)
-            while (now := time.perf_counter_ns()) < target:  # steady rate: spin, receiving meanwhile
-                drain()
-            late_ns[k] = now - target
-            sent_ns[k] = time.time_ns()
-            k += 1
-        tx.sendto(data, ("127.0.0.1", port_in))
+    def on_ft(k: int, late: int) -> None:
+        late_ns[k] = late
+        sent_ns[k] = time.time_ns()
+
+    send_paced(msgs, rate_hz, lambda data: tx.sendto(data, ("127.0.0.1", port_in)), drain, on_ft)
     end = time.perf_counter_ns() + 500_000_000
     while time.perf_counter_ns() < end and got < n_ft:
         drain()

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _pacing import send_paced  # (this folder: on sys.path when run as a script)
 
 from needlefuse.data import ExperimentLog, InsertionProtocol, paper_needle, simulate_trial, write_log
 
@@ -108,20 +109,7 @@ def one_run(log_path: Path, msgs, needle, *, view: bool, rate_hz: float = 1000.0
             if data.startswith((b'{"type":"estimate"', b'{"type": "estimate"')):  # protocol 1: compact
                 replies.append(data)
 
-    period_ns = round(1e9 / rate_hz)
-    t0 = time.perf_counter_ns() + 10_000_000
-    k = 0
-    for is_ft, data in msgs:
-        if is_ft:
-            target = t0 + k * period_ns
-            drain()
-            ahead_ns = target - time.perf_counter_ns()
-            if ahead_ns > 400_000:
-                time.sleep((ahead_ns - 300_000) / 1e9)
-            while time.perf_counter_ns() < target:
-                drain()
-            k += 1
-        tx.sendto(data, ("127.0.0.1", port_in))
+    send_paced(msgs, rate_hz, lambda data: tx.sendto(data, ("127.0.0.1", port_in)), drain)
     end = time.perf_counter_ns() + 1_000_000_000
     while time.perf_counter_ns() < end and len(replies) < n_ft:
         drain()
