@@ -323,18 +323,18 @@ def atomic_output(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Pat
         except OSError as exc:
             reason, code = _reason(exc)
             raise OutputError(path, reason, code) from exc
-    renaming = False
+    renaming, count_before = False, 0
     try:
         yield tmp
         os.chmod(tmp, mode)
         check_replaceable(path)  # again: it may have been made a FIFO meanwhile
-        renaming, recorded = True, _Commits.count
+        renaming, count_before = True, _Commits.count
         os.replace(tmp, path)
         _record_commit(path)
     except BaseException as exc:
         # Ctrl-C runs its Python handler between two bytecodes: it may land after the
         # rename and before the record, and the file is then complete all the same
-        if renaming and _Commits.count == recorded and not os.path.lexists(tmp):
+        if renaming and _Commits.count == count_before and not os.path.lexists(tmp):
             _record_commit(path)
         try:
             os.unlink(tmp)

@@ -55,6 +55,9 @@ class Variant:
     names the :data:`~needlefuse.fusion.VARIANT_CONFIGS` entry whose
     :class:`~needlefuse.fusion.FilterConfig` the variant runs with (None: it
     takes no configuration); ``run`` accepts another one as ``config``.
+    ``judged`` (same arguments) returns ``(estimate, figure)``: the run with
+    its consistency figure from the same pass, see :func:`run_judged` (None:
+    the variant has no figure of its own to give).
     """
 
     name: str

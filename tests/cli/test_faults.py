@@ -331,8 +331,6 @@ def test_sigint_just_after_the_rename_still_counts_the_file_as_written(tmp_path,
     """Ctrl-C whose handler runs after ``os.replace`` and before the file is recorded (a Python
     handler runs between two bytecodes) unwinds through :func:`atomic_output`: the file is
     whole, it stays, and it is recorded as committed, so the command can name it."""
-    _atomic = atomic
-
     class Stop(BaseException):
         pass
 
@@ -345,43 +343,41 @@ def test_sigint_just_after_the_rename_still_counts_the_file_as_written(tmp_path,
         real_replace(src, dst)
         os.kill(os.getpid(), signal.SIGINT)  # the handler runs on the next bytecode, here
 
-    fail_replace(_atomic, replace_then_sigint)
+    fail_replace(atomic, replace_then_sigint)
     previous = signal.signal(signal.SIGINT, handler)
     try:
-        before, _ = _atomic.committed()
+        before, _ = atomic.committed()
         out = tmp_path / "r.txt"
         with pytest.raises(Stop):
-            with _atomic.atomic_output(out) as tmp:
+            with atomic.atomic_output(out) as tmp:
                 tmp.write_text("whole")
     finally:
         signal.signal(signal.SIGINT, previous)
-    count, recent = _atomic.committed()
+    count, recent = atomic.committed()
     assert count == before + 1 and recent[-1] == out
     assert out.read_text() == "whole" and _leftovers(tmp_path) == []
     # an interruption before the rename: nothing written, nothing recorded
     out2 = tmp_path / "r2.txt"
     with pytest.raises(Stop):
-        with _atomic.atomic_output(out2) as tmp:
+        with atomic.atomic_output(out2) as tmp:
             tmp.write_text("half")
             raise Stop()
-    assert _atomic.committed()[0] == count and not out2.exists() and _leftovers(tmp_path) == []
+    assert atomic.committed()[0] == count and not out2.exists() and _leftovers(tmp_path) == []
 
 
 def test_interrupted_names_the_outputs_already_written(monkeypatch, capsys, tmp_path):
     from needlefuse.cli import _app
 
-    _atomic = atomic
-
     class Fresh:  # this process's own history of writes, replaced by a known one
         count = 0
-        recent: collections.deque = collections.deque(maxlen=_atomic._RECENT)
+        recent: collections.deque = collections.deque(maxlen=atomic._RECENT)
 
-    monkeypatch.setattr(_atomic, "_Commits", Fresh)
+    monkeypatch.setattr(atomic, "_Commits", Fresh)
     with pytest.raises(SystemExit) as done:
         _app._interrupted()
     assert done.value.code == 130 and capsys.readouterr().err == "interrupted\n"
     for i in range(10):  # 10 writes, the last two of the same file
-        with _atomic.atomic_output(tmp_path / f"f{min(i, 8)}.txt") as tmp:
+        with atomic.atomic_output(tmp_path / f"f{min(i, 8)}.txt") as tmp:
             tmp.write_text(str(i))
     with pytest.raises(SystemExit) as done:
         _app._interrupted()

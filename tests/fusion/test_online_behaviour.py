@@ -246,7 +246,6 @@ def test_detections_held_past_the_history_count_as_dropped_before_and_after_trim
     assert int(run.estimate.us_used.sum()) == end["used"]
 
 
-
 def test_the_one_pass_trim_counts_every_sample_and_keeps_the_estimates():
     """The one-pass trim (``_step.trim``) is the fallback of the swap when no move ahead is
     under way at a full buffer (the move starts as soon as anything is droppable, so in a
